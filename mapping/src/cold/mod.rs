@@ -1,0 +1,143 @@
+//! Loaders for directories in the COLD-Stockholm format: floor maps, room
+//! outlines, topological maps and the dataset that ties them together.
+//!
+//! The format is described in `data/cold-stockholm/README.md`. Every
+//! malformed file is a [`ColdError`] naming the file and, where the fault
+//! sits on one line, the line number.
+
+mod dataset;
+mod floor_map;
+mod rooms;
+mod topo;
+
+use std::path::{Path, PathBuf};
+
+pub use dataset::{Dataset, Sequence, default_data_dir};
+pub use floor_map::{FloorMap, MapMetadata};
+pub use rooms::{Room, RoomOutlines};
+pub use topo::{TopoMap, TopoMapStats, TopoNode};
+
+/// Why a COLD file could not be loaded.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ColdError {
+    /// The file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A line of the file is malformed.
+    #[error("{}:{line}: {message}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// The file as a whole is malformed (a field is missing, an image
+    /// cannot be decoded, a directory has no sequences).
+    #[error("{}: {message}", path.display())]
+    Invalid {
+        /// The file or directory.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ColdError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        ColdError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn parse(path: &Path, line: usize, message: impl Into<String>) -> Self {
+        ColdError::Parse {
+            path: path.to_path_buf(),
+            line,
+            message: message.into(),
+        }
+    }
+
+    pub(crate) fn invalid(path: &Path, message: impl Into<String>) -> Self {
+        ColdError::Invalid {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
+    }
+
+    /// The file the error is about.
+    pub fn path(&self) -> &Path {
+        match self {
+            ColdError::Io { path, .. }
+            | ColdError::Parse { path, .. }
+            | ColdError::Invalid { path, .. } => path,
+        }
+    }
+
+    /// The 1-based line number, when the fault sits on one line.
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            ColdError::Parse { line, .. } => Some(*line),
+            _ => None,
+        }
+    }
+}
+
+pub(crate) fn read_text(path: &Path) -> Result<String, ColdError> {
+    std::fs::read_to_string(path).map_err(|e| ColdError::io(path, e))
+}
+
+/// The class code of a room id `floor-CLASS-n` (`"4-1PO-2"` → `"1PO"`).
+pub(crate) fn room_id_class(room_id: &str) -> Option<&str> {
+    let mut parts = room_id.split('-');
+    let (_floor, class, n) = (parts.next()?, parts.next()?, parts.next()?);
+    if parts.next().is_some() || class.is_empty() || n.is_empty() {
+        return None;
+    }
+    Some(class)
+}
+
+#[cfg(test)]
+pub(crate) mod test_dir {
+    //! Unique scratch directories for tests that write malformed files.
+
+    use std::path::PathBuf;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+    /// A fresh, empty directory under the system temp dir.
+    pub fn fresh(tag: &str) -> PathBuf {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!(
+            "toponet-mapping-{tag}-{}-{n}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn room_ids_split_into_floor_class_and_number() {
+        assert_eq!(room_id_class("4-1PO-2"), Some("1PO"));
+        assert_eq!(room_id_class("floor-CR-1"), Some("CR"));
+        assert_eq!(room_id_class("4-1PO"), None);
+        assert_eq!(room_id_class("4-1PO-2-3"), None);
+        assert_eq!(room_id_class("4--2"), None);
+    }
+}

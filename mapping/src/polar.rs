@@ -1,0 +1,649 @@
+//! Robot-centric polar occupancy grids (the place observation of DESIGN.md
+//! section 5) and their extraction from any occupancy map by raytracing.
+//!
+//! # Convention
+//!
+//! A grid has [`NUM_ANGLES`] = 56 angular cells times [`NUM_RINGS`] = 21
+//! rings; cell index = `angle * 21 + ring`. Angular cell `a` covers
+//! map-frame bearings `[a, a + 1) * 2π / 56`, counter-clockwise from the
+//! map's +x axis (grids are aligned with the map frame: the pose is
+//! known, the heading is not used). Ring `r` covers distances
+//! `[RING_EDGES[r], RING_EDGES[r + 1])`. View `v` (0..8, 45 degrees each)
+//! is the contiguous index range `[v * 147, (v + 1) * 147)`.
+//!
+//! # Extraction
+//!
+//! The robot position is snapped to the centre of its map pixel (an error
+//! of at most 0.71 pixel widths). Every pixel within [`OUTER_RADIUS`] has a
+//! fixed parent: the pixel through which the segment from the robot's
+//! pixel centre to its own centre enters it. The parent is a 4-neighbour
+//! one step closer to the robot, so parent chains are 4-connected discrete
+//! lines that cannot slip through 8-connected (diagonal) walls. A pixel is
+//! *observed* when every pixel on its chain before it is free: occupied
+//! pixels stop the line of sight, and so do unknown pixels (what a map
+//! cannot confirm as free is not treated as see-through; off-map pixels
+//! are unknown). The robot's own pixel is always see-through. This visits
+//! each pixel once (about 200,000 at 0.02 m), in quadrant-row order for
+//! cache locality, and is exact with respect to that visibility rule.
+//!
+//! A cell is occupied if more than 1% of the pixel centres inside it are
+//! observed occupied, else free if more than 1% are observed free, else
+//! unknown (the DGSM rule). Pixel counts per cell come from the same
+//! precomputed geometry, cached per (resolution, map yaw).
+
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// Angular cells over 360 degrees.
+pub const NUM_ANGLES: usize = 56;
+/// Radial rings.
+pub const NUM_RINGS: usize = 21;
+/// Cells of a grid (56 × 21 = 1176).
+pub const NUM_CELLS: usize = NUM_ANGLES * NUM_RINGS;
+/// 45-degree views of a grid.
+pub const NUM_VIEWS: usize = 8;
+/// Angular cells per view.
+pub const ANGLES_PER_VIEW: usize = NUM_ANGLES / NUM_VIEWS;
+/// Cells per view (7 × 21 = 147).
+pub const CELLS_PER_VIEW: usize = ANGLES_PER_VIEW * NUM_RINGS;
+/// Share of a cell's pixels that must be observed occupied (or free) to make it so.
+pub const STATE_FRACTION: f64 = 0.01;
+/// Inner radius of the first ring (m).
+pub const INNER_RADIUS: f64 = 0.3;
+/// Radial width of the first ring (m); each next ring is 1.15 times wider.
+pub const FIRST_RING_WIDTH: f64 = 0.04;
+/// Growth of ring widths from one ring to the next.
+pub const RING_GROWTH: f64 = 1.15;
+/// Ring boundaries (m): 0.3, 0.34, 0.386, ..., 5.052.
+pub const RING_EDGES: [f64; NUM_RINGS + 1] = ring_edges();
+/// Outer radius of the last ring (m), about 5.052.
+pub const OUTER_RADIUS: f64 = RING_EDGES[NUM_RINGS];
+
+const fn ring_edges() -> [f64; NUM_RINGS + 1] {
+    let mut edges = [0.0; NUM_RINGS + 1];
+    edges[0] = INNER_RADIUS;
+    let mut width = FIRST_RING_WIDTH;
+    let mut k = 1;
+    while k <= NUM_RINGS {
+        edges[k] = edges[k - 1] + width;
+        width *= RING_GROWTH;
+        k += 1;
+    }
+    edges
+}
+
+/// The state of a map pixel, a rolling-grid cell or a polar cell.
+///
+/// As bytes (`as u8`, [`CellState::from_u8`], [`PolarGrid::to_u8_vec`]):
+/// 0 occupied, 1 free, 2 unknown.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[repr(u8)]
+pub enum CellState {
+    /// Something is there (0).
+    Occupied = 0,
+    /// Seen empty (1).
+    Free = 1,
+    /// Not observed (2).
+    Unknown = 2,
+}
+
+impl CellState {
+    /// The state of byte `v`: 0 occupied, 1 free, anything else unknown.
+    #[inline]
+    pub fn from_u8(v: u8) -> Self {
+        match v {
+            0 => CellState::Occupied,
+            1 => CellState::Free,
+            _ => CellState::Unknown,
+        }
+    }
+}
+
+/// Anything polar grids can be extracted from: a grid of [`CellState`]s
+/// whose cell (i, j) covers grid coordinates `[i, i + 1) × [j, j + 1)`.
+pub trait OccupancyMap {
+    /// Metres per cell.
+    fn resolution(&self) -> f64;
+
+    /// Rotation (rad) of the grid's axes in the map frame.
+    fn yaw(&self) -> f64 {
+        0.0
+    }
+
+    /// Continuous grid coordinates (in cells) of map point (x, y).
+    fn world_to_grid(&self, x: f64, y: f64) -> (f64, f64);
+
+    /// The state of cell (i, j); unknown outside the grid.
+    fn state(&self, i: i64, j: i64) -> CellState;
+}
+
+/// A polar occupancy grid of [`NUM_CELLS`] cells, index `angle * 21 + ring`.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "Vec<CellState>", into = "Vec<CellState>")]
+pub struct PolarGrid {
+    cells: Vec<CellState>,
+}
+
+/// A cell list of the wrong length.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("a polar grid has {NUM_CELLS} cells, got {0}")]
+pub struct WrongCellCount(pub usize);
+
+impl TryFrom<Vec<CellState>> for PolarGrid {
+    type Error = WrongCellCount;
+
+    fn try_from(cells: Vec<CellState>) -> Result<Self, Self::Error> {
+        if cells.len() == NUM_CELLS {
+            Ok(PolarGrid { cells })
+        } else {
+            Err(WrongCellCount(cells.len()))
+        }
+    }
+}
+
+impl From<PolarGrid> for Vec<CellState> {
+    fn from(grid: PolarGrid) -> Self {
+        grid.cells
+    }
+}
+
+/// How two grids agree on the cells both observe.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Agreement {
+    /// Cells known (not unknown) in both grids.
+    pub compared: usize,
+    /// Compared cells with the same state.
+    pub agreeing: usize,
+}
+
+impl Agreement {
+    /// `agreeing / compared`; 1 when nothing is compared.
+    pub fn fraction(&self) -> f64 {
+        if self.compared == 0 {
+            1.0
+        } else {
+            self.agreeing as f64 / self.compared as f64
+        }
+    }
+}
+
+impl PolarGrid {
+    /// A grid with every cell unknown.
+    pub fn unknown() -> Self {
+        PolarGrid {
+            cells: vec![CellState::Unknown; NUM_CELLS],
+        }
+    }
+
+    /// The grid observed from map point (x, y) of a floor map.
+    pub fn from_floor_map(map: &crate::cold::FloorMap, x: f64, y: f64) -> Self {
+        Self::extract(map, x, y)
+    }
+
+    /// The grid observed from map point (x, y) of any occupancy map (see
+    /// the module doc for the visibility and threshold rules).
+    pub fn extract<M: OccupancyMap + ?Sized>(map: &M, x: f64, y: f64) -> Self {
+        match PolarExtractor::shared(map.resolution(), map.yaw()) {
+            Some(extractor) => extractor.extract(map, x, y),
+            None => Self::unknown(),
+        }
+    }
+
+    /// The grid from bytes (0 occupied, 1 free, 2 unknown; any other value
+    /// reads as unknown); `None` unless there are [`NUM_CELLS`] bytes.
+    pub fn from_u8_slice(bytes: &[u8]) -> Option<Self> {
+        (bytes.len() == NUM_CELLS).then(|| PolarGrid {
+            cells: bytes.iter().map(|&b| CellState::from_u8(b)).collect(),
+        })
+    }
+
+    /// The cells as bytes: 0 occupied, 1 free, 2 unknown.
+    pub fn to_u8_vec(&self) -> Vec<u8> {
+        self.cells.iter().map(|&c| c as u8).collect()
+    }
+
+    /// All cells, index `angle * 21 + ring`.
+    pub fn cells(&self) -> &[CellState] {
+        &self.cells
+    }
+
+    /// The index of cell (angle, ring).
+    pub const fn index(angle: usize, ring: usize) -> usize {
+        angle * NUM_RINGS + ring
+    }
+
+    /// Cell (angle, ring); `None` when either is out of range.
+    pub fn get(&self, angle: usize, ring: usize) -> Option<CellState> {
+        (angle < NUM_ANGLES && ring < NUM_RINGS).then(|| self.cells[Self::index(angle, ring)])
+    }
+
+    /// The 147 cells of view `v` (taken modulo 8): angular cells
+    /// `7v .. 7v + 7`, bearings `[45v, 45(v + 1))` degrees.
+    pub fn view(&self, v: usize) -> &[CellState] {
+        let v = v % NUM_VIEWS;
+        &self.cells[v * CELLS_PER_VIEW..(v + 1) * CELLS_PER_VIEW]
+    }
+
+    /// The grid turned counter-clockwise by `k` angular cells (negative:
+    /// clockwise): what was at angle `a` is at angle `a + k` (mod 56).
+    /// `rotate(7)` turns by one view.
+    pub fn rotate(&self, k: i64) -> Self {
+        let shift = k.rem_euclid(NUM_ANGLES as i64) as usize * NUM_RINGS;
+        let mut cells = self.cells.clone();
+        cells.rotate_right(shift);
+        PolarGrid { cells }
+    }
+
+    /// How many cells are in `state`.
+    pub fn count(&self, state: CellState) -> usize {
+        self.cells.iter().filter(|&&c| c == state).count()
+    }
+
+    /// Agreement with `other` on the cells both observe.
+    pub fn agreement(&self, other: &PolarGrid) -> Agreement {
+        let mut a = Agreement::default();
+        for (&p, &q) in self.cells.iter().zip(&other.cells) {
+            if p != CellState::Unknown && q != CellState::Unknown {
+                a.compared += 1;
+                a.agreeing += usize::from(p == q);
+            }
+        }
+        a
+    }
+}
+
+/// Sentinel: the pixel lies in no polar cell (inside the inner radius).
+const NO_CELL: u16 = u16::MAX;
+
+/// Precomputed visibility tree and cell geometry for one pixel size and
+/// map yaw; extracts polar grids from maps with those.
+#[derive(Debug)]
+pub struct PolarExtractor {
+    resolution: f64,
+    yaw: f64,
+    /// Pixel offsets from the robot's pixel, parents before children; entry 0 is the robot's pixel.
+    dx: Vec<i16>,
+    dy: Vec<i16>,
+    parent: Vec<u32>,
+    cell: Vec<u16>,
+    /// Observed-pixel counts a cell must exceed to be occupied or free.
+    min_count: Vec<f64>,
+}
+
+/// Pixel sizes polar extraction supports (m): below, the tree would be huge.
+pub const SUPPORTED_RESOLUTIONS: std::ops::RangeInclusive<f64> = 0.005..=1.0;
+
+impl PolarExtractor {
+    /// Builds the tables for pixels of `resolution` metres on axes turned
+    /// by `yaw` in the map frame; `None` outside [`SUPPORTED_RESOLUTIONS`]
+    /// or for a non-finite yaw.
+    pub fn new(resolution: f64, yaw: f64) -> Option<Self> {
+        if !SUPPORTED_RESOLUTIONS.contains(&resolution) || !yaw.is_finite() {
+            return None;
+        }
+        let reach = (OUTER_RADIUS / resolution).ceil() as i32 + 1;
+        let outer2 = (OUTER_RADIUS / resolution).powi(2);
+        let within = |x: i32, y: i32| f64::from(x * x + y * y) < outer2;
+        // Processing order: robot pixel, the four axis half-lines by
+        // distance, then each open quadrant row by row outwards.
+        let mut order: Vec<(i32, i32)> = vec![(0, 0)];
+        for d in 1..=reach {
+            for (x, y) in [(d, 0), (0, d), (-d, 0), (0, -d)] {
+                if within(x, y) {
+                    order.push((x, y));
+                }
+            }
+        }
+        for (sx, sy) in [(1, 1), (-1, 1), (-1, -1), (1, -1)] {
+            for ay in 1..=reach {
+                for ax in 1..=reach {
+                    if within(ax, ay) {
+                        order.push((sx * ax, sy * ay));
+                    }
+                }
+            }
+        }
+        let width = 2 * reach as usize + 1;
+        let key = |x: i32, y: i32| (y + reach) as usize * width + (x + reach) as usize;
+        let mut position = vec![u32::MAX; width * width];
+        for (k, &(x, y)) in order.iter().enumerate() {
+            position[key(x, y)] = k as u32;
+        }
+        let sector = std::f64::consts::TAU / NUM_ANGLES as f64;
+        let mut pixel_count = vec![0u32; NUM_CELLS];
+        let (mut dx, mut dy, mut parent, mut cell) = (
+            Vec::with_capacity(order.len()),
+            Vec::with_capacity(order.len()),
+            Vec::with_capacity(order.len()),
+            Vec::with_capacity(order.len()),
+        );
+        for &(x, y) in &order {
+            dx.push(x as i16);
+            dy.push(y as i16);
+            parent.push(position[key_parent(x, y, &key)]);
+            let r = f64::from(x).hypot(f64::from(y)) * resolution;
+            let c = if (x, y) == (0, 0) || !(INNER_RADIUS..OUTER_RADIUS).contains(&r) {
+                NO_CELL
+            } else {
+                let bearing = (f64::from(y).atan2(f64::from(x)) + yaw).rem_euclid(std::f64::consts::TAU);
+                let angle = ((bearing / sector) as usize).min(NUM_ANGLES - 1);
+                let ring = RING_EDGES[1..].iter().position(|&e| r < e).unwrap_or(NUM_RINGS - 1);
+                let c = PolarGrid::index(angle, ring);
+                pixel_count[c] += 1;
+                c as u16
+            };
+            cell.push(c);
+        }
+        debug_assert!(parent.iter().enumerate().skip(1).all(|(k, &p)| (p as usize) < k));
+        Some(PolarExtractor {
+            resolution,
+            yaw,
+            dx,
+            dy,
+            parent,
+            cell,
+            min_count: pixel_count
+                .iter()
+                .map(|&n| STATE_FRACTION * f64::from(n))
+                .collect(),
+        })
+    }
+
+    /// A shared extractor for this resolution and yaw, built on first use.
+    pub fn shared(resolution: f64, yaw: f64) -> Option<Arc<PolarExtractor>> {
+        static CACHE: OnceLock<Mutex<Vec<Arc<PolarExtractor>>>> = OnceLock::new();
+        let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
+        let mut cache = cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(e) = cache
+            .iter()
+            .find(|e| e.resolution.to_bits() == resolution.to_bits() && e.yaw.to_bits() == yaw.to_bits())
+        {
+            return Some(Arc::clone(e));
+        }
+        let e = Arc::new(PolarExtractor::new(resolution, yaw)?);
+        cache.push(Arc::clone(&e));
+        Some(e)
+    }
+
+    /// Pixels the extractor visits per grid.
+    pub fn pixels(&self) -> usize {
+        self.dx.len()
+    }
+
+    /// The grid observed from map point (x, y). The map's resolution and
+    /// yaw should be the extractor's; if not, the result is an unknown grid.
+    pub fn extract<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> PolarGrid {
+        if map.resolution().to_bits() != self.resolution.to_bits()
+            || map.yaw().to_bits() != self.yaw.to_bits()
+        {
+            return PolarGrid::unknown();
+        }
+        let (gx, gy) = map.world_to_grid(x, y);
+        if !(gx.is_finite() && gy.is_finite()) || gx.abs() > 1e12 || gy.abs() > 1e12 {
+            return PolarGrid::unknown();
+        }
+        let (ci, cj) = (gx.floor() as i64, gy.floor() as i64);
+        let n = self.dx.len();
+        let mut open = vec![false; n];
+        open[0] = true;
+        let mut occupied = [0u32; NUM_CELLS];
+        let mut free = [0u32; NUM_CELLS];
+        for k in 1..n {
+            if !open[self.parent[k] as usize] {
+                continue;
+            }
+            let state = map.state(ci + i64::from(self.dx[k]), cj + i64::from(self.dy[k]));
+            let c = self.cell[k];
+            match state {
+                CellState::Free => {
+                    open[k] = true;
+                    if c != NO_CELL {
+                        free[c as usize] += 1;
+                    }
+                }
+                CellState::Occupied => {
+                    if c != NO_CELL {
+                        occupied[c as usize] += 1;
+                    }
+                }
+                CellState::Unknown => {}
+            }
+        }
+        let cells = (0..NUM_CELLS)
+            .map(|c| {
+                if f64::from(occupied[c]) > self.min_count[c] {
+                    CellState::Occupied
+                } else if f64::from(free[c]) > self.min_count[c] {
+                    CellState::Free
+                } else {
+                    CellState::Unknown
+                }
+            })
+            .collect();
+        PolarGrid { cells }
+    }
+}
+
+/// The parent of pixel (x, y) in the visibility tree: the 4-neighbour
+/// through which the segment from the origin's centre to (x, y)'s centre
+/// enters it (x-face on exact diagonals).
+fn key_parent(x: i32, y: i32, key: &impl Fn(i32, i32) -> usize) -> usize {
+    if (x, y) == (0, 0) {
+        return key(0, 0);
+    }
+    let (ax, ay) = (f64::from(x.abs()), f64::from(y.abs()));
+    // The segment crosses the pixel's near x-face at t = (ax - 0.5) / ax and
+    // its near y-face at t = (ay - 0.5) / ay; it enters through the later one.
+    let tx = if x == 0 { f64::NEG_INFINITY } else { (ax - 0.5) / ax };
+    let ty = if y == 0 { f64::NEG_INFINITY } else { (ay - 0.5) / ay };
+    if tx >= ty {
+        key(x - x.signum(), y)
+    } else {
+        key(x, y - y.signum())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cold::FloorMap;
+    use std::f64::consts::TAU;
+
+    #[test]
+    fn ring_edges_match_design() {
+        let listed = [
+            (0.3, 3),
+            (0.34, 3),
+            (0.386, 3),
+            (0.439, 3),
+            (0.50, 2),
+            (0.57, 2),
+            (0.65, 2),
+            (0.743, 3),
+            (0.849, 3),
+            (0.971, 3),
+            (1.112, 3),
+            (1.274, 3),
+            (1.46, 2),
+            (1.674, 3),
+            (1.92, 2),
+            (2.203, 3),
+            (2.529, 3),
+            (2.903, 3),
+            (3.333, 3),
+            (3.828, 3),
+            (4.398, 3),
+            (5.052, 3),
+        ];
+        for (k, (value, decimals)) in listed.iter().enumerate() {
+            let tol = 0.5 * 10f64.powi(-decimals) + 1e-9;
+            assert!((RING_EDGES[k] - value).abs() <= tol, "edge {k}: {} vs {value}", RING_EDGES[k]);
+        }
+    }
+
+    #[test]
+    fn views_and_indices_are_contiguous() {
+        let mut grid = PolarGrid::unknown();
+        for a in 0..NUM_ANGLES {
+            for r in 0..NUM_RINGS {
+                if a / ANGLES_PER_VIEW == 3 {
+                    grid.cells[PolarGrid::index(a, r)] = CellState::Free;
+                }
+            }
+        }
+        assert!(grid.view(3).iter().all(|&c| c == CellState::Free));
+        assert_eq!(grid.count(CellState::Free), CELLS_PER_VIEW);
+        assert_eq!(PolarGrid::index(1, 0), 21);
+        assert_eq!(grid.get(21, 0), Some(CellState::Free));
+        assert_eq!(grid.get(56, 0), None);
+        assert_eq!(grid.get(0, 21), None);
+        let turned = grid.rotate(7);
+        assert!(turned.view(4).iter().all(|&c| c == CellState::Free));
+        assert_eq!(turned.rotate(-7), grid);
+        assert_eq!(grid.rotate(56), grid);
+        let bytes = grid.to_u8_vec();
+        assert_eq!(PolarGrid::from_u8_slice(&bytes), Some(grid.clone()));
+        assert!(PolarGrid::from_u8_slice(&bytes[1..]).is_none());
+        let json = serde_json::to_string(&grid).unwrap();
+        assert_eq!(serde_json::from_str::<PolarGrid>(&json).unwrap(), grid);
+        assert!(serde_json::from_str::<PolarGrid>("[\"Free\"]").is_err());
+    }
+
+    /// A map of `half` metres around the origin at 0.02 m, with `paint`
+    /// deciding each pixel's state from its centre.
+    fn synthetic(half: f64, paint: impl Fn(f64, f64) -> CellState) -> FloorMap {
+        let res = 0.02;
+        let n = (2.0 * half / res).round() as usize;
+        let mut cells = Vec::with_capacity(n * n);
+        for j in 0..n {
+            for i in 0..n {
+                let x = -half + (i as f64 + 0.5) * res;
+                let y = -half + (j as f64 + 0.5) * res;
+                cells.push(paint(x, y));
+            }
+        }
+        FloorMap::from_cells(n, n, res, [-half, -half, 0.0], &cells).unwrap()
+    }
+
+    fn ring_of(r: f64) -> usize {
+        RING_EDGES[1..].iter().position(|&e| r < e).unwrap()
+    }
+
+    #[test]
+    fn square_room_walls_sit_in_the_right_rings() {
+        // Walls 0.04 m thick at |x| or |y| in [2.0, 2.04); beyond: unknown.
+        let map = synthetic(6.0, |x, y| {
+            let m = x.abs().max(y.abs());
+            if m < 2.0 {
+                CellState::Free
+            } else if m < 2.04 {
+                CellState::Occupied
+            } else {
+                CellState::Unknown
+            }
+        });
+        let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
+        for a in 0..NUM_ANGLES {
+            let mid = (a as f64 + 0.5) * TAU / NUM_ANGLES as f64;
+            let wall = 2.0 / mid.cos().abs().max(mid.sin().abs());
+            // Rings wholly inside the room are free, rings wholly behind the wall unknown.
+            for r in 0..NUM_RINGS {
+                let state = grid.get(a, r).unwrap();
+                if RING_EDGES[r + 1] < 1.99 {
+                    assert_eq!(state, CellState::Free, "a {a} r {r}");
+                }
+                if RING_EDGES[r] > 2.04 * std::f64::consts::SQRT_2 + 0.05 {
+                    assert_eq!(state, CellState::Unknown, "a {a} r {r}");
+                }
+            }
+            assert_eq!(
+                grid.get(a, ring_of(wall + 0.01)).unwrap(),
+                CellState::Occupied,
+                "a {a}: wall at {wall}"
+            );
+        }
+        // Along the axes the wall ring (1.92..2.203) is occupied and nothing past it is seen.
+        assert_eq!(grid.get(0, 14), Some(CellState::Occupied));
+        assert_eq!(grid.get(0, 15), Some(CellState::Unknown));
+        assert_eq!(grid.get(0, 13), Some(CellState::Free));
+    }
+
+    #[test]
+    fn a_wall_hides_what_is_behind_it() {
+        // Open free space with a wall segment at x in [1.0, 1.04), |y| < 0.3.
+        let map = synthetic(6.0, |x, y| {
+            if (1.0..1.04).contains(&x) && y.abs() < 0.3 {
+                CellState::Occupied
+            } else {
+                CellState::Free
+            }
+        });
+        let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
+        // Bearing 0 is angular cell 0 (and 55 just below it): the wall at 1.0 m
+        // is ring 9 (0.971..1.112); everything further out is hidden.
+        assert_eq!(grid.get(0, 9), Some(CellState::Occupied));
+        for r in 11..NUM_RINGS {
+            assert_eq!(grid.get(0, r), Some(CellState::Unknown), "ring {r}");
+            assert_eq!(grid.get(55, r), Some(CellState::Unknown), "ring {r}");
+        }
+        for r in 0..9 {
+            assert_eq!(grid.get(0, r), Some(CellState::Free), "ring {r}");
+        }
+        // The opposite direction is open all the way.
+        for r in 0..NUM_RINGS {
+            assert_eq!(grid.get(28, r), Some(CellState::Free));
+        }
+    }
+
+    #[test]
+    fn unknown_space_stops_sight_and_reads_unknown() {
+        // Free for y < 1, unknown above, a free pocket beyond the unknown band.
+        let map = synthetic(6.0, |_, y| {
+            if y < 1.0 || y > 2.0 {
+                CellState::Free
+            } else {
+                CellState::Unknown
+            }
+        });
+        let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
+        let up = NUM_ANGLES / 4; // bearing 90 degrees
+        for r in 0..NUM_RINGS {
+            let expect = if RING_EDGES[r + 1] <= 1.0 { CellState::Free } else { CellState::Unknown };
+            if RING_EDGES[r + 1] <= 1.0 || RING_EDGES[r] >= 1.0 {
+                assert_eq!(grid.get(up, r), Some(expect), "ring {r}");
+            }
+        }
+        let down = 3 * NUM_ANGLES / 4;
+        assert!((0..NUM_RINGS).all(|r| grid.get(down, r) == Some(CellState::Free)));
+    }
+
+    #[test]
+    fn diagonal_walls_do_not_leak() {
+        // An 8-connected one-pixel diagonal wall x = y + 1 (in pixels).
+        let map = synthetic(6.0, |x, y| {
+            let (i, j) = ((x / 0.02).floor() as i64, (y / 0.02).floor() as i64);
+            if i - j == 50 { CellState::Occupied } else { CellState::Free }
+        });
+        let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
+        // Beyond the wall (bearing about -45 degrees: angular cell 48..49), rings past 1.2 m are hidden.
+        for r in ring_of(1.0)..NUM_RINGS {
+            assert_eq!(grid.get(49, r), Some(CellState::Unknown), "ring {r}");
+        }
+    }
+
+    #[test]
+    fn off_map_and_degenerate_positions_read_unknown() {
+        let map = synthetic(1.0, |_, _| CellState::Free);
+        assert_eq!(PolarGrid::from_floor_map(&map, 100.0, 0.0), PolarGrid::unknown());
+        assert_eq!(PolarGrid::from_floor_map(&map, f64::NAN, 0.0), PolarGrid::unknown());
+        let grid = PolarGrid::from_floor_map(&map, 0.0, 0.0);
+        assert_eq!(grid.get(0, 0), Some(CellState::Free));
+        assert_eq!(grid.get(0, NUM_RINGS - 1), Some(CellState::Unknown));
+    }
+
+    #[test]
+    fn every_cell_has_pixels_at_two_centimetres() {
+        let e = PolarExtractor::new(0.02, 0.0).unwrap();
+        assert!(e.min_count.iter().all(|&m| m > 0.0));
+        assert!(PolarExtractor::new(0.0001, 0.0).is_none());
+    }
+}

@@ -1,0 +1,357 @@
+//! Learning, seeded and reproducible: soft EM (expected counts from the
+//! derivative pass), hard EM (counts of MPE back-tracks), and Adam on
+//! softmax-parametrised weights, for a generative log-likelihood or a
+//! discriminative cross-entropy over a set of class roots.
+//!
+//! Weights stay normalised: EM normalises counts, Adam keeps logits and
+//! writes back their softmax after every step.
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::eval::{self, Mode};
+use crate::evidence::{Evidence, MISSING};
+use crate::infer::DEFAULT_CHUNK;
+use crate::network::Network;
+use crate::Error;
+
+/// What the learner maximises.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Objective {
+    /// `sum_b log R_o(x_b)` for one output `o`.
+    Generative {
+        /// The output (root) modelled.
+        output: usize,
+    },
+    /// `sum_b log P(y_b | x_b)` with `P(c | x)` proportional to `R_c(x)`
+    /// (uniform class prior), the classes being the outputs `classes`.
+    /// Samples labelled `MISSING` are ignored.
+    Discriminative {
+        /// The class roots, one output index per class.
+        classes: Vec<usize>,
+        /// The class of each sample (an index into `classes`) or `MISSING`.
+        labels: Vec<u32>,
+    },
+}
+
+/// Objective value and parameter gradient `dF/dW` (linear weights) summed
+/// over the batch.
+pub fn gradient(net: &Network, ev: &Evidence, obj: &Objective) -> Result<(f64, Vec<f64>), Error> {
+    gradient_rows(net, ev, obj, None)
+}
+
+fn gradient_rows(
+    net: &Network,
+    ev: &Evidence,
+    obj: &Objective,
+    rows: Option<&[usize]>,
+) -> Result<(f64, Vec<f64>), Error> {
+    if !ev_matches(net, ev) {
+        return Err(Error::Mismatch("evidence was made for a different network".into()));
+    }
+    match obj {
+        Objective::Generative { output } if *output >= net.outputs.len() => {
+            return Err(Error::Mismatch(format!("no output {output}")));
+        }
+        Objective::Discriminative { classes, labels } => {
+            if labels.len() != ev.len() {
+                return Err(Error::Mismatch(format!("{} labels for {} samples", labels.len(), ev.len())));
+            }
+            if let Some(c) = classes.iter().find(|&&c| c >= net.outputs.len()) {
+                return Err(Error::Mismatch(format!("no output {c}")));
+            }
+            if let Some(l) = labels.iter().find(|&&l| l != MISSING && l as usize >= classes.len()) {
+                return Err(Error::Mismatch(format!("label {l} out of range")));
+            }
+        }
+        _ => {}
+    }
+    let _ = rows;
+    let len = ev.len();
+    let chunk_list: Vec<(usize, usize)> =
+        (0..len.div_ceil(DEFAULT_CHUNK)).map(|c| (c * DEFAULT_CHUNK, DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK))).collect();
+    let parts: Vec<(f64, Vec<f64>)> = chunk_list
+        .into_par_iter()
+        .map(|(start, n)| {
+            let pass = eval::forward(net, ev, start, n, Mode::Sum);
+            let lv = |o: usize, i: usize| {
+                let out = net.outputs[o];
+                pass.log_value(net, out.block.index(), out.channel as usize, i)
+            };
+            match obj {
+                Objective::Generative { output } => {
+                    let f: f64 = (0..n).map(|i| lv(*output, i)).sum();
+                    let o = *output;
+                    let bw = eval::backward(net, ev, &pass, &|oo, _| if oo == o { 1.0 } else { 0.0 }, true, false);
+                    (f, bw.grad)
+                }
+                Objective::Discriminative { classes, labels } => {
+                    // seeds[i][c] = [c == y] - P(c | x)
+                    let nc = classes.len();
+                    let mut seeds = vec![0.0; n * net.outputs.len()];
+                    let mut f = 0.0;
+                    for i in 0..n {
+                        let y = labels[start + i];
+                        if y == MISSING {
+                            continue;
+                        }
+                        let l: Vec<f64> = classes.iter().map(|&c| lv(c, i)).collect();
+                        let m = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                        if !m.is_finite() {
+                            continue;
+                        }
+                        let z: f64 = l.iter().map(|x| (x - m).exp()).sum::<f64>().ln() + m;
+                        f += l[y as usize] - z;
+                        for c in 0..nc {
+                            let p = (l[c] - z).exp();
+                            let ind = if c == y as usize { 1.0 } else { 0.0 };
+                            seeds[i * net.outputs.len() + classes[c]] += ind - p;
+                        }
+                    }
+                    let no = net.outputs.len();
+                    let bw = eval::backward(net, ev, &pass, &|oo, i| seeds[i * no + oo], true, false);
+                    (f, bw.grad)
+                }
+            }
+        })
+        .collect();
+    let mut total = 0.0;
+    let mut grad = vec![0.0; net.params.len()];
+    for (f, g) in parts {
+        total += f;
+        for (a, b) in grad.iter_mut().zip(&g) {
+            *a += b;
+        }
+    }
+    Ok((total, grad))
+}
+
+fn ev_matches(net: &Network, ev: &Evidence) -> bool {
+    ev.num_vars() == net.vars.len()
+}
+
+/// Settings of EM.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EmConfig {
+    /// Number of E+M rounds.
+    pub iterations: usize,
+    /// Additive (Dirichlet) smoothing of the counts. With 0 the training
+    /// log-likelihood never decreases; a row whose counts are all 0 keeps
+    /// its weights.
+    pub prior: f64,
+}
+
+impl Default for EmConfig {
+    fn default() -> Self {
+        EmConfig { iterations: 20, prior: 0.0 }
+    }
+}
+
+/// Soft EM on `sum_b log R_output(x_b)`; returns the mean training
+/// log-likelihood before each iteration and after the last one.
+pub fn soft_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) -> Result<Vec<f64>, Error> {
+    let obj = Objective::Generative { output };
+    let mut history = Vec::with_capacity(cfg.iterations + 1);
+    let n = ev.len().max(1) as f64;
+    for _ in 0..cfg.iterations {
+        let (f, g) = gradient(net, ev, &obj)?;
+        history.push(f / n);
+        // Expected counts: W * dF/dW.
+        let counts: Vec<f64> = net.params.iter().zip(&g).map(|(w, d)| w * d).collect();
+        m_step(net, &counts, cfg.prior);
+    }
+    let ll = net.log_values(ev)?;
+    history.push(ll.output(output).iter().sum::<f64>() / n);
+    Ok(history)
+}
+
+/// Hard (Viterbi) EM: counts of the edges and leaf values on each sample's
+/// MPE back-track; `prior` should be positive so unused weights survive.
+/// Returns the mean training log-likelihood before each iteration and after the last.
+pub fn hard_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) -> Result<Vec<f64>, Error> {
+    if output >= net.outputs.len() {
+        return Err(Error::Mismatch(format!("no output {output}")));
+    }
+    let mut history = Vec::with_capacity(cfg.iterations + 1);
+    let len = ev.len();
+    let n = len.max(1) as f64;
+    for _ in 0..cfg.iterations {
+        let ll = net.log_values(ev)?;
+        history.push(ll.output(output).iter().sum::<f64>() / n);
+        let chunk_list: Vec<(usize, usize)> =
+            (0..len.div_ceil(DEFAULT_CHUNK)).map(|c| (c * DEFAULT_CHUNK, DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK))).collect();
+        let net_ref: &Network = net;
+        let parts: Vec<Vec<f64>> = chunk_list
+            .into_par_iter()
+            .map(|(start, k)| {
+                let pass = eval::forward(net_ref, ev, start, k, Mode::Max);
+                let mut assign = vec![MISSING; net_ref.vars.len() * k];
+                let mut counts = vec![0.0; net_ref.params.len()];
+                eval::traceback(net_ref, ev, &pass, output, &mut assign, &mut |p| counts[p] += 1.0);
+                counts
+            })
+            .collect();
+        let mut counts = vec![0.0; net.params.len()];
+        for c in parts {
+            for (a, b) in counts.iter_mut().zip(&c) {
+                *a += b;
+            }
+        }
+        m_step(net, &counts, cfg.prior);
+    }
+    let ll = net.log_values(ev)?;
+    history.push(ll.output(output).iter().sum::<f64>() / n);
+    Ok(history)
+}
+
+fn m_step(net: &mut Network, counts: &[f64], prior: f64) {
+    let blocks = net.blocks.clone();
+    let params = net.params_mut();
+    for b in &blocks {
+        let cols = b.inputs as usize;
+        if b.num_params() == 0 {
+            continue;
+        }
+        for r in 0..b.channels as usize {
+            let o = b.param_offset + r * cols;
+            let c = &counts[o..o + cols];
+            let total: f64 = c.iter().map(|x| x.max(0.0) + prior).sum();
+            if total > 0.0 && total.is_finite() {
+                for j in 0..cols {
+                    params[o + j] = (c[j].max(0.0) + prior) / total;
+                }
+            }
+        }
+    }
+}
+
+/// Settings of Adam.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamConfig {
+    /// Step size.
+    pub learning_rate: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator guard.
+    pub epsilon: f64,
+    /// Passes over the data.
+    pub epochs: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Seed of the mini-batch shuffling.
+    pub seed: u64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { learning_rate: 0.05, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, epochs: 10, batch_size: 128, seed: 0 }
+    }
+}
+
+/// Adam state over the logits of every parameter row.
+#[derive(Clone, Debug)]
+pub struct Adam {
+    cfg: AdamConfig,
+    logits: Vec<f64>,
+    m: Vec<f64>,
+    v: Vec<f64>,
+    step: u64,
+}
+
+impl Adam {
+    /// Starts from the network's current weights.
+    pub fn new(net: &Network, cfg: AdamConfig) -> Self {
+        let logits = net.params.iter().map(|w| w.max(1e-300).ln()).collect();
+        let n = net.params.len();
+        Adam { cfg, logits, m: vec![0.0; n], v: vec![0.0; n], step: 0 }
+    }
+
+    /// One ascent step on `obj` over the batch `ev`; returns the objective
+    /// (before the step) per sample.
+    pub fn step(&mut self, net: &mut Network, ev: &Evidence, obj: &Objective) -> Result<f64, Error> {
+        let (f, g) = gradient(net, ev, obj)?;
+        self.step += 1;
+        let c = self.cfg;
+        let scale = 1.0 / ev.len().max(1) as f64;
+        let bc1 = 1.0 - c.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.step as i32);
+        let blocks = net.blocks.clone();
+        let params = net.params_mut();
+        for b in &blocks {
+            let cols = b.inputs as usize;
+            if b.num_params() == 0 {
+                continue;
+            }
+            for r in 0..b.channels as usize {
+                let o = b.param_offset + r * cols;
+                // d/d logit_j = W_j G_j - W_j sum_k W_k G_k
+                let flow: f64 = (0..cols).map(|j| params[o + j] * g[o + j]).sum();
+                for j in 0..cols {
+                    let w = params[o + j];
+                    let d = scale * (w * g[o + j] - w * flow);
+                    self.m[o + j] = c.beta1 * self.m[o + j] + (1.0 - c.beta1) * d;
+                    self.v[o + j] = c.beta2 * self.v[o + j] + (1.0 - c.beta2) * d * d;
+                    let mh = self.m[o + j] / bc1;
+                    let vh = self.v[o + j] / bc2;
+                    self.logits[o + j] += c.learning_rate * mh / (vh.sqrt() + c.epsilon);
+                }
+                let row = &self.logits[o..o + cols];
+                let mx = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = row.iter().map(|x| (x - mx).exp()).sum();
+                for j in 0..cols {
+                    params[o + j] = (self.logits[o + j] - mx).exp() / z;
+                }
+            }
+        }
+        Ok(f * scale)
+    }
+
+    /// Runs `epochs` passes of shuffled mini-batches (seeded), calling
+    /// `on_epoch(epoch, mean objective)` after each; returns the history.
+    pub fn fit(
+        &mut self,
+        net: &mut Network,
+        ev: &Evidence,
+        obj: &Objective,
+        on_epoch: &mut dyn FnMut(usize, f64),
+    ) -> Result<Vec<f64>, Error> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
+        let mut order: Vec<usize> = (0..ev.len()).collect();
+        let mut history = Vec::new();
+        for epoch in 0..self.cfg.epochs {
+            order.shuffle(&mut rng);
+            let mut total = 0.0;
+            let mut count = 0usize;
+            for batch in order.chunks(self.cfg.batch_size.max(1)) {
+                let sub = subset(net, ev, batch)?;
+                let sub_obj = match obj {
+                    Objective::Generative { output } => Objective::Generative { output: *output },
+                    Objective::Discriminative { classes, labels } => Objective::Discriminative {
+                        classes: classes.clone(),
+                        labels: batch.iter().map(|&i| labels[i]).collect(),
+                    },
+                };
+                let f = self.step(net, &sub, &sub_obj)?;
+                total += f * batch.len() as f64;
+                count += batch.len();
+            }
+            let mean = total / count.max(1) as f64;
+            history.push(mean);
+            on_epoch(epoch, mean);
+        }
+        Ok(history)
+    }
+}
+
+/// The samples `idx` of `ev`, as a new batch.
+pub fn subset(net: &Network, ev: &Evidence, idx: &[usize]) -> Result<Evidence, Error> {
+    let mut out = Evidence::new(net, idx.len());
+    for (to, &from) in idx.iter().enumerate() {
+        out.copy_sample(to, ev, from)?;
+    }
+    Ok(out)
+}
