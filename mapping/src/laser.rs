@@ -88,7 +88,7 @@ impl LaserSimulator {
         } else {
             let n = (config.fov_deg / config.resolution_deg).floor() as usize + 1;
             let inc = config.resolution_deg.to_radians();
-            (n, -(n - 1) as f64 * inc / 2.0, inc)
+            (n, -((n - 1) as f64) * inc / 2.0, inc)
         };
         Ok(LaserSimulator {
             config,
@@ -110,12 +110,18 @@ impl LaserSimulator {
     }
 
     /// A scan of `map` from `pose` at time `stamp`.
-    pub fn scan<M: OccupancyMap + ?Sized>(&mut self, map: &M, pose: Pose2, stamp: f64) -> LaserScan {
+    pub fn scan<M: OccupancyMap + ?Sized>(
+        &mut self,
+        map: &M,
+        pose: Pose2,
+        stamp: f64,
+    ) -> LaserScan {
         let mut ranges = Vec::with_capacity(self.beams);
         for b in 0..self.beams {
             let bearing = pose.theta + self.angle_min + b as f64 * self.angle_increment;
             let exact = ray_range(map, pose.x, pose.y, bearing, self.config.max_range);
-            let dropped = self.config.dropout_prob > 0.0 && self.rng.random::<f64>() < self.config.dropout_prob;
+            let dropped = self.config.dropout_prob > 0.0
+                && self.rng.random::<f64>() < self.config.dropout_prob;
             let noise = if self.config.range_noise_std > 0.0 {
                 self.config.range_noise_std * standard_normal(&mut self.rng)
             } else {
@@ -141,7 +147,13 @@ impl LaserSimulator {
 /// The exact distance (m) from map point (x, y) along map-frame `bearing`
 /// to the first occupied cell of `map`, if one lies within `max_range`.
 /// A start inside an occupied cell reads 0.
-pub fn ray_range<M: OccupancyMap + ?Sized>(map: &M, x: f64, y: f64, bearing: f64, max_range: f64) -> Option<f64> {
+pub fn ray_range<M: OccupancyMap + ?Sized>(
+    map: &M,
+    x: f64,
+    y: f64,
+    bearing: f64,
+    max_range: f64,
+) -> Option<f64> {
     let res = map.resolution();
     let (gx, gy) = map.world_to_grid(x, y);
     let (sin, cos) = (bearing - map.yaw()).sin_cos();
@@ -189,13 +201,22 @@ mod tests {
         assert_eq!(laser.beams(), 720);
         let scan = laser.scan(&map, Pose2::new(1.0, 2.0, 0.0), 0.0);
         // Beam 360 points along the heading (+x): wall pixel starts at x = 3.98.
-        assert!((scan.ranges[360] - 2.98).abs() < 1e-4, "{}", scan.ranges[360]);
+        assert!(
+            (scan.ranges[360] - 2.98).abs() < 1e-4,
+            "{}",
+            scan.ranges[360]
+        );
         // Beam 0 points backwards (-x): wall pixel ends at x = 0.02.
         assert!((scan.ranges[0] - 0.98).abs() < 1e-4, "{}", scan.ranges[0]);
         // Turned by 90 degrees, beam 360 points along +y.
         let scan = laser.scan(&map, Pose2::new(1.0, 2.0, std::f64::consts::FRAC_PI_2), 0.0);
         assert!((scan.ranges[360] - 1.98).abs() < 1e-4);
-        let short = LaserSimulator::new(LaserConfig { max_range: 1.0, ..config }).unwrap().scan(&map, Pose2::new(1.0, 2.0, 0.0), 0.0);
+        let short = LaserSimulator::new(LaserConfig {
+            max_range: 1.0,
+            ..config
+        })
+        .unwrap()
+        .scan(&map, Pose2::new(1.0, 2.0, 0.0), 0.0);
         assert!(short.ranges[360].is_infinite());
     }
 
@@ -215,18 +236,35 @@ mod tests {
         assert_eq!(format!("{:?}", a.ranges), format!("{:?}", b.ranges));
         let dropped = a.ranges.iter().filter(|r| r.is_nan()).count();
         assert!((60..160).contains(&dropped), "{dropped}");
-        let c = LaserSimulator::new(LaserConfig { seed: 8, ..config }).unwrap().scan(&map, pose, 1.0);
+        let c = LaserSimulator::new(LaserConfig { seed: 8, ..config })
+            .unwrap()
+            .scan(&map, pose, 1.0);
         assert_ne!(format!("{:?}", a.ranges), format!("{:?}", c.ranges));
     }
 
     #[test]
     fn bad_configs_are_errors() {
         for config in [
-            LaserConfig { fov_deg: 0.0, ..LaserConfig::default() },
-            LaserConfig { resolution_deg: -1.0, ..LaserConfig::default() },
-            LaserConfig { max_range: f64::INFINITY, ..LaserConfig::default() },
-            LaserConfig { dropout_prob: 1.5, ..LaserConfig::default() },
-            LaserConfig { range_noise_std: f64::NAN, ..LaserConfig::default() },
+            LaserConfig {
+                fov_deg: 0.0,
+                ..LaserConfig::default()
+            },
+            LaserConfig {
+                resolution_deg: -1.0,
+                ..LaserConfig::default()
+            },
+            LaserConfig {
+                max_range: f64::INFINITY,
+                ..LaserConfig::default()
+            },
+            LaserConfig {
+                dropout_prob: 1.5,
+                ..LaserConfig::default()
+            },
+            LaserConfig {
+                range_noise_std: f64::NAN,
+                ..LaserConfig::default()
+            },
         ] {
             assert!(LaserSimulator::new(config).is_err());
         }

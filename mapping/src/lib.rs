@@ -20,6 +20,8 @@
 //! - [`laser`]: a seeded laser range finder simulator casting beams into a floor map.
 //! - [`trajectory`]: walks a sequence's places in time order along
 //!   clearance-aware A* paths, sampled at a laser-like rate, with optional odometry noise.
+//! - [`replay`]: replays a trajectory with simulated scans into a rolling
+//!   grid and scores its polar grids against the floor map's.
 //! - `raycast` (private): the exact grid traversal the others share.
 //!
 //! # Example
@@ -46,11 +48,15 @@ pub mod laser;
 pub mod occupancy;
 pub mod polar;
 mod raycast;
+pub mod replay;
 pub mod trajectory;
 
 pub use classes::ClassSetup;
-pub use cold::{ColdError, Dataset, FloorMap, Room, RoomOutlines, Sequence, TopoMap, TopoNode, default_data_dir};
+pub use cold::{
+    ColdError, Dataset, FloorMap, Room, RoomOutlines, Sequence, TopoMap, TopoNode, default_data_dir,
+};
 pub use laser::{LaserConfig, LaserSimulator};
 pub use occupancy::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
-pub use polar::{CellState, OccupancyMap, PolarExtractor, PolarGrid};
+pub use polar::{Agreement, CellState, OccupancyMap, PolarExtractor, PolarGrid};
+pub use replay::{ReplayConfig, ReplayReport, replay_agreement};
 pub use trajectory::{Trajectory, TrajectoryConfig, TrajectorySample, plan_trajectory};

@@ -363,7 +363,10 @@ impl OccupancyMap for RollingGrid {
 
     fn world_to_grid(&self, x: f64, y: f64) -> (f64, f64) {
         let res = self.config.resolution;
-        (x / res - self.origin_i as f64, y / res - self.origin_j as f64)
+        (
+            x / res - self.origin_i as f64,
+            y / res - self.origin_j as f64,
+        )
     }
 
     #[inline]
@@ -396,7 +399,9 @@ mod tests {
         // One beam along +x (bearing 0 is beam n/2) hitting at 2 m.
         let mut ranges = vec![f32::NAN; 720];
         ranges[360] = 2.0;
-        let used = grid.integrate(&scan(ranges), Pose2::new(0.01, 0.01, 0.0)).unwrap();
+        let used = grid
+            .integrate(&scan(ranges), Pose2::new(0.01, 0.01, 0.0))
+            .unwrap();
         assert_eq!(used, 1);
         assert_eq!(grid.state_at(1.0, 0.01), CellState::Free);
         assert_eq!(grid.state_at(2.01, 0.01), CellState::Occupied);
@@ -426,7 +431,10 @@ mod tests {
     #[test]
     fn bad_input_is_an_error() {
         let mut grid = RollingGrid::new(RollingGridConfig::default()).unwrap();
-        assert!(grid.integrate(&scan(vec![1.0]), Pose2::new(f64::NAN, 0.0, 0.0)).is_err());
+        assert!(
+            grid.integrate(&scan(vec![1.0]), Pose2::new(f64::NAN, 0.0, 0.0))
+                .is_err()
+        );
         let mut s = scan(vec![1.0]);
         s.angle_increment = f64::INFINITY;
         assert!(grid.integrate(&s, Pose2::default()).is_err());

@@ -14,17 +14,18 @@
 //! # Extraction
 //!
 //! The robot position is snapped to the centre of its map pixel (an error
-//! of at most 0.71 pixel widths). Every pixel within [`OUTER_RADIUS`] has a
-//! fixed parent: the pixel through which the segment from the robot's
-//! pixel centre to its own centre enters it. The parent is a 4-neighbour
-//! one step closer to the robot, so parent chains are 4-connected discrete
-//! lines that cannot slip through 8-connected (diagonal) walls. A pixel is
-//! *observed* when every pixel on its chain before it is free: occupied
-//! pixels stop the line of sight, and so do unknown pixels (what a map
-//! cannot confirm as free is not treated as see-through; off-map pixels
-//! are unknown). The robot's own pixel is always see-through. This visits
-//! each pixel once (about 200,000 at 0.02 m), in quadrant-row order for
-//! cache locality, and is exact with respect to that visibility rule.
+//! of at most 0.71 pixel widths). From there, rays are cast at evenly
+//! spaced bearings, dense enough that neighbouring rays are at most half a
+//! pixel apart at [`OUTER_RADIUS`] (3,192 rays at 0.02 m), so every pixel of
+//! the disc is crossed by at least one ray. Each ray walks the exact
+//! sequence of pixels its line crosses (a 4-connected supercover, which
+//! cannot slip through 8-connected diagonal walls; the walks are
+//! precomputed). A pixel is *observed* when some ray reaches it: a ray
+//! stops at the first pixel that is not free, after observing it, so
+//! occupied pixels occlude, and so do unknown pixels (what the map cannot
+//! confirm as free is not treated as see-through; off-map pixels are
+//! unknown). The robot's own pixel is always see-through. Each observed
+//! pixel is counted once, in the cell its centre falls in.
 //!
 //! A cell is occupied if more than 1% of the pixel centres inside it are
 //! observed occupied, else free if more than 1% are observed free, else
@@ -32,6 +33,8 @@
 //! precomputed geometry, cached per (resolution, map yaw).
 
 use std::sync::{Arc, Mutex, OnceLock};
+
+use crate::raycast::GridRay;
 
 /// Angular cells over 360 degrees.
 pub const NUM_ANGLES: usize = 56;
@@ -251,25 +254,33 @@ impl PolarGrid {
     }
 }
 
-/// Sentinel: the pixel lies in no polar cell (inside the inner radius).
+/// Sentinel: the pixel lies in no polar cell (inside the inner radius or beyond the outer).
 const NO_CELL: u16 = u16::MAX;
 
-/// Precomputed visibility tree and cell geometry for one pixel size and
-/// map yaw; extracts polar grids from maps with those.
+/// Largest gap (in pixels) between neighbouring rays at the outer radius.
+const RAY_SPACING_PX: f64 = 0.5;
+
+/// Precomputed rays and cell geometry for one pixel size and map yaw;
+/// extracts polar grids from maps with those.
 #[derive(Debug)]
 pub struct PolarExtractor {
     resolution: f64,
     yaw: f64,
-    /// Pixel offsets from the robot's pixel, parents before children; entry 0 is the robot's pixel.
-    dx: Vec<i16>,
-    dy: Vec<i16>,
-    parent: Vec<u32>,
-    cell: Vec<u16>,
+    /// Half the side of the pixel window around the robot's pixel.
+    reach: i32,
+    /// Concatenated ray steps: pixel offsets from the robot's pixel, in order along each ray.
+    steps: Vec<(i16, i16)>,
+    /// `ray_start[r]..ray_start[r + 1]` are ray r's steps.
+    ray_start: Vec<u32>,
+    /// Cell of each window pixel (index `(dy + reach) * side + dx + reach`), or `NO_CELL`.
+    cell_of_pixel: Vec<u16>,
+    /// Pixel centres inside each cell.
+    pixel_count: Vec<u32>,
     /// Observed-pixel counts a cell must exceed to be occupied or free.
     min_count: Vec<f64>,
 }
 
-/// Pixel sizes polar extraction supports (m): below, the tree would be huge.
+/// Pixel sizes polar extraction supports (m): below, the tables would be huge.
 pub const SUPPORTED_RESOLUTIONS: std::ops::RangeInclusive<f64> = 0.005..=1.0;
 
 impl PolarExtractor {
@@ -280,71 +291,61 @@ impl PolarExtractor {
         if !SUPPORTED_RESOLUTIONS.contains(&resolution) || !yaw.is_finite() {
             return None;
         }
-        let reach = (OUTER_RADIUS / resolution).ceil() as i32 + 1;
-        let outer2 = (OUTER_RADIUS / resolution).powi(2);
-        let within = |x: i32, y: i32| f64::from(x * x + y * y) < outer2;
-        // Processing order: robot pixel, the four axis half-lines by
-        // distance, then each open quadrant row by row outwards.
-        let mut order: Vec<(i32, i32)> = vec![(0, 0)];
-        for d in 1..=reach {
-            for (x, y) in [(d, 0), (0, d), (-d, 0), (0, -d)] {
-                if within(x, y) {
-                    order.push((x, y));
-                }
-            }
-        }
-        for (sx, sy) in [(1, 1), (-1, 1), (-1, -1), (1, -1)] {
-            for ay in 1..=reach {
-                for ax in 1..=reach {
-                    if within(ax, ay) {
-                        order.push((sx * ax, sy * ay));
-                    }
-                }
-            }
-        }
-        let width = 2 * reach as usize + 1;
-        let key = |x: i32, y: i32| (y + reach) as usize * width + (x + reach) as usize;
-        let mut position = vec![u32::MAX; width * width];
-        for (k, &(x, y)) in order.iter().enumerate() {
-            position[key(x, y)] = k as u32;
-        }
+        let outer_px = OUTER_RADIUS / resolution;
+        let reach = outer_px.ceil() as i32 + 2;
+        let side = (2 * reach + 1) as usize;
         let sector = std::f64::consts::TAU / NUM_ANGLES as f64;
+
+        // Which cell each pixel centre falls in, and how many pixels each cell has.
+        let mut cell_of_pixel = vec![NO_CELL; side * side];
         let mut pixel_count = vec![0u32; NUM_CELLS];
-        let (mut dx, mut dy, mut parent, mut cell) = (
-            Vec::with_capacity(order.len()),
-            Vec::with_capacity(order.len()),
-            Vec::with_capacity(order.len()),
-            Vec::with_capacity(order.len()),
-        );
-        for &(x, y) in &order {
-            dx.push(x as i16);
-            dy.push(y as i16);
-            parent.push(position[key_parent(x, y, &key)]);
-            let r = f64::from(x).hypot(f64::from(y)) * resolution;
-            let c = if (x, y) == (0, 0) || !(INNER_RADIUS..OUTER_RADIUS).contains(&r) {
-                NO_CELL
-            } else {
-                let bearing = (f64::from(y).atan2(f64::from(x)) + yaw).rem_euclid(std::f64::consts::TAU);
+        for dy in -reach..=reach {
+            for dx in -reach..=reach {
+                let r = f64::from(dx).hypot(f64::from(dy)) * resolution;
+                if (dx, dy) == (0, 0) || !(INNER_RADIUS..OUTER_RADIUS).contains(&r) {
+                    continue;
+                }
+                let bearing =
+                    (f64::from(dy).atan2(f64::from(dx)) + yaw).rem_euclid(std::f64::consts::TAU);
                 let angle = ((bearing / sector) as usize).min(NUM_ANGLES - 1);
-                let ring = RING_EDGES[1..].iter().position(|&e| r < e).unwrap_or(NUM_RINGS - 1);
+                let ring = RING_EDGES[1..]
+                    .iter()
+                    .position(|&e| r < e)
+                    .unwrap_or(NUM_RINGS - 1);
                 let c = PolarGrid::index(angle, ring);
                 pixel_count[c] += 1;
-                c as u16
-            };
-            cell.push(c);
+                cell_of_pixel[(dy + reach) as usize * side + (dx + reach) as usize] = c as u16;
+            }
         }
-        debug_assert!(parent.iter().enumerate().skip(1).all(|(k, &p)| (p as usize) < k));
+
+        // Rays from the robot's pixel centre, dense enough that neighbouring
+        // rays are at most RAY_SPACING_PX apart at the outer radius.
+        let per_sector =
+            (std::f64::consts::TAU * outer_px / RAY_SPACING_PX / NUM_ANGLES as f64).ceil() as usize;
+        let rays = per_sector.max(1) * NUM_ANGLES;
+        let mut steps = Vec::new();
+        let mut ray_start = Vec::with_capacity(rays + 1);
+        let len = outer_px + 1.5;
+        for r in 0..rays {
+            ray_start.push(steps.len() as u32);
+            let a = (r as f64 + 0.5) * std::f64::consts::TAU / rays as f64;
+            for c in GridRay::new(0.5, 0.5, a.cos(), a.sin(), len).skip(1) {
+                steps.push((c.i as i16, c.j as i16));
+            }
+        }
+        ray_start.push(steps.len() as u32);
         Some(PolarExtractor {
             resolution,
             yaw,
-            dx,
-            dy,
-            parent,
-            cell,
+            reach,
+            steps,
+            ray_start,
+            cell_of_pixel,
             min_count: pixel_count
                 .iter()
                 .map(|&n| STATE_FRACTION * f64::from(n))
                 .collect(),
+            pixel_count,
         })
     }
 
@@ -352,11 +353,12 @@ impl PolarExtractor {
     pub fn shared(resolution: f64, yaw: f64) -> Option<Arc<PolarExtractor>> {
         static CACHE: OnceLock<Mutex<Vec<Arc<PolarExtractor>>>> = OnceLock::new();
         let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
-        let mut cache = cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        if let Some(e) = cache
-            .iter()
-            .find(|e| e.resolution.to_bits() == resolution.to_bits() && e.yaw.to_bits() == yaw.to_bits())
-        {
+        let mut cache = cache
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(e) = cache.iter().find(|e| {
+            e.resolution.to_bits() == resolution.to_bits() && e.yaw.to_bits() == yaw.to_bits()
+        }) {
             return Some(Arc::clone(e));
         }
         let e = Arc::new(PolarExtractor::new(resolution, yaw)?);
@@ -364,9 +366,14 @@ impl PolarExtractor {
         Some(e)
     }
 
-    /// Pixels the extractor visits per grid.
-    pub fn pixels(&self) -> usize {
-        self.dx.len()
+    /// How many pixel centres lie inside cell `c` (`None` past the last cell).
+    pub fn pixels_in_cell(&self, c: usize) -> Option<u32> {
+        self.pixel_count.get(c).copied()
+    }
+
+    /// Rays cast per grid.
+    pub fn rays(&self) -> usize {
+        self.ray_start.len() - 1
     }
 
     /// The grid observed from map point (x, y). The map's resolution and
@@ -381,33 +388,7 @@ impl PolarExtractor {
         if !(gx.is_finite() && gy.is_finite()) || gx.abs() > 1e12 || gy.abs() > 1e12 {
             return PolarGrid::unknown();
         }
-        let (ci, cj) = (gx.floor() as i64, gy.floor() as i64);
-        let n = self.dx.len();
-        let mut open = vec![false; n];
-        open[0] = true;
-        let mut occupied = [0u32; NUM_CELLS];
-        let mut free = [0u32; NUM_CELLS];
-        for k in 1..n {
-            if !open[self.parent[k] as usize] {
-                continue;
-            }
-            let state = map.state(ci + i64::from(self.dx[k]), cj + i64::from(self.dy[k]));
-            let c = self.cell[k];
-            match state {
-                CellState::Free => {
-                    open[k] = true;
-                    if c != NO_CELL {
-                        free[c as usize] += 1;
-                    }
-                }
-                CellState::Occupied => {
-                    if c != NO_CELL {
-                        occupied[c as usize] += 1;
-                    }
-                }
-                CellState::Unknown => {}
-            }
-        }
+        let (occupied, free) = self.observed(map, gx.floor() as i64, gy.floor() as i64);
         let cells = (0..NUM_CELLS)
             .map(|c| {
                 if f64::from(occupied[c]) > self.min_count[c] {
@@ -421,24 +402,42 @@ impl PolarExtractor {
             .collect();
         PolarGrid { cells }
     }
-}
 
-/// The parent of pixel (x, y) in the visibility tree: the 4-neighbour
-/// through which the segment from the origin's centre to (x, y)'s centre
-/// enters it (x-face on exact diagonals).
-fn key_parent(x: i32, y: i32, key: &impl Fn(i32, i32) -> usize) -> usize {
-    if (x, y) == (0, 0) {
-        return key(0, 0);
-    }
-    let (ax, ay) = (f64::from(x.abs()), f64::from(y.abs()));
-    // The segment crosses the pixel's near x-face at t = (ax - 0.5) / ax and
-    // its near y-face at t = (ay - 0.5) / ay; it enters through the later one.
-    let tx = if x == 0 { f64::NEG_INFINITY } else { (ax - 0.5) / ax };
-    let ty = if y == 0 { f64::NEG_INFINITY } else { (ay - 0.5) / ay };
-    if tx >= ty {
-        key(x - x.signum(), y)
-    } else {
-        key(x, y - y.signum())
+    /// Observed (occupied, free) pixel counts per cell from pixel (ci, cj).
+    fn observed<M: OccupancyMap + ?Sized>(
+        &self,
+        map: &M,
+        ci: i64,
+        cj: i64,
+    ) -> ([u32; NUM_CELLS], [u32; NUM_CELLS]) {
+        let reach = self.reach;
+        let side = (2 * reach + 1) as usize;
+        let mut seen = vec![false; side * side];
+        let mut occupied = [0u32; NUM_CELLS];
+        let mut free = [0u32; NUM_CELLS];
+        for r in 0..self.rays() {
+            let ray = &self.steps[self.ray_start[r] as usize..self.ray_start[r + 1] as usize];
+            for &(dx, dy) in ray {
+                let state = map.state(ci + i64::from(dx), cj + i64::from(dy));
+                let local =
+                    (i32::from(dy) + reach) as usize * side + (i32::from(dx) + reach) as usize;
+                if !seen[local] {
+                    seen[local] = true;
+                    let c = self.cell_of_pixel[local];
+                    if c != NO_CELL {
+                        match state {
+                            CellState::Occupied => occupied[c as usize] += 1,
+                            CellState::Free => free[c as usize] += 1,
+                            CellState::Unknown => {}
+                        }
+                    }
+                }
+                if state != CellState::Free {
+                    break;
+                }
+            }
+        }
+        (occupied, free)
     }
 }
 
@@ -476,7 +475,11 @@ mod tests {
         ];
         for (k, (value, decimals)) in listed.iter().enumerate() {
             let tol = 0.5 * 10f64.powi(-decimals) + 1e-9;
-            assert!((RING_EDGES[k] - value).abs() <= tol, "edge {k}: {} vs {value}", RING_EDGES[k]);
+            assert!(
+                (RING_EDGES[k] - value).abs() <= tol,
+                "edge {k}: {} vs {value}",
+                RING_EDGES[k]
+            );
         }
     }
 
@@ -598,7 +601,7 @@ mod tests {
     fn unknown_space_stops_sight_and_reads_unknown() {
         // Free for y < 1, unknown above, a free pocket beyond the unknown band.
         let map = synthetic(6.0, |_, y| {
-            if y < 1.0 || y > 2.0 {
+            if !(1.0..=2.0).contains(&y) {
                 CellState::Free
             } else {
                 CellState::Unknown
@@ -607,7 +610,11 @@ mod tests {
         let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
         let up = NUM_ANGLES / 4; // bearing 90 degrees
         for r in 0..NUM_RINGS {
-            let expect = if RING_EDGES[r + 1] <= 1.0 { CellState::Free } else { CellState::Unknown };
+            let expect = if RING_EDGES[r + 1] <= 1.0 {
+                CellState::Free
+            } else {
+                CellState::Unknown
+            };
             if RING_EDGES[r + 1] <= 1.0 || RING_EDGES[r] >= 1.0 {
                 assert_eq!(grid.get(up, r), Some(expect), "ring {r}");
             }
@@ -621,7 +628,11 @@ mod tests {
         // An 8-connected one-pixel diagonal wall x = y + 1 (in pixels).
         let map = synthetic(6.0, |x, y| {
             let (i, j) = ((x / 0.02).floor() as i64, (y / 0.02).floor() as i64);
-            if i - j == 50 { CellState::Occupied } else { CellState::Free }
+            if i - j == 50 {
+                CellState::Occupied
+            } else {
+                CellState::Free
+            }
         });
         let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
         // Beyond the wall (bearing about -45 degrees: angular cell 48..49), rings past 1.2 m are hidden.
@@ -633,8 +644,14 @@ mod tests {
     #[test]
     fn off_map_and_degenerate_positions_read_unknown() {
         let map = synthetic(1.0, |_, _| CellState::Free);
-        assert_eq!(PolarGrid::from_floor_map(&map, 100.0, 0.0), PolarGrid::unknown());
-        assert_eq!(PolarGrid::from_floor_map(&map, f64::NAN, 0.0), PolarGrid::unknown());
+        assert_eq!(
+            PolarGrid::from_floor_map(&map, 100.0, 0.0),
+            PolarGrid::unknown()
+        );
+        assert_eq!(
+            PolarGrid::from_floor_map(&map, f64::NAN, 0.0),
+            PolarGrid::unknown()
+        );
         let grid = PolarGrid::from_floor_map(&map, 0.0, 0.0);
         assert_eq!(grid.get(0, 0), Some(CellState::Free));
         assert_eq!(grid.get(0, NUM_RINGS - 1), Some(CellState::Unknown));
@@ -644,6 +661,14 @@ mod tests {
     fn every_cell_has_pixels_at_two_centimetres() {
         let e = PolarExtractor::new(0.02, 0.0).unwrap();
         assert!(e.min_count.iter().all(|&m| m > 0.0));
+        assert_eq!(e.rays(), 3192);
+        // In open space the rays observe every pixel of the disc.
+        let map = synthetic(6.0, |_, _| CellState::Free);
+        let (occupied, free) = e.observed(&map, 300, 300);
+        assert_eq!(free.to_vec(), e.pixel_count);
+        assert!(occupied.iter().all(|&n| n == 0));
+        let total: u32 = e.pixel_count.iter().sum();
+        assert!((198_000..202_000).contains(&total), "{total}");
         assert!(PolarExtractor::new(0.0001, 0.0).is_none());
     }
 }

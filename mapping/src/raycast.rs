@@ -29,11 +29,20 @@ pub(crate) struct GridRay {
 
 impl GridRay {
     pub(crate) fn new(x: f64, y: f64, cos: f64, sin: f64, len: f64) -> Self {
-        let done = !(x.is_finite() && y.is_finite() && cos.is_finite() && sin.is_finite())
-            || !(len >= 0.0)
-            || x.abs() > 1e15
-            || y.abs() > 1e15;
-        let (i, j) = if done { (0, 0) } else { (x.floor() as i64, y.floor() as i64) };
+        let usable = x.is_finite()
+            && y.is_finite()
+            && cos.is_finite()
+            && sin.is_finite()
+            && len >= 0.0
+            && len.is_finite()
+            && x.abs() <= 1e15
+            && y.abs() <= 1e15;
+        let done = !usable;
+        let (i, j) = if done {
+            (0, 0)
+        } else {
+            (x.floor() as i64, y.floor() as i64)
+        };
         let axis = |p: f64, cell: i64, d: f64| -> (i64, f64, f64) {
             if d > 0.0 {
                 (1, (cell as f64 + 1.0 - p) / d, 1.0 / d)
@@ -97,13 +106,24 @@ mod tests {
     #[test]
     fn traverses_cells_in_order_with_entry_distances() {
         let cells: Vec<_> = GridRay::new(0.5, 0.5, 1.0, 0.0, 3.0).collect();
-        assert_eq!(cells.iter().map(|c| (c.i, c.j)).collect::<Vec<_>>(), [(0, 0), (1, 0), (2, 0), (3, 0)]);
+        assert_eq!(
+            cells.iter().map(|c| (c.i, c.j)).collect::<Vec<_>>(),
+            [(0, 0), (1, 0), (2, 0), (3, 0)]
+        );
         assert_eq!(cells[1].t_enter, 0.5);
         assert_eq!(cells[3].t_exit, 3.0);
-        let (c, s) = (std::f64::consts::FRAC_PI_4.cos(), std::f64::consts::FRAC_PI_4.sin());
-        let diag: Vec<_> = GridRay::new(0.5, 0.2, -c, -s, 2.0).map(|c| (c.i, c.j)).collect();
+        let (c, s) = (
+            std::f64::consts::FRAC_PI_4.cos(),
+            std::f64::consts::FRAC_PI_4.sin(),
+        );
+        let diag: Vec<_> = GridRay::new(0.5, 0.2, -c, -s, 2.0)
+            .map(|c| (c.i, c.j))
+            .collect();
         assert_eq!(diag[0], (0, 0));
-        assert!(diag.windows(2).all(|w| (w[0].0 - w[1].0).abs() + (w[0].1 - w[1].1).abs() == 1));
+        assert!(
+            diag.windows(2)
+                .all(|w| (w[0].0 - w[1].0).abs() + (w[0].1 - w[1].1).abs() == 1)
+        );
         assert_eq!(GridRay::new(f64::NAN, 0.0, 1.0, 0.0, 1.0).count(), 0);
     }
 }

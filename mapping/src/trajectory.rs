@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::cold::{FloorMap, TopoMap};
 use crate::laser::standard_normal;
 use crate::occupancy::Pose2;
-use crate::polar::{CellState, OccupancyMap};
+use crate::polar::CellState;
 use crate::raycast::GridRay;
 
 /// Gaussian odometry noise, applied to each step's motion in the robot frame.
@@ -125,14 +125,20 @@ impl Trajectory {
     pub fn length(&self) -> f64 {
         self.samples
             .windows(2)
-            .map(|w| (w[1].pose_true.x - w[0].pose_true.x).hypot(w[1].pose_true.y - w[0].pose_true.y))
+            .map(|w| {
+                (w[1].pose_true.x - w[0].pose_true.x).hypot(w[1].pose_true.y - w[0].pose_true.y)
+            })
             .sum()
     }
 }
 
 /// Visits the places (not placeholders) of `topo` in timestamp order,
 /// walking shortest clearance-aware paths on `map` (see [`PathPlanner`]).
-pub fn plan_trajectory(map: &FloorMap, topo: &TopoMap, config: &TrajectoryConfig) -> Result<Trajectory, TrajectoryError> {
+pub fn plan_trajectory(
+    map: &FloorMap,
+    topo: &TopoMap,
+    config: &TrajectoryConfig,
+) -> Result<Trajectory, TrajectoryError> {
     let planner = PathPlanner::new(map, config)?;
     let mut places: Vec<_> = topo.places().map(|(_, n)| n).collect();
     places.sort_by(|a, b| a.timestamp.total_cmp(&b.timestamp).then(a.id.cmp(&b.id)));
@@ -146,7 +152,10 @@ pub fn plan_trajectory(map: &FloorMap, topo: &TopoMap, config: &TrajectoryConfig
         if planner.cell_of(node.x, node.y).is_none() {
             out.warnings.push(TrajectoryWarning {
                 node: node.id,
-                message: format!("place ({:.2}, {:.2}) is not on traversable free space", node.x, node.y),
+                message: format!(
+                    "place ({:.2}, {:.2}) is not on traversable free space",
+                    node.x, node.y
+                ),
             });
             continue;
         }
@@ -164,7 +173,10 @@ pub fn plan_trajectory(map: &FloorMap, topo: &TopoMap, config: &TrajectoryConfig
         let Some(path) = planner.plan((x0, y0), (node.x, node.y)) else {
             out.warnings.push(TrajectoryWarning {
                 node: node.id,
-                message: format!("no path from ({x0:.2}, {y0:.2}) to ({:.2}, {:.2})", node.x, node.y),
+                message: format!(
+                    "no path from ({x0:.2}, {y0:.2}) to ({:.2}, {:.2})",
+                    node.x, node.y
+                ),
             });
             continue;
         };
@@ -184,8 +196,16 @@ pub fn plan_trajectory(map: &FloorMap, topo: &TopoMap, config: &TrajectoryConfig
             if len > 1e-9 {
                 heading = (b.1 - a.1).atan2(b.0 - a.0);
             }
-            let u = if len > 1e-9 { ((s - seg_start) / len).clamp(0.0, 1.0) } else { 1.0 };
-            let (x, y) = if k == ticks { (node.x, node.y) } else { (a.0 + u * (b.0 - a.0), a.1 + u * (b.1 - a.1)) };
+            let u = if len > 1e-9 {
+                ((s - seg_start) / len).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
+            let (x, y) = if k == ticks {
+                (node.x, node.y)
+            } else {
+                (a.0 + u * (b.0 - a.0), a.1 + u * (b.1 - a.1))
+            };
             let pose = Pose2::new(x, y, heading);
             out.samples.push(TrajectorySample {
                 stamp: t0 + k as f64 * dt,
@@ -322,7 +342,10 @@ impl PathPlanner {
         if !(config.planner_resolution.is_finite() && config.planner_resolution > 0.0) {
             return bad("planner_resolution must be positive");
         }
-        if !(config.hard_clearance >= 0.0 && config.soft_clearance >= config.hard_clearance && config.soft_clearance.is_finite()) {
+        if !(config.hard_clearance >= 0.0
+            && config.soft_clearance >= config.hard_clearance
+            && config.soft_clearance.is_finite())
+        {
             return bad("need 0 <= hard_clearance <= soft_clearance");
         }
         if !(config.wall_cost >= 0.0 && config.wall_cost.is_finite()) {
@@ -345,7 +368,9 @@ impl PathPlanner {
             }
         }
         let pixels = (factor * factor) as u32;
-        let blocked: Vec<bool> = (0..cols * rows).map(|k| occupied[k] || 2 * free[k] < pixels).collect();
+        let blocked: Vec<bool> = (0..cols * rows)
+            .map(|k| occupied[k] || 2 * free[k] < pixels)
+            .collect();
         let clearance = chamfer(&blocked, cols, rows)
             .into_iter()
             .map(|d| ((d - 0.5) * cell as f32).max(0.0))
@@ -368,13 +393,22 @@ impl PathPlanner {
     fn grid(&self, x: f64, y: f64) -> (f64, f64) {
         let (s, c) = self.origin[2].sin_cos();
         let (dx, dy) = (x - self.origin[0], y - self.origin[1]);
-        ((c * dx + s * dy) / self.cell, (-s * dx + c * dy) / self.cell)
+        (
+            (c * dx + s * dy) / self.cell,
+            (-s * dx + c * dy) / self.cell,
+        )
     }
 
     fn world(&self, k: usize) -> (f64, f64) {
-        let (gx, gy) = (((k % self.cols) as f64 + 0.5) * self.cell, ((k / self.cols) as f64 + 0.5) * self.cell);
+        let (gx, gy) = (
+            ((k % self.cols) as f64 + 0.5) * self.cell,
+            ((k / self.cols) as f64 + 0.5) * self.cell,
+        );
         let (s, c) = self.origin[2].sin_cos();
-        (self.origin[0] + c * gx - s * gy, self.origin[1] + s * gx + c * gy)
+        (
+            self.origin[0] + c * gx - s * gy,
+            self.origin[1] + s * gx + c * gy,
+        )
     }
 
     /// The coarse cell holding map point (x, y), if it is not blocked.
@@ -390,7 +424,8 @@ impl PathPlanner {
     /// Clearance (m) of map point (x, y) from walls and unknown space, at
     /// the planner's resolution; 0 off the map.
     pub fn clearance_at(&self, x: f64, y: f64) -> f64 {
-        self.cell_of(x, y).map_or(0.0, |k| f64::from(self.clearance[k]))
+        self.cell_of(x, y)
+            .map_or(0.0, |k| f64::from(self.clearance[k]))
     }
 
     /// The coarse cell size (m), a whole number of map pixels.
@@ -458,7 +493,14 @@ impl PathPlanner {
         })
     }
 
-    fn astar(&self, start: usize, goal: usize, from: (f64, f64), to: (f64, f64), min_clearance: f64) -> Option<Vec<usize>> {
+    fn astar(
+        &self,
+        start: usize,
+        goal: usize,
+        from: (f64, f64),
+        to: (f64, f64),
+        min_clearance: f64,
+    ) -> Option<Vec<usize>> {
         let n = self.cols * self.rows;
         let mut g = vec![f64::INFINITY; n];
         let mut came = vec![u32::MAX; n];
@@ -471,7 +513,10 @@ impl PathPlanner {
         };
         let mut heap = BinaryHeap::new();
         g[start] = 0.0;
-        heap.push(Open { f: h(start), k: start });
+        heap.push(Open {
+            f: h(start),
+            k: start,
+        });
         while let Some(Open { k, .. }) = heap.pop() {
             if closed[k] {
                 continue;
@@ -488,7 +533,16 @@ impl PathPlanner {
             }
             closed[k] = true;
             let (c, r) = ((k % self.cols) as i64, (k / self.cols) as i64);
-            for (dc, dr) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+            for (dc, dr) in [
+                (1, 0),
+                (-1, 0),
+                (0, 1),
+                (0, -1),
+                (1, 1),
+                (1, -1),
+                (-1, 1),
+                (-1, -1),
+            ] {
                 let (nc, nr) = (c + dc, r + dr);
                 if nc < 0 || nr < 0 || nc >= self.cols as i64 || nr >= self.rows as i64 {
                     continue;
@@ -505,14 +559,25 @@ impl PathPlanner {
                         continue;
                     }
                 }
-                let length = if dc != 0 && dr != 0 { std::f64::consts::SQRT_2 } else { 1.0 } * self.cell;
+                let length = if dc != 0 && dr != 0 {
+                    std::f64::consts::SQRT_2
+                } else {
+                    1.0
+                } * self.cell;
                 let clear = f64::from(self.clearance[m]);
-                let penalty = if self.soft > 0.0 { ((self.soft - clear) / self.soft).clamp(0.0, 1.0) } else { 0.0 };
+                let penalty = if self.soft > 0.0 {
+                    ((self.soft - clear) / self.soft).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 let cost = g[k] + length * (1.0 + self.wall_cost * penalty);
                 if cost < g[m] {
                     g[m] = cost;
                     came[m] = k as u32;
-                    heap.push(Open { f: cost + h(m), k: m });
+                    heap.push(Open {
+                        f: cost + h(m),
+                        k: m,
+                    });
                 }
             }
         }
@@ -579,7 +644,11 @@ mod tests {
                 let (i, j) = (k % w, k / w);
                 let border = i < 2 || j < 2 || i >= w - 2 || j >= h - 2;
                 let wall = (199..201).contains(&i) && !(door && (75..125).contains(&j));
-                if border || wall { CellState::Occupied } else { CellState::Free }
+                if border || wall {
+                    CellState::Occupied
+                } else {
+                    CellState::Free
+                }
             })
             .collect();
         FloorMap::from_cells(w, h, 0.02, [0.0, 0.0, 0.0], &cells).unwrap()
@@ -592,7 +661,11 @@ mod tests {
             .map(|(k, (x, y, t))| {
                 let mut s = format!("{k} 0 {x} {y} {x} {y} {x} {y} CR {t}");
                 for v in 0..8 {
-                    let nb = if v == 0 && k + 1 < points.len() { (k + 1) as i64 } else { -1 };
+                    let nb = if v == 0 && k + 1 < points.len() {
+                        (k + 1) as i64
+                    } else {
+                        -1
+                    };
                     s += &format!(" {nb} 0.8 {v}");
                 }
                 s
@@ -614,7 +687,10 @@ mod tests {
         assert_eq!(traj.samples[0].stamp, 10.0);
         for w in traj.samples.windows(2) {
             assert!((w[1].stamp - w[0].stamp - 0.1).abs() < 1e-9);
-            let step = dist((w[0].pose_true.x, w[0].pose_true.y), (w[1].pose_true.x, w[1].pose_true.y));
+            let step = dist(
+                (w[0].pose_true.x, w[0].pose_true.y),
+                (w[1].pose_true.x, w[1].pose_true.y),
+            );
             assert!(step <= 0.05 + 1e-9, "{step}");
         }
         // Every pose is on free space with clearance, and the wall is crossed in the door.
@@ -628,17 +704,29 @@ mod tests {
             assert_eq!(s.pose_odom, s.pose_true);
         }
         let straight = 2.0 * 6.0f64.hypot(1.0) + 0.0;
-        assert!(traj.length() > 6.0 && traj.length() < straight + 3.0, "{}", traj.length());
+        assert!(
+            traj.length() > 6.0 && traj.length() < straight + 3.0,
+            "{}",
+            traj.length()
+        );
     }
 
     #[test]
     fn unreachable_places_are_skipped_with_a_warning() {
         let map = two_rooms(false);
-        let topo = topo(&[(1.0, 3.0, 1.0), (7.0, 3.0, 2.0), (2.0, 2.0, 3.0), (-5.0, 0.0, 4.0)]);
+        let topo = topo(&[
+            (1.0, 3.0, 1.0),
+            (7.0, 3.0, 2.0),
+            (2.0, 2.0, 3.0),
+            (-5.0, 0.0, 4.0),
+        ]);
         let traj = plan_trajectory(&map, &topo, &TrajectoryConfig::default()).unwrap();
         let visits: Vec<i64> = traj.visits().map(|s| s.visited_node.unwrap()).collect();
         assert_eq!(visits, [0, 2]);
-        assert_eq!(traj.warnings.iter().map(|w| w.node).collect::<Vec<_>>(), [1, 3]);
+        assert_eq!(
+            traj.warnings.iter().map(|w| w.node).collect::<Vec<_>>(),
+            [1, 3]
+        );
     }
 
     #[test]
@@ -654,7 +742,10 @@ mod tests {
         let b = plan_trajectory(&map, &topo, &config).unwrap();
         assert_eq!(a, b);
         let last = a.samples.last().unwrap();
-        let drift = dist((last.pose_true.x, last.pose_true.y), (last.pose_odom.x, last.pose_odom.y));
+        let drift = dist(
+            (last.pose_true.x, last.pose_true.y),
+            (last.pose_odom.x, last.pose_odom.y),
+        );
         assert!(drift > 1e-4 && drift < 1.0, "{drift}");
         assert_eq!(a.samples[0].pose_odom, a.samples[0].pose_true);
     }
@@ -663,9 +754,15 @@ mod tests {
     fn bad_config_is_an_error() {
         let map = two_rooms(true);
         let topo = topo(&[(1.0, 3.0, 1.0)]);
-        let config = TrajectoryConfig { speed: 0.0, ..TrajectoryConfig::default() };
+        let config = TrajectoryConfig {
+            speed: 0.0,
+            ..TrajectoryConfig::default()
+        };
         assert!(plan_trajectory(&map, &topo, &config).is_err());
         let off = self::topo(&[(-9.0, 3.0, 1.0)]);
-        assert_eq!(plan_trajectory(&map, &off, &TrajectoryConfig::default()), Err(TrajectoryError::NoPlaces));
+        assert_eq!(
+            plan_trajectory(&map, &off, &TrajectoryConfig::default()),
+            Err(TrajectoryError::NoPlaces)
+        );
     }
 }

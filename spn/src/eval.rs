@@ -152,7 +152,11 @@ pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mo
                         Mode::Max => row.iter().cloned().fold(0.0, f64::max),
                     };
                     for (i, &x) in xs.iter().enumerate() {
-                        out[m * len + i] = if x == MISSING { missing } else { row[x as usize] };
+                        out[m * len + i] = if x == MISSING {
+                            missing
+                        } else {
+                            row[x as usize]
+                        };
                     }
                 }
                 normalise(out, ch, len, s_out, &mut tmp);
@@ -219,7 +223,11 @@ pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mo
                             Mode::Max => row.iter().cloned().fold(0.0, f64::max),
                         };
                         for (i, &x) in xs.iter().enumerate() {
-                            out[k * len + i] = if x == MISSING { missing } else { row[x as usize] };
+                            out[k * len + i] = if x == MISSING {
+                                missing
+                            } else {
+                                row[x as usize]
+                            };
                         }
                     }
                     s_out.iter_mut().for_each(|s| *s = 0.0);
@@ -263,7 +271,11 @@ pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mo
                         let sc = &scale_lo[c.index() * len..(c.index() + 1) * len];
                         fac.clear();
                         fac.extend(sc.iter().zip(s_out.iter()).map(|(&x, &m)| {
-                            if m == f64::NEG_INFINITY { 0.0 } else { (x - m).exp() }
+                            if m == f64::NEG_INFINITY {
+                                0.0
+                            } else {
+                                (x - m).exp()
+                            }
                         }));
                         for k in 0..ch {
                             let row = &w[k * j_all + jo..k * j_all + jo + cn];
@@ -299,7 +311,12 @@ pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mo
             }
         }
     }
-    Pass { start, len, scale, val }
+    Pass {
+        start,
+        len,
+        scale,
+        val,
+    }
 }
 
 /// The downward pass of one chunk: adjoints of every block, optionally the
@@ -313,7 +330,16 @@ pub(crate) struct Backward {
 }
 
 /// Adds a scaled contribution `exp(t_new) * u_new` into `exp(t) * u`.
-fn accumulate(t: &mut [f64], u: &mut [f64], t_new: &[f64], u_new: &[f64], channels: usize, len: usize, fa: &mut Vec<f64>, fb: &mut Vec<f64>) {
+fn accumulate(
+    t: &mut [f64],
+    u: &mut [f64],
+    t_new: &[f64],
+    u_new: &[f64],
+    channels: usize,
+    len: usize,
+    fa: &mut Vec<f64>,
+    fb: &mut Vec<f64>,
+) {
     fa.clear();
     fb.clear();
     fa.resize(len, 1.0);
@@ -360,7 +386,11 @@ pub(crate) fn backward(
     let nb = net.blocks.len();
     let mut t = vec![f64::NEG_INFINITY; nb * len];
     let mut u = vec![0.0f64; net.total_channels * len];
-    let mut grad = if want_grad { vec![0.0; net.params.len()] } else { Vec::new() };
+    let mut grad = if want_grad {
+        vec![0.0; net.params.len()]
+    } else {
+        Vec::new()
+    };
     let mut fa = Vec::new();
     let mut fb = Vec::new();
     let mut tn = vec![0.0f64; len];
@@ -383,7 +413,16 @@ pub(crate) fn backward(
             }
         }
         let off = net.channel_offset[bi] * len;
-        accumulate(&mut t[bi * len..(bi + 1) * len], &mut u[off..off + ch * len], &tn, &un, ch, len, &mut fa, &mut fb);
+        accumulate(
+            &mut t[bi * len..(bi + 1) * len],
+            &mut u[off..off + ch * len],
+            &tn,
+            &un,
+            ch,
+            len,
+            &mut fa,
+            &mut fb,
+        );
     }
 
     let mut leaf_t: Vec<Vec<f64>> = Vec::new();
@@ -411,7 +450,16 @@ pub(crate) fn backward(
             BlockKind::Indicator(v) => {
                 if want_leaf {
                     let vi = v.0 as usize;
-                    accumulate(&mut leaf_t[vi], &mut leaf_u[vi], &tb, ub, ch, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut leaf_t[vi],
+                        &mut leaf_u[vi],
+                        &tb,
+                        ub,
+                        ch,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                 }
             }
             BlockKind::SoftEvidence(v) => {
@@ -436,10 +484,23 @@ pub(crate) fn backward(
                         }
                     }
                     for i in 0..len {
-                        tn[i] = if m[i] > f64::NEG_INFINITY { tb[i] + m[i] } else { f64::NEG_INFINITY };
+                        tn[i] = if m[i] > f64::NEG_INFINITY {
+                            tb[i] + m[i]
+                        } else {
+                            f64::NEG_INFINITY
+                        };
                     }
                     let vi = v.0 as usize;
-                    accumulate(&mut leaf_t[vi], &mut leaf_u[vi], &tn, &un, ch, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut leaf_t[vi],
+                        &mut leaf_u[vi],
+                        &tn,
+                        &un,
+                        ch,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                 }
             }
             BlockKind::Categorical(v) => {
@@ -473,11 +534,24 @@ pub(crate) fn backward(
                     for m in 0..ch {
                         for x in 0..a {
                             let th = theta[m * a + x];
-                            axpy(&mut un[x * len..(x + 1) * len], th, &ub[m * len..(m + 1) * len]);
+                            axpy(
+                                &mut un[x * len..(x + 1) * len],
+                                th,
+                                &ub[m * len..(m + 1) * len],
+                            );
                         }
                     }
                     let vi = v.0 as usize;
-                    accumulate(&mut leaf_t[vi], &mut leaf_u[vi], &tb, &un, a, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut leaf_t[vi],
+                        &mut leaf_u[vi],
+                        &tb,
+                        &un,
+                        a,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                 }
             }
             BlockKind::Sum => {
@@ -501,7 +575,11 @@ pub(crate) fn backward(
                         let vc = &pass.val[oc..oc + cn * len];
                         for i in 0..len {
                             let e = tb[i] + sc[i];
-                            partial[i] = if e == f64::NEG_INFINITY || e.is_nan() { 0.0 } else { e.exp() };
+                            partial[i] = if e == f64::NEG_INFINITY || e.is_nan() {
+                                0.0
+                            } else {
+                                e.exp()
+                            };
                         }
                         let g = &mut grad[b.param_offset..b.param_offset + ch * j_all];
                         for k in 0..ch {
@@ -516,13 +594,26 @@ pub(crate) fn backward(
                             }
                         }
                     }
-                    accumulate(&mut t_lo[ci * len..(ci + 1) * len], &mut u_lo[oc..oc + cn * len], &tb, &un, cn, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut t_lo[ci * len..(ci + 1) * len],
+                        &mut u_lo[oc..oc + cn * len],
+                        &tb,
+                        &un,
+                        cn,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                     jo += cn;
                 }
             }
             BlockKind::Product => {
                 let nc = b.children.len();
-                let dims: Vec<usize> = b.children.iter().map(|c| net.blocks[c.index()].channels as usize).collect();
+                let dims: Vec<usize> = b
+                    .children
+                    .iter()
+                    .map(|c| net.blocks[c.index()].channels as usize)
+                    .collect();
                 for (pos, c) in b.children.iter().enumerate() {
                     let ci = c.index();
                     let cn = dims[pos];
@@ -562,7 +653,16 @@ pub(crate) fn backward(
                         }
                     }
                     let oc = net.channel_offset[ci] * len;
-                    accumulate(&mut t_lo[ci * len..(ci + 1) * len], &mut u_lo[oc..oc + cn * len], &tn, &un, cn, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut t_lo[ci * len..(ci + 1) * len],
+                        &mut u_lo[oc..oc + cn * len],
+                        &tn,
+                        &un,
+                        cn,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                 }
             }
             BlockKind::ElementwiseProduct => {
@@ -584,7 +684,16 @@ pub(crate) fn backward(
                         }
                     }
                     let oc = net.channel_offset[ci] * len;
-                    accumulate(&mut t_lo[ci * len..(ci + 1) * len], &mut u_lo[oc..oc + ch * len], &tn, &un, ch, len, &mut fa, &mut fb);
+                    accumulate(
+                        &mut t_lo[ci * len..(ci + 1) * len],
+                        &mut u_lo[oc..oc + ch * len],
+                        &tn,
+                        &un,
+                        ch,
+                        len,
+                        &mut fa,
+                        &mut fb,
+                    );
                 }
             }
         }
@@ -641,13 +750,22 @@ pub(crate) fn traceback(
             let k = k as usize;
             match b.kind {
                 BlockKind::Indicator(v) | BlockKind::SoftEvidence(v) => {
-                    assign[v.0 as usize * len + i] = k as u32;
+                    // Observed values are kept even where every channel is 0
+                    // (an impossible sample), where any channel would "win".
+                    let slot = &mut assign[v.0 as usize * len + i];
+                    if *slot == MISSING {
+                        *slot = k as u32;
+                    }
                 }
                 BlockKind::Categorical(v) => {
                     let a = b.inputs as usize;
                     let x = ev.values_of(v.0, start + i, start + i + 1)[0];
                     let row = &net.params[b.param_offset + k * a..b.param_offset + (k + 1) * a];
-                    let x = if x == MISSING { argmax(row) } else { x as usize };
+                    let x = if x == MISSING {
+                        argmax(row)
+                    } else {
+                        x as usize
+                    };
                     assign[v.0 as usize * len + i] = x as u32;
                     on_param(b.param_offset + k * a + x);
                 }
@@ -666,7 +784,8 @@ pub(crate) fn traceback(
                 }
                 BlockKind::Sum => {
                     let j_all = b.inputs as usize;
-                    let w = &net.params[b.param_offset + k * j_all..b.param_offset + (k + 1) * j_all];
+                    let w =
+                        &net.params[b.param_offset + k * j_all..b.param_offset + (k + 1) * j_all];
                     let ms = b
                         .children
                         .iter()
@@ -677,7 +796,11 @@ pub(crate) fn traceback(
                     for c in &b.children {
                         let ci = c.index();
                         let cn = net.blocks[ci].channels as usize;
-                        let f = if ms == f64::NEG_INFINITY { 0.0 } else { (pass.scale[ci * len + i] - ms).exp() };
+                        let f = if ms == f64::NEG_INFINITY {
+                            0.0
+                        } else {
+                            (pass.scale[ci * len + i] - ms).exp()
+                        };
                         let vo = (net.channel_offset[ci]) * len;
                         for j in 0..cn {
                             let s = f * w[jo + j] * pass.val[vo + j * len + i];

@@ -1,7 +1,7 @@
 //! Evidence for a batch: hard values (or missing) and soft log-weights per variable.
 
-use crate::network::{Network, VarId};
 use crate::Error;
+use crate::network::{Network, VarId};
 
 /// The value that marks a variable as unobserved (marginalised).
 pub const MISSING: u32 = u32::MAX;
@@ -54,7 +54,10 @@ impl Evidence {
             return Err(Error::Evidence(format!("no variable {v}")));
         }
         if sample >= self.len {
-            return Err(Error::Evidence(format!("no sample {sample} in a batch of {}", self.len)));
+            return Err(Error::Evidence(format!(
+                "no sample {sample} in a batch of {}",
+                self.len
+            )));
         }
         Ok(v)
     }
@@ -79,11 +82,18 @@ impl Evidence {
 
     /// Sets the soft log-weights of `var` in `sample`. Each must be finite or
     /// `-inf` (weight 0); NaN and `+inf` are errors.
-    pub fn set_soft(&mut self, sample: usize, var: VarId, log_weights: &[f64]) -> Result<(), Error> {
+    pub fn set_soft(
+        &mut self,
+        sample: usize,
+        var: VarId,
+        log_weights: &[f64],
+    ) -> Result<(), Error> {
         let v = self.check(sample, var)?;
         let off = self.soft_offset[v];
         if off == usize::MAX {
-            return Err(Error::Evidence(format!("variable {v} takes no soft evidence")));
+            return Err(Error::Evidence(format!(
+                "variable {v} takes no soft evidence"
+            )));
         }
         let a = self.arity[v] as usize;
         if log_weights.len() != a {
@@ -92,8 +102,13 @@ impl Evidence {
                 log_weights.len()
             )));
         }
-        if let Some(w) = log_weights.iter().find(|w| w.is_nan() || **w == f64::INFINITY) {
-            return Err(Error::Evidence(format!("log-weight {w} of variable {v} is not finite or -inf")));
+        if let Some(w) = log_weights
+            .iter()
+            .find(|w| w.is_nan() || **w == f64::INFINITY)
+        {
+            return Err(Error::Evidence(format!(
+                "log-weight {w} of variable {v} is not finite or -inf"
+            )));
         }
         for (k, &w) in log_weights.iter().enumerate() {
             self.soft[(off + k) * self.len + sample] = w;
@@ -123,7 +138,9 @@ impl Evidence {
     /// Copies sample `from` of `other` into sample `to` of `self`.
     pub fn copy_sample(&mut self, to: usize, other: &Evidence, from: usize) -> Result<(), Error> {
         if other.arity != self.arity || to >= self.len || from >= other.len {
-            return Err(Error::Evidence("samples of evidence for different networks".into()));
+            return Err(Error::Evidence(
+                "samples of evidence for different networks".into(),
+            ));
         }
         for v in 0..self.arity.len() {
             self.values[v * self.len + to] = other.values[v * other.len + from];

@@ -10,11 +10,11 @@ use std::collections::HashMap;
 use rand::Rng;
 use rand::seq::SliceRandom;
 
-use crate::network::{BlockId, NetworkBuilder, VarId};
 use crate::Error;
+use crate::network::{BlockId, NetworkBuilder, VarId};
 
 /// Parameters of the dense random generator.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Dense {
     /// Distinct random partitions of each region's scope.
     pub decompositions: usize,
@@ -38,7 +38,9 @@ impl Dense {
         rng: &mut impl Rng,
     ) -> Result<BlockId, Error> {
         if inputs.is_empty() {
-            return Err(Error::Mismatch("a dense SPN needs at least one input".into()));
+            return Err(Error::Mismatch(
+                "a dense SPN needs at least one input".into(),
+            ));
         }
         if self.decompositions == 0 || self.subsets < 2 || self.mixtures == 0 {
             return Err(Error::Mismatch(format!(
@@ -48,7 +50,16 @@ impl Dense {
         let mut memo: HashMap<Vec<usize>, BlockId> = HashMap::new();
         let mut inputs_mixed: Vec<Option<BlockId>> = vec![None; inputs.len()];
         let all: Vec<usize> = (0..inputs.len()).collect();
-        let root = self.region(b, inputs, &all, root_channels.max(1), &mut memo, &mut inputs_mixed, rng, true)?;
+        let root = self.region(
+            b,
+            inputs,
+            &all,
+            root_channels.max(1),
+            &mut memo,
+            &mut inputs_mixed,
+            rng,
+            true,
+        )?;
         Ok(root)
     }
 
@@ -122,7 +133,7 @@ impl Dense {
 }
 
 /// Parameters of a RAT-SPN: random region graph of binary splits.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct RatSpn {
     /// Number of binary splits from the root to the leaf regions.
     pub depth: usize,
@@ -145,7 +156,10 @@ impl RatSpn {
         rng: &mut impl Rng,
     ) -> Result<BlockId, Error> {
         if vars.is_empty() || self.repetitions == 0 || self.sums == 0 || self.leaves == 0 {
-            return Err(Error::Mismatch(format!("RAT-SPN over {} variables with {self:?}", vars.len())));
+            return Err(Error::Mismatch(format!(
+                "RAT-SPN over {} variables with {self:?}",
+                vars.len()
+            )));
         }
         let mut tops = Vec::new();
         for _ in 0..self.repetitions {
@@ -156,13 +170,22 @@ impl RatSpn {
         b.sum(&tops, root_channels.max(1) as u32)
     }
 
-    fn region(&self, b: &mut NetworkBuilder, vars: &[VarId], level: usize) -> Result<BlockId, Error> {
+    fn region(
+        &self,
+        b: &mut NetworkBuilder,
+        vars: &[VarId],
+        level: usize,
+    ) -> Result<BlockId, Error> {
         if level == self.depth || vars.len() < 2 {
             let leaves: Vec<BlockId> = vars
                 .iter()
                 .map(|&v| b.categorical(v, self.leaves as u32))
                 .collect::<Result<_, _>>()?;
-            return if leaves.len() == 1 { Ok(leaves[0]) } else { b.elementwise_product(&leaves) };
+            return if leaves.len() == 1 {
+                Ok(leaves[0])
+            } else {
+                b.elementwise_product(&leaves)
+            };
         }
         let mid = vars.len() / 2;
         let left = self.region(b, &vars[..mid], level + 1)?;

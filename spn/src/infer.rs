@@ -6,10 +6,10 @@
 
 use rayon::prelude::*;
 
+use crate::Error;
 use crate::eval::{self, Mode};
 use crate::evidence::{Evidence, MISSING};
 use crate::network::{Network, VarId};
-use crate::Error;
 
 /// Samples per chunk: large enough that the batch loops vectorise, small
 /// enough that one chunk's activations stay modest.
@@ -76,7 +76,9 @@ impl Mpe {
 
 fn chunks(len: usize, chunk: usize) -> Vec<(usize, usize)> {
     let chunk = chunk.max(1);
-    (0..len.div_ceil(chunk)).map(|c| (c * chunk, chunk.min(len - c * chunk))).collect()
+    (0..len.div_ceil(chunk))
+        .map(|c| (c * chunk, chunk.min(len - c * chunk)))
+        .collect()
 }
 
 impl Network {
@@ -84,7 +86,9 @@ impl Network {
         if ev.matches(self) {
             Ok(())
         } else {
-            Err(Error::Mismatch("evidence was made for a different network".into()))
+            Err(Error::Mismatch(
+                "evidence was made for a different network".into(),
+            ))
         }
     }
 
@@ -124,7 +128,8 @@ impl Network {
         for (start, v) in parts {
             let n = v.len() / no.max(1);
             for o in 0..no {
-                values[o * len + start..o * len + start + n].copy_from_slice(&v[o * n..(o + 1) * n]);
+                values[o * len + start..o * len + start + n]
+                    .copy_from_slice(&v[o * n..(o + 1) * n]);
             }
         }
         Ok(LogValues { len, values })
@@ -136,7 +141,11 @@ impl Network {
     /// For a variable that is unobserved, `exp` of this is the marginal
     /// `P(v = k | evidence)` of output `o`; for an observed one it is
     /// `P(v = k, other evidence) / P(evidence)`.
-    pub fn leaf_derivatives(&self, ev: &Evidence, o: usize) -> Result<(LogValues, LeafDerivatives), Error> {
+    pub fn leaf_derivatives(
+        &self,
+        ev: &Evidence,
+        o: usize,
+    ) -> Result<(LogValues, LeafDerivatives), Error> {
         if o >= self.outputs.len() {
             return Err(Error::Mismatch(format!("no output {o}")));
         }
@@ -168,18 +177,30 @@ impl Network {
             })
             .collect();
         let mut values = vec![0.0; no * len];
-        let mut leaf: Vec<Vec<f64>> = self.vars.iter().map(|v| vec![0.0; v.arity as usize * len]).collect();
+        let mut leaf: Vec<Vec<f64>> = self
+            .vars
+            .iter()
+            .map(|v| vec![0.0; v.arity as usize * len])
+            .collect();
         for (start, n, v, l) in parts {
             for o in 0..no {
-                values[o * len + start..o * len + start + n].copy_from_slice(&v[o * n..(o + 1) * n]);
+                values[o * len + start..o * len + start + n]
+                    .copy_from_slice(&v[o * n..(o + 1) * n]);
             }
             for (vi, var) in self.vars.iter().enumerate() {
                 for k in 0..var.arity as usize {
-                    leaf[vi][k * len + start..k * len + start + n].copy_from_slice(&l[vi][k * n..(k + 1) * n]);
+                    leaf[vi][k * len + start..k * len + start + n]
+                        .copy_from_slice(&l[vi][k * n..(k + 1) * n]);
                 }
             }
         }
-        Ok((LogValues { len, values }, LeafDerivatives { len, log_derivs: leaf }))
+        Ok((
+            LogValues { len, values },
+            LeafDerivatives {
+                len,
+                log_derivs: leaf,
+            },
+        ))
     }
 
     /// Marginals `P(v = k | evidence on every other variable)` of output `o`,
@@ -193,11 +214,15 @@ impl Network {
             let a = var.arity as usize;
             let mut m = vec![0.0; a * len];
             for i in 0..len {
-                let mx = (0..a).map(|k| d.log_derivs[vi][k * len + i]).fold(f64::NEG_INFINITY, f64::max);
+                let mx = (0..a)
+                    .map(|k| d.log_derivs[vi][k * len + i])
+                    .fold(f64::NEG_INFINITY, f64::max);
                 if mx == f64::NEG_INFINITY || mx.is_nan() {
                     continue;
                 }
-                let z: f64 = (0..a).map(|k| (d.log_derivs[vi][k * len + i] - mx).exp()).sum();
+                let z: f64 = (0..a)
+                    .map(|k| (d.log_derivs[vi][k * len + i] - mx).exp())
+                    .sum();
                 for k in 0..a {
                     m[k * len + i] = (d.log_derivs[vi][k * len + i] - mx).exp() / z;
                 }
@@ -221,10 +246,16 @@ impl Network {
             .into_par_iter()
             .map(|(start, n)| {
                 let pass = eval::forward(self, ev, start, n, Mode::Max);
-                let vals: Vec<f64> = (0..n).map(|i| pass.log_value(self, out.block.index(), out.channel as usize, i)).collect();
+                let vals: Vec<f64> = (0..n)
+                    .map(|i| pass.log_value(self, out.block.index(), out.channel as usize, i))
+                    .collect();
                 let mut assign = vec![MISSING; nv * n];
                 for v in 0..nv {
-                    assign[v * n..(v + 1) * n].copy_from_slice(ev.values_of(v as u32, start, start + n));
+                    assign[v * n..(v + 1) * n].copy_from_slice(ev.values_of(
+                        v as u32,
+                        start,
+                        start + n,
+                    ));
                 }
                 eval::traceback(self, ev, &pass, o, &mut assign, &mut |_| {});
                 (start, n, vals, assign)
@@ -235,21 +266,37 @@ impl Network {
         for (start, n, vals, a) in parts {
             log_value[start..start + n].copy_from_slice(&vals);
             for v in 0..nv {
-                assignment[v * len + start..v * len + start + n].copy_from_slice(&a[v * n..(v + 1) * n]);
+                assignment[v * len + start..v * len + start + n]
+                    .copy_from_slice(&a[v * n..(v + 1) * n]);
             }
         }
-        Ok(Mpe { len, log_value, assignment })
+        Ok(Mpe {
+            len,
+            log_value,
+            assignment,
+        })
     }
 
     /// `log P(query | evidence)` of output `o` per sample, where `joint` holds
     /// the query and the evidence observed together and `evidence` the
     /// evidence alone: two upward passes.
-    pub fn conditional(&self, joint: &Evidence, evidence: &Evidence, o: usize) -> Result<Vec<f64>, Error> {
+    pub fn conditional(
+        &self,
+        joint: &Evidence,
+        evidence: &Evidence,
+        o: usize,
+    ) -> Result<Vec<f64>, Error> {
         if joint.len() != evidence.len() {
-            return Err(Error::Mismatch("query and evidence batches differ in length".into()));
+            return Err(Error::Mismatch(
+                "query and evidence batches differ in length".into(),
+            ));
         }
         let a = self.log_values(joint)?;
         let b = self.log_values(evidence)?;
-        Ok(a.output(o).iter().zip(b.output(o)).map(|(x, y)| x - y).collect())
+        Ok(a.output(o)
+            .iter()
+            .zip(b.output(o))
+            .map(|(x, y)| x - y)
+            .collect())
     }
 }

@@ -8,8 +8,8 @@
 
 use std::path::Path;
 
-use crate::network::{Block, BlockId, BlockKind, Network, Output, VarId, Variable};
 use crate::Error;
+use crate::network::{Block, BlockId, BlockKind, Network, Output, VarId, Variable};
 
 const MAGIC: &[u8; 8] = b"TOPOSPN\0";
 /// Version of the file format written by [`to_bytes`].
@@ -82,9 +82,16 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], Error> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.b.len()).ok_or_else(|| {
-            Error::Corrupt(format!("truncated: wanted {n} bytes at offset {}", self.pos))
-        })?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.b.len())
+            .ok_or_else(|| {
+                Error::Corrupt(format!(
+                    "truncated: wanted {n} bytes at offset {}",
+                    self.pos
+                ))
+            })?;
         let s = &self.b[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -93,10 +100,14 @@ impl<'a> Reader<'a> {
         Ok(self.take(1)?[0])
     }
     fn u32(&mut self) -> Result<u32, Error> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
     }
     fn u64(&mut self) -> Result<u64, Error> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
     }
     /// A count that must fit in what is left, `min_size` bytes per item.
     fn count(&mut self, min_size: usize) -> Result<usize, Error> {
@@ -116,13 +127,18 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Network, Error> {
     }
     let version = r.u32()?;
     if version != FORMAT_VERSION {
-        return Err(Error::Corrupt(format!("format version {version}, this build reads {FORMAT_VERSION}")));
+        return Err(Error::Corrupt(format!(
+            "format version {version}, this build reads {FORMAT_VERSION}"
+        )));
     }
     let len = r.u64()? as usize;
     let payload = r.take(len)?;
     let sum = r.u64()?;
     if r.pos != bytes.len() {
-        return Err(Error::Corrupt(format!("{} trailing bytes", bytes.len() - r.pos)));
+        return Err(Error::Corrupt(format!(
+            "{} trailing bytes",
+            bytes.len() - r.pos
+        )));
     }
     if fnv1a(payload) != sum {
         return Err(Error::Corrupt("checksum mismatch".into()));
@@ -167,36 +183,64 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Network, Error> {
         let inputs = match kind {
             BlockKind::Sum => children
                 .iter()
-                .map(|c: &BlockId| blocks.get(c.index()).map(|b: &Block| b.channels).unwrap_or(0))
+                .map(|c: &BlockId| {
+                    blocks
+                        .get(c.index())
+                        .map(|b: &Block| b.channels)
+                        .unwrap_or(0)
+                })
                 .fold(0u32, |a, b| a.saturating_add(b)),
             BlockKind::Categorical(v) => vars.get(v.0 as usize).map(|x| x.arity).unwrap_or(0),
             _ => 0,
         };
-        let block = Block { kind, children, channels, param_offset: offset, inputs };
+        let block = Block {
+            kind,
+            children,
+            channels,
+            param_offset: offset,
+            inputs,
+        };
         offset = offset.saturating_add(block.num_params());
         blocks.push(block);
     }
     let no = r.count(8)?;
     let mut outputs = Vec::with_capacity(no);
     for _ in 0..no {
-        outputs.push(Output { block: BlockId(r.u32()?), channel: r.u32()? });
+        outputs.push(Output {
+            block: BlockId(r.u32()?),
+            channel: r.u32()?,
+        });
     }
     let nn = r.count(4)?;
     let mut names = Vec::with_capacity(nn);
     for _ in 0..nn {
         let l = r.count(1)?;
-        let s = std::str::from_utf8(r.take(l)?).map_err(|_| Error::Corrupt("label is not UTF-8".into()))?;
+        let s = std::str::from_utf8(r.take(l)?)
+            .map_err(|_| Error::Corrupt("label is not UTF-8".into()))?;
         names.push(s.to_string());
     }
     let np = r.u64()? as usize;
     if np.saturating_mul(8) != payload.len() - r.pos {
-        return Err(Error::Corrupt(format!("{np} parameters do not fill the rest of the payload")));
+        return Err(Error::Corrupt(format!(
+            "{np} parameters do not fill the rest of the payload"
+        )));
     }
-    let params: Vec<f64> = (0..np).map(|_| r.u64().map(f64::from_bits)).collect::<Result<_, _>>()?;
+    let params: Vec<f64> = (0..np)
+        .map(|_| r.u64().map(f64::from_bits))
+        .collect::<Result<_, _>>()?;
     if np != offset {
-        return Err(Error::Corrupt(format!("{np} parameters for a structure that has {offset}")));
+        return Err(Error::Corrupt(format!(
+            "{np} parameters for a structure that has {offset}"
+        )));
     }
-    Network::from_parts(vars, blocks, outputs, params, names)
+    let net = Network::from_parts(vars, blocks, outputs, params, names)?;
+    // Strict: a field the structure ignores (the variable of a product, the
+    // declared channels of a sum the builder clamps) must hold exactly what
+    // `to_bytes` writes, so every file has one meaning and one encoding.
+    if to_bytes(&net) != bytes {
+        return Err(Error::Corrupt("non-canonical encoding".into()));
+    }
+    Ok(net)
 }
 
 /// Writes a network to `path` (via a temporary file and a rename).

@@ -11,11 +11,11 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::Error;
 use crate::eval::{self, Mode};
 use crate::evidence::{Evidence, MISSING};
 use crate::infer::DEFAULT_CHUNK;
 use crate::network::Network;
-use crate::Error;
 
 /// What the learner maximises.
 #[derive(Clone, Debug, PartialEq)]
@@ -49,7 +49,9 @@ fn gradient_rows(
     rows: Option<&[usize]>,
 ) -> Result<(f64, Vec<f64>), Error> {
     if !ev_matches(net, ev) {
-        return Err(Error::Mismatch("evidence was made for a different network".into()));
+        return Err(Error::Mismatch(
+            "evidence was made for a different network".into(),
+        ));
     }
     match obj {
         Objective::Generative { output } if *output >= net.outputs.len() => {
@@ -57,12 +59,19 @@ fn gradient_rows(
         }
         Objective::Discriminative { classes, labels } => {
             if labels.len() != ev.len() {
-                return Err(Error::Mismatch(format!("{} labels for {} samples", labels.len(), ev.len())));
+                return Err(Error::Mismatch(format!(
+                    "{} labels for {} samples",
+                    labels.len(),
+                    ev.len()
+                )));
             }
             if let Some(c) = classes.iter().find(|&&c| c >= net.outputs.len()) {
                 return Err(Error::Mismatch(format!("no output {c}")));
             }
-            if let Some(l) = labels.iter().find(|&&l| l != MISSING && l as usize >= classes.len()) {
+            if let Some(l) = labels
+                .iter()
+                .find(|&&l| l != MISSING && l as usize >= classes.len())
+            {
                 return Err(Error::Mismatch(format!("label {l} out of range")));
             }
         }
@@ -70,8 +79,14 @@ fn gradient_rows(
     }
     let _ = rows;
     let len = ev.len();
-    let chunk_list: Vec<(usize, usize)> =
-        (0..len.div_ceil(DEFAULT_CHUNK)).map(|c| (c * DEFAULT_CHUNK, DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK))).collect();
+    let chunk_list: Vec<(usize, usize)> = (0..len.div_ceil(DEFAULT_CHUNK))
+        .map(|c| {
+            (
+                c * DEFAULT_CHUNK,
+                DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK),
+            )
+        })
+        .collect();
     let parts: Vec<(f64, Vec<f64>)> = chunk_list
         .into_par_iter()
         .map(|(start, n)| {
@@ -84,7 +99,14 @@ fn gradient_rows(
                 Objective::Generative { output } => {
                     let f: f64 = (0..n).map(|i| lv(*output, i)).sum();
                     let o = *output;
-                    let bw = eval::backward(net, ev, &pass, &|oo, _| if oo == o { 1.0 } else { 0.0 }, true, false);
+                    let bw = eval::backward(
+                        net,
+                        ev,
+                        &pass,
+                        &|oo, _| if oo == o { 1.0 } else { 0.0 },
+                        true,
+                        false,
+                    );
                     (f, bw.grad)
                 }
                 Objective::Discriminative { classes, labels } => {
@@ -111,7 +133,8 @@ fn gradient_rows(
                         }
                     }
                     let no = net.outputs.len();
-                    let bw = eval::backward(net, ev, &pass, &|oo, i| seeds[i * no + oo], true, false);
+                    let bw =
+                        eval::backward(net, ev, &pass, &|oo, i| seeds[i * no + oo], true, false);
                     (f, bw.grad)
                 }
             }
@@ -145,13 +168,21 @@ pub struct EmConfig {
 
 impl Default for EmConfig {
     fn default() -> Self {
-        EmConfig { iterations: 20, prior: 0.0 }
+        EmConfig {
+            iterations: 20,
+            prior: 0.0,
+        }
     }
 }
 
 /// Soft EM on `sum_b log R_output(x_b)`; returns the mean training
 /// log-likelihood before each iteration and after the last one.
-pub fn soft_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) -> Result<Vec<f64>, Error> {
+pub fn soft_em(
+    net: &mut Network,
+    ev: &Evidence,
+    output: usize,
+    cfg: &EmConfig,
+) -> Result<Vec<f64>, Error> {
     let obj = Objective::Generative { output };
     let mut history = Vec::with_capacity(cfg.iterations + 1);
     let n = ev.len().max(1) as f64;
@@ -170,7 +201,12 @@ pub fn soft_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) 
 /// Hard (Viterbi) EM: counts of the edges and leaf values on each sample's
 /// MPE back-track; `prior` should be positive so unused weights survive.
 /// Returns the mean training log-likelihood before each iteration and after the last.
-pub fn hard_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) -> Result<Vec<f64>, Error> {
+pub fn hard_em(
+    net: &mut Network,
+    ev: &Evidence,
+    output: usize,
+    cfg: &EmConfig,
+) -> Result<Vec<f64>, Error> {
     if output >= net.outputs.len() {
         return Err(Error::Mismatch(format!("no output {output}")));
     }
@@ -180,8 +216,14 @@ pub fn hard_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) 
     for _ in 0..cfg.iterations {
         let ll = net.log_values(ev)?;
         history.push(ll.output(output).iter().sum::<f64>() / n);
-        let chunk_list: Vec<(usize, usize)> =
-            (0..len.div_ceil(DEFAULT_CHUNK)).map(|c| (c * DEFAULT_CHUNK, DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK))).collect();
+        let chunk_list: Vec<(usize, usize)> = (0..len.div_ceil(DEFAULT_CHUNK))
+            .map(|c| {
+                (
+                    c * DEFAULT_CHUNK,
+                    DEFAULT_CHUNK.min(len - c * DEFAULT_CHUNK),
+                )
+            })
+            .collect();
         let net_ref: &Network = net;
         let parts: Vec<Vec<f64>> = chunk_list
             .into_par_iter()
@@ -189,7 +231,9 @@ pub fn hard_em(net: &mut Network, ev: &Evidence, output: usize, cfg: &EmConfig) 
                 let pass = eval::forward(net_ref, ev, start, k, Mode::Max);
                 let mut assign = vec![MISSING; net_ref.vars.len() * k];
                 let mut counts = vec![0.0; net_ref.params.len()];
-                eval::traceback(net_ref, ev, &pass, output, &mut assign, &mut |p| counts[p] += 1.0);
+                eval::traceback(net_ref, ev, &pass, output, &mut assign, &mut |p| {
+                    counts[p] += 1.0
+                });
                 counts
             })
             .collect();
@@ -248,7 +292,15 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { learning_rate: 0.05, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, epochs: 10, batch_size: 128, seed: 0 }
+        AdamConfig {
+            learning_rate: 0.05,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            epochs: 10,
+            batch_size: 128,
+            seed: 0,
+        }
     }
 }
 
@@ -267,12 +319,23 @@ impl Adam {
     pub fn new(net: &Network, cfg: AdamConfig) -> Self {
         let logits = net.params.iter().map(|w| w.max(1e-300).ln()).collect();
         let n = net.params.len();
-        Adam { cfg, logits, m: vec![0.0; n], v: vec![0.0; n], step: 0 }
+        Adam {
+            cfg,
+            logits,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+        }
     }
 
     /// One ascent step on `obj` over the batch `ev`; returns the objective
     /// (before the step) per sample.
-    pub fn step(&mut self, net: &mut Network, ev: &Evidence, obj: &Objective) -> Result<f64, Error> {
+    pub fn step(
+        &mut self,
+        net: &mut Network,
+        ev: &Evidence,
+        obj: &Objective,
+    ) -> Result<f64, Error> {
         let (f, g) = gradient(net, ev, obj)?;
         self.step += 1;
         let c = self.cfg;

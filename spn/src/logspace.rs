@@ -49,7 +49,8 @@ pub fn softmax_in_place(xs: &mut [f64]) -> Result<f64, NanError> {
         xs.iter_mut().for_each(|x| *x = 0.0);
     } else if z == f64::INFINITY {
         let n = xs.iter().filter(|&&x| x == f64::INFINITY).count() as f64;
-        xs.iter_mut().for_each(|x| *x = if *x == f64::INFINITY { 1.0 / n } else { 0.0 });
+        xs.iter_mut()
+            .for_each(|x| *x = if *x == f64::INFINITY { 1.0 / n } else { 0.0 });
     } else {
         xs.iter_mut().for_each(|x| *x = (*x - z).exp());
     }
@@ -70,7 +71,10 @@ mod tests {
         assert!((log_sum_exp(&[1000.0, 1000.0]).unwrap() - (1000.0 + 2f64.ln())).abs() < 1e-12);
         assert!((log_sum_exp(&[-1000.0, -1000.0]).unwrap() - (-1000.0 + 2f64.ln())).abs() < 1e-12);
         assert!(log_add_exp(f64::NAN, 0.0).is_nan());
-        assert_eq!(log_add_exp(f64::NEG_INFINITY, f64::NEG_INFINITY), f64::NEG_INFINITY);
+        assert_eq!(
+            log_add_exp(f64::NEG_INFINITY, f64::NEG_INFINITY),
+            f64::NEG_INFINITY
+        );
     }
 
     proptest! {

@@ -80,7 +80,9 @@ impl Block {
     /// Number of parameters the block owns.
     pub fn num_params(&self) -> usize {
         match self.kind {
-            BlockKind::Sum | BlockKind::Categorical(_) => self.channels as usize * self.inputs as usize,
+            BlockKind::Sum | BlockKind::Categorical(_) => {
+                self.channels as usize * self.inputs as usize
+            }
             _ => 0,
         }
     }
@@ -175,8 +177,8 @@ impl Network {
             let rows = b.channels as usize;
             let cols = b.inputs as usize;
             for r in 0..rows {
-                let row = &mut self.params
-                    [b.param_offset + r * cols..b.param_offset + (r + 1) * cols];
+                let row =
+                    &mut self.params[b.param_offset + r * cols..b.param_offset + (r + 1) * cols];
                 if row.is_empty() {
                     continue;
                 }
@@ -228,7 +230,9 @@ impl Network {
             let id = b.push(blk.kind, blk.children.clone(), Some(blk.channels), &name)?;
             let got = &b.blocks[id.index()];
             if got.param_offset != blk.param_offset || got.inputs != blk.inputs {
-                return Err(Error::Mismatch(format!("block {i}: inconsistent parameter layout")));
+                return Err(Error::Mismatch(format!(
+                    "block {i}: inconsistent parameter layout"
+                )));
             }
         }
         for o in outputs {
@@ -284,13 +288,19 @@ impl NetworkBuilder {
 
     /// Declares a categorical variable with hard evidence only.
     pub fn variable(&mut self, arity: u32) -> VarId {
-        self.vars.push(Variable { arity: arity.max(1), soft: false });
+        self.vars.push(Variable {
+            arity: arity.max(1),
+            soft: false,
+        });
         VarId(self.vars.len() as u32 - 1)
     }
 
     /// Declares a categorical variable that also takes soft evidence.
     pub fn soft_variable(&mut self, arity: u32) -> VarId {
-        self.vars.push(Variable { arity: arity.max(1), soft: true });
+        self.vars.push(Variable {
+            arity: arity.max(1),
+            soft: true,
+        });
         VarId(self.vars.len() as u32 - 1)
     }
 
@@ -332,14 +342,24 @@ impl NetworkBuilder {
             }
         }
         let var_arity = |v: VarId| -> Result<u32, Error> {
-            self.vars.get(v.0 as usize).map(|x| x.arity).ok_or_else(|| Error::Invalid {
-                block: id as usize,
-                name: name.to_string(),
-                reason: format!("unknown variable {}", v.0),
-            })
+            self.vars
+                .get(v.0 as usize)
+                .map(|x| x.arity)
+                .ok_or_else(|| Error::Invalid {
+                    block: id as usize,
+                    name: name.to_string(),
+                    reason: format!("unknown variable {}", v.0),
+                })
         };
-        let invalid = |reason: String| Error::Invalid { block: id as usize, name: name.to_string(), reason };
-        let child_ch: Vec<u32> = children.iter().map(|c| self.blocks[c.index()].channels).collect();
+        let invalid = |reason: String| Error::Invalid {
+            block: id as usize,
+            name: name.to_string(),
+            reason,
+        };
+        let child_ch: Vec<u32> = children
+            .iter()
+            .map(|c| self.blocks[c.index()].channels)
+            .collect();
         let declared = channels;
         let (channels, inputs) = match kind {
             BlockKind::Indicator(v) => {
@@ -352,10 +372,12 @@ impl NetworkBuilder {
                 if !children.is_empty() {
                     return Err(invalid("a leaf has no children".into()));
                 }
+                // Arity first: it also rejects an unknown variable.
+                let a = var_arity(v)?;
                 if !self.vars[v.0 as usize].soft {
                     return Err(invalid(format!("variable {} was not declared soft", v.0)));
                 }
-                (var_arity(v)?, 0)
+                (a, 0)
             }
             BlockKind::Categorical(v) => {
                 if !children.is_empty() {
@@ -370,7 +392,9 @@ impl NetworkBuilder {
                 }
                 let n: u64 = child_ch.iter().map(|&c| c as u64).product();
                 if n > u32::MAX as u64 / 2 {
-                    return Err(invalid(format!("outer product of {n} channels is too large")));
+                    return Err(invalid(format!(
+                        "outer product of {n} channels is too large"
+                    )));
                 }
                 (n as u32, 0)
             }
@@ -396,9 +420,18 @@ impl NetworkBuilder {
             && !matches!(kind, BlockKind::Sum | BlockKind::Categorical(_))
             && c != channels_check(kind, &child_ch, &self.vars)
         {
-            return Err(invalid(format!("declared {c} channels, computes {}", channels_check(kind, &child_ch, &self.vars))));
+            return Err(invalid(format!(
+                "declared {c} channels, computes {}",
+                channels_check(kind, &child_ch, &self.vars)
+            )));
         }
-        let block = Block { kind, children, channels, param_offset: self.num_params, inputs };
+        let block = Block {
+            kind,
+            children,
+            channels,
+            param_offset: self.num_params,
+            inputs,
+        };
         self.num_params += block.num_params();
         self.blocks.push(block);
         self.names.push(name.to_string());
@@ -444,9 +477,15 @@ impl NetworkBuilder {
 
     /// Declares `channel` of `block` an output (a root), in declaration order.
     pub fn output(&mut self, block: BlockId, channel: u32) -> Result<usize, Error> {
-        let b = self.blocks.get(block.index()).ok_or_else(|| Error::Mismatch(format!("no block {}", block.0)))?;
+        let b = self
+            .blocks
+            .get(block.index())
+            .ok_or_else(|| Error::Mismatch(format!("no block {}", block.0)))?;
         if channel >= b.channels {
-            return Err(Error::Mismatch(format!("block {} has no channel {channel}", block.0)));
+            return Err(Error::Mismatch(format!(
+                "block {} has no channel {channel}",
+                block.0
+            )));
         }
         self.outputs.push(Output { block, channel });
         Ok(self.outputs.len() - 1)
@@ -456,7 +495,9 @@ impl NetworkBuilder {
     /// offending block) and returns it with uniform parameters.
     pub fn build(self) -> Result<Network, Error> {
         if self.outputs.is_empty() {
-            return Err(Error::Mismatch("a network needs at least one output".into()));
+            return Err(Error::Mismatch(
+                "a network needs at least one output".into(),
+            ));
         }
         validate(&self.vars, &self.blocks, &self.names)?;
         let mut params = vec![0.0; self.num_params];
@@ -464,7 +505,9 @@ impl NetworkBuilder {
             let n = b.num_params();
             if n > 0 {
                 let w = 1.0 / b.inputs as f64;
-                params[b.param_offset..b.param_offset + n].iter_mut().for_each(|p| *p = w);
+                params[b.param_offset..b.param_offset + n]
+                    .iter_mut()
+                    .for_each(|p| *p = w);
             }
         }
         let mut channel_offset = Vec::with_capacity(self.blocks.len());
@@ -497,7 +540,9 @@ impl NetworkBuilder {
 
 fn channels_check(kind: BlockKind, child_ch: &[u32], vars: &[Variable]) -> u32 {
     match kind {
-        BlockKind::Indicator(v) | BlockKind::SoftEvidence(v) => vars.get(v.0 as usize).map(|x| x.arity).unwrap_or(0),
+        BlockKind::Indicator(v) | BlockKind::SoftEvidence(v) => {
+            vars.get(v.0 as usize).map(|x| x.arity).unwrap_or(0)
+        }
         BlockKind::Product => child_ch.iter().product(),
         BlockKind::ElementwiseProduct => child_ch.first().copied().unwrap_or(0),
         BlockKind::Sum | BlockKind::Categorical(_) => 0,

@@ -10,7 +10,12 @@ fn quick_dense_partition_and_marginals() {
     let mut b = NetworkBuilder::new();
     let vars: Vec<VarId> = (0..5).map(|_| b.variable(3)).collect();
     let leaves: Vec<BlockId> = vars.iter().map(|&v| b.indicator(v).unwrap()).collect();
-    let g = Dense { decompositions: 2, subsets: 2, mixtures: 3, input_mixtures: 2 };
+    let g = Dense {
+        decompositions: 2,
+        subsets: 2,
+        mixtures: 3,
+        input_mixtures: 2,
+    };
     let root = g.generate(&mut b, &leaves, 1, &mut rng).unwrap();
     b.output(root, 0).unwrap();
     let mut net = b.build().unwrap();
@@ -40,16 +45,31 @@ fn quick_dense_partition_and_marginals() {
     }
     let t: f64 = brute.iter().sum();
     for k in 0..3 {
-        assert!((m[2][k] - brute[k] / t).abs() < 1e-9, "{:?} vs {:?}", m[2], brute);
+        assert!(
+            (m[2][k] - brute[k] / t).abs() < 1e-9,
+            "{:?} vs {:?}",
+            m[2],
+            brute
+        );
     }
     // MPE
     let mpe = net.mpe(&e, 0).unwrap();
     let _ = mpe;
     let mx = net.log_max_values(&ev).unwrap();
-    let best = (0..n).filter(|&s| ev.get(s, vars[0]) == 1).map(|s| mx.get(0, s)).fold(f64::NEG_INFINITY, f64::max);
-    assert!((mpe.log_value[0] - best).abs() < 1e-9, "{} vs {}", mpe.log_value[0], best);
+    let best = (0..n)
+        .filter(|&s| ev.get(s, vars[0]) == 1)
+        .map(|s| mx.get(0, s))
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(
+        (mpe.log_value[0] - best).abs() < 1e-9,
+        "{} vs {}",
+        mpe.log_value[0],
+        best
+    );
     let mut e2 = Evidence::new(&net, 1);
-    for &v in &vars { e2.set(0, v, mpe.value(v, 0)).unwrap(); }
+    for &v in &vars {
+        e2.set(0, v, mpe.value(v, 0)).unwrap();
+    }
     let at = net.log_max_values(&e2).unwrap().get(0, 0);
     assert!((at - best).abs() < 1e-9);
 }

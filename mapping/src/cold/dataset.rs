@@ -9,7 +9,10 @@ use super::{ColdError, FloorMap, RoomOutlines, TopoMap};
 /// The vendored COLD-Stockholm directory of this repository
 /// (`data/cold-stockholm`, resolved at compile time).
 pub fn default_data_dir() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../data/cold-stockholm"))
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../data/cold-stockholm"
+    ))
 }
 
 /// One recorded sequence: its topological map on one floor.
@@ -40,9 +43,8 @@ impl Dataset {
         let floors_dir = root.join("floors");
         let mut floors = Vec::new();
         for (name, path) in list_dirs(&floors_dir)? {
-            let floor = parse_floor(&name, "").ok_or_else(|| {
-                ColdError::invalid(&path, "floor directory is not named floorF")
-            })?;
+            let floor = parse_floor(&name, "")
+                .ok_or_else(|| ColdError::invalid(&path, "floor directory is not named floorF"))?;
             for file in ["map.yaml", "labels.json"] {
                 if !path.join(file).is_file() {
                     return Err(ColdError::invalid(&path.join(file), "missing"));

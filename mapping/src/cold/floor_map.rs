@@ -105,7 +105,11 @@ impl MapMetadata {
                 _ => false,
             };
             if slot_taken {
-                return Err(ColdError::parse(path, line_no, format!("duplicate key {key}")));
+                return Err(ColdError::parse(
+                    path,
+                    line_no,
+                    format!("duplicate key {key}"),
+                ));
             }
         }
         let missing = |field: &str| ColdError::invalid(path, format!("missing field `{field}`"));
@@ -470,7 +474,8 @@ mod tests {
 
     #[test]
     fn negate_flips_the_threshold_rule() {
-        let meta = MapMetadata::parse(&YAML.replace("negate: 0", "negate: 1"), Path::new("m")).unwrap();
+        let meta =
+            MapMetadata::parse(&YAML.replace("negate: 0", "negate: 1"), Path::new("m")).unwrap();
         assert_eq!(meta.classify(255), CellState::Occupied);
         assert_eq!(meta.classify(0), CellState::Free);
         assert_eq!(meta.classify(100), CellState::Unknown);
@@ -504,7 +509,12 @@ mod tests {
         let dir = test_dir::fresh("badimage");
         let path = dir.join("map.yaml");
         std::fs::write(&path, YAML).unwrap();
-        assert!(FloorMap::load(&path).unwrap_err().to_string().contains("not found"));
+        assert!(
+            FloorMap::load(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("not found")
+        );
         std::fs::write(dir.join("map.png"), b"not a png").unwrap();
         let err = FloorMap::load(&path).unwrap_err();
         assert!(err.to_string().contains("map.png"), "{err}");

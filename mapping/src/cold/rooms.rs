@@ -28,12 +28,26 @@ impl Room {
     /// `F-CLASS-n` or the polygon has fewer than three vertices.
     pub fn new(id: &str, polygon: Vec<(f64, f64)>) -> Option<Self> {
         let class_code = room_id_class(id)?.to_string();
-        if polygon.len() < 3 || polygon.iter().any(|(x, y)| !x.is_finite() || !y.is_finite()) {
+        if polygon.len() < 3
+            || polygon
+                .iter()
+                .any(|(x, y)| !x.is_finite() || !y.is_finite())
+        {
             return None;
         }
-        let mut bbox = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        let mut bbox = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
         for &(x, y) in &polygon {
-            bbox = [bbox[0].min(x), bbox[1].min(y), bbox[2].max(x), bbox[3].max(y)];
+            bbox = [
+                bbox[0].min(x),
+                bbox[1].min(y),
+                bbox[2].max(x),
+                bbox[3].max(y),
+            ];
         }
         let n = polygon.len();
         let twice_area: f64 = (0..n)

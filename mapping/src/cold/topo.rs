@@ -75,7 +75,10 @@ pub struct TopoMap {
 
 impl TopoMap {
     /// Loads `nodes.dat` and `rooms.dat`.
-    pub fn load(nodes_path: impl AsRef<Path>, rooms_path: impl AsRef<Path>) -> Result<Self, ColdError> {
+    pub fn load(
+        nodes_path: impl AsRef<Path>,
+        rooms_path: impl AsRef<Path>,
+    ) -> Result<Self, ColdError> {
         let (nodes_path, rooms_path) = (nodes_path.as_ref(), rooms_path.as_ref());
         Self::parse(
             &read_text(nodes_path)?,
@@ -161,7 +164,11 @@ impl TopoMap {
         for (i, node) in nodes.iter().enumerate() {
             for nb in node.listed_neighbours.iter().flatten() {
                 let &j = index.get(nb).ok_or_else(|| {
-                    ColdError::parse(nodes_path, lines[i], format!("neighbour {nb} is not a node"))
+                    ColdError::parse(
+                        nodes_path,
+                        lines[i],
+                        format!("neighbour {nb} is not a node"),
+                    )
                 })?;
                 if j == i {
                     return Err(ColdError::parse(
@@ -174,7 +181,10 @@ impl TopoMap {
             }
         }
         stats.listed_ends = listed.len();
-        stats.one_sided_ends = listed.iter().filter(|(i, j)| !listed.contains(&(*j, *i))).count();
+        stats.one_sided_ends = listed
+            .iter()
+            .filter(|(i, j)| !listed.contains(&(*j, *i)))
+            .count();
         let undirected: BTreeSet<(usize, usize)> =
             listed.iter().map(|&(i, j)| (i.min(j), i.max(j))).collect();
         stats.edges_in_file = undirected.len();
@@ -284,7 +294,10 @@ impl TopoMap {
 
     /// Places (nodes that are not placeholders) with their indices.
     pub fn places(&self) -> impl Iterator<Item = (usize, &TopoNode)> {
-        self.nodes.iter().enumerate().filter(|(_, n)| !n.placeholder)
+        self.nodes
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| !n.placeholder)
     }
 
     /// Placeholders with their indices.
@@ -330,7 +343,11 @@ fn parse_node(line: &str, path: &Path, line_no: usize) -> Result<TopoNode, ColdE
     let placeholder = match f[1] {
         "0" => false,
         "1" => true,
-        other => return Err(fail(format!("field 1: placeholder flag {other:?} is not 0 or 1"))),
+        other => {
+            return Err(fail(format!(
+                "field 1: placeholder flag {other:?} is not 0 or 1"
+            )));
+        }
     };
     for k in 4..6 {
         real(k)?;

@@ -1,0 +1,55 @@
+//! `toponet`: the command line of TopoNet. Thin: parses arguments and calls
+//! the libraries; every figure it prints comes from `toponet-model`.
+
+mod place_cmd;
+mod places;
+mod render;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// TopoNet: semantic maps from a robot's laser, with sum-product networks.
+///
+/// Data defaults to the vendored COLD-Stockholm copy; pass --data DIR for any
+/// directory in the same format.
+#[derive(Parser, Debug)]
+#[command(name = "toponet", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// The local place model: one place's polar grid to room-class likelihoods.
+    #[command(subcommand)]
+    Place(PlaceCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum PlaceCommand {
+    /// Train a place model on some floors and write it to a file.
+    Train(place_cmd::PlaceTrainArgs),
+    /// Leave-one-floor-out evaluation of the place model, beside the paper's figures.
+    Eval(place_cmd::PlaceEvalArgs),
+}
+
+fn run() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,
+        Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,577 @@
+//! `toponet place train` and `toponet place eval`: the local place model on
+//! COLD-format data, leave one floor out.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+use sha2::{Digest, Sha256};
+use toponet_mapping::polar::{NUM_RINGS, PolarGrid};
+use toponet_mapping::{ClassSetup, Dataset};
+use toponet_model::metrics::{Confusion, MeanStd, accuracy};
+use toponet_model::{PlaceModel, PlaceModelConfig, TrainConfig, UnknownCells};
+use toponet_spn::learn::AdamConfig;
+
+use crate::places::{self, SequencePlaces, parse_split};
+use crate::render::{self, Canvas};
+
+/// The splits of the paper: train on three floors, test on the fourth.
+pub const PAPER_SPLITS: [&str; 4] = ["456-7", "457-6", "467-5", "567-4"];
+
+/// The paper's "Local SPNs" place-classification accuracy (DESIGN.md section 6).
+pub fn paper_local(classes: usize) -> Option<f64> {
+    match classes {
+        6 => Some(0.9596),
+        10 => Some(0.7906),
+        _ => None,
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum UnknownArg {
+    /// Unknown cells are marginalised (binary cells).
+    Marginalise,
+    /// Unknown is a third cell value.
+    ThirdValue,
+}
+
+/// Where the data is.
+#[derive(Args, Clone, Debug)]
+pub struct DataArgs {
+    /// A directory in the COLD format (floors/, topomaps/); default: the vendored COLD-Stockholm copy.
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+}
+
+impl DataArgs {
+    pub fn open(&self) -> anyhow::Result<Dataset> {
+        match &self.data {
+            Some(d) => {
+                Dataset::open(d).with_context(|| format!("opening the dataset at {}", d.display()))
+            }
+            None => Dataset::open_default()
+                .context("opening the vendored dataset (pass --data DIR to use another)"),
+        }
+    }
+}
+
+/// How the place model is shaped and trained.
+#[derive(Args, Clone, Debug)]
+pub struct PlaceModelArgs {
+    /// Passes over the training places.
+    #[arg(long, default_value_t = 12)]
+    pub epochs: usize,
+    /// Adam step size.
+    #[arg(long, default_value_t = 0.05)]
+    pub learning_rate: f64,
+    /// Places per Adam step.
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    /// How unknown cells enter the model.
+    #[arg(long, value_enum, default_value_t = UnknownArg::ThirdValue)]
+    pub unknown: UnknownArg,
+    /// Also train on every grid rotated by 90, 180 and 270 degrees.
+    #[arg(long)]
+    pub augment_rotations: bool,
+    /// Seed of structure, initial weights and mini-batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl PlaceModelArgs {
+    pub fn configs(&self) -> (PlaceModelConfig, TrainConfig) {
+        let unknown = match self.unknown {
+            UnknownArg::Marginalise => UnknownCells::Marginalise,
+            UnknownArg::ThirdValue => UnknownCells::ThirdValue,
+        };
+        let model = PlaceModelConfig {
+            unknown,
+            seed: self.seed,
+            ..PlaceModelConfig::default()
+        };
+        let train = TrainConfig {
+            adam: AdamConfig {
+                learning_rate: self.learning_rate,
+                epochs: self.epochs,
+                batch_size: self.batch_size,
+                seed: self.seed,
+                ..AdamConfig::default()
+            },
+            augment_rotations: self.augment_rotations,
+        };
+        (model, train)
+    }
+}
+
+/// Where trained models are cached.
+#[derive(Args, Clone, Debug)]
+pub struct CacheArgs {
+    /// Cache directory for trained models (default: $TOPONET_CACHE or ~/.cache/toponet).
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Train again even if a cached model exists.
+    #[arg(long)]
+    pub no_cache: bool,
+}
+
+impl CacheArgs {
+    pub fn dir(&self) -> PathBuf {
+        if let Some(d) = &self.cache {
+            return d.clone();
+        }
+        if let Ok(d) = std::env::var("TOPONET_CACHE") {
+            return PathBuf::from(d);
+        }
+        let home = std::env::var("HOME").unwrap_or_else(|_| ".".into());
+        PathBuf::from(home).join(".cache").join("toponet")
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct PlaceTrainArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    #[command(flatten)]
+    pub model: PlaceModelArgs,
+    /// Class setup: 6 or 10 classes.
+    #[arg(long, default_value_t = 6)]
+    pub classes: usize,
+    /// Floors to train on, e.g. 456 or 4,5,6.
+    #[arg(long, default_value = "456")]
+    pub floors: String,
+    /// Where to write the trained model.
+    #[arg(long, short, value_name = "PATH")]
+    pub output: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct PlaceEvalArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    #[command(flatten)]
+    pub model: PlaceModelArgs,
+    #[command(flatten)]
+    pub cache: CacheArgs,
+    /// Class setups to evaluate (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = [6usize, 10])]
+    pub classes: Vec<usize>,
+    /// Leave-one-floor-out splits TRAIN-TEST (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = PAPER_SPLITS.map(String::from))]
+    pub splits: Vec<String>,
+    /// Also write every figure as JSON (accuracies as fractions).
+    #[arg(long, value_name = "PATH")]
+    pub json: Option<PathBuf>,
+    /// Directory for pictures (example grids, confusion matrices).
+    #[arg(long, value_name = "DIR", default_value = "out/place")]
+    pub out: PathBuf,
+}
+
+fn parse_floors(s: &str) -> anyhow::Result<Vec<u8>> {
+    let f: Vec<u8> = s
+        .chars()
+        .filter(|c| *c != ',' && !c.is_whitespace())
+        .map(|c| {
+            c.to_digit(10)
+                .map(|d| d as u8)
+                .with_context(|| format!("'{c}' is not a floor digit"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    if f.is_empty() {
+        bail!("no floors given");
+    }
+    Ok(f)
+}
+
+/// Training places (grids and class indices) of the given floors.
+fn training_set<'a>(
+    all: &'a BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    setup: ClassSetup,
+) -> (Vec<&'a PolarGrid>, Vec<usize>) {
+    let mut grids = Vec::new();
+    let mut labels = Vec::new();
+    for sp in all.values().filter(|s| floors.contains(&s.floor)) {
+        for (g, l) in sp.grids.iter().zip(sp.labels(setup)) {
+            if let Some(l) = l {
+                grids.push(g);
+                labels.push(l);
+            }
+        }
+    }
+    (grids, labels)
+}
+
+/// A key naming a trained model by everything that determines it.
+pub fn cache_key(
+    kind: &str,
+    setup: ClassSetup,
+    settings: &str,
+    grids: &[&PolarGrid],
+    labels: &[usize],
+) -> String {
+    let mut h = Sha256::new();
+    h.update(kind.as_bytes());
+    h.update([setup.num_classes() as u8]);
+    h.update(settings.as_bytes());
+    for (g, l) in grids.iter().zip(labels) {
+        h.update(g.to_u8_vec());
+        h.update((*l as u32).to_le_bytes());
+    }
+    let d = h.finalize();
+    d.iter().take(10).map(|b| format!("{b:02x}")).collect()
+}
+
+fn progress_bar(total: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(total as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>24} [{bar:30}] {pos}/{len} steps {elapsed_precise} eta {eta} {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+/// Trains a place model with a progress bar.
+pub fn train_place_model(
+    setup: ClassSetup,
+    args: &PlaceModelArgs,
+    grids: &[&PolarGrid],
+    labels: &[usize],
+    what: &str,
+) -> anyhow::Result<PlaceModel> {
+    let (mcfg, tcfg) = args.configs();
+    let mut model = PlaceModel::new(setup, mcfg)?;
+    let rot = if tcfg.augment_rotations { 4 } else { 1 };
+    let steps = (grids.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs;
+    let pb = progress_bar(steps, what);
+    model.train(grids, labels, &tcfg, &mut |p| {
+        pb.set_position(p.step as u64);
+        pb.set_message(format!(
+            "epoch {} log P(y|x) {:.3}",
+            p.epoch + 1,
+            p.mean_log_posterior
+        ));
+    })?;
+    pb.finish_and_clear();
+    Ok(model)
+}
+
+/// Loads the cached model for this training set, or trains and caches it.
+pub fn cached_place_model(
+    setup: ClassSetup,
+    args: &PlaceModelArgs,
+    cache: &CacheArgs,
+    grids: &[&PolarGrid],
+    labels: &[usize],
+    what: &str,
+) -> anyhow::Result<(PlaceModel, bool)> {
+    let (mcfg, tcfg) = args.configs();
+    let key = cache_key(
+        "place-v1",
+        setup,
+        &format!("{mcfg:?}{tcfg:?}"),
+        grids,
+        labels,
+    );
+    let dir = cache.dir();
+    let path = dir.join(format!("place-{key}.tplc"));
+    if !cache.no_cache && path.exists() {
+        match PlaceModel::load(&path) {
+            Ok(m) if m.setup() == setup => return Ok((m, true)),
+            Ok(_) => eprintln!(
+                "warning: cached model {} has another class setup; retraining",
+                path.display()
+            ),
+            Err(e) => eprintln!(
+                "warning: cached model {} unreadable ({e}); retraining",
+                path.display()
+            ),
+        }
+    }
+    let model = train_place_model(setup, args, grids, labels, what)?;
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("creating cache directory {}", dir.display()))?;
+    model
+        .save(&path)
+        .with_context(|| format!("caching the model at {}", path.display()))?;
+    Ok((model, false))
+}
+
+pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
+    let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
+    let floors = parse_floors(&a.floors)?;
+    let data = a.data.open()?;
+    let t0 = Instant::now();
+    let all = places::load(&data, &floors)?;
+    let (grids, labels) = training_set(&all, &floors, setup);
+    if grids.is_empty() {
+        bail!("no labelled places on floors {floors:?}");
+    }
+    eprintln!(
+        "training the {}-class place model on {} places of floors {:?} ({} sequences)",
+        setup.num_classes(),
+        grids.len(),
+        floors,
+        all.len()
+    );
+    let model = train_place_model(setup, &a.model, &grids, &labels, "training")?;
+    let pred = model.classify(&grids)?;
+    let truth: Vec<Option<usize>> = labels.iter().map(|&l| Some(l)).collect();
+    model
+        .save(&a.output)
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    println!(
+        "wrote {} ({} weights); training accuracy {:.2}% in {:.1} s",
+        a.output.display(),
+        model.network().num_weights(),
+        100.0 * accuracy(&pred, &truth).unwrap_or(f64::NAN),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+struct SplitResult {
+    split: String,
+    train: Vec<u8>,
+    test: u8,
+    per_sequence: BTreeMap<String, f64>,
+}
+
+pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let data = a.data.open()?;
+    let splits: Vec<(String, Vec<u8>, u8)> = a
+        .splits
+        .iter()
+        .map(|s| parse_split(s).map(|(tr, te)| (s.clone(), tr, te)))
+        .collect::<anyhow::Result<_>>()?;
+    let setups: Vec<ClassSetup> = a
+        .classes
+        .iter()
+        .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
+        .collect::<anyhow::Result<_>>()?;
+    let mut floors: Vec<u8> = splits
+        .iter()
+        .flat_map(|(_, tr, te)| tr.iter().copied().chain([*te]))
+        .collect();
+    floors.sort_unstable();
+    floors.dedup();
+    eprintln!("extracting polar grids of the places of floors {floors:?} ...");
+    let all = places::load(&data, &floors)?;
+    eprintln!(
+        "{} sequences, {} places, in {:.1} s",
+        all.len(),
+        all.values().map(|s| s.grids.len()).sum::<usize>(),
+        t0.elapsed().as_secs_f64()
+    );
+
+    let mut json_setups = Vec::new();
+    println!();
+    println!("Local place model: place classification, leave one floor out");
+    println!("(accuracy over the places of each test sequence; mean and std over sequences)");
+    println!();
+    println!(
+        "{:>7}  {:>7}  {:>6}  {:>18}  {:>14}",
+        "classes", "split", "tested", "ours", "paper (local)"
+    );
+    for &setup in &setups {
+        let mut results = Vec::new();
+        let mut confusion = Confusion::new(setup.num_classes());
+        for (name, train, test) in &splits {
+            let (grids, labels) = training_set(&all, train, setup);
+            if grids.is_empty() {
+                bail!("split {name}: no labelled training places");
+            }
+            let what = format!("{}cls {name} train", setup.num_classes());
+            let (model, cached) =
+                cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+            if cached {
+                eprintln!("{what}: using the cached model");
+            }
+            let mut per_sequence = BTreeMap::new();
+            let mut tested = 0usize;
+            for sp in all.values().filter(|s| s.floor == *test) {
+                let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
+                let pred = model.classify(&refs)?;
+                let truth = sp.labels(setup);
+                confusion.add(&pred, &truth);
+                tested += truth.iter().filter(|t| t.is_some()).count();
+                if let Some(acc) = accuracy(&pred, &truth) {
+                    per_sequence.insert(sp.name.clone(), acc);
+                }
+            }
+            let accs: Vec<f64> = per_sequence.values().copied().collect();
+            let ms = MeanStd::of(&accs);
+            println!(
+                "{:>7}  {:>7}  {:>6}  {:>8.2}% ± {:>5.2}%  {:>14}",
+                setup.num_classes(),
+                name,
+                tested,
+                100.0 * ms.mean,
+                100.0 * ms.std,
+                ""
+            );
+            results.push(SplitResult {
+                split: name.clone(),
+                train: train.clone(),
+                test: *test,
+                per_sequence,
+            });
+        }
+        let all_accs: Vec<f64> = results
+            .iter()
+            .flat_map(|r| r.per_sequence.values().copied())
+            .collect();
+        let overall = MeanStd::of(&all_accs);
+        let paper = paper_local(setup.num_classes())
+            .map(|p| format!("{:.2}%", 100.0 * p))
+            .unwrap_or_default();
+        println!(
+            "{:>7}  {:>7}  {:>6}  {:>8.2}% ± {:>5.2}%  {:>14}",
+            setup.num_classes(),
+            "overall",
+            all_accs.len(),
+            100.0 * overall.mean,
+            100.0 * overall.std,
+            paper
+        );
+        print_confusion(setup, &confusion);
+        let png = a.out.join(format!("confusion-{}.png", setup.num_classes()));
+        render::confusion_png(
+            &png,
+            &format!(
+                "{} CLASSES  ACC {:.1}%",
+                setup.num_classes(),
+                100.0 * confusion.accuracy()
+            ),
+            setup.classes(),
+            &confusion.counts,
+        )?;
+        eprintln!("wrote {}", png.display());
+        json_setups.push(json!({
+            "classes": setup.num_classes(),
+            "overall": {"mean": overall.mean, "std": overall.std},
+            "paper_local": paper_local(setup.num_classes()),
+            "splits": results.iter().map(|r| {
+                let accs: Vec<f64> = r.per_sequence.values().copied().collect();
+                let ms = MeanStd::of(&accs);
+                json!({"split": r.split, "train": r.train, "test": r.test, "mean": ms.mean, "std": ms.std,
+                       "sequences": r.per_sequence})
+            }).collect::<Vec<_>>(),
+            "confusion": {"labels": setup.classes(), "counts": confusion.counts},
+        }));
+        println!();
+    }
+    let examples = a.out.join("examples.png");
+    example_grids_png(
+        &examples,
+        &all,
+        setups.last().copied().unwrap_or(ClassSetup::Six),
+    )?;
+    eprintln!("wrote {}", examples.display());
+    let secs = t0.elapsed().as_secs_f64();
+    println!("total time {secs:.1} s");
+    if let Some(p) = &a.json {
+        let (m, t) = a.model.configs();
+        let doc = json!({
+            "setups": json_setups,
+            "settings": {"model": format!("{m:?}"), "training": format!("{t:?}")},
+            "seconds": secs,
+        });
+        write_json(p, &doc)?;
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+pub fn write_json(p: &Path, doc: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(d) = p.parent()
+        && !d.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    std::fs::write(p, serde_json::to_string_pretty(doc)? + "\n")
+        .with_context(|| format!("writing {}", p.display()))
+}
+
+fn print_confusion(setup: ClassSetup, c: &Confusion) {
+    let names = setup.classes();
+    print!("{:>10}", "truth\\pred");
+    for n in names {
+        print!("{n:>7}");
+    }
+    println!();
+    for (t, row) in c.counts.iter().enumerate() {
+        print!("{:>10}", names[t]);
+        for x in row {
+            print!("{x:>7}");
+        }
+        println!();
+    }
+}
+
+/// Like the paper's Fig. 5: a row of example polar grids per class.
+fn example_grids_png(
+    path: &Path,
+    all: &BTreeMap<String, SequencePlaces>,
+    setup: ClassSetup,
+) -> anyhow::Result<()> {
+    let per_class = 5usize;
+    let r = 60i64;
+    let cell = 2 * r + 16;
+    let left = 70i64;
+    let n = setup.num_classes() as i64;
+    let mut cv = Canvas::new(
+        (left + per_class as i64 * cell) as u32,
+        (30 + n * cell) as u32,
+    );
+    cv.text(
+        8,
+        8,
+        &format!("POLAR GRIDS BY CLASS ({NUM_RINGS} RINGS, MAP FRAME, NORTH UP)"),
+        1,
+        render::BLACK,
+    );
+    for c in 0..setup.num_classes() {
+        // Spread the examples over sequences deterministically.
+        let mut picked = Vec::new();
+        'outer: for step in 0.. {
+            let mut any = false;
+            for sp in all.values() {
+                let idx: Vec<usize> = sp
+                    .labels(setup)
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, l)| **l == Some(c))
+                    .map(|(i, _)| i)
+                    .collect();
+                if let Some(&i) = idx
+                    .get(step * 7 % idx.len().max(1))
+                    .filter(|_| step < idx.len())
+                {
+                    picked.push(&sp.grids[i]);
+                    any = true;
+                    if picked.len() == per_class {
+                        break 'outer;
+                    }
+                }
+            }
+            if !any || step > 50 {
+                break;
+            }
+        }
+        let y = 30 + c as i64 * cell;
+        cv.text(8, y + r - 4, setup.classes()[c], 2, render::PALETTE[c % 10]);
+        for (k, g) in picked.iter().enumerate() {
+            render::polar_disk(&mut cv, g, left + k as i64 * cell + r + 8, y + r + 8, r);
+        }
+    }
+    cv.save(path)
+}

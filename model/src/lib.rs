@@ -1,0 +1,18 @@
+//! # toponet-model
+//!
+//! The TopoNet model: what turns place observations and a topological graph
+//! into class posteriors and a map likelihood. Pure library: no Zenoh, no
+//! tokio, no I/O beyond its own model files; seeded randomness.
+//!
+//! # Layout
+//!
+//! - [`place`]: the local place model, a DGSM-shaped SPN per class over a
+//!   place's polar grid, trained discriminatively.
+//! - [`metrics`]: accuracies, their mean and standard deviation, confusion matrices.
+
+#![deny(missing_docs)]
+
+pub mod metrics;
+pub mod place;
+
+pub use place::{PlaceModel, PlaceModelConfig, PlaceModelError, TrainConfig, UnknownCells};

@@ -1,0 +1,623 @@
+//! The local place model: per class, a DGSM-shaped SPN over a place's polar
+//! occupancy grid, giving `log P(x | y = c)` for every class `c`.
+//!
+//! Shape (Pronobis et al., IROS 2017): the 56 x 21 grid is cut into eight
+//! 45-degree views (true sectors of 7 angular cells x 21 rings, 147 cells);
+//! per class, one dense SPN per view and one dense SPN over the eight views on
+//! top. The cell indicator leaves are shared by all classes; nothing else is.
+//! Trained discriminatively (cross-entropy over the class roots) with Adam.
+//!
+//! Grids are aligned with the map frame: the robot's pose is known when the
+//! place is created, so its heading does not enter the observation.
+
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use toponet_mapping::ClassSetup;
+use toponet_mapping::polar::{
+    CELLS_PER_VIEW, CellState, NUM_ANGLES, NUM_CELLS, NUM_RINGS, NUM_VIEWS, PolarGrid,
+};
+use toponet_spn::generate::Dense;
+use toponet_spn::learn::{Adam, AdamConfig, Objective};
+use toponet_spn::{Evidence, MISSING, Network, NetworkBuilder, VarId};
+
+/// How unknown (unobserved) cells enter the model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum UnknownCells {
+    /// Cells are binary (occupied / free); an unknown cell is marginalised
+    /// (both indicators 1).
+    Marginalise,
+    /// Cells are ternary: unknown is a value of its own.
+    ThirdValue,
+}
+
+impl UnknownCells {
+    fn code(self) -> u8 {
+        match self {
+            UnknownCells::Marginalise => 0,
+            UnknownCells::ThirdValue => 1,
+        }
+    }
+
+    fn from_code(c: u8) -> Option<Self> {
+        match c {
+            0 => Some(UnknownCells::Marginalise),
+            1 => Some(UnknownCells::ThirdValue),
+            _ => None,
+        }
+    }
+
+    /// Short name, as used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            UnknownCells::Marginalise => "marginalise",
+            UnknownCells::ThirdValue => "third-value",
+        }
+    }
+}
+
+/// The structure of the place model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct PlaceModelConfig {
+    /// Dense SPN over the 147 cells of one view.
+    pub view: Dense,
+    /// Channels a view SPN hands to the SPN on top.
+    pub view_outputs: usize,
+    /// Dense SPN over the eight views.
+    pub top: Dense,
+    /// Unknown cells: marginalised or a third value.
+    pub unknown: UnknownCells,
+    /// Seed of the random structure and initial weights.
+    pub seed: u64,
+}
+
+impl Default for PlaceModelConfig {
+    /// The DGSM shape: views (1, 2, 4, 3), top (4, 4, 5, 5).
+    fn default() -> Self {
+        PlaceModelConfig {
+            view: Dense {
+                decompositions: 1,
+                subsets: 2,
+                mixtures: 4,
+                input_mixtures: 3,
+            },
+            view_outputs: 4,
+            top: Dense {
+                decompositions: 4,
+                subsets: 4,
+                mixtures: 5,
+                input_mixtures: 5,
+            },
+            unknown: UnknownCells::ThirdValue,
+            seed: 0,
+        }
+    }
+}
+
+/// Settings of discriminative training.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainConfig {
+    /// The optimiser (its seed drives the mini-batch order).
+    pub adam: AdamConfig,
+    /// Also train on each grid rotated by 90, 180 and 270 degrees: rooms
+    /// look alike whichever way the building is laid out.
+    pub augment_rotations: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            adam: AdamConfig {
+                learning_rate: 0.05,
+                epochs: 12,
+                batch_size: 64,
+                ..AdamConfig::default()
+            },
+            augment_rotations: false,
+        }
+    }
+}
+
+/// Where training is, for progress bars.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainProgress {
+    /// Current epoch, from 0.
+    pub epoch: usize,
+    /// Steps done so far over all epochs.
+    pub step: usize,
+    /// Steps in all.
+    pub total_steps: usize,
+    /// Mean log P(y | x) over the epoch so far.
+    pub mean_log_posterior: f64,
+}
+
+/// Errors of the place model.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PlaceModelError {
+    /// The SPN engine refused something.
+    #[error(transparent)]
+    Spn(#[from] toponet_spn::Error),
+    /// The model was trained for another class setup.
+    #[error("this place model was trained for {trained} classes, not {asked}")]
+    WrongSetup {
+        /// Classes of the model.
+        trained: usize,
+        /// Classes asked for.
+        asked: usize,
+    },
+    /// Input of the wrong shape.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A model file that cannot be read.
+    #[error("corrupt place model file: {0}")]
+    Corrupt(String),
+    /// I/O.
+    #[error("i/o: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// A trained (or untrained) local place model.
+#[derive(Clone, Debug)]
+pub struct PlaceModel {
+    setup: ClassSetup,
+    config: PlaceModelConfig,
+    net: Network,
+    vars: Vec<VarId>,
+}
+
+impl PlaceModel {
+    /// A new model with random weights drawn from `config.seed`.
+    pub fn new(setup: ClassSetup, config: PlaceModelConfig) -> Result<Self, PlaceModelError> {
+        let (net, vars) = build(setup, &config)?;
+        Ok(PlaceModel {
+            setup,
+            config,
+            net,
+            vars,
+        })
+    }
+
+    /// The class setup.
+    pub fn setup(&self) -> ClassSetup {
+        self.setup
+    }
+
+    /// The structure settings.
+    pub fn config(&self) -> &PlaceModelConfig {
+        &self.config
+    }
+
+    /// The underlying network (one output per class).
+    pub fn network(&self) -> &Network {
+        &self.net
+    }
+
+    /// Refuses use with another class setup.
+    pub fn expect_setup(&self, setup: ClassSetup) -> Result<(), PlaceModelError> {
+        if setup == self.setup {
+            Ok(())
+        } else {
+            Err(PlaceModelError::WrongSetup {
+                trained: self.setup.num_classes(),
+                asked: setup.num_classes(),
+            })
+        }
+    }
+
+    fn cell_value(&self, c: CellState) -> u32 {
+        match (c, self.config.unknown) {
+            (CellState::Occupied, _) => 0,
+            (CellState::Free, _) => 1,
+            (CellState::Unknown, UnknownCells::Marginalise) => MISSING,
+            (CellState::Unknown, UnknownCells::ThirdValue) => 2,
+        }
+    }
+
+    /// Evidence for a batch of grids (`rotation` in angular cells).
+    fn evidence(
+        &self,
+        grids: &[&PolarGrid],
+        rotation: &[usize],
+    ) -> Result<Evidence, PlaceModelError> {
+        let mut ev = Evidence::new(&self.net, grids.len());
+        for (s, g) in grids.iter().enumerate() {
+            let rot = rotation.get(s).copied().unwrap_or(0) % NUM_ANGLES;
+            let cells = g.cells();
+            for a in 0..NUM_ANGLES {
+                let src = (a + NUM_ANGLES - rot) % NUM_ANGLES;
+                for r in 0..NUM_RINGS {
+                    let c = cells[src * NUM_RINGS + r];
+                    ev.set(s, self.vars[a * NUM_RINGS + r], self.cell_value(c))?;
+                }
+            }
+        }
+        Ok(ev)
+    }
+
+    /// `log P(x | y = c)` for every grid (rows) and class (columns).
+    pub fn log_likelihoods(&self, grids: &[&PolarGrid]) -> Result<Vec<Vec<f64>>, PlaceModelError> {
+        let ev = self.evidence(grids, &[])?;
+        let lv = self.net.log_values(&ev)?;
+        let c = self.setup.num_classes();
+        Ok((0..grids.len())
+            .map(|s| (0..c).map(|k| lv.get(k, s)).collect())
+            .collect())
+    }
+
+    /// Like [`PlaceModel::log_likelihoods`] for raw cells (0 occupied,
+    /// 1 free, 2 unknown), checking their count.
+    pub fn log_likelihoods_of_cells(
+        &self,
+        cells: &[Vec<u8>],
+    ) -> Result<Vec<Vec<f64>>, PlaceModelError> {
+        let grids: Vec<PolarGrid> = cells
+            .iter()
+            .map(|c| {
+                if c.len() != NUM_CELLS {
+                    return Err(PlaceModelError::Input(format!(
+                        "a grid has {NUM_CELLS} cells, got {}",
+                        c.len()
+                    )));
+                }
+                if let Some(x) = c.iter().find(|&&x| x > 2) {
+                    return Err(PlaceModelError::Input(format!(
+                        "cell value {x} is not 0, 1 or 2"
+                    )));
+                }
+                PolarGrid::from_u8_slice(c).ok_or_else(|| PlaceModelError::Input("bad grid".into()))
+            })
+            .collect::<Result<_, _>>()?;
+        let refs: Vec<&PolarGrid> = grids.iter().collect();
+        self.log_likelihoods(&refs)
+    }
+
+    /// The most likely class of every grid (uniform class prior).
+    pub fn classify(&self, grids: &[&PolarGrid]) -> Result<Vec<usize>, PlaceModelError> {
+        Ok(self
+            .log_likelihoods(grids)?
+            .iter()
+            .map(|row| argmax(row))
+            .collect())
+    }
+
+    /// Trains discriminatively on `grids` with class indices `labels`;
+    /// returns the mean log-posterior of each epoch.
+    pub fn train(
+        &mut self,
+        grids: &[&PolarGrid],
+        labels: &[usize],
+        cfg: &TrainConfig,
+        progress: &mut dyn FnMut(TrainProgress),
+    ) -> Result<Vec<f64>, PlaceModelError> {
+        if grids.len() != labels.len() {
+            return Err(PlaceModelError::Input(format!(
+                "{} grids but {} labels",
+                grids.len(),
+                labels.len()
+            )));
+        }
+        let c = self.setup.num_classes();
+        if let Some(l) = labels.iter().find(|&&l| l >= c) {
+            return Err(PlaceModelError::Input(format!(
+                "label {l} out of range for {c} classes"
+            )));
+        }
+        // (grid, rotation) pairs.
+        let rotations: &[usize] = if cfg.augment_rotations {
+            &[0, 14, 28, 42]
+        } else {
+            &[0]
+        };
+        let mut samples: Vec<(usize, usize)> = (0..grids.len())
+            .flat_map(|i| rotations.iter().map(move |&r| (i, r)))
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.adam.seed);
+        let mut adam = Adam::new(&self.net, cfg.adam);
+        let bs = cfg.adam.batch_size.max(1);
+        let steps_per_epoch = samples.len().div_ceil(bs);
+        let total_steps = steps_per_epoch * cfg.adam.epochs;
+        let classes: Vec<usize> = (0..c).collect();
+        let mut history = Vec::new();
+        let mut step = 0;
+        for epoch in 0..cfg.adam.epochs {
+            samples.shuffle(&mut rng);
+            let (mut total, mut count) = (0.0, 0usize);
+            for batch in samples.chunks(bs) {
+                let g: Vec<&PolarGrid> = batch.iter().map(|&(i, _)| grids[i]).collect();
+                let rot: Vec<usize> = batch.iter().map(|&(_, r)| r).collect();
+                let ev = self.evidence(&g, &rot)?;
+                let obj = Objective::Discriminative {
+                    classes: classes.clone(),
+                    labels: batch.iter().map(|&(i, _)| labels[i] as u32).collect(),
+                };
+                let f = adam.step(&mut self.net, &ev, &obj)?;
+                total += f * batch.len() as f64;
+                count += batch.len();
+                step += 1;
+                progress(TrainProgress {
+                    epoch,
+                    step,
+                    total_steps,
+                    mean_log_posterior: total / count as f64,
+                });
+            }
+            history.push(total / count.max(1) as f64);
+        }
+        Ok(history)
+    }
+
+    /// Writes the model to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), PlaceModelError> {
+        let tmp = path.with_extension("tmp");
+        std::fs::write(&tmp, self.to_bytes())?;
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    }
+
+    /// Reads a model from `path`.
+    pub fn load(path: &Path) -> Result<Self, PlaceModelError> {
+        Self::from_bytes(&std::fs::read(path)?)
+    }
+
+    /// Serialises the model: a header of its settings, then the network.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.push(self.setup.num_classes() as u8);
+        out.push(self.config.unknown.code());
+        out.extend_from_slice(&(NUM_CELLS as u32).to_le_bytes());
+        out.extend_from_slice(&self.config.seed.to_le_bytes());
+        for d in [self.config.view, self.config.top] {
+            for x in [d.decompositions, d.subsets, d.mixtures, d.input_mixtures] {
+                out.extend_from_slice(&(x as u32).to_le_bytes());
+            }
+        }
+        out.extend_from_slice(&(self.config.view_outputs as u32).to_le_bytes());
+        let net = toponet_spn::io::to_bytes(&self.net);
+        out.extend_from_slice(&(net.len() as u64).to_le_bytes());
+        out.extend_from_slice(&net);
+        out
+    }
+
+    /// Reads a model written by [`PlaceModel::to_bytes`], strictly.
+    pub fn from_bytes(b: &[u8]) -> Result<Self, PlaceModelError> {
+        let corrupt = |m: &str| PlaceModelError::Corrupt(m.to_string());
+        let mut pos = 0usize;
+        let mut take = |n: usize| -> Result<&[u8], PlaceModelError> {
+            let end = pos
+                .checked_add(n)
+                .filter(|&e| e <= b.len())
+                .ok_or_else(|| corrupt("truncated"))?;
+            let s = &b[pos..end];
+            pos = end;
+            Ok(s)
+        };
+        if take(8)? != MAGIC {
+            return Err(corrupt("not a TopoNet place model (bad magic)"));
+        }
+        let u32_of = |s: &[u8]| u32::from_le_bytes(s.try_into().expect("4 bytes"));
+        let version = u32_of(take(4)?);
+        if version != FORMAT_VERSION {
+            return Err(PlaceModelError::Corrupt(format!(
+                "format version {version}, expected {FORMAT_VERSION}"
+            )));
+        }
+        let classes = take(1)?[0] as usize;
+        let setup = ClassSetup::from_count(classes).map_err(|_| corrupt("unknown class count"))?;
+        let unknown =
+            UnknownCells::from_code(take(1)?[0]).ok_or_else(|| corrupt("unknown cell mode"))?;
+        let cells = u32_of(take(4)?) as usize;
+        if cells != NUM_CELLS {
+            return Err(PlaceModelError::Corrupt(format!(
+                "model for {cells}-cell grids, this build uses {NUM_CELLS}"
+            )));
+        }
+        let seed = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes"));
+        let mut d = [0usize; 9];
+        for x in d.iter_mut() {
+            *x = u32_of(take(4)?) as usize;
+        }
+        let n = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes")) as usize;
+        let net_bytes = take(n)?;
+        if pos != b.len() {
+            return Err(corrupt("trailing bytes"));
+        }
+        let config = PlaceModelConfig {
+            view: Dense {
+                decompositions: d[0],
+                subsets: d[1],
+                mixtures: d[2],
+                input_mixtures: d[3],
+            },
+            top: Dense {
+                decompositions: d[4],
+                subsets: d[5],
+                mixtures: d[6],
+                input_mixtures: d[7],
+            },
+            view_outputs: d[8],
+            unknown,
+            seed,
+        };
+        let net = toponet_spn::io::from_bytes(net_bytes)?;
+        let arity = if unknown == UnknownCells::ThirdValue {
+            3
+        } else {
+            2
+        };
+        if net.variables().len() != NUM_CELLS
+            || net.variables().iter().any(|v| v.arity != arity)
+            || net.outputs().len() != setup.num_classes()
+        {
+            return Err(corrupt("network does not match the header"));
+        }
+        let vars = (0..NUM_CELLS as u32).map(VarId).collect();
+        Ok(PlaceModel {
+            setup,
+            config,
+            net,
+            vars,
+        })
+    }
+}
+
+const MAGIC: &[u8; 8] = b"TOPOPLC\0";
+const FORMAT_VERSION: u32 = 1;
+
+fn argmax(row: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, &x) in row.iter().enumerate() {
+        if x > row[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn build(
+    setup: ClassSetup,
+    cfg: &PlaceModelConfig,
+) -> Result<(Network, Vec<VarId>), PlaceModelError> {
+    let arity = match cfg.unknown {
+        UnknownCells::Marginalise => 2,
+        UnknownCells::ThirdValue => 3,
+    };
+    let mut b = NetworkBuilder::new();
+    let vars: Vec<VarId> = (0..NUM_CELLS).map(|_| b.variable(arity)).collect();
+    let leaves: Vec<_> = vars
+        .iter()
+        .map(|&v| b.indicator(v))
+        .collect::<Result<_, _>>()?;
+    let mut roots = Vec::new();
+    for c in 0..setup.num_classes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            cfg.seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(c as u64 + 1)),
+        );
+        let mut views = Vec::with_capacity(NUM_VIEWS);
+        for v in 0..NUM_VIEWS {
+            let cells = &leaves[v * CELLS_PER_VIEW..(v + 1) * CELLS_PER_VIEW];
+            let root = cfg
+                .view
+                .generate(&mut b, cells, cfg.view_outputs, &mut rng)?;
+            b.name(root, format!("class{c}/view{v}"));
+            views.push(root);
+        }
+        let root = cfg.top.generate(&mut b, &views, 1, &mut rng)?;
+        b.name(root, format!("class{c}/root"));
+        roots.push(root);
+    }
+    for r in roots {
+        b.output(r, 0)?;
+    }
+    let mut net = b.build()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
+    net.randomize(&mut rng);
+    Ok((net, vars))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use toponet_mapping::polar::CellState;
+
+    fn grid(f: impl Fn(usize, usize) -> CellState) -> PolarGrid {
+        let mut cells = Vec::with_capacity(NUM_CELLS);
+        for a in 0..NUM_ANGLES {
+            for r in 0..NUM_RINGS {
+                cells.push(f(a, r));
+            }
+        }
+        PolarGrid::try_from(cells).unwrap()
+    }
+
+    fn small() -> PlaceModelConfig {
+        PlaceModelConfig {
+            view: Dense {
+                decompositions: 1,
+                subsets: 2,
+                mixtures: 2,
+                input_mixtures: 2,
+            },
+            view_outputs: 2,
+            top: Dense {
+                decompositions: 1,
+                subsets: 2,
+                mixtures: 2,
+                input_mixtures: 2,
+            },
+            ..PlaceModelConfig::default()
+        }
+    }
+
+    #[test]
+    fn learns_two_synthetic_room_shapes_and_round_trips() {
+        // "Corridor": walls at ring 8 along east and west; "room": a wall ring at 15.
+        let corridor = |s: usize| {
+            grid(move |a, r| {
+                let east_west = !(10..18).contains(&a) && !(38..46).contains(&a);
+                if r == 8 && east_west || (r + s) % 17 == 0 {
+                    CellState::Occupied
+                } else if r < 8 || !east_west {
+                    CellState::Free
+                } else {
+                    CellState::Unknown
+                }
+            })
+        };
+        let room = |s: usize| {
+            grid(move |a, r| {
+                if r == 15 || (a + s) % 23 == 0 && r > 3 {
+                    CellState::Occupied
+                } else if r < 15 {
+                    CellState::Free
+                } else {
+                    CellState::Unknown
+                }
+            })
+        };
+        let grids: Vec<PolarGrid> = (0..8).flat_map(|s| [corridor(s), room(s)]).collect();
+        let labels: Vec<usize> = (0..8).flat_map(|_| [1, 2]).collect();
+        let refs: Vec<&PolarGrid> = grids.iter().collect();
+        let mut m = PlaceModel::new(ClassSetup::Six, small()).unwrap();
+        let cfg = TrainConfig {
+            adam: AdamConfig {
+                epochs: 15,
+                batch_size: 8,
+                learning_rate: 0.1,
+                ..AdamConfig::default()
+            },
+            augment_rotations: false,
+        };
+        let hist = m.train(&refs, &labels, &cfg, &mut |_| {}).unwrap();
+        assert!(
+            hist.last().unwrap() > &hist[0],
+            "training did not improve: {hist:?}"
+        );
+        assert_eq!(m.classify(&refs).unwrap(), labels);
+        let back = PlaceModel::from_bytes(&m.to_bytes()).unwrap();
+        assert_eq!(
+            back.log_likelihoods(&refs).unwrap(),
+            m.log_likelihoods(&refs).unwrap()
+        );
+        assert!(back.expect_setup(ClassSetup::Ten).is_err());
+    }
+
+    #[test]
+    fn corrupt_files_and_bad_cells_are_errors() {
+        let m = PlaceModel::new(ClassSetup::Six, small()).unwrap();
+        let b = m.to_bytes();
+        assert!(PlaceModel::from_bytes(&b[..b.len() - 1]).is_err());
+        let mut c = b.clone();
+        c.push(0);
+        assert!(PlaceModel::from_bytes(&c).is_err());
+        let mut c = b.clone();
+        c[8] ^= 0xff;
+        assert!(PlaceModel::from_bytes(&c).is_err());
+        assert!(m.log_likelihoods_of_cells(&[vec![0; 10]]).is_err());
+        assert!(m.log_likelihoods_of_cells(&[vec![7; NUM_CELLS]]).is_err());
+    }
+}
