@@ -2,6 +2,9 @@
 //! place-model forward and forward+backward, template-SPN value plus all
 //! clamped values.
 
+// `criterion_group!` defines an undocumented public function.
+#![allow(missing_docs)]
+
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use toponet_spn::learn::{self, Objective};
 

@@ -91,231 +91,395 @@ fn normalise(rows: &mut [f64], channels: usize, len: usize, scale: &mut [f64], t
 }
 
 /// The upward pass over samples `[start, start + len)`.
+/// Reusable per-chunk work buffers of the upward pass.
+struct Scratch {
+    tmp: Vec<f64>,
+    tmp2: Vec<f64>,
+    fac: Vec<f64>,
+}
+
+impl Scratch {
+    fn new(len: usize) -> Self {
+        Scratch {
+            tmp: Vec::with_capacity(len),
+            tmp2: vec![0.0; len],
+            fac: Vec::with_capacity(len),
+        }
+    }
+}
+
+/// The upward pass over samples `[start, start + len)`, keeping every
+/// block's activations (for a downward pass or a traceback).
 pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mode: Mode) -> Pass {
     let nb = net.blocks.len();
     let mut scale = vec![0.0f64; nb * len];
     let mut val = vec![0.0f64; net.total_channels * len];
-    let mut tmp = Vec::with_capacity(len);
-    let mut tmp2 = vec![0.0f64; len];
-    let mut fac: Vec<f64> = Vec::new();
+    let soff: Vec<usize> = (0..nb).collect();
+    let mut sc = Scratch::new(len);
     for (bi, b) in net.blocks.iter().enumerate() {
-        let off = net.channel_offset[bi] * len;
-        let (lower, upper) = val.split_at_mut(off);
         let ch = b.channels as usize;
-        let out = &mut upper[..ch * len];
+        // Children precede the block, so they all lie below its offset.
+        let (lower, upper) = val.split_at_mut(net.channel_offset[bi] * len);
         let (scale_lo, scale_hi) = scale.split_at_mut(bi * len);
-        let s_out = &mut scale_hi[..len];
-        match b.kind {
-            BlockKind::Indicator(v) => {
-                let xs = ev.values_of(v.0, start, start + len);
-                for (i, &x) in xs.iter().enumerate() {
-                    if x == MISSING {
-                        for k in 0..ch {
-                            out[k * len + i] = 1.0;
-                        }
-                    } else {
-                        out[x as usize * len + i] = 1.0;
-                    }
-                }
-            }
-            BlockKind::SoftEvidence(v) => {
-                let xs = ev.values_of(v.0, start, start + len);
-                s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
-                for k in 0..ch {
-                    let l = ev.soft_of(v.0, k, start, start + len);
-                    for i in 0..len {
-                        if (xs[i] == MISSING || xs[i] as usize == k) && l[i] > s_out[i] {
-                            s_out[i] = l[i];
-                        }
-                    }
-                }
-                for k in 0..ch {
-                    let l = ev.soft_of(v.0, k, start, start + len);
-                    for i in 0..len {
-                        let allowed = xs[i] == MISSING || xs[i] as usize == k;
-                        out[k * len + i] = if allowed && s_out[i] > f64::NEG_INFINITY {
-                            (l[i] - s_out[i]).exp()
-                        } else {
-                            0.0
-                        };
-                    }
-                }
-            }
-            BlockKind::Categorical(v) => {
-                let xs = ev.values_of(v.0, start, start + len);
-                let a = b.inputs as usize;
-                let theta = &net.params[b.param_offset..b.param_offset + ch * a];
-                for m in 0..ch {
-                    let row = &theta[m * a..(m + 1) * a];
-                    let missing = match mode {
-                        Mode::Sum => row.iter().sum::<f64>(),
-                        Mode::Max => row.iter().cloned().fold(0.0, f64::max),
-                    };
-                    for (i, &x) in xs.iter().enumerate() {
-                        out[m * len + i] = if x == MISSING {
-                            missing
-                        } else {
-                            row[x as usize]
-                        };
-                    }
-                }
-                normalise(out, ch, len, s_out, &mut tmp);
-            }
-            BlockKind::Product => {
-                s_out.iter_mut().for_each(|s| *s = 0.0);
-                for c in &b.children {
-                    let sc = &scale_lo[c.index() * len..(c.index() + 1) * len];
-                    for (s, &x) in s_out.iter_mut().zip(sc) {
-                        *s += x;
-                    }
-                }
-                // Outer product, one child at a time: `cur` channels so far.
-                let first = b.children[0].index();
-                let c0 = net.blocks[first].channels as usize;
-                let o0 = net.channel_offset[first] * len;
-                out[..c0 * len].copy_from_slice(&lower[o0..o0 + c0 * len]);
-                let mut cur = c0;
-                for c in &b.children[1..] {
-                    let cn = net.blocks[c.index()].channels as usize;
-                    let oc = net.channel_offset[c.index()] * len;
-                    let child = &lower[oc..oc + cn * len];
-                    // Expand in place from the back so nothing is overwritten early.
-                    for p in (0..cur).rev() {
-                        for q in (0..cn).rev() {
-                            let dst = (p * cn + q) * len;
-                            for i in 0..len {
-                                tmp2[i] = out[p * len + i] * child[q * len + i];
-                            }
-                            out[dst..dst + len].copy_from_slice(&tmp2);
-                        }
-                    }
-                    cur *= cn;
-                }
-            }
-            BlockKind::ElementwiseProduct => {
-                s_out.iter_mut().for_each(|s| *s = 0.0);
-                out.iter_mut().for_each(|x| *x = 1.0);
-                for c in &b.children {
-                    let sc = &scale_lo[c.index() * len..(c.index() + 1) * len];
-                    for (s, &x) in s_out.iter_mut().zip(sc) {
-                        *s += x;
-                    }
-                    let oc = net.channel_offset[c.index()] * len;
-                    for (o, &x) in out.iter_mut().zip(&lower[oc..oc + ch * len]) {
-                        *o *= x;
-                    }
-                }
-                normalise(out, ch, len, s_out, &mut tmp);
-            }
-            BlockKind::Sum => {
-                let j_all = b.inputs as usize;
-                let w = &net.params[b.param_offset..b.param_offset + ch * j_all];
-                out.iter_mut().for_each(|x| *x = 0.0);
-                let single = b.children.len() == 1;
-                let child0 = &net.blocks[b.children[0].index()];
-                if single && let BlockKind::Indicator(v) = child0.kind {
-                    // A sum straight over indicators is a table look-up.
-                    let xs = ev.values_of(v.0, start, start + len);
-                    for k in 0..ch {
-                        let row = &w[k * j_all..(k + 1) * j_all];
-                        let missing = match mode {
-                            Mode::Sum => row.iter().sum::<f64>(),
-                            Mode::Max => row.iter().cloned().fold(0.0, f64::max),
-                        };
-                        for (i, &x) in xs.iter().enumerate() {
-                            out[k * len + i] = if x == MISSING {
-                                missing
-                            } else {
-                                row[x as usize]
-                            };
-                        }
-                    }
-                    s_out.iter_mut().for_each(|s| *s = 0.0);
-                    normalise(out, ch, len, s_out, &mut tmp);
-                    continue;
-                }
-                // Common scale: the largest child scale per sample.
-                s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
-                for c in &b.children {
-                    let sc = &scale_lo[c.index() * len..(c.index() + 1) * len];
-                    for (s, &x) in s_out.iter_mut().zip(sc) {
-                        if x > *s {
-                            *s = x;
-                        }
-                    }
-                }
-                let mut jo = 0usize;
-                for c in &b.children {
-                    let cb = &net.blocks[c.index()];
-                    let cn = cb.channels as usize;
-                    let oc = net.channel_offset[c.index()] * len;
-                    let child = &lower[oc..oc + cn * len];
-                    if single {
-                        for k in 0..ch {
-                            let row = &w[k * j_all..(k + 1) * j_all];
-                            let o = &mut out[k * len..(k + 1) * len];
-                            match mode {
-                                Mode::Sum => {
-                                    for j in 0..cn {
-                                        axpy(o, row[j], &child[j * len..(j + 1) * len]);
-                                    }
-                                }
-                                Mode::Max => {
-                                    for j in 0..cn {
-                                        axpy_max(o, row[j], &child[j * len..(j + 1) * len]);
-                                    }
-                                }
-                            }
-                        }
-                    } else {
-                        let sc = &scale_lo[c.index() * len..(c.index() + 1) * len];
-                        fac.clear();
-                        fac.extend(sc.iter().zip(s_out.iter()).map(|(&x, &m)| {
-                            if m == f64::NEG_INFINITY {
-                                0.0
-                            } else {
-                                (x - m).exp()
-                            }
-                        }));
-                        for k in 0..ch {
-                            let row = &w[k * j_all + jo..k * j_all + jo + cn];
-                            tmp2.iter_mut().for_each(|x| *x = 0.0);
-                            match mode {
-                                Mode::Sum => {
-                                    for (j, &wj) in row.iter().enumerate() {
-                                        axpy(&mut tmp2, wj, &child[j * len..(j + 1) * len]);
-                                    }
-                                    let o = &mut out[k * len..(k + 1) * len];
-                                    for i in 0..len {
-                                        o[i] += fac[i] * tmp2[i];
-                                    }
-                                }
-                                Mode::Max => {
-                                    for (j, &wj) in row.iter().enumerate() {
-                                        axpy_max(&mut tmp2, wj, &child[j * len..(j + 1) * len]);
-                                    }
-                                    let o = &mut out[k * len..(k + 1) * len];
-                                    for i in 0..len {
-                                        let c = fac[i] * tmp2[i];
-                                        if c > o[i] {
-                                            o[i] = c;
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    jo += cn;
-                }
-                normalise(out, ch, len, s_out, &mut tmp);
-            }
-        }
+        let (out, s_out) = (&mut upper[..ch * len], &mut scale_hi[..len]);
+        block_forward(
+            net,
+            ev,
+            start,
+            len,
+            mode,
+            bi,
+            (lower, scale_lo),
+            (&net.channel_offset, &soff),
+            (out, s_out),
+            &mut sc,
+        );
     }
     Pass {
         start,
         len,
         scale,
         val,
+    }
+}
+
+/// Where an upward pass that keeps only live activations puts each block:
+/// a block's buffer is reused once its last parent has been computed.
+pub(crate) struct LiveLayout {
+    /// Offset of each block's channels, in channels.
+    voff: Vec<usize>,
+    /// Index of each block's scale row.
+    soff: Vec<usize>,
+    channels: usize,
+    rows: usize,
+}
+
+impl LiveLayout {
+    /// Plans the buffers of `net`; outputs are never released.
+    pub(crate) fn new(net: &Network) -> Self {
+        let nb = net.blocks.len();
+        let mut last: Vec<usize> = (0..nb).collect();
+        for (bi, b) in net.blocks.iter().enumerate() {
+            for c in &b.children {
+                last[c.index()] = last[c.index()].max(bi);
+            }
+        }
+        for o in &net.outputs {
+            last[o.block.index()] = usize::MAX;
+        }
+        let mut pool: std::collections::HashMap<u32, Vec<(usize, usize)>> =
+            std::collections::HashMap::new();
+        let (mut voff, mut soff) = (vec![0; nb], vec![0; nb]);
+        let (mut channels, mut rows) = (0usize, 0usize);
+        for (bi, b) in net.blocks.iter().enumerate() {
+            let slot = pool
+                .get_mut(&b.channels)
+                .and_then(Vec::pop)
+                .unwrap_or_else(|| {
+                    channels += b.channels as usize;
+                    rows += 1;
+                    (channels - b.channels as usize, rows - 1)
+                });
+            (voff[bi], soff[bi]) = slot;
+            let mut release = |x: usize| {
+                if last[x] == bi {
+                    last[x] = usize::MAX - 1;
+                    pool.entry(net.blocks[x].channels)
+                        .or_default()
+                        .push((voff[x], soff[x]));
+                }
+            };
+            for c in &b.children {
+                release(c.index());
+            }
+            release(bi);
+        }
+        LiveLayout {
+            voff,
+            soff,
+            channels,
+            rows,
+        }
+    }
+}
+
+/// The upward pass over samples `[start, start + len)` keeping only live
+/// activations; writes the log value of every output to `out[o * len + i]`.
+/// Computes exactly what [`forward`] computes.
+pub(crate) fn forward_outputs(
+    net: &Network,
+    ev: &Evidence,
+    layout: &LiveLayout,
+    start: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+) {
+    let mut scale = vec![0.0f64; layout.rows * len];
+    let mut val = vec![0.0f64; layout.channels * len];
+    let max_ch = net
+        .blocks
+        .iter()
+        .map(|b| b.channels as usize)
+        .max()
+        .unwrap_or(0);
+    let mut obuf = vec![0.0f64; max_ch * len];
+    let mut sbuf = vec![0.0f64; len];
+    let mut sc = Scratch::new(len);
+    for (bi, b) in net.blocks.iter().enumerate() {
+        let ch = b.channels as usize;
+        let o = &mut obuf[..ch * len];
+        block_forward(
+            net,
+            ev,
+            start,
+            len,
+            mode,
+            bi,
+            (&val, &scale),
+            (&layout.voff, &layout.soff),
+            (o, &mut sbuf),
+            &mut sc,
+        );
+        let (vo, so) = (layout.voff[bi] * len, layout.soff[bi] * len);
+        val[vo..vo + ch * len].copy_from_slice(o);
+        scale[so..so + len].copy_from_slice(&sbuf);
+    }
+    for (k, o) in net.outputs.iter().enumerate() {
+        let b = o.block.index();
+        let v = &val[(layout.voff[b] + o.channel as usize) * len..][..len];
+        let s = &scale[layout.soff[b] * len..][..len];
+        for i in 0..len {
+            out[k * len + i] = s[i] + v[i].ln();
+        }
+    }
+}
+
+/// One block of the upward pass: reads the children from `val`/`scale` at
+/// the offsets `voff`/`soff` and writes the block to `out`/`s_out`.
+#[allow(clippy::too_many_arguments)]
+fn block_forward(
+    net: &Network,
+    ev: &Evidence,
+    start: usize,
+    len: usize,
+    mode: Mode,
+    bi: usize,
+    (val, scale): (&[f64], &[f64]),
+    (voff, soff): (&[usize], &[usize]),
+    (out, s_out): (&mut [f64], &mut [f64]),
+    sc: &mut Scratch,
+) {
+    let b = &net.blocks[bi];
+    let ch = b.channels as usize;
+    let Scratch { tmp, tmp2, fac } = sc;
+    // Leaves and `normalise` add to a zero scale; the buffers may be reused.
+    s_out.fill(0.0);
+    match b.kind {
+        BlockKind::Indicator(v) => {
+            out.fill(0.0);
+            let xs = ev.values_of(v.0, start, start + len);
+            for (i, &x) in xs.iter().enumerate() {
+                if x == MISSING {
+                    for k in 0..ch {
+                        out[k * len + i] = 1.0;
+                    }
+                } else {
+                    out[x as usize * len + i] = 1.0;
+                }
+            }
+        }
+        BlockKind::SoftEvidence(v) => {
+            let xs = ev.values_of(v.0, start, start + len);
+            s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
+            for k in 0..ch {
+                let l = ev.soft_of(v.0, k, start, start + len);
+                for i in 0..len {
+                    if (xs[i] == MISSING || xs[i] as usize == k) && l[i] > s_out[i] {
+                        s_out[i] = l[i];
+                    }
+                }
+            }
+            for k in 0..ch {
+                let l = ev.soft_of(v.0, k, start, start + len);
+                for i in 0..len {
+                    let allowed = xs[i] == MISSING || xs[i] as usize == k;
+                    out[k * len + i] = if allowed && s_out[i] > f64::NEG_INFINITY {
+                        (l[i] - s_out[i]).exp()
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        BlockKind::Categorical(v) => {
+            let xs = ev.values_of(v.0, start, start + len);
+            let a = b.inputs as usize;
+            let theta = &net.params[b.param_offset..b.param_offset + ch * a];
+            for m in 0..ch {
+                let row = &theta[m * a..(m + 1) * a];
+                let missing = match mode {
+                    Mode::Sum => row.iter().sum::<f64>(),
+                    Mode::Max => row.iter().cloned().fold(0.0, f64::max),
+                };
+                for (i, &x) in xs.iter().enumerate() {
+                    out[m * len + i] = if x == MISSING {
+                        missing
+                    } else {
+                        row[x as usize]
+                    };
+                }
+            }
+            normalise(out, ch, len, s_out, tmp);
+        }
+        BlockKind::Product => {
+            s_out.iter_mut().for_each(|s| *s = 0.0);
+            for c in &b.children {
+                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
+                for (s, &x) in s_out.iter_mut().zip(sc) {
+                    *s += x;
+                }
+            }
+            // Outer product, one child at a time: `cur` channels so far.
+            let first = b.children[0].index();
+            let c0 = net.blocks[first].channels as usize;
+            let o0 = voff[first] * len;
+            out[..c0 * len].copy_from_slice(&val[o0..o0 + c0 * len]);
+            let mut cur = c0;
+            for c in &b.children[1..] {
+                let cn = net.blocks[c.index()].channels as usize;
+                let oc = voff[c.index()] * len;
+                let child = &val[oc..oc + cn * len];
+                // Expand in place from the back so nothing is overwritten early.
+                for p in (0..cur).rev() {
+                    for q in (0..cn).rev() {
+                        let dst = (p * cn + q) * len;
+                        for i in 0..len {
+                            tmp2[i] = out[p * len + i] * child[q * len + i];
+                        }
+                        out[dst..dst + len].copy_from_slice(tmp2);
+                    }
+                }
+                cur *= cn;
+            }
+        }
+        BlockKind::ElementwiseProduct => {
+            s_out.iter_mut().for_each(|s| *s = 0.0);
+            out.iter_mut().for_each(|x| *x = 1.0);
+            for c in &b.children {
+                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
+                for (s, &x) in s_out.iter_mut().zip(sc) {
+                    *s += x;
+                }
+                let oc = voff[c.index()] * len;
+                for (o, &x) in out.iter_mut().zip(&val[oc..oc + ch * len]) {
+                    *o *= x;
+                }
+            }
+            normalise(out, ch, len, s_out, tmp);
+        }
+        BlockKind::Sum => {
+            let j_all = b.inputs as usize;
+            let w = &net.params[b.param_offset..b.param_offset + ch * j_all];
+            out.iter_mut().for_each(|x| *x = 0.0);
+            let single = b.children.len() == 1;
+            let child0 = &net.blocks[b.children[0].index()];
+            if single && let BlockKind::Indicator(v) = child0.kind {
+                // A sum straight over indicators is a table look-up.
+                let xs = ev.values_of(v.0, start, start + len);
+                for k in 0..ch {
+                    let row = &w[k * j_all..(k + 1) * j_all];
+                    let missing = match mode {
+                        Mode::Sum => row.iter().sum::<f64>(),
+                        Mode::Max => row.iter().cloned().fold(0.0, f64::max),
+                    };
+                    for (i, &x) in xs.iter().enumerate() {
+                        out[k * len + i] = if x == MISSING {
+                            missing
+                        } else {
+                            row[x as usize]
+                        };
+                    }
+                }
+                s_out.iter_mut().for_each(|s| *s = 0.0);
+                normalise(out, ch, len, s_out, tmp);
+                return;
+            }
+            // Common scale: the largest child scale per sample.
+            s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
+            for c in &b.children {
+                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
+                for (s, &x) in s_out.iter_mut().zip(sc) {
+                    if x > *s {
+                        *s = x;
+                    }
+                }
+            }
+            let mut jo = 0usize;
+            for c in &b.children {
+                let cb = &net.blocks[c.index()];
+                let cn = cb.channels as usize;
+                let oc = voff[c.index()] * len;
+                let child = &val[oc..oc + cn * len];
+                if single {
+                    for k in 0..ch {
+                        let row = &w[k * j_all..(k + 1) * j_all];
+                        let o = &mut out[k * len..(k + 1) * len];
+                        match mode {
+                            Mode::Sum => {
+                                for j in 0..cn {
+                                    axpy(o, row[j], &child[j * len..(j + 1) * len]);
+                                }
+                            }
+                            Mode::Max => {
+                                for j in 0..cn {
+                                    axpy_max(o, row[j], &child[j * len..(j + 1) * len]);
+                                }
+                            }
+                        }
+                    }
+                } else {
+                    let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
+                    fac.clear();
+                    fac.extend(sc.iter().zip(s_out.iter()).map(|(&x, &m)| {
+                        if m == f64::NEG_INFINITY {
+                            0.0
+                        } else {
+                            (x - m).exp()
+                        }
+                    }));
+                    for k in 0..ch {
+                        let row = &w[k * j_all + jo..k * j_all + jo + cn];
+                        tmp2.iter_mut().for_each(|x| *x = 0.0);
+                        match mode {
+                            Mode::Sum => {
+                                for (j, &wj) in row.iter().enumerate() {
+                                    axpy(tmp2, wj, &child[j * len..(j + 1) * len]);
+                                }
+                                let o = &mut out[k * len..(k + 1) * len];
+                                for i in 0..len {
+                                    o[i] += fac[i] * tmp2[i];
+                                }
+                            }
+                            Mode::Max => {
+                                for (j, &wj) in row.iter().enumerate() {
+                                    axpy_max(tmp2, wj, &child[j * len..(j + 1) * len]);
+                                }
+                                let o = &mut out[k * len..(k + 1) * len];
+                                for i in 0..len {
+                                    let c = fac[i] * tmp2[i];
+                                    if c > o[i] {
+                                        o[i] = c;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+                jo += cn;
+            }
+            normalise(out, ch, len, s_out, tmp);
+        }
     }
 }
 
@@ -330,6 +494,7 @@ pub(crate) struct Backward {
 }
 
 /// Adds a scaled contribution `exp(t_new) * u_new` into `exp(t) * u`.
+#[allow(clippy::too_many_arguments)]
 fn accumulate(
     t: &mut [f64],
     u: &mut [f64],
@@ -435,10 +600,13 @@ pub(crate) fn backward(
     }
 
     let mut partial = vec![0.0f64; len];
+    // Per-block copies, allocated once per chunk rather than once per block.
+    let mut tb = vec![0.0f64; len];
+    let mut m = vec![0.0f64; len];
     for bi in (0..nb).rev() {
         let b = &net.blocks[bi];
         let ch = b.channels as usize;
-        let tb: Vec<f64> = t[bi * len..(bi + 1) * len].to_vec();
+        tb.copy_from_slice(&t[bi * len..(bi + 1) * len]);
         if tb.iter().all(|&x| x == f64::NEG_INFINITY) {
             continue;
         }
@@ -465,7 +633,7 @@ pub(crate) fn backward(
             BlockKind::SoftEvidence(v) => {
                 if want_leaf {
                     // dF/d lambda_k = D_k * exp(l_k); scaled by the max over all k.
-                    let mut m = vec![f64::NEG_INFINITY; len];
+                    m.fill(f64::NEG_INFINITY);
                     for k in 0..ch {
                         for (mi, &l) in m.iter_mut().zip(ev.soft_of(v.0, k, start, start + len)) {
                             if l > *mi {

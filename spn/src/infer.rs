@@ -74,6 +74,10 @@ impl Mpe {
     }
 }
 
+/// One chunk of [`Network::derivatives_with`]: start, length, output log
+/// values and per-variable leaf derivatives.
+type DerivativeChunk = (usize, usize, Vec<f64>, Vec<Vec<f64>>);
+
 fn chunks(len: usize, chunk: usize) -> Vec<(usize, usize)> {
     let chunk = chunk.max(1);
     (0..len.div_ceil(chunk))
@@ -110,20 +114,17 @@ impl Network {
     fn upward(&self, ev: &Evidence, mode: Mode, chunk: usize) -> Result<LogValues, Error> {
         self.check_evidence(ev)?;
         let len = ev.len();
+        // Only the outputs are wanted: keep just the live activations.
+        let layout = eval::LiveLayout::new(self);
+        let no = self.outputs.len();
         let parts: Vec<(usize, Vec<f64>)> = chunks(len, chunk)
             .into_par_iter()
             .map(|(start, n)| {
-                let pass = eval::forward(self, ev, start, n, mode);
-                let mut v = Vec::with_capacity(self.outputs.len() * n);
-                for out in &self.outputs {
-                    for i in 0..n {
-                        v.push(pass.log_value(self, out.block.index(), out.channel as usize, i));
-                    }
-                }
+                let mut v = vec![0.0; no * n];
+                eval::forward_outputs(self, ev, &layout, start, n, mode, &mut v);
                 (start, v)
             })
             .collect();
-        let no = self.outputs.len();
         let mut values = vec![0.0; no * len];
         for (start, v) in parts {
             let n = v.len() / no.max(1);
@@ -162,7 +163,7 @@ impl Network {
         self.check_evidence(ev)?;
         let len = ev.len();
         let no = self.outputs.len();
-        let parts: Vec<(usize, usize, Vec<f64>, Vec<Vec<f64>>)> = chunks(len, DEFAULT_CHUNK)
+        let parts: Vec<DerivativeChunk> = chunks(len, DEFAULT_CHUNK)
             .into_par_iter()
             .map(|(start, n)| {
                 let pass = eval::forward(self, ev, start, n, Mode::Sum);

@@ -22,7 +22,7 @@ pub fn log_sum_exp(xs: &[f64]) -> Result<f64, NanError> {
             m = x;
         }
     }
-    if m == f64::NEG_INFINITY || m == f64::INFINITY {
+    if m.is_infinite() {
         return Ok(m);
     }
     let s: f64 = xs.iter().map(|&x| (x - m).exp()).sum();
@@ -35,7 +35,7 @@ pub fn log_add_exp(a: f64, b: f64) -> f64 {
         return f64::NAN;
     }
     let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
-    if hi == f64::NEG_INFINITY || hi == f64::INFINITY {
+    if hi.is_infinite() {
         return hi;
     }
     hi + (lo - hi).exp().ln_1p()

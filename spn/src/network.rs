@@ -390,12 +390,18 @@ impl NetworkBuilder {
                 if children.is_empty() {
                     return Err(invalid("a product needs children".into()));
                 }
-                let n: u64 = child_ch.iter().map(|&c| c as u64).product();
-                if n > u32::MAX as u64 / 2 {
-                    return Err(invalid(format!(
-                        "outer product of {n} channels is too large"
-                    )));
-                }
+                // Checked: 64 two-channel children already overflow a u64.
+                let n = child_ch
+                    .iter()
+                    .try_fold(1u64, |acc, &c| acc.checked_mul(c as u64));
+                let n = match n {
+                    Some(n) if n <= u32::MAX as u64 / 2 => n,
+                    _ => {
+                        return Err(invalid(format!(
+                            "outer product of channels {child_ch:?} is too large"
+                        )));
+                    }
+                };
                 (n as u32, 0)
             }
             BlockKind::ElementwiseProduct => {

@@ -10,6 +10,7 @@ use toponet_spn::{Evidence, MISSING};
 const TOL: f64 = 1e-7;
 
 /// Every check of this file on one network, with `samples` random evidences.
+#[allow(clippy::needless_range_loop)]
 fn check_case(case: &Case, seed: u64, samples: usize) {
     let net = &case.net;
     let xs = assignments(&case.arity);

@@ -26,11 +26,16 @@ fn repair_checksum(bytes: &mut [u8]) {
 
 #[test]
 fn round_trip_is_exact() {
-    for (seed, case) in [(0, dense_case(1, 6, 3, 2)), (1, rat_case(2, 7, 2, 3)), (2, hand_built_case(3, 6, 0.5, 2))] {
+    for (seed, case) in [
+        (0, dense_case(1, 6, 3, 2)),
+        (1, rat_case(2, 7, 2, 3)),
+        (2, hand_built_case(3, 6, 0.5, 2)),
+    ] {
         let net = &case.net;
         let back = io::from_bytes(&io::to_bytes(net)).unwrap();
         assert_eq!(&back, net);
-        let dir = std::env::temp_dir().join(format!("toponet-spn-io-{}-{seed}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("toponet-spn-io-{}-{seed}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("net.spn");
         io::save(net, &path).unwrap();
@@ -38,8 +43,14 @@ fn round_trip_is_exact() {
         std::fs::remove_dir_all(&dir).unwrap();
         assert_eq!(&loaded, net);
         let batch = random_evidence(&case, 50, 0.3, true, &mut rng(seed));
-        assert_eq!(loaded.log_values(&batch.ev).unwrap(), net.log_values(&batch.ev).unwrap());
-        assert_eq!(back.log_values(&batch.ev).unwrap(), net.log_values(&batch.ev).unwrap());
+        assert_eq!(
+            loaded.log_values(&batch.ev).unwrap(),
+            net.log_values(&batch.ev).unwrap()
+        );
+        assert_eq!(
+            back.log_values(&batch.ev).unwrap(),
+            net.log_values(&batch.ev).unwrap()
+        );
     }
 }
 

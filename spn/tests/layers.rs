@@ -123,7 +123,7 @@ fn deep_products_of_tiny_probabilities_do_not_underflow() {
     let n = 300;
     let mut b = NetworkBuilder::new();
     let vars: Vec<VarId> = (0..n).map(|_| b.variable(2)).collect();
-    let leaves: Vec<BlockId> = vars.iter().map(|&v| b.categorical(v, 2).unwrap()).collect();
+    let leaves: Vec<BlockId> = vars.iter().map(|&v| b.categorical(v, 1).unwrap()).collect();
     let flat = b.product(&leaves).unwrap();
     // The same product as a left-deep chain of two-child products.
     let mut chain = leaves[0];
@@ -152,11 +152,22 @@ fn deep_products_of_tiny_probabilities_do_not_underflow() {
         ev.set(1, v, 0).unwrap();
     }
     ev.set(1, vars[7], MISSING).unwrap();
-    let want: f64 = (0..n).map(|k| if k % 2 == 0 { 1e-5f64.ln() } else { 1e-6f64.ln() }).sum();
+    let want: f64 = (0..n)
+        .map(|k| {
+            if k % 2 == 0 {
+                1e-5f64.ln()
+            } else {
+                1e-6f64.ln()
+            }
+        })
+        .sum();
     let lv = net.log_values(&ev).unwrap();
     for o in 0..3 {
         let got = lv.get(o, 0);
-        assert!(got.is_finite() && (got - want).abs() < 1e-9 * want.abs(), "output {o}: {got} vs {want}");
+        assert!(
+            got.is_finite() && (got - want).abs() < 1e-9 * want.abs(),
+            "output {o}: {got} vs {want}"
+        );
         // All missing: probability 1.
         assert!(lv.get(o, 2).abs() < 1e-12);
     }
@@ -164,16 +175,29 @@ fn deep_products_of_tiny_probabilities_do_not_underflow() {
     assert!((lv.get(2, 1) - (want - 1e-6f64.ln())).abs() < 1e-9 * want.abs());
     // Its posterior is the leaf's distribution.
     let m = net.marginals(&ev, 2).unwrap();
-    assert!((m[7][1] - 1e-6).abs() < 1e-15 && (m[7][3] - (1.0 - 1e-6)).abs() < 1e-12, "{:?}", &m[7]);
+    assert!(
+        (m[7][1] - 1e-6).abs() < 1e-15 && (m[7][3] - (1.0 - 1e-6)).abs() < 1e-12,
+        "{:?}",
+        &m[7]
+    );
     let (_, d) = net.leaf_derivatives(&ev, 2).unwrap();
     // Clamping an observed 0 to 1 multiplies by (1 - p) / p.
     let ratio = ((1.0 - 1e-5f64) / 1e-5).ln();
     assert!((d.get(vars[0], 1, 0) - ratio).abs() < 1e-9);
     assert!(d.get(vars[0], 0, 0).abs() < 1e-9);
+    // Max-product: the root takes the better of its two (equal) children.
     let mpe = net.mpe(&ev, 2).unwrap();
-    assert!((mpe.log_value[0] - want).abs() < 1e-9 * want.abs());
+    assert!((mpe.log_value[0] - (want + 0.75f64.ln())).abs() < 1e-9 * want.abs());
     // Unobserved: every leaf picks its likely value.
-    let all_likely: f64 = (0..n).map(|k| if k % 2 == 0 { (1.0 - 1e-5f64).ln() } else { (1.0 - 1e-6f64).ln() }).sum();
-    assert!((mpe.log_value[2] - all_likely).abs() < 1e-9);
+    let all_likely: f64 = (0..n)
+        .map(|k| {
+            if k % 2 == 0 {
+                (1.0 - 1e-5f64).ln()
+            } else {
+                (1.0 - 1e-6f64).ln()
+            }
+        })
+        .sum();
+    assert!((mpe.log_value[2] - (all_likely + 0.75f64.ln())).abs() < 1e-9);
     assert!(vars.iter().all(|&v| mpe.value(v, 2) == 1));
 }

@@ -233,3 +233,26 @@ fn bad_evidence_is_an_error() {
     assert!(disc(vec![0, 1], vec![0, 4]).is_err());
     assert!(disc(vec![0, MISSING], vec![0, 1]).is_ok());
 }
+
+/// An outer product of 70 two-channel blocks has 2^70 channels: computing
+/// the count used to overflow (a panic in debug, a wrong count in release).
+#[test]
+fn huge_outer_product_is_an_error_not_an_overflow() {
+    let mut b = NetworkBuilder::new();
+    let leaves: Vec<_> = (0..70)
+        .map(|_| {
+            let v = b.variable(2);
+            b.indicator(v).unwrap()
+        })
+        .collect();
+    assert!(matches!(
+        b.product(&leaves),
+        Err(Error::Invalid { block: 70, .. })
+    ));
+    assert!(matches!(
+        b.product(&leaves[..40]),
+        Err(Error::Invalid { block: 70, .. })
+    ));
+    let p = b.product(&leaves[..20]).unwrap();
+    assert_eq!(b.channels(p), 1 << 20);
+}
