@@ -1,9 +1,12 @@
 //! `toponet`: the command line of TopoNet. Thin: parses arguments and calls
 //! the libraries; every figure it prints comes from `toponet-model`.
 
+mod bench_cmd;
+mod eval_cmd;
 mod place_cmd;
 mod places;
 mod render;
+mod render_map;
 
 use std::process::ExitCode;
 
@@ -25,6 +28,10 @@ enum Command {
     /// The local place model: one place's polar grid to room-class likelihoods.
     #[command(subcommand)]
     Place(PlaceCommand),
+    /// Leave-one-floor-out evaluation of TopoNet against local SPNs and SPNs + MRF.
+    Eval(eval_cmd::EvalArgs),
+    /// Full-map inference time and memory on real test maps.
+    Bench(bench_cmd::BenchArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -40,6 +47,8 @@ fn run() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,
         Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
+        Command::Eval(a) => eval_cmd::eval(&a)?,
+        Command::Bench(a) => bench_cmd::bench(&a)?,
     }
     Ok(ExitCode::SUCCESS)
 }

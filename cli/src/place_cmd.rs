@@ -72,11 +72,17 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
     /// How unknown cells enter the model.
-    #[arg(long, value_enum, default_value_t = UnknownArg::ThirdValue)]
+    #[arg(long, value_enum, default_value_t = UnknownArg::Marginalise)]
     pub unknown: UnknownArg,
     /// Also train on every grid rotated by 90, 180 and 270 degrees.
     #[arg(long)]
     pub augment_rotations: bool,
+    /// Share of cells hidden at random in each training sample (occlusion augmentation).
+    #[arg(long, default_value_t = 0.3)]
+    pub cell_dropout: f64,
+    /// Rounds of generative EM per class before the discriminative epochs.
+    #[arg(long, default_value_t = 0)]
+    pub generative: usize,
     /// Seed of structure, initial weights and mini-batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -102,6 +108,9 @@ impl PlaceModelArgs {
                 ..AdamConfig::default()
             },
             augment_rotations: self.augment_rotations,
+            generative_iterations: self.generative,
+            cell_dropout: self.cell_dropout,
+            ..TrainConfig::default()
         };
         (model, train)
     }
@@ -249,7 +258,8 @@ pub fn train_place_model(
     let (mcfg, tcfg) = args.configs();
     let mut model = PlaceModel::new(setup, mcfg)?;
     let rot = if tcfg.augment_rotations { 4 } else { 1 };
-    let steps = (grids.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs;
+    let steps = (grids.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs
+        + tcfg.generative_iterations * setup.num_classes();
     let pb = progress_bar(steps, what);
     model.train(grids, labels, &tcfg, &mut |p| {
         pb.set_position(p.step as u64);

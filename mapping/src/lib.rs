@@ -22,6 +22,8 @@
 //!   clearance-aware A* paths, sampled at a laser-like rate, with optional odometry noise.
 //! - [`replay`]: replays a trajectory with simulated scans into a rolling
 //!   grid and scores its polar grids against the floor map's.
+//! - [`topo_growth`]: the online topological graph: places on the 0.8 m
+//!   lattice as the robot reaches them, edges in free line of sight, placeholders.
 //! - `raycast` (private): the exact grid traversal the others share.
 //!
 //! # Example
@@ -49,6 +51,7 @@ pub mod occupancy;
 pub mod polar;
 mod raycast;
 pub mod replay;
+pub mod topo_growth;
 pub mod trajectory;
 
 pub use classes::ClassSetup;

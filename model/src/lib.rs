@@ -12,7 +12,16 @@
 
 #![deny(missing_docs)]
 
+pub mod decompose;
+pub mod error;
+pub mod graph;
+pub mod instantiate;
 pub mod metrics;
+pub mod mrf;
+pub mod novelty;
 pub mod place;
+pub mod template;
+pub mod template_spn;
+pub mod topo;
 
 pub use place::{PlaceModel, PlaceModelConfig, PlaceModelError, TrainConfig, UnknownCells};

@@ -3,19 +3,32 @@
 //!
 //! # Representation
 //!
-//! Every block output of every sample is held *scaled*: a log-scale `s` per
-//! (block, sample) and linear channel values `v` with `max_k v_k = 1` after
-//! every sum, so the true value is `exp(s) * v`. This is exact log-space
-//! arithmetic at the cost of one `ln` per (sum block, sample) instead of one
-//! `exp` per weight, and it turns sums into plain multiply-adds over the
-//! batch (a dense `[K x J] * [J x B]` product). Products add scales and
-//! multiply values, with no transcendental at all.
+//! Every block output of every sample is held *scaled*: an integer base-2
+//! exponent `s` per (block, sample), stored in an `f64` (`-inf` for zero),
+//! and linear channel values `v`, so the true value is `2^s * v`. After every
+//! sum (and leaf) the values are renormalised so that `max_k v_k` lies in
+//! `[1, 2)`: the exponent of the maximum is read from its bits and the rows
+//! are multiplied by the exact power of two `2^-e`. Multiplying by a power of
+//! two is exact, so this costs no rounding, no `ln` and no `exp`; sums are
+//! plain multiply-adds over the batch (a dense `[K x J] * [J x B]` product)
+//! and children of a multi-child sum are aligned by exact factors
+//! `2^(s_c - s_max)` built from bits. Products add exponents and multiply
+//! values; their maximum is the product of their children's maxima, so they
+//! need no renormalisation at all. Logs appear only at the outputs
+//! (`s ln 2 + ln v`), exps only at soft-evidence leaves.
 //!
 //! Derivatives use the same trick: the adjoint `D = dF/dV` of a block is held
-//! as `exp(t) * u`, with `F = sum_o g_o log R_o` for per-sample seeds `g`.
+//! as `2^t * u` with integer `t`, with `F = sum_o g_o log R_o` for per-sample
+//! seeds `g`.
+//!
+//! Large buffers come from the per-thread [`pool`](crate::pool), so repeated
+//! calls neither page-fault nor zero-fill whole fresh allocations.
+
+use std::f64::consts::LN_2;
 
 use crate::evidence::{Evidence, MISSING};
 use crate::network::{BlockKind, Network};
+use crate::pool;
 
 /// Upward pass semantics.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -26,62 +39,117 @@ pub(crate) enum Mode {
     Max,
 }
 
+/// The one place where a wider-SIMD dispatch would go. Runtime dispatch with
+/// pulp (AVX2/AVX-512 copies of the kernels) was measured at 0-14% on the
+/// place network and within noise elsewhere, for a several-times slower
+/// build, so the kernels run at the build target's width.
+#[inline(always)]
+fn simd<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// `2^k` for an integer-valued `k`, exactly, built from the exponent bits.
+/// Below the normal range (or for `-inf`/NaN) it is 0: such a factor only
+/// ever scales a term that is below `2^-1022` relative to the largest one.
+#[inline(always)]
+fn pow2(k: f64) -> f64 {
+    if k >= -1022.0 {
+        if k <= 1023.0 {
+            f64::from_bits(((k as i64 + 1023) as u64) << 52)
+        } else {
+            f64::INFINITY
+        }
+    } else {
+        0.0
+    }
+}
+
+/// The base-2 exponent `e` of a positive finite `m`, so `m * 2^-e` lies in
+/// `[1, 2)`; read from the bits (subnormals are first scaled up by `2^64`).
+#[inline(always)]
+fn exponent(m: f64) -> f64 {
+    let (m, bias) = if m < f64::MIN_POSITIVE {
+        (m * 18446744073709551616.0, 64)
+    } else {
+        (m, 0)
+    };
+    (((m.to_bits() >> 52) & 0x7ff) as i64 - 1023 - bias) as f64
+}
+
 /// The activations of one chunk of samples.
 pub(crate) struct Pass {
     pub start: usize,
     pub len: usize,
-    /// `[block * len + i]`
+    /// `[block * len + i]`: base-2 exponents.
     pub scale: Vec<f64>,
     /// `[(channel_offset[block] + k) * len + i]`
     pub val: Vec<f64>,
+}
+
+impl Drop for Pass {
+    fn drop(&mut self) {
+        pool::give(std::mem::take(&mut self.scale));
+        pool::give(std::mem::take(&mut self.val));
+    }
 }
 
 impl Pass {
     /// Log value of channel `k` of block `b` for sample `i` of the chunk.
     pub fn log_value(&self, net: &Network, b: usize, k: usize, i: usize) -> f64 {
         let v = self.val[(net.channel_offset[b] + k) * self.len + i];
-        self.scale[b * self.len + i] + v.ln()
+        log_of(self.scale[b * self.len + i], v)
     }
 }
 
+/// `ln(2^s v)`.
 #[inline]
+fn log_of(s: f64, v: f64) -> f64 {
+    if s == f64::NEG_INFINITY {
+        f64::NEG_INFINITY
+    } else {
+        s * LN_2 + f64::ln(v)
+    }
+}
+
+/// `out += a * x`
+#[inline(always)]
 fn axpy(out: &mut [f64], a: f64, x: &[f64]) {
     for (o, &xv) in out.iter_mut().zip(x) {
         *o += a * xv;
     }
 }
 
-#[inline]
-fn axpy_max(out: &mut [f64], a: f64, x: &[f64]) {
-    for (o, &xv) in out.iter_mut().zip(x) {
-        let c = a * xv;
-        if c > *o {
-            *o = c;
-        }
+/// `out = a * b`
+#[inline(always)]
+fn mul_into(out: &mut [f64], a: &[f64], b: &[f64]) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = x * y;
     }
 }
 
-/// Scales rows so that each sample's maximum is 1; returns the log of the
-/// maxima added to `scale` (or sets it to -inf where everything is 0).
+/// `out += a * b`
+#[inline(always)]
+fn mul_add(out: &mut [f64], a: &[f64], b: &[f64]) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o += x * y;
+    }
+}
+
+/// Scales rows so that each sample's maximum lies in `[1, 2)`, adding the
+/// exponent taken out to `scale` (or setting it to -inf where everything is
+/// 0 or the maximum is not finite). Exact: only powers of two multiply.
+#[inline(always)]
 fn normalise(rows: &mut [f64], channels: usize, len: usize, scale: &mut [f64], tmp: &mut Vec<f64>) {
     tmp.clear();
-    tmp.resize(len, 0.0);
-    for k in 0..channels {
+    tmp.extend_from_slice(&rows[..len]);
+    for k in 1..channels {
+        // A select, not a conditional store, so the loop vectorises.
         for (m, &v) in tmp.iter_mut().zip(&rows[k * len..(k + 1) * len]) {
-            if v > *m {
-                *m = v;
-            }
+            *m = if v > *m { v } else { *m };
         }
     }
-    for i in 0..len {
-        let m = tmp[i];
-        if m > 0.0 && m.is_finite() {
-            scale[i] += m.ln();
-            tmp[i] = 1.0 / m;
-        } else {
-            scale[i] = f64::NEG_INFINITY;
-            tmp[i] = 0.0;
-        }
+    for (s, m) in scale.iter_mut().zip(tmp.iter_mut()) {
+        *m = renorm_factor(*m, s);
     }
     for k in 0..channels {
         for (v, &f) in rows[k * len..(k + 1) * len].iter_mut().zip(tmp.iter()) {
@@ -90,7 +158,25 @@ fn normalise(rows: &mut [f64], channels: usize, len: usize, scale: &mut [f64], t
     }
 }
 
-/// The upward pass over samples `[start, start + len)`.
+/// For a row maximum `m`: adds its exponent `e` to `s` and returns `2^-e`;
+/// for `m` zero or not finite sets `s = -inf` and returns 0.
+#[inline(always)]
+fn renorm_factor(m: f64, s: &mut f64) -> f64 {
+    let biased = ((m.to_bits() >> 52) & 0x7ff) as i64;
+    if m > 0.0 && (1..=2045).contains(&biased) {
+        // Normal m: 2^-e has biased exponent 1023 - e = 2046 - biased.
+        *s += (biased - 1023) as f64;
+        f64::from_bits(((2046 - biased) as u64) << 52)
+    } else if m > 0.0 && m.is_finite() {
+        let e = exponent(m);
+        *s += e;
+        pow2(-e)
+    } else {
+        *s = f64::NEG_INFINITY;
+        0.0
+    }
+}
+
 /// Reusable per-chunk work buffers of the upward pass.
 struct Scratch {
     tmp: Vec<f64>,
@@ -108,29 +194,69 @@ impl Scratch {
     }
 }
 
+/// Read access to the rows of already computed blocks when the block being
+/// written sits between them in one buffer: rows before it are in `lo`, rows
+/// after it in `hi`, which starts at element `hi_start`.
+#[derive(Clone, Copy)]
+struct Rows<'a> {
+    lo: &'a [f64],
+    hi: &'a [f64],
+    hi_start: usize,
+}
+
+impl<'a> Rows<'a> {
+    /// `n` elements from element `off`.
+    #[inline]
+    fn get(&self, off: usize, n: usize) -> &'a [f64] {
+        if off < self.lo.len() {
+            &self.lo[off..off + n]
+        } else {
+            &self.hi[off - self.hi_start..off - self.hi_start + n]
+        }
+    }
+}
+
+/// Splits `buf` around `[at, at + n)`: the rows around it, and it.
+fn split_around(buf: &mut [f64], at: usize, n: usize) -> (Rows<'_>, &mut [f64]) {
+    let (lo, rest) = buf.split_at_mut(at);
+    let (mid, hi) = rest.split_at_mut(n);
+    (
+        Rows {
+            lo,
+            hi,
+            hi_start: at + n,
+        },
+        mid,
+    )
+}
+
 /// The upward pass over samples `[start, start + len)`, keeping every
 /// block's activations (for a downward pass or a traceback).
 pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mode: Mode) -> Pass {
+    simd(
+        #[inline(always)]
+        || forward_impl(net, ev, start, len, mode),
+    )
+}
+
+#[inline(always)]
+fn forward_impl(net: &Network, ev: &Evidence, start: usize, len: usize, mode: Mode) -> Pass {
     let nb = net.blocks.len();
-    let mut scale = vec![0.0f64; nb * len];
-    let mut val = vec![0.0f64; net.total_channels * len];
+    // Every block writes all of its rows, so stale pool contents are fine.
+    let mut scale = pool::take(nb * len);
+    let mut val = pool::take(net.total_channels * len);
     let soff: Vec<usize> = (0..nb).collect();
     let mut sc = Scratch::new(len);
     for (bi, b) in net.blocks.iter().enumerate() {
         let ch = b.channels as usize;
-        // Children precede the block, so they all lie below its offset.
-        let (lower, upper) = val.split_at_mut(net.channel_offset[bi] * len);
-        let (scale_lo, scale_hi) = scale.split_at_mut(bi * len);
-        let (out, s_out) = (&mut upper[..ch * len], &mut scale_hi[..len]);
+        let (vals, out) = split_around(&mut val, net.channel_offset[bi] * len, ch * len);
+        let (scales, s_out) = split_around(&mut scale, bi * len, len);
         block_forward(
             net,
             ev,
-            start,
-            len,
-            mode,
-            bi,
-            (lower, scale_lo),
-            (&net.channel_offset, &soff),
+            (start, len, mode, bi),
+            (vals, scales),
+            (&net.channel_offset, &soff, &[]),
             (out, s_out),
             &mut sc,
         );
@@ -150,18 +276,45 @@ pub(crate) struct LiveLayout {
     voff: Vec<usize>,
     /// Index of each block's scale row.
     soff: Vec<usize>,
+    /// Products computed inside their only parent, a single-child sum, so
+    /// their rows are never stored (see [`dense_product`]).
+    fused: Vec<bool>,
     channels: usize,
     rows: usize,
 }
 
 impl LiveLayout {
-    /// Plans the buffers of `net`; outputs are never released.
+    /// Plans the buffers of `net`; outputs are never released. A block's
+    /// slot is taken before its children are released, so it never aliases
+    /// a child and the block can be computed straight into it.
     pub(crate) fn new(net: &Network) -> Self {
         let nb = net.blocks.len();
         let mut last: Vec<usize> = (0..nb).collect();
         for (bi, b) in net.blocks.iter().enumerate() {
             for c in &b.children {
                 last[c.index()] = last[c.index()].max(bi);
+            }
+        }
+        let mut parents = vec![0usize; nb];
+        for b in &net.blocks {
+            for c in &b.children {
+                parents[c.index()] += 1;
+            }
+        }
+        let mut fused = vec![false; nb];
+        for (bi, b) in net.blocks.iter().enumerate() {
+            if let [c] = b.children[..]
+                && b.kind == BlockKind::Sum
+                && net.blocks[c.index()].kind == BlockKind::Product
+                && net.blocks[c.index()].children.len() == 2
+                && parents[c.index()] == 1
+                && !net.outputs.iter().any(|o| o.block == c)
+            {
+                fused[c.index()] = true;
+                // The product's children are read by the sum instead.
+                for g in &net.blocks[c.index()].children {
+                    last[g.index()] = last[g.index()].max(bi);
+                }
             }
         }
         for o in &net.outputs {
@@ -197,6 +350,7 @@ impl LiveLayout {
         LiveLayout {
             voff,
             soff,
+            fused,
             channels,
             rows,
         }
@@ -215,68 +369,166 @@ pub(crate) fn forward_outputs(
     mode: Mode,
     out: &mut [f64],
 ) {
-    let mut scale = vec![0.0f64; layout.rows * len];
-    let mut val = vec![0.0f64; layout.channels * len];
-    let max_ch = net
-        .blocks
-        .iter()
-        .map(|b| b.channels as usize)
-        .max()
-        .unwrap_or(0);
-    let mut obuf = vec![0.0f64; max_ch * len];
-    let mut sbuf = vec![0.0f64; len];
+    simd(
+        #[inline(always)]
+        || forward_outputs_impl(net, ev, layout, start, len, mode, out),
+    )
+}
+
+#[inline(always)]
+fn forward_outputs_impl(
+    net: &Network,
+    ev: &Evidence,
+    layout: &LiveLayout,
+    start: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+) {
+    let mut scale = pool::take(layout.rows * len);
+    let mut val = pool::take(layout.channels * len);
     let mut sc = Scratch::new(len);
     for (bi, b) in net.blocks.iter().enumerate() {
+        if layout.fused[bi] {
+            continue;
+        }
         let ch = b.channels as usize;
-        let o = &mut obuf[..ch * len];
+        let (vals, o) = split_around(&mut val, layout.voff[bi] * len, ch * len);
+        let (scales, s_out) = split_around(&mut scale, layout.soff[bi] * len, len);
         block_forward(
             net,
             ev,
-            start,
-            len,
-            mode,
-            bi,
-            (&val, &scale),
-            (&layout.voff, &layout.soff),
-            (o, &mut sbuf),
+            (start, len, mode, bi),
+            (vals, scales),
+            (&layout.voff, &layout.soff, &layout.fused),
+            (o, s_out),
             &mut sc,
         );
-        let (vo, so) = (layout.voff[bi] * len, layout.soff[bi] * len);
-        val[vo..vo + ch * len].copy_from_slice(o);
-        scale[so..so + len].copy_from_slice(&sbuf);
     }
     for (k, o) in net.outputs.iter().enumerate() {
         let b = o.block.index();
         let v = &val[(layout.voff[b] + o.channel as usize) * len..][..len];
         let s = &scale[layout.soff[b] * len..][..len];
         for i in 0..len {
-            out[k * len + i] = s[i] + v[i].ln();
+            out[k * len + i] = log_of(s[i], v[i]);
+        }
+    }
+    pool::give(scale);
+    pool::give(val);
+}
+
+/// Soft-evidence leaf: `v_k = exp(l_k - e ln 2)` with
+/// `e = floor(max_allowed l / ln 2)`, so the maximum lies in `[1, 2)`;
+/// channels excluded by a hard value are 0.
+#[inline(always)]
+fn soft_leaf_forward<'a>(
+    xs: &[u32],
+    soft: &dyn Fn(usize) -> &'a [f64],
+    ch: usize,
+    out: &mut [f64],
+    s_out: &mut [f64],
+) {
+    let len = xs.len();
+    s_out.fill(f64::NEG_INFINITY);
+    // Selects only, so the loops vectorise (with the branch-free exp).
+    let allowed = |x: u32, k: usize| x == MISSING || x as usize == k;
+    for k in 0..ch {
+        let l = soft(k);
+        for ((s, &lv), &x) in s_out.iter_mut().zip(l).zip(xs) {
+            *s = if allowed(x, k) && lv > *s { lv } else { *s };
+        }
+    }
+    for s in s_out.iter_mut() {
+        *s = if *s > f64::NEG_INFINITY {
+            (*s / LN_2).floor()
+        } else {
+            *s
+        };
+    }
+    for k in 0..ch {
+        let l = soft(k);
+        let o = &mut out[k * len..(k + 1) * len];
+        for (((o, &lv), &s), &x) in o.iter_mut().zip(l).zip(s_out.iter()).zip(xs) {
+            let e = f64::exp(lv - s * LN_2);
+            *o = if allowed(x, k) && s > f64::NEG_INFINITY {
+                e
+            } else {
+                0.0
+            };
+        }
+    }
+}
+
+/// Outer product of the children's rows (first child most significant):
+/// `out[(a * nb + b) * nc + c] = vA[a] vB[b] vC[c]`, written directly.
+#[inline(always)]
+fn outer_product_forward(children: &[&[f64]], dims: &[usize], len: usize, out: &mut [f64]) {
+    match children {
+        [a] => out.copy_from_slice(a),
+        [a, b] => {
+            let nb = dims[1];
+            for p in 0..dims[0] {
+                let ra = &a[p * len..(p + 1) * len];
+                for q in 0..nb {
+                    let idx = p * nb + q;
+                    mul_into(
+                        &mut out[idx * len..(idx + 1) * len],
+                        ra,
+                        &b[q * len..(q + 1) * len],
+                    );
+                }
+            }
+        }
+        _ => {
+            // Odometer over the digits; each row is the product of one row
+            // per child, multiplied left to right.
+            let n = children.len();
+            let mut digits = vec![0usize; n];
+            let total: usize = dims.iter().product();
+            for idx in 0..total {
+                let o = &mut out[idx * len..(idx + 1) * len];
+                mul_into(
+                    o,
+                    &children[0][digits[0] * len..(digits[0] + 1) * len],
+                    &children[1][digits[1] * len..(digits[1] + 1) * len],
+                );
+                for q in 2..n {
+                    let r = &children[q][digits[q] * len..(digits[q] + 1) * len];
+                    for (x, &y) in o.iter_mut().zip(r) {
+                        *x *= y;
+                    }
+                }
+                for q in (0..n).rev() {
+                    digits[q] += 1;
+                    if digits[q] < dims[q] {
+                        break;
+                    }
+                    digits[q] = 0;
+                }
+            }
         }
     }
 }
 
 /// One block of the upward pass: reads the children from `val`/`scale` at
 /// the offsets `voff`/`soff` and writes the block to `out`/`s_out`.
-#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn block_forward(
     net: &Network,
     ev: &Evidence,
-    start: usize,
-    len: usize,
-    mode: Mode,
-    bi: usize,
-    (val, scale): (&[f64], &[f64]),
-    (voff, soff): (&[usize], &[usize]),
+    (start, len, mode, bi): (usize, usize, Mode, usize),
+    (val, scale): (Rows<'_>, Rows<'_>),
+    (voff, soff, fused): (&[usize], &[usize], &[bool]),
     (out, s_out): (&mut [f64], &mut [f64]),
     sc: &mut Scratch,
 ) {
     let b = &net.blocks[bi];
     let ch = b.channels as usize;
     let Scratch { tmp, tmp2, fac } = sc;
-    // Leaves and `normalise` add to a zero scale; the buffers may be reused.
-    s_out.fill(0.0);
+    let child_scale = |c: usize| scale.get(soff[c] * len, len);
     match b.kind {
         BlockKind::Indicator(v) => {
+            s_out.fill(0.0);
             out.fill(0.0);
             let xs = ev.values_of(v.0, start, start + len);
             for (i, &x) in xs.iter().enumerate() {
@@ -291,88 +543,56 @@ fn block_forward(
         }
         BlockKind::SoftEvidence(v) => {
             let xs = ev.values_of(v.0, start, start + len);
-            s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
-            for k in 0..ch {
-                let l = ev.soft_of(v.0, k, start, start + len);
-                for i in 0..len {
-                    if (xs[i] == MISSING || xs[i] as usize == k) && l[i] > s_out[i] {
-                        s_out[i] = l[i];
-                    }
-                }
-            }
-            for k in 0..ch {
-                let l = ev.soft_of(v.0, k, start, start + len);
-                for i in 0..len {
-                    let allowed = xs[i] == MISSING || xs[i] as usize == k;
-                    out[k * len + i] = if allowed && s_out[i] > f64::NEG_INFINITY {
-                        (l[i] - s_out[i]).exp()
-                    } else {
-                        0.0
-                    };
-                }
-            }
+            let soft = |k: usize| ev.soft_of(v.0, k, start, start + len);
+            soft_leaf_forward(xs, &soft, ch, out, s_out);
         }
         BlockKind::Categorical(v) => {
             let xs = ev.values_of(v.0, start, start + len);
             let a = b.inputs as usize;
             let theta = &net.params[b.param_offset..b.param_offset + ch * a];
-            for m in 0..ch {
-                let row = &theta[m * a..(m + 1) * a];
-                let missing = match mode {
-                    Mode::Sum => row.iter().sum::<f64>(),
-                    Mode::Max => row.iter().cloned().fold(0.0, f64::max),
-                };
-                for (i, &x) in xs.iter().enumerate() {
-                    out[m * len + i] = if x == MISSING {
-                        missing
-                    } else {
-                        row[x as usize]
-                    };
-                }
-            }
-            normalise(out, ch, len, s_out, tmp);
+            lookup_forward(xs, theta, ch, a, mode, out, s_out, tmp);
         }
         BlockKind::Product => {
-            s_out.iter_mut().for_each(|s| *s = 0.0);
+            s_out.fill(0.0);
             for c in &b.children {
-                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
-                for (s, &x) in s_out.iter_mut().zip(sc) {
+                for (s, &x) in s_out.iter_mut().zip(child_scale(c.index())) {
                     *s += x;
                 }
             }
-            // Outer product, one child at a time: `cur` channels so far.
-            let first = b.children[0].index();
-            let c0 = net.blocks[first].channels as usize;
-            let o0 = voff[first] * len;
-            out[..c0 * len].copy_from_slice(&val[o0..o0 + c0 * len]);
-            let mut cur = c0;
-            for c in &b.children[1..] {
-                let cn = net.blocks[c.index()].channels as usize;
-                let oc = voff[c.index()] * len;
-                let child = &val[oc..oc + cn * len];
-                // Expand in place from the back so nothing is overwritten early.
-                for p in (0..cur).rev() {
-                    for q in (0..cn).rev() {
-                        let dst = (p * cn + q) * len;
-                        for i in 0..len {
-                            tmp2[i] = out[p * len + i] * child[q * len + i];
-                        }
-                        out[dst..dst + len].copy_from_slice(tmp2);
-                    }
+            let mut rows: [&[f64]; 8] = [&[]; 8];
+            let mut dims = [0usize; 8];
+            if b.children.len() <= 8 {
+                for (q, c) in b.children.iter().enumerate() {
+                    dims[q] = net.blocks[c.index()].channels as usize;
+                    rows[q] = val.get(voff[c.index()] * len, dims[q] * len);
                 }
-                cur *= cn;
+                let n = b.children.len();
+                outer_product_forward(&rows[..n], &dims[..n], len, out);
+            } else {
+                let dims: Vec<usize> = b
+                    .children
+                    .iter()
+                    .map(|c| net.blocks[c.index()].channels as usize)
+                    .collect();
+                let rows: Vec<&[f64]> = b
+                    .children
+                    .iter()
+                    .zip(&dims)
+                    .map(|(c, &d)| val.get(voff[c.index()] * len, d * len))
+                    .collect();
+                outer_product_forward(&rows, &dims, len, out);
             }
+            // Each child's maximum is in [1, 2), so the product's is in
+            // [1, 2^n): no renormalisation needed.
         }
         BlockKind::ElementwiseProduct => {
-            s_out.iter_mut().for_each(|s| *s = 0.0);
-            out.iter_mut().for_each(|x| *x = 1.0);
+            s_out.fill(0.0);
+            out.fill(1.0);
             for c in &b.children {
-                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
-                for (s, &x) in s_out.iter_mut().zip(sc) {
+                for (s, &x) in s_out.iter_mut().zip(child_scale(c.index())) {
                     *s += x;
                 }
-                let oc = voff[c.index()] * len;
-                for (o, &x) in out.iter_mut().zip(&val[oc..oc + ch * len]) {
+                for (o, &x) in out.iter_mut().zip(val.get(voff[c.index()] * len, ch * len)) {
                     *o *= x;
                 }
             }
@@ -381,93 +601,67 @@ fn block_forward(
         BlockKind::Sum => {
             let j_all = b.inputs as usize;
             let w = &net.params[b.param_offset..b.param_offset + ch * j_all];
-            out.iter_mut().for_each(|x| *x = 0.0);
             let single = b.children.len() == 1;
             let child0 = &net.blocks[b.children[0].index()];
             if single && let BlockKind::Indicator(v) = child0.kind {
                 // A sum straight over indicators is a table look-up.
                 let xs = ev.values_of(v.0, start, start + len);
-                for k in 0..ch {
-                    let row = &w[k * j_all..(k + 1) * j_all];
-                    let missing = match mode {
-                        Mode::Sum => row.iter().sum::<f64>(),
-                        Mode::Max => row.iter().cloned().fold(0.0, f64::max),
-                    };
-                    for (i, &x) in xs.iter().enumerate() {
-                        out[k * len + i] = if x == MISSING {
-                            missing
-                        } else {
-                            row[x as usize]
-                        };
-                    }
-                }
-                s_out.iter_mut().for_each(|s| *s = 0.0);
-                normalise(out, ch, len, s_out, tmp);
+                lookup_forward(xs, w, ch, j_all, mode, out, s_out, tmp);
                 return;
             }
-            // Common scale: the largest child scale per sample.
-            s_out.iter_mut().for_each(|s| *s = f64::NEG_INFINITY);
-            for c in &b.children {
-                let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
-                for (s, &x) in s_out.iter_mut().zip(sc) {
-                    if x > *s {
-                        *s = x;
+            if single && fused.get(b.children[0].index()) == Some(&true) {
+                let p = &net.blocks[b.children[0].index()];
+                let (ca, cb) = (p.children[0].index(), p.children[1].index());
+                for ((s, &x), &y) in s_out.iter_mut().zip(child_scale(ca)).zip(child_scale(cb)) {
+                    *s = x + y;
+                }
+                let (na, nb) = (
+                    net.blocks[ca].channels as usize,
+                    net.blocks[cb].channels as usize,
+                );
+                let va = val.get(voff[ca] * len, na * len);
+                let vb = val.get(voff[cb] * len, nb * len);
+                dense_product(w, j_all, (va, vb), nb, len, mode, out);
+            } else if single {
+                let c = b.children[0].index();
+                s_out.copy_from_slice(child_scale(c));
+                let child = val.get(voff[c] * len, j_all * len);
+                dense_rows(w, j_all, 0, child, j_all, len, mode, out);
+            } else {
+                out.fill(0.0);
+                // Common scale: the largest child scale per sample; each
+                // child enters with the exact factor 2^(s_c - s_max).
+                s_out.fill(f64::NEG_INFINITY);
+                for c in &b.children {
+                    for (s, &x) in s_out.iter_mut().zip(child_scale(c.index())) {
+                        if x > *s {
+                            *s = x;
+                        }
                     }
                 }
-            }
-            let mut jo = 0usize;
-            for c in &b.children {
-                let cb = &net.blocks[c.index()];
-                let cn = cb.channels as usize;
-                let oc = voff[c.index()] * len;
-                let child = &val[oc..oc + cn * len];
-                if single {
-                    for k in 0..ch {
-                        let row = &w[k * j_all..(k + 1) * j_all];
-                        let o = &mut out[k * len..(k + 1) * len];
-                        match mode {
-                            Mode::Sum => {
-                                for j in 0..cn {
-                                    axpy(o, row[j], &child[j * len..(j + 1) * len]);
-                                }
-                            }
-                            Mode::Max => {
-                                for j in 0..cn {
-                                    axpy_max(o, row[j], &child[j * len..(j + 1) * len]);
-                                }
-                            }
-                        }
-                    }
-                } else {
-                    let sc = &scale[soff[c.index()] * len..(soff[c.index()] + 1) * len];
+                let mut jo = 0usize;
+                for c in &b.children {
+                    let cn = net.blocks[c.index()].channels as usize;
+                    let child = val.get(voff[c.index()] * len, cn * len);
                     fac.clear();
-                    fac.extend(sc.iter().zip(s_out.iter()).map(|(&x, &m)| {
-                        if m == f64::NEG_INFINITY {
-                            0.0
-                        } else {
-                            (x - m).exp()
-                        }
-                    }));
+                    fac.extend(
+                        child_scale(c.index())
+                            .iter()
+                            .zip(s_out.iter())
+                            .map(|(&x, &m)| pow2(x - m)),
+                    );
+                    // This child's part, then added in with its factor.
+                    tmp2.clear();
+                    tmp2.resize(ch * len, 0.0);
+                    dense_rows(w, j_all, jo, child, cn, len, mode, tmp2);
                     for k in 0..ch {
-                        let row = &w[k * j_all + jo..k * j_all + jo + cn];
-                        tmp2.iter_mut().for_each(|x| *x = 0.0);
+                        let o = &mut out[k * len..(k + 1) * len];
+                        let p = &tmp2[k * len..(k + 1) * len];
                         match mode {
-                            Mode::Sum => {
-                                for (j, &wj) in row.iter().enumerate() {
-                                    axpy(tmp2, wj, &child[j * len..(j + 1) * len]);
-                                }
-                                let o = &mut out[k * len..(k + 1) * len];
-                                for i in 0..len {
-                                    o[i] += fac[i] * tmp2[i];
-                                }
-                            }
+                            Mode::Sum => mul_add(o, fac, p),
                             Mode::Max => {
-                                for (j, &wj) in row.iter().enumerate() {
-                                    axpy_max(tmp2, wj, &child[j * len..(j + 1) * len]);
-                                }
-                                let o = &mut out[k * len..(k + 1) * len];
                                 for i in 0..len {
-                                    let c = fac[i] * tmp2[i];
+                                    let c = fac[i] * p[i];
                                     if c > o[i] {
                                         o[i] = c;
                                     }
@@ -475,12 +669,292 @@ fn block_forward(
                             }
                         }
                     }
+                    jo += cn;
                 }
-                jo += cn;
             }
             normalise(out, ch, len, s_out, tmp);
         }
     }
+}
+
+/// Rows `out[m] = table[m, x]`, normalised, for categorical leaves and sums
+/// over indicators (`x` missing reads the row sum, or max in max mode).
+///
+/// The result depends on the sample only through `x`, so the `a + 1`
+/// possible columns are normalised once (exactly as [`normalise`] would per
+/// sample) and each sample is a branch-free gather of one column.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn lookup_forward(
+    xs: &[u32],
+    table: &[f64],
+    ch: usize,
+    a: usize,
+    mode: Mode,
+    out: &mut [f64],
+    s_out: &mut [f64],
+    tmp: &mut Vec<f64>,
+) {
+    let len = xs.len();
+    let cols = a + 1;
+    tmp.clear();
+    tmp.resize(cols * (ch + 1), 0.0);
+    let (col, exps) = tmp.split_at_mut(cols * ch);
+    for m in 0..ch {
+        let row = &table[m * a..(m + 1) * a];
+        col[m * cols..m * cols + a].copy_from_slice(row);
+        col[m * cols + a] = match mode {
+            Mode::Sum => row.iter().sum::<f64>(),
+            Mode::Max => row.iter().cloned().fold(0.0, f64::max),
+        };
+    }
+    for (c, e) in exps.iter_mut().enumerate() {
+        let mx = (0..ch)
+            .map(|m| col[m * cols + c])
+            .fold(col[c], |x, y| if y > x { y } else { x });
+        let f = renorm_factor(mx, e);
+        for m in 0..ch {
+            col[m * cols + c] *= f;
+        }
+    }
+    // MISSING is u32::MAX, so `min` maps it to the last column.
+    for (s, &x) in s_out.iter_mut().zip(xs) {
+        *s = exps[(x as usize).min(a)];
+    }
+    for m in 0..ch {
+        let row = &col[m * cols..(m + 1) * cols];
+        for (o, &x) in out[m * len..(m + 1) * len].iter_mut().zip(xs) {
+            *o = row[(x as usize).min(a)];
+        }
+    }
+}
+
+/// Samples per register strip of the dense kernel.
+const STRIP: usize = 4;
+/// Output rows per register block of the dense kernel.
+const ROWS: usize = 4;
+
+/// `out[k] = sum_j weight(k, j) x_j` (sum mode) or the max of the terms
+/// (max mode) over `cn` inputs whose rows `x_j` come from `input(j, i0, n)`:
+/// the dense `[K x J] * [J x B]` product of a sum block.
+///
+/// Register-blocked: a block of [`ROWS`] outputs by [`STRIP`] samples is
+/// accumulated in registers over all `j`, so each input strip is loaded
+/// once per row block and each output written once, instead of one load and
+/// store of `out` per multiply-add. Every sample's terms are still added in
+/// `j` order from 0, so results do not depend on where a sample falls.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dense_forward(
+    weight: impl Fn(usize, usize) -> f64 + Copy,
+    cn: usize,
+    len: usize,
+    mode: Mode,
+    input: impl Fn(usize, usize) -> [f64; STRIP] + Copy,
+    input_one: impl Fn(usize, usize) -> f64 + Copy,
+    out: &mut [f64],
+) {
+    let ch = out.len() / len.max(1);
+    let full = len / STRIP * STRIP;
+    let mut k0 = 0;
+    while k0 < ch {
+        let kb = ROWS.min(ch - k0);
+        let wr = |kk: usize, j: usize| weight(k0 + kk, j);
+        for i0 in (0..full).step_by(STRIP) {
+            let mut acc = [[0.0f64; STRIP]; ROWS];
+            for j in 0..cn {
+                strip_step(&mut acc, kb, |kk| wr(kk, j), &input(j, i0), mode);
+            }
+            for (kk, a) in acc.iter().enumerate().take(kb) {
+                out[(k0 + kk) * len + i0..][..STRIP].copy_from_slice(a);
+            }
+        }
+        for i in full..len {
+            for kk in 0..kb {
+                let mut a = 0.0f64;
+                for j in 0..cn {
+                    let t = wr(kk, j) * input_one(j, i);
+                    a = match mode {
+                        Mode::Sum => a + t,
+                        Mode::Max => {
+                            if t > a {
+                                t
+                            } else {
+                                a
+                            }
+                        }
+                    };
+                }
+                out[(k0 + kk) * len + i] = a;
+            }
+        }
+        k0 += kb;
+    }
+}
+
+/// Adds (or maxes) one input strip `x` times the weights `w[k0 + kk, j]`
+/// into the register block `acc`.
+#[inline(always)]
+fn strip_step(
+    acc: &mut [[f64; STRIP]; ROWS],
+    kb: usize,
+    wr: impl Fn(usize) -> f64,
+    x: &[f64; STRIP],
+    mode: Mode,
+) {
+    for (kk, a) in acc.iter_mut().enumerate().take(kb) {
+        let wv = wr(kk);
+        for s in 0..STRIP {
+            let t = wv * x[s];
+            a[s] = match mode {
+                Mode::Sum => a[s] + t,
+                Mode::Max => {
+                    if t > a[s] {
+                        t
+                    } else {
+                        a[s]
+                    }
+                }
+            };
+        }
+    }
+}
+
+/// Like [`dense_forward`] over the rows of a two-child outer product
+/// computed on the fly, `x_(a nb + b) = vA[a] vB[b]`, exactly as the product
+/// block would have stored them: the product's rows never touch memory.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dense_product(
+    w: &[f64],
+    j_all: usize,
+    (va, vb): (&[f64], &[f64]),
+    nb: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+) {
+    let ch = out.len() / len.max(1);
+    let na = j_all / nb.max(1);
+    let full = len / STRIP * STRIP;
+    let mut k0 = 0;
+    while k0 < ch {
+        let kb = ROWS.min(ch - k0);
+        for i0 in (0..full).step_by(STRIP) {
+            let mut acc = [[0.0f64; STRIP]; ROWS];
+            for a in 0..na {
+                let xa = &va[a * len + i0..a * len + i0 + STRIP];
+                for b in 0..nb {
+                    let xb = &vb[b * len + i0..b * len + i0 + STRIP];
+                    let mut x = [0.0; STRIP];
+                    for s in 0..STRIP {
+                        x[s] = xa[s] * xb[s];
+                    }
+                    let j = a * nb + b;
+                    strip_step(&mut acc, kb, |kk| w[(k0 + kk) * j_all + j], &x, mode);
+                }
+            }
+            for (kk, a) in acc.iter().enumerate().take(kb) {
+                out[(k0 + kk) * len + i0..][..STRIP].copy_from_slice(a);
+            }
+        }
+        k0 += kb;
+    }
+    // The tail samples (fewer than a strip) one at a time, same order.
+    for i in full..len {
+        for k in 0..ch {
+            let mut acc = 0.0f64;
+            for a in 0..na {
+                for b in 0..nb {
+                    let t = w[k * j_all + a * nb + b] * (va[a * len + i] * vb[b * len + i]);
+                    acc = match mode {
+                        Mode::Sum => acc + t,
+                        Mode::Max => {
+                            if t > acc {
+                                t
+                            } else {
+                                acc
+                            }
+                        }
+                    };
+                }
+            }
+            out[k * len + i] = acc;
+        }
+    }
+}
+
+/// The adjoint of a sum's child: `out[j] = sum_k w[k, jo + j] u[k]` over the
+/// block's `ch` adjoint rows `u`, register-blocked like the upward product.
+fn dense_transposed(
+    w: &[f64],
+    j_all: usize,
+    jo: usize,
+    u: &[f64],
+    ch: usize,
+    len: usize,
+    out: &mut [f64],
+) {
+    dense_forward(
+        |j, k| w[k * j_all + jo + j],
+        ch,
+        len,
+        Mode::Sum,
+        |k, i0| {
+            let mut x = [0.0; STRIP];
+            x.copy_from_slice(&u[k * len + i0..k * len + i0 + STRIP]);
+            x
+        },
+        |k, i| u[k * len + i],
+        out,
+    );
+}
+
+/// `sum_i x_i y_i` in eight independent lanes, so the loop vectorises and
+/// is not one long dependency chain (deterministic for a given length).
+#[inline(always)]
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (a, b) in xc.zip(yc) {
+        for s in 0..8 {
+            acc[s] += a[s] * b[s];
+        }
+    }
+    let mut tail = 0.0;
+    for (a, b) in xr.iter().zip(yr) {
+        tail += a * b;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// [`dense_forward`] over stored input rows `child` (`[j][sample]`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dense_rows(
+    w: &[f64],
+    j_all: usize,
+    jo: usize,
+    child: &[f64],
+    cn: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+) {
+    dense_forward(
+        |k, j| w[k * j_all + jo + j],
+        cn,
+        len,
+        mode,
+        |j, i0| {
+            let mut x = [0.0; STRIP];
+            x.copy_from_slice(&child[j * len + i0..j * len + i0 + STRIP]);
+            x
+        },
+        |j, i| child[j * len + i],
+        out,
+    );
 }
 
 /// The downward pass of one chunk: adjoints of every block, optionally the
@@ -493,18 +967,16 @@ pub(crate) struct Backward {
     pub leaf: Vec<Vec<f64>>,
 }
 
-/// Adds a scaled contribution `exp(t_new) * u_new` into `exp(t) * u`.
-#[allow(clippy::too_many_arguments)]
+/// Adds a scaled contribution `2^t_new * u_new` into `2^t * u`, aligning on
+/// the larger exponent with exact power-of-two factors.
+#[inline(always)]
 fn accumulate(
-    t: &mut [f64],
-    u: &mut [f64],
-    t_new: &[f64],
-    u_new: &[f64],
+    (t, u): (&mut [f64], &mut [f64]),
+    (t_new, u_new): (&[f64], &[f64]),
     channels: usize,
-    len: usize,
-    fa: &mut Vec<f64>,
-    fb: &mut Vec<f64>,
+    (fa, fb): (&mut Vec<f64>, &mut Vec<f64>),
 ) {
+    let len = t.len();
     fa.clear();
     fb.clear();
     fa.resize(len, 1.0);
@@ -519,19 +991,123 @@ fn accumulate(
             fb[i] = 1.0;
             t[i] = b;
         } else if b > a {
-            fa[i] = (a - b).exp();
+            fa[i] = pow2(a - b);
             fb[i] = 1.0;
             t[i] = b;
         } else {
             fa[i] = 1.0;
-            fb[i] = (b - a).exp();
+            fb[i] = pow2(b - a);
         }
     }
+    // A first contribution (the usual case: most blocks have one parent)
+    // lands on zeros, where `u fa + n fb` is just `n fb`.
+    let first = fa.iter().all(|&x| x == 0.0);
     for k in 0..channels {
         let uk = &mut u[k * len..(k + 1) * len];
         let nk = &u_new[k * len..(k + 1) * len];
-        for i in 0..len {
-            uk[i] = uk[i] * fa[i] + nk[i] * fb[i];
+        if first {
+            mul_into(uk, nk, fb);
+        } else {
+            for i in 0..len {
+                uk[i] = uk[i] * fa[i] + nk[i] * fb[i];
+            }
+        }
+    }
+}
+
+/// Row `x` of a `[row][sample]` buffer.
+#[inline(always)]
+fn row(v: &[f64], x: usize, len: usize) -> &[f64] {
+    &v[x * len..(x + 1) * len]
+}
+
+/// Adjoints of the children of an outer-product block with adjoint rows
+/// `u` (one per product channel): `d_q[x] = sum over the other digits of
+/// u[idx] * prod_{r != q} v_r[digit_r]`, written to `outs[q]` (zeroed here).
+/// Two and three children use partial contractions, so each product row is
+/// touched once; more children use the generic digit loop.
+#[inline(always)]
+fn outer_product_backward(
+    u: &[f64],
+    vals: &[&[f64]],
+    dims: &[usize],
+    len: usize,
+    outs: &mut [&mut [f64]],
+    tmp: &mut Vec<f64>,
+) {
+    for o in outs.iter_mut() {
+        o.fill(0.0);
+    }
+    match vals.len() {
+        1 => outs[0].copy_from_slice(&u[..dims[0] * len]),
+        2 => {
+            // dA[a] = sum_b u[a,b] vB[b];  dB[b] = sum_a u[a,b] vA[a].
+            let (da, db) = outs.split_at_mut(1);
+            let (da, db) = (&mut *da[0], &mut *db[0]);
+            let nb = dims[1];
+            for a in 0..dims[0] {
+                let va = row(vals[0], a, len);
+                for b in 0..nb {
+                    let ur = row(u, a * nb + b, len);
+                    mul_add(&mut da[a * len..(a + 1) * len], ur, row(vals[1], b, len));
+                    mul_add(&mut db[b * len..(b + 1) * len], ur, va);
+                }
+            }
+        }
+        3 => {
+            // w[a,b] = sum_c u[ab,c] vC[c]; dA = w vB, dB = w^T vA,
+            // dC[c] = sum_ab u[ab,c] (vA[a] vB[b]).
+            let (nb, nc) = (dims[1], dims[2]);
+            let (da, rest) = outs.split_at_mut(1);
+            let (db, dc) = rest.split_at_mut(1);
+            let (da, db, dc) = (&mut *da[0], &mut *db[0], &mut *dc[0]);
+            tmp.clear();
+            tmp.resize(2 * len, 0.0);
+            let (w, vab) = tmp.split_at_mut(len);
+            for a in 0..dims[0] {
+                let va = row(vals[0], a, len);
+                for b in 0..nb {
+                    let vb = row(vals[1], b, len);
+                    mul_into(vab, va, vb);
+                    w.fill(0.0);
+                    for c in 0..nc {
+                        let ur = row(u, (a * nb + b) * nc + c, len);
+                        mul_add(w, ur, row(vals[2], c, len));
+                        mul_add(&mut dc[c * len..(c + 1) * len], ur, vab);
+                    }
+                    mul_add(&mut da[a * len..(a + 1) * len], w, vb);
+                    mul_add(&mut db[b * len..(b + 1) * len], w, va);
+                }
+            }
+        }
+        n => {
+            tmp.clear();
+            tmp.resize(len, 0.0);
+            let total: usize = dims.iter().product();
+            let mut digits = vec![0usize; n];
+            for idx in 0..total {
+                for pos in 0..n {
+                    tmp.copy_from_slice(row(u, idx, len));
+                    for q in 0..n {
+                        if q != pos {
+                            for (x, &y) in tmp.iter_mut().zip(row(vals[q], digits[q], len)) {
+                                *x *= y;
+                            }
+                        }
+                    }
+                    let d = digits[pos];
+                    for (x, &y) in outs[pos][d * len..(d + 1) * len].iter_mut().zip(tmp.iter()) {
+                        *x += y;
+                    }
+                }
+                for q in (0..n).rev() {
+                    digits[q] += 1;
+                    if digits[q] < dims[q] {
+                        break;
+                    }
+                    digits[q] = 0;
+                }
+            }
         }
     }
 }
@@ -546,11 +1122,26 @@ pub(crate) fn backward(
     want_grad: bool,
     want_leaf: bool,
 ) -> Backward {
+    simd(
+        #[inline(always)]
+        || backward_impl(net, ev, pass, seed, want_grad, want_leaf),
+    )
+}
+
+#[inline(always)]
+fn backward_impl(
+    net: &Network,
+    ev: &Evidence,
+    pass: &Pass,
+    seed: &dyn Fn(usize, usize) -> f64,
+    want_grad: bool,
+    want_leaf: bool,
+) -> Backward {
     let len = pass.len;
     let start = pass.start;
     let nb = net.blocks.len();
-    let mut t = vec![f64::NEG_INFINITY; nb * len];
-    let mut u = vec![0.0f64; net.total_channels * len];
+    let mut t = pool::take_filled(nb * len, f64::NEG_INFINITY);
+    let mut u = pool::take_filled(net.total_channels * len, 0.0);
     let mut grad = if want_grad {
         vec![0.0; net.params.len()]
     } else {
@@ -560,33 +1151,37 @@ pub(crate) fn backward(
     let mut fb = Vec::new();
     let mut tn = vec![0.0f64; len];
     let mut un: Vec<f64> = Vec::new();
+    let mut tmp: Vec<f64> = Vec::new();
 
-    // Seeds: D_root[ch] = g / V = exp(-(s + ln v)) * g.
+    // Seeds: D_root[ch] = g / V = 2^-(s + e) * g / (v 2^-e), with e the
+    // exponent of v so the divisor lies in [1, 2) and cannot overflow.
     for (o, out) in net.outputs.iter().enumerate() {
         let bi = out.block.index();
         let ch = net.blocks[bi].channels as usize;
+        let k = out.channel as usize;
         un.clear();
         un.resize(ch * len, 0.0);
         for i in 0..len {
             let g = seed(o, i);
-            let lv = pass.log_value(net, bi, out.channel as usize, i);
-            if g == 0.0 || !lv.is_finite() {
+            let s = pass.scale[bi * len + i];
+            let v = pass.val[(net.channel_offset[bi] + k) * len + i];
+            if g == 0.0 || s == f64::NEG_INFINITY || !(v > 0.0 && v.is_finite()) {
                 tn[i] = f64::NEG_INFINITY;
             } else {
-                tn[i] = -lv;
-                un[out.channel as usize * len + i] = g;
+                let e = exponent(v);
+                tn[i] = -(s + e);
+                un[k * len + i] = g / (v * pow2(-e));
             }
         }
         let off = net.channel_offset[bi] * len;
         accumulate(
-            &mut t[bi * len..(bi + 1) * len],
-            &mut u[off..off + ch * len],
-            &tn,
-            &un,
+            (
+                &mut t[bi * len..(bi + 1) * len],
+                &mut u[off..off + ch * len],
+            ),
+            (&tn, &un),
             ch,
-            len,
-            &mut fa,
-            &mut fb,
+            (&mut fa, &mut fb),
         );
     }
 
@@ -600,9 +1195,7 @@ pub(crate) fn backward(
     }
 
     let mut partial = vec![0.0f64; len];
-    // Per-block copies, allocated once per chunk rather than once per block.
     let mut tb = vec![0.0f64; len];
-    let mut m = vec![0.0f64; len];
     for bi in (0..nb).rev() {
         let b = &net.blocks[bi];
         let ch = b.channels as usize;
@@ -614,60 +1207,70 @@ pub(crate) fn backward(
         let (u_lo, u_hi) = u.split_at_mut(off);
         let ub = &u_hi[..ch * len];
         let (t_lo, _) = t.split_at_mut(bi * len);
+        let scale_of = |c: usize| &pass.scale[c * len..(c + 1) * len];
+        let val_of = |c: usize, n: usize| {
+            let o = net.channel_offset[c] * len;
+            &pass.val[o..o + n * len]
+        };
         match b.kind {
             BlockKind::Indicator(v) => {
                 if want_leaf {
                     let vi = v.0 as usize;
                     accumulate(
-                        &mut leaf_t[vi],
-                        &mut leaf_u[vi],
-                        &tb,
-                        ub,
+                        (&mut leaf_t[vi], &mut leaf_u[vi]),
+                        (&tb, ub),
                         ch,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
                 }
             }
             BlockKind::SoftEvidence(v) => {
                 if want_leaf {
-                    // dF/d lambda_k = D_k * exp(l_k); scaled by the max over all k.
-                    m.fill(f64::NEG_INFINITY);
-                    for k in 0..ch {
-                        for (mi, &l) in m.iter_mut().zip(ev.soft_of(v.0, k, start, start + len)) {
-                            if l > *mi {
-                                *mi = l;
-                            }
-                        }
-                    }
+                    // dF/d lambda_k = D_k exp(l_k) = 2^(t + e) D_k exp(l_k - e ln 2)
+                    // with e from the max over *all* k. Where the sample has
+                    // no hard value, forward used the same e and stored
+                    // exactly these factors: reuse them instead of exp.
+                    let xs = ev.values_of(v.0, start, start + len);
+                    let fwd_s = scale_of(bi);
+                    let fwd_v = val_of(bi, ch);
                     un.clear();
                     un.resize(ch * len, 0.0);
-                    for k in 0..ch {
-                        let l = ev.soft_of(v.0, k, start, start + len);
-                        for i in 0..len {
-                            if m[i] > f64::NEG_INFINITY {
-                                un[k * len + i] = ub[k * len + i] * (l[i] - m[i]).exp();
+                    if xs.iter().all(|&x| x == MISSING) {
+                        tn.copy_from_slice(fwd_s);
+                        mul_into(&mut un, ub, fwd_v);
+                    } else {
+                        tn.fill(f64::NEG_INFINITY);
+                        for k in 0..ch {
+                            for (m, &l) in tn.iter_mut().zip(ev.soft_of(v.0, k, start, start + len))
+                            {
+                                if l > *m {
+                                    *m = l;
+                                }
+                            }
+                        }
+                        for m in tn.iter_mut() {
+                            if *m > f64::NEG_INFINITY {
+                                *m = (*m / LN_2).floor();
+                            }
+                        }
+                        for k in 0..ch {
+                            let l = ev.soft_of(v.0, k, start, start + len);
+                            for i in 0..len {
+                                let e = f64::exp(l[i] - tn[i] * LN_2);
+                                let f = if tn[i] > f64::NEG_INFINITY { e } else { 0.0 };
+                                un[k * len + i] = ub[k * len + i] * f;
                             }
                         }
                     }
-                    for i in 0..len {
-                        tn[i] = if m[i] > f64::NEG_INFINITY {
-                            tb[i] + m[i]
-                        } else {
-                            f64::NEG_INFINITY
-                        };
+                    for (x, &y) in tn.iter_mut().zip(&tb) {
+                        *x += y;
                     }
                     let vi = v.0 as usize;
                     accumulate(
-                        &mut leaf_t[vi],
-                        &mut leaf_u[vi],
-                        &tn,
-                        &un,
+                        (&mut leaf_t[vi], &mut leaf_u[vi]),
+                        (&tn, &un),
                         ch,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
                 }
             }
@@ -675,7 +1278,7 @@ pub(crate) fn backward(
                 let a = b.inputs as usize;
                 let xs = ev.values_of(v.0, start, start + len);
                 let theta = &net.params[b.param_offset..b.param_offset + ch * a];
-                // Forward normalised this block: V = exp(s) v with the stored
+                // Forward normalised this block: V = 2^s v with the stored
                 // scale; the adjoint is of the true value, so no rescale here.
                 if want_grad {
                     let g = &mut grad[b.param_offset..b.param_offset + ch * a];
@@ -683,7 +1286,7 @@ pub(crate) fn backward(
                         if tb[i] == f64::NEG_INFINITY {
                             continue;
                         }
-                        let e = tb[i].exp();
+                        let e = pow2(tb[i]);
                         for m in 0..ch {
                             let d = e * ub[m * len + i];
                             if xs[i] == MISSING {
@@ -711,14 +1314,10 @@ pub(crate) fn backward(
                     }
                     let vi = v.0 as usize;
                     accumulate(
-                        &mut leaf_t[vi],
-                        &mut leaf_u[vi],
-                        &tb,
-                        &un,
+                        (&mut leaf_t[vi], &mut leaf_u[vi]),
+                        (&tb, &un),
                         a,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
                 }
             }
@@ -729,108 +1328,89 @@ pub(crate) fn backward(
                 for c in &b.children {
                     let ci = c.index();
                     let cn = net.blocks[ci].channels as usize;
+                    // Adjoint of the child: W^T u.
                     un.clear();
                     un.resize(cn * len, 0.0);
-                    for k in 0..ch {
-                        let uk = &ub[k * len..(k + 1) * len];
-                        for j in 0..cn {
-                            axpy(&mut un[j * len..(j + 1) * len], w[k * j_all + jo + j], uk);
-                        }
-                    }
-                    let oc = net.channel_offset[ci] * len;
+                    dense_transposed(w, j_all, jo, ub, ch, len, &mut un);
                     if want_grad {
-                        let sc = &pass.scale[ci * len..(ci + 1) * len];
-                        let vc = &pass.val[oc..oc + cn * len];
-                        for i in 0..len {
-                            let e = tb[i] + sc[i];
-                            partial[i] = if e == f64::NEG_INFINITY || e.is_nan() {
-                                0.0
-                            } else {
-                                e.exp()
-                            };
+                        // dF/dW[k,j] = sum_i 2^(t + s_c) u[k] v_c[j].
+                        for ((p, &x), &y) in partial.iter_mut().zip(&tb).zip(scale_of(ci)) {
+                            *p = pow2(x + y);
                         }
+                        let vc = val_of(ci, cn);
+                        tmp.clear();
+                        tmp.resize(len, 0.0);
                         let g = &mut grad[b.param_offset..b.param_offset + ch * j_all];
                         for k in 0..ch {
-                            let uk = &ub[k * len..(k + 1) * len];
+                            mul_into(&mut tmp, &partial, &ub[k * len..(k + 1) * len]);
                             for j in 0..cn {
                                 let vj = &vc[j * len..(j + 1) * len];
-                                let mut acc = 0.0;
-                                for i in 0..len {
-                                    acc += partial[i] * uk[i] * vj[i];
-                                }
-                                g[k * j_all + jo + j] += acc;
+                                g[k * j_all + jo + j] += dot(&tmp, vj);
                             }
                         }
                     }
+                    let oc = net.channel_offset[ci] * len;
                     accumulate(
-                        &mut t_lo[ci * len..(ci + 1) * len],
-                        &mut u_lo[oc..oc + cn * len],
-                        &tb,
-                        &un,
+                        (
+                            &mut t_lo[ci * len..(ci + 1) * len],
+                            &mut u_lo[oc..oc + cn * len],
+                        ),
+                        (&tb, &un),
                         cn,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
                     jo += cn;
                 }
             }
             BlockKind::Product => {
-                let nc = b.children.len();
                 let dims: Vec<usize> = b
                     .children
                     .iter()
                     .map(|c| net.blocks[c.index()].channels as usize)
                     .collect();
+                let vals: Vec<&[f64]> = b
+                    .children
+                    .iter()
+                    .zip(&dims)
+                    .map(|(c, &d)| val_of(c.index(), d))
+                    .collect();
+                let total: usize = dims.iter().sum();
+                un.clear();
+                un.resize(total * len, 0.0);
+                {
+                    let mut outs: Vec<&mut [f64]> = Vec::with_capacity(dims.len());
+                    let mut rest: &mut [f64] = &mut un;
+                    for &d in &dims {
+                        let (head, tail) = rest.split_at_mut(d * len);
+                        outs.push(head);
+                        rest = tail;
+                    }
+                    outer_product_backward(ub, &vals, &dims, len, &mut outs, &mut tmp);
+                }
+                let mut at = 0usize;
                 for (pos, c) in b.children.iter().enumerate() {
                     let ci = c.index();
                     let cn = dims[pos];
-                    un.clear();
-                    un.resize(cn * len, 0.0);
-                    // t' = t_n + sum of the other children's scales.
+                    // t' = t + the other children's scales.
                     tn.copy_from_slice(&tb);
                     for (q, o) in b.children.iter().enumerate() {
                         if q != pos {
-                            let so = &pass.scale[o.index() * len..(o.index() + 1) * len];
-                            for i in 0..len {
-                                tn[i] += so[i];
+                            for (x, &y) in tn.iter_mut().zip(scale_of(o.index())) {
+                                *x += y;
                             }
-                        }
-                    }
-                    let mut digits = vec![0usize; nc];
-                    for idx in 0..ch {
-                        // Decode idx into digits (first child most significant).
-                        let mut r = idx;
-                        for q in (0..nc).rev() {
-                            digits[q] = r % dims[q];
-                            r /= dims[q];
-                        }
-                        partial.copy_from_slice(&ub[idx * len..(idx + 1) * len]);
-                        for (q, o) in b.children.iter().enumerate() {
-                            if q != pos {
-                                let oo = (net.channel_offset[o.index()] + digits[q]) * len;
-                                let vo = &pass.val[oo..oo + len];
-                                for i in 0..len {
-                                    partial[i] *= vo[i];
-                                }
-                            }
-                        }
-                        let d = digits[pos];
-                        for i in 0..len {
-                            un[d * len + i] += partial[i];
                         }
                     }
                     let oc = net.channel_offset[ci] * len;
                     accumulate(
-                        &mut t_lo[ci * len..(ci + 1) * len],
-                        &mut u_lo[oc..oc + cn * len],
-                        &tn,
-                        &un,
+                        (
+                            &mut t_lo[ci * len..(ci + 1) * len],
+                            &mut u_lo[oc..oc + cn * len],
+                        ),
+                        (&tn, &un[at * len..(at + cn) * len]),
                         cn,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
+                    at += cn;
                 }
             }
             BlockKind::ElementwiseProduct => {
@@ -841,31 +1421,30 @@ pub(crate) fn backward(
                     tn.copy_from_slice(&tb);
                     for (q, o) in b.children.iter().enumerate() {
                         if q != pos {
-                            let so = &pass.scale[o.index() * len..(o.index() + 1) * len];
-                            for i in 0..len {
-                                tn[i] += so[i];
+                            for (x, &y) in tn.iter_mut().zip(scale_of(o.index())) {
+                                *x += y;
                             }
-                            let oo = net.channel_offset[o.index()] * len;
-                            for (x, &y) in un.iter_mut().zip(&pass.val[oo..oo + ch * len]) {
+                            for (x, &y) in un.iter_mut().zip(val_of(o.index(), ch)) {
                                 *x *= y;
                             }
                         }
                     }
                     let oc = net.channel_offset[ci] * len;
                     accumulate(
-                        &mut t_lo[ci * len..(ci + 1) * len],
-                        &mut u_lo[oc..oc + ch * len],
-                        &tn,
-                        &un,
+                        (
+                            &mut t_lo[ci * len..(ci + 1) * len],
+                            &mut u_lo[oc..oc + ch * len],
+                        ),
+                        (&tn, &un),
                         ch,
-                        len,
-                        &mut fa,
-                        &mut fb,
+                        (&mut fa, &mut fb),
                     );
                 }
             }
         }
     }
+    pool::give(t);
+    pool::give(u);
 
     let mut leaf = Vec::new();
     if want_leaf {
@@ -876,7 +1455,7 @@ pub(crate) fn backward(
                 for i in 0..len {
                     let x = leaf_u[vi][k * len + i];
                     if x > 0.0 && leaf_t[vi][i] > f64::NEG_INFINITY {
-                        out[k * len + i] = leaf_t[vi][i] + x.ln();
+                        out[k * len + i] = leaf_t[vi][i] * LN_2 + f64::ln(x);
                     } else if x < 0.0 {
                         out[k * len + i] = f64::NAN;
                     }
@@ -967,7 +1546,7 @@ pub(crate) fn traceback(
                         let f = if ms == f64::NEG_INFINITY {
                             0.0
                         } else {
-                            (pass.scale[ci * len + i] - ms).exp()
+                            pow2(pass.scale[ci * len + i] - ms)
                         };
                         let vo = (net.channel_offset[ci]) * len;
                         for j in 0..cn {

@@ -78,6 +78,18 @@ impl Mpe {
 /// values and per-variable leaf derivatives.
 type DerivativeChunk = (usize, usize, Vec<f64>, Vec<Vec<f64>>);
 
+/// Largest chunk of the upward-only pass, which keeps just the live
+/// activations and so can afford long rows (less per-block overhead).
+const MAX_UPWARD_CHUNK: usize = 256;
+
+/// The chunk size for `len` samples: long chunks amortise the per-block
+/// overhead, but each thread should get a few chunks so that work stealing
+/// can balance a loaded machine. Results never depend on it.
+pub(crate) fn auto_chunk(len: usize, max: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    len.div_ceil(4 * threads).next_multiple_of(8).clamp(32, max)
+}
+
 fn chunks(len: usize, chunk: usize) -> Vec<(usize, usize)> {
     let chunk = chunk.max(1);
     (0..len.div_ceil(chunk))
@@ -98,12 +110,12 @@ impl Network {
 
     /// Log value of every output for every sample (sum mode).
     pub fn log_values(&self, ev: &Evidence) -> Result<LogValues, Error> {
-        self.upward(ev, Mode::Sum, DEFAULT_CHUNK)
+        self.upward(ev, Mode::Sum, auto_chunk(ev.len(), MAX_UPWARD_CHUNK))
     }
 
     /// Log max-product value of every output for every sample.
     pub fn log_max_values(&self, ev: &Evidence) -> Result<LogValues, Error> {
-        self.upward(ev, Mode::Max, DEFAULT_CHUNK)
+        self.upward(ev, Mode::Max, auto_chunk(ev.len(), MAX_UPWARD_CHUNK))
     }
 
     /// Like [`Network::log_values`] with an explicit chunk size.

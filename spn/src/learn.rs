@@ -160,9 +160,10 @@ fn ev_matches(net: &Network, ev: &Evidence) -> bool {
 pub struct EmConfig {
     /// Number of E+M rounds.
     pub iterations: usize,
-    /// Additive (Dirichlet) smoothing of the counts. With 0 the training
-    /// log-likelihood never decreases; a row whose counts are all 0 keeps
-    /// its weights.
+    /// Additive (Dirichlet) smoothing of the counts of every row that some
+    /// sample reached. With 0 the training log-likelihood never decreases.
+    /// A row no sample reached (all counts 0) keeps its weights, whatever
+    /// the prior.
     pub prior: f64,
 }
 
@@ -261,8 +262,11 @@ fn m_step(net: &mut Network, counts: &[f64], prior: f64) {
         for r in 0..b.channels as usize {
             let o = b.param_offset + r * cols;
             let c = &counts[o..o + cols];
+            // A row no sample reached keeps its weights: EM on one class's
+            // data must not reset the rows of the other classes' sub-networks.
+            let reached: f64 = c.iter().map(|x| x.max(0.0)).sum();
             let total: f64 = c.iter().map(|x| x.max(0.0) + prior).sum();
-            if total > 0.0 && total.is_finite() {
+            if reached > 0.0 && total.is_finite() {
                 for j in 0..cols {
                     params[o + j] = (c[j].max(0.0) + prior) / total;
                 }

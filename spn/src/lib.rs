@@ -45,6 +45,7 @@ pub mod io;
 pub mod learn;
 pub mod logspace;
 pub mod network;
+mod pool;
 
 pub use evidence::{Evidence, MISSING};
 pub use infer::{LeafDerivatives, LogValues, Mpe};

@@ -1,0 +1,420 @@
+//! The instantiated TopoNet of one map, and the aggregation of part results
+//! into exact map-level answers, in log space.
+//!
+//! For `N` decompositions `d` of the map, the instantiated SPN is
+//! `P(X, Y) = (1/N) sum_d prod_{k in d} S_T(k)(X_k, Y_k)`. With the part
+//! results of [`crate::template_spn::evaluate_parts`] (`log S_k`, the clamped
+//! values `log S_k|_{Y_i = c}`, and part MPEs), the aggregator finishes exact
+//! inference without seeing any SPN:
+//!
+//! - `log P(x) = logsumexp_d L_d - ln N` with `L_d = sum_{k in d} log S_k`;
+//! - `P(y_i = c | x) = sum_d w_d S_{k(d,i)}|_{Y_i = c} / S_{k(d,i)}` with
+//!   `w_d = exp(L_d - logsumexp L)`, the posterior weight of decomposition `d`
+//!   (the same as DESIGN.md's formula, divided by `P(x)`);
+//! - MPE: the root sum becomes a max, so the map's MPE value is
+//!   `max_d (1/N) prod_{k in d} MPE_k` and its assignment joins the part MPE
+//!   assignments of the best decomposition.
+//!
+//! Parts shared by several decompositions are evaluated once.
+
+use std::collections::HashMap;
+
+use toponet_spn::MISSING;
+
+use crate::decompose::Decomposition;
+use crate::error::ModelError;
+use crate::graph::{Adjacency, SemanticGraph};
+use crate::template::{Part, Template};
+use crate::template_spn::{PartBatch, PartOutputs, PartResults};
+
+/// The instantiated model's structure for one map: its decompositions over
+/// a shared table of distinct parts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Instantiation {
+    num_nodes: usize,
+    parts: Vec<Part>,
+    /// Per decomposition, the ids of its parts.
+    decompositions: Vec<Vec<u32>>,
+    /// `[d * num_nodes + node]`: (part id, slot).
+    slots: Vec<(u32, u32)>,
+    /// Offset of each part's `(slot, class)` block, in slots.
+    slot_offset: Vec<usize>,
+}
+
+/// One map-level query's answers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapInference {
+    /// Number of classes.
+    pub num_classes: usize,
+    /// `log P(x)` of the evidence (observations, and clamped classes if any).
+    pub log_likelihood: f64,
+    /// Empty unless asked for, else `[node * C + c]`: `P(y_node = c | x)`.
+    pub marginals: Vec<f64>,
+    /// The MPE of the whole map, if asked for.
+    pub mpe: Option<MapMpe>,
+    /// `log P(d | x)` of every decomposition `d`: its share of the root sum
+    /// given the evidence (uniform prior `1/N`).
+    pub log_decomposition_weights: Vec<f64>,
+}
+
+impl MapInference {
+    /// The posterior of `node` over the classes (empty if not computed).
+    pub fn marginal(&self, node: usize) -> &[f64] {
+        let c = self.num_classes;
+        self.marginals.get(node * c..(node + 1) * c).unwrap_or(&[])
+    }
+
+    /// The most probable class of every node by its marginal.
+    pub fn argmax(&self) -> Vec<usize> {
+        self.marginals
+            .chunks(self.num_classes.max(1))
+            .map(|m| {
+                m.iter()
+                    .enumerate()
+                    .fold(
+                        (0, f64::NEG_INFINITY),
+                        |a, (k, &p)| if p > a.1 { (k, p) } else { a },
+                    )
+                    .0
+            })
+            .collect()
+    }
+}
+
+/// The MPE of a whole map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapMpe {
+    /// `log max_d (1/N) prod_{k in d} MPE_k`.
+    pub log_value: f64,
+    /// The class of every node.
+    pub assignment: Vec<u32>,
+    /// The decomposition that attains it.
+    pub decomposition: usize,
+}
+
+/// Which map-level answers to compute (`log P(x)` always comes along).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct InferenceRequest {
+    /// Marginals of every node.
+    pub marginals: bool,
+    /// The MPE of the whole map.
+    pub mpe: bool,
+    /// Clamp nodes whose class is known in the graph (otherwise all latent).
+    pub clamp_known: bool,
+}
+
+impl InferenceRequest {
+    /// Marginals and MPE, nothing clamped.
+    pub const ALL: InferenceRequest = InferenceRequest {
+        marginals: true,
+        mpe: true,
+        clamp_known: false,
+    };
+    /// Marginals only.
+    pub const MARGINALS: InferenceRequest = InferenceRequest {
+        marginals: true,
+        mpe: false,
+        clamp_known: false,
+    };
+    /// MPE only.
+    pub const MPE: InferenceRequest = InferenceRequest {
+        marginals: false,
+        mpe: true,
+        clamp_known: false,
+    };
+    /// `log P(x)` only.
+    pub const LOG_LIKELIHOOD: InferenceRequest = InferenceRequest {
+        marginals: false,
+        mpe: false,
+        clamp_known: false,
+    };
+
+    /// What each part must return for this request.
+    pub fn part_outputs(self) -> PartOutputs {
+        PartOutputs {
+            clamped: self.marginals,
+            mpe: self.mpe,
+        }
+    }
+}
+
+/// A part batch with the ids of the distinct parts it carries, in order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PartJob {
+    /// Part ids of [`Instantiation::parts`], one per part of the batch.
+    pub part_ids: Vec<u32>,
+    /// The batch to send to a worker of its template.
+    pub batch: PartBatch,
+}
+
+impl Instantiation {
+    /// The instantiation over `decompositions`, which must all cover the same
+    /// number of nodes (at least one decomposition).
+    pub fn new(decompositions: &[Decomposition]) -> Result<Self, ModelError> {
+        let first = decompositions
+            .first()
+            .ok_or_else(|| ModelError::Mismatch("an instantiation needs a decomposition".into()))?;
+        let num_nodes = first.num_nodes();
+        let mut ids: HashMap<&Part, u32> = HashMap::new();
+        let mut parts: Vec<Part> = Vec::new();
+        let mut decs = Vec::with_capacity(decompositions.len());
+        let mut slots = Vec::with_capacity(decompositions.len() * num_nodes);
+        for (di, d) in decompositions.iter().enumerate() {
+            if d.num_nodes() != num_nodes {
+                return Err(ModelError::Mismatch(format!(
+                    "decomposition {di} covers {} nodes, the first {num_nodes}",
+                    d.num_nodes()
+                )));
+            }
+            let mut list = Vec::with_capacity(d.parts().len());
+            for p in d.parts() {
+                let id = *ids.entry(p).or_insert_with(|| {
+                    parts.push(p.clone());
+                    parts.len() as u32 - 1
+                });
+                list.push(id);
+            }
+            for n in 0..num_nodes {
+                let (k, s) = d.part_of(n);
+                slots.push((list[k], s as u32));
+            }
+            decs.push(list);
+        }
+        let mut slot_offset = Vec::with_capacity(parts.len() + 1);
+        let mut off = 0;
+        for p in &parts {
+            slot_offset.push(off);
+            off += p.nodes.len();
+        }
+        slot_offset.push(off);
+        Ok(Instantiation {
+            num_nodes,
+            parts,
+            decompositions: decs,
+            slots,
+            slot_offset,
+        })
+    }
+
+    /// Number of nodes of the map.
+    pub fn num_nodes(&self) -> usize {
+        self.num_nodes
+    }
+
+    /// Number of decompositions `N`.
+    pub fn num_decompositions(&self) -> usize {
+        self.decompositions.len()
+    }
+
+    /// The distinct parts over all decompositions.
+    pub fn parts(&self) -> &[Part] {
+        &self.parts
+    }
+
+    /// The part ids of decomposition `d`.
+    pub fn decomposition(&self, d: usize) -> &[u32] {
+        &self.decompositions[d]
+    }
+
+    /// One batch per template present, with the evidence of `g` (the graph
+    /// the decompositions were made for): place values, and the known classes
+    /// as clamps if `clamp_known`.
+    pub fn jobs(
+        &self,
+        g: &SemanticGraph,
+        clamp_known: bool,
+        outputs: PartOutputs,
+    ) -> Result<Vec<PartJob>, ModelError> {
+        if g.len() != self.num_nodes {
+            return Err(ModelError::Mismatch(format!(
+                "graph of {} nodes for an instantiation over {}",
+                g.len(),
+                self.num_nodes
+            )));
+        }
+        let c = g.num_classes();
+        let mut by_template: Vec<(Template, PartJob)> = Vec::new();
+        for (id, p) in self.parts.iter().enumerate() {
+            let pos = match by_template.iter().position(|(t, _)| *t == p.template) {
+                Some(i) => i,
+                None => {
+                    by_template.push((
+                        p.template,
+                        PartJob {
+                            part_ids: Vec::new(),
+                            batch: PartBatch {
+                                template: p.template,
+                                num_classes: c as u32,
+                                log_values: Vec::new(),
+                                clamps: Vec::new(),
+                                outputs,
+                            },
+                        },
+                    ));
+                    by_template.len() - 1
+                }
+            };
+            let job = &mut by_template[pos].1;
+            job.part_ids.push(id as u32);
+            for &n in &p.nodes {
+                job.batch.log_values.extend_from_slice(g.log_values(n));
+                if clamp_known {
+                    job.batch.clamps.push(g.node(n).class.unwrap_or(MISSING));
+                }
+            }
+        }
+        by_template.sort_by_key(|(t, _)| *t);
+        Ok(by_template.into_iter().map(|(_, j)| j).collect())
+    }
+
+    /// Combines the results of every job (in any order) into the map-level
+    /// answers of `request`.
+    pub fn aggregate(
+        &self,
+        num_classes: usize,
+        jobs: &[(&PartJob, &PartResults)],
+        request: InferenceRequest,
+    ) -> Result<MapInference, ModelError> {
+        let c = num_classes;
+        let np = self.parts.len();
+        let mut log_value = vec![f64::NAN; np];
+        let mut clamped = if request.marginals {
+            vec![f64::NAN; self.slot_offset[np] * c]
+        } else {
+            Vec::new()
+        };
+        let mut mpe_value = vec![f64::NAN; if request.mpe { np } else { 0 }];
+        let mut mpe_assign = vec![MISSING; if request.mpe { self.slot_offset[np] } else { 0 }];
+        for (job, res) in jobs {
+            let m = job.part_ids.len();
+            let ok = res.log_value.len() == m
+                && (!request.marginals || res.log_clamped.len() == job.batch.log_values.len())
+                && (!request.mpe
+                    || (res.mpe_log_value.len() == m
+                        && res.mpe_assignment.len() * c == job.batch.log_values.len()));
+            if !ok || job.batch.num_classes as usize != c {
+                return Err(ModelError::Mismatch(format!(
+                    "results of a {} job do not fit it",
+                    job.batch.template
+                )));
+            }
+            let n = job.batch.template.size();
+            for (j, &id) in job.part_ids.iter().enumerate() {
+                let id = id as usize;
+                let part = self
+                    .parts
+                    .get(id)
+                    .filter(|p| p.template == job.batch.template)
+                    .ok_or_else(|| {
+                        ModelError::Mismatch(format!("no {} part {id}", job.batch.template))
+                    })?;
+                debug_assert_eq!(part.nodes.len(), n);
+                log_value[id] = res.log_value[j];
+                let o = self.slot_offset[id];
+                if request.marginals {
+                    clamped[o * c..(o + n) * c]
+                        .copy_from_slice(&res.log_clamped[j * n * c..(j + 1) * n * c]);
+                }
+                if request.mpe {
+                    mpe_value[id] = res.mpe_log_value[j];
+                    mpe_assign[o..o + n].copy_from_slice(&res.mpe_assignment[j * n..(j + 1) * n]);
+                }
+            }
+        }
+        if let Some(id) = log_value.iter().position(|v| v.is_nan()) {
+            return Err(ModelError::Mismatch(format!(
+                "no result for part {id} ({})",
+                self.parts[id].template
+            )));
+        }
+        let nd = self.decompositions.len();
+        let ln_n = (nd as f64).ln();
+        let l: Vec<f64> = self
+            .decompositions
+            .iter()
+            .map(|d| d.iter().map(|&k| log_value[k as usize]).sum())
+            .collect();
+        let lse = log_sum_exp(&l);
+        let log_likelihood = lse - ln_n;
+
+        let mut marginals = Vec::new();
+        if request.marginals {
+            // Within-part posteriors S|_{Y_i=c} / S, once per distinct part slot.
+            let mut post = vec![0.0; clamped.len()];
+            for (id, p) in self.parts.iter().enumerate() {
+                let ls = log_value[id];
+                if ls == f64::NEG_INFINITY {
+                    continue;
+                }
+                let o = self.slot_offset[id];
+                for s in 0..p.nodes.len() {
+                    for k in 0..c {
+                        let i = (o + s) * c + k;
+                        post[i] = (clamped[i] - ls).exp();
+                    }
+                }
+            }
+            let w: Vec<f64> = if lse == f64::NEG_INFINITY {
+                vec![0.0; nd]
+            } else {
+                l.iter().map(|x| (x - lse).exp()).collect()
+            };
+            marginals = vec![0.0; self.num_nodes * c];
+            for (d, &wd) in w.iter().enumerate() {
+                if wd == 0.0 {
+                    continue;
+                }
+                let slots = &self.slots[d * self.num_nodes..(d + 1) * self.num_nodes];
+                for (node, &(k, s)) in slots.iter().enumerate() {
+                    let i = (self.slot_offset[k as usize] + s as usize) * c;
+                    let m = &mut marginals[node * c..(node + 1) * c];
+                    for (mk, pk) in m.iter_mut().zip(&post[i..i + c]) {
+                        *mk += wd * pk;
+                    }
+                }
+            }
+            // Remove rounding drift so each marginal sums to 1.
+            for m in marginals.chunks_mut(c) {
+                let z: f64 = m.iter().sum();
+                if z > 0.0 {
+                    m.iter_mut().for_each(|x| *x /= z);
+                }
+            }
+        }
+
+        let mpe = if request.mpe {
+            let (best, value) = self
+                .decompositions
+                .iter()
+                .map(|d| d.iter().map(|&k| mpe_value[k as usize]).sum::<f64>())
+                .enumerate()
+                .fold(
+                    (0, f64::NEG_INFINITY),
+                    |a, (d, v)| if v > a.1 { (d, v) } else { a },
+                );
+            let mut assignment = vec![MISSING; self.num_nodes];
+            let slots = &self.slots[best * self.num_nodes..(best + 1) * self.num_nodes];
+            for (node, &(k, s)) in slots.iter().enumerate() {
+                assignment[node] = mpe_assign[self.slot_offset[k as usize] + s as usize];
+            }
+            Some(MapMpe {
+                log_value: value - ln_n,
+                assignment,
+                decomposition: best,
+            })
+        } else {
+            None
+        };
+        Ok(MapInference {
+            num_classes: c,
+            log_likelihood,
+            marginals,
+            mpe,
+            log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
+        })
+    }
+}
+
+fn log_sum_exp(xs: &[f64]) -> f64 {
+    toponet_spn::logspace::log_sum_exp(xs).unwrap_or(f64::NAN)
+}

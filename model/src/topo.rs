@@ -1,0 +1,478 @@
+//! The trained TopoNet: one template SPN per template, trained on the
+//! decomposed training maps, and in-process inference over a map (the
+//! embedded path; the services split the same steps over Zenoh).
+
+use std::path::Path;
+
+use rayon::prelude::*;
+use toponet_spn::MISSING;
+use toponet_spn::generate::Dense;
+
+use crate::decompose::{DEFAULT_DECOMPOSITIONS, decompositions};
+use crate::error::ModelError;
+use crate::graph::SemanticGraph;
+use crate::instantiate::{InferenceRequest, Instantiation, MapInference};
+use crate::template::Template;
+use crate::template_spn::{
+    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, default_structure, evaluate_parts,
+};
+
+/// Settings of a TopoNet: templates, structures, training.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TopoNetConfig {
+    /// Templates, matched largest first (singletons are always added).
+    pub templates: Vec<Template>,
+    /// Decompositions of each training map (the paper: 10).
+    pub train_decompositions: usize,
+    /// Decompositions of a test map (the paper: 40).
+    pub decompositions: usize,
+    /// EM settings and seed of the template SPNs.
+    pub train: TemplateTrainConfig,
+}
+
+impl Default for TopoNetConfig {
+    fn default() -> Self {
+        TopoNetConfig {
+            templates: Template::PAPER.to_vec(),
+            train_decompositions: 10,
+            decompositions: DEFAULT_DECOMPOSITIONS,
+            train: TemplateTrainConfig::default(),
+        }
+    }
+}
+
+impl TopoNetConfig {
+    /// The templates with singletons, largest first, without repeats.
+    pub fn template_set(&self) -> Vec<Template> {
+        let mut t = self.templates.clone();
+        t.push(Template::Singleton);
+        t.sort_by_key(|t| std::cmp::Reverse(t.size()));
+        t.dedup();
+        t
+    }
+
+    /// The structure of each template's SPN.
+    pub fn structure(&self, t: Template) -> Dense {
+        default_structure(t)
+    }
+}
+
+/// A trained TopoNet: the template SPNs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TopoNet {
+    num_classes: usize,
+    templates: Vec<Template>,
+    spns: Vec<TemplateSpn>,
+}
+
+/// The training parts of every template: each training map decomposed
+/// `train_decompositions` times (seeded per map), each part once in slot
+/// order and once reversed. Known classes (places and placeholders) are
+/// hard values, unknown ones latent; place values come from the graph.
+pub fn training_samples(
+    graphs: &[SemanticGraph],
+    cfg: &TopoNetConfig,
+) -> Vec<(Template, Vec<PartSample>)> {
+    let set = cfg.template_set();
+    let mut out: Vec<(Template, Vec<PartSample>)> = set.iter().map(|&t| (t, Vec::new())).collect();
+    for (gi, g) in graphs.iter().enumerate() {
+        let seed = cfg.train.seed ^ (gi as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        for d in decompositions(g, &set, cfg.train_decompositions, seed) {
+            for p in d.parts() {
+                let entry = &mut out
+                    .iter_mut()
+                    .find(|(t, _)| *t == p.template)
+                    .expect("every template of a decomposition is in the set")
+                    .1;
+                let rev = p.template.reversed_slots();
+                for order in [None, Some(rev)] {
+                    let mut s = PartSample {
+                        log_values: Vec::with_capacity(p.nodes.len() * g.num_classes()),
+                        classes: Vec::with_capacity(p.nodes.len()),
+                    };
+                    for slot in 0..p.nodes.len() {
+                        let n = p.nodes[order.map_or(slot, |r| r[slot])];
+                        s.log_values.extend_from_slice(g.log_values(n));
+                        s.classes.push(g.node(n).class.unwrap_or(MISSING));
+                    }
+                    entry.push(s);
+                }
+            }
+        }
+    }
+    out
+}
+
+impl TopoNet {
+    /// Trains a template SPN per template on the decomposed training maps.
+    pub fn train(graphs: &[SemanticGraph], cfg: &TopoNetConfig) -> Result<Self, ModelError> {
+        let num_classes = graphs
+            .first()
+            .map(SemanticGraph::num_classes)
+            .ok_or_else(|| ModelError::Mismatch("no training maps".into()))?;
+        if graphs.iter().any(|g| g.num_classes() != num_classes) {
+            return Err(ModelError::Mismatch(
+                "training maps with different class counts".into(),
+            ));
+        }
+        let samples = training_samples(graphs, cfg);
+        let mut spns = Vec::new();
+        let mut templates = Vec::new();
+        for (t, s) in samples {
+            if s.is_empty() {
+                continue;
+            }
+            let seed = cfg.train.seed.wrapping_add(t.code() as u64);
+            let mut spn = TemplateSpn::new(t, num_classes, cfg.structure(t), seed)?;
+            let tc = TemplateTrainConfig { seed, ..cfg.train };
+            spn.train(&s, &tc)?;
+            templates.push(t);
+            spns.push(spn);
+        }
+        Ok(TopoNet {
+            num_classes,
+            templates,
+            spns,
+        })
+    }
+
+    /// A TopoNet from already trained template SPNs (must include singletons).
+    pub fn from_spns(spns: Vec<TemplateSpn>) -> Result<Self, ModelError> {
+        let num_classes = spns
+            .first()
+            .map(TemplateSpn::num_classes)
+            .ok_or_else(|| ModelError::Mismatch("no template SPNs".into()))?;
+        let mut templates: Vec<Template> = spns.iter().map(TemplateSpn::template).collect();
+        if spns.iter().any(|s| s.num_classes() != num_classes) {
+            return Err(ModelError::Mismatch(
+                "template SPNs over different class counts".into(),
+            ));
+        }
+        if !templates.contains(&Template::Singleton) {
+            return Err(ModelError::Mismatch(
+                "a TopoNet needs a singleton template".into(),
+            ));
+        }
+        let mut sorted = templates.clone();
+        sorted.sort();
+        sorted.dedup();
+        if sorted.len() != templates.len() {
+            return Err(ModelError::Mismatch("a template appears twice".into()));
+        }
+        templates.sort_by_key(|t| std::cmp::Reverse(t.size()));
+        let mut spns = spns;
+        spns.sort_by_key(|s| std::cmp::Reverse(s.template().size()));
+        Ok(TopoNet {
+            num_classes,
+            templates,
+            spns,
+        })
+    }
+
+    /// Number of classes.
+    pub fn num_classes(&self) -> usize {
+        self.num_classes
+    }
+
+    /// The templates it has SPNs for, largest first (decompose with these).
+    pub fn templates(&self) -> &[Template] {
+        &self.templates
+    }
+
+    /// The SPN of template `t`.
+    pub fn spn(&self, t: Template) -> Option<&TemplateSpn> {
+        self.spns.iter().find(|s| s.template() == t)
+    }
+
+    /// `n` decompositions of `g` with this model's templates, as an
+    /// instantiation, reproducibly from `seed`.
+    pub fn instantiate(
+        &self,
+        g: &SemanticGraph,
+        n: usize,
+        seed: u64,
+    ) -> Result<Instantiation, ModelError> {
+        Instantiation::new(&decompositions(g, &self.templates, n, seed))
+    }
+
+    /// Map-level inference in this process: evaluates every part batch with
+    /// the template SPNs and aggregates.
+    pub fn infer(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+    ) -> Result<MapInference, ModelError> {
+        if g.num_classes() != self.num_classes {
+            return Err(ModelError::Mismatch(format!(
+                "a map over {} classes for a model over {}",
+                g.num_classes(),
+                self.num_classes
+            )));
+        }
+        let jobs = inst.jobs(g, request.clamp_known, request.part_outputs())?;
+        // Templates in parallel; the engine splits each batch further.
+        let results: Vec<PartResults> = jobs
+            .par_iter()
+            .map(|j| {
+                let spn = self.spn(j.batch.template).ok_or_else(|| {
+                    ModelError::Mismatch(format!("no SPN for the {} template", j.batch.template))
+                })?;
+                evaluate_parts(spn, &j.batch)
+            })
+            .collect::<Result<_, _>>()?;
+        let pairs: Vec<_> = jobs.iter().zip(&results).collect();
+        inst.aggregate(self.num_classes, &pairs, request)
+    }
+
+    /// Serialises every template SPN.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = b"TPNT".to_vec();
+        out.push(1);
+        out.extend_from_slice(&(self.spns.len() as u32).to_le_bytes());
+        for s in &self.spns {
+            let b = s.to_bytes();
+            out.extend_from_slice(&(b.len() as u64).to_le_bytes());
+            out.extend_from_slice(&b);
+        }
+        out
+    }
+
+    /// Reads a model written by [`TopoNet::to_bytes`].
+    pub fn from_bytes(b: &[u8]) -> Result<Self, ModelError> {
+        if b.len() < 9 || &b[..4] != b"TPNT" || b[4] != 1 {
+            return Err(ModelError::Corrupt("not a TopoNet model (v1)".into()));
+        }
+        let n = u32::from_le_bytes([b[5], b[6], b[7], b[8]]) as usize;
+        let mut o = 9;
+        let mut spns = Vec::with_capacity(n.min(16));
+        for _ in 0..n {
+            let len = b
+                .get(o..o + 8)
+                .map(|x| u64::from_le_bytes(x.try_into().expect("8 bytes")) as usize)
+                .ok_or_else(|| ModelError::Corrupt("truncated".into()))?;
+            o += 8;
+            let body = b
+                .get(o..o.saturating_add(len))
+                .ok_or_else(|| ModelError::Corrupt("truncated".into()))?;
+            spns.push(TemplateSpn::from_bytes(body)?);
+            o += len;
+        }
+        if o != b.len() {
+            return Err(ModelError::Corrupt("trailing bytes".into()));
+        }
+        TopoNet::from_spns(spns)
+    }
+
+    /// Writes the model to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        Ok(std::fs::write(path, self.to_bytes())?)
+    }
+
+    /// Reads a model from `path`.
+    pub fn load(path: &Path) -> Result<Self, ModelError> {
+        TopoNet::from_bytes(&std::fs::read(path)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{Adjacency, NodeKind};
+    use crate::instantiate::Instantiation;
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use toponet_spn::Evidence;
+    use toponet_spn::logspace::log_sum_exp;
+
+    /// A random connected graph of `n` nodes with random evidence; node 0 a
+    /// placeholder when `placeholder`.
+    fn random_map(n: usize, c: usize, seed: u64, placeholder: bool) -> SemanticGraph {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut g = SemanticGraph::new(c);
+        for i in 0..n {
+            let lv: Vec<f64> = (0..c).map(|_| -3.0 * rng.random::<f64>() - 1.0).collect();
+            let ph = placeholder && i == 0;
+            let kind = if ph {
+                NodeKind::Placeholder
+            } else {
+                NodeKind::Place
+            };
+            g.add_node(
+                i as i64,
+                kind,
+                Some(rng.random_range(0..c as u32)),
+                (!ph).then_some(lv),
+            )
+            .unwrap();
+        }
+        for i in 1..n {
+            g.add_edge(i, rng.random_range(0..i)).unwrap();
+        }
+        for _ in 0..n / 2 {
+            let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
+            if a != b {
+                g.add_edge(a, b).unwrap();
+            }
+        }
+        g
+    }
+
+    fn trained_model(c: usize, seed: u64) -> TopoNet {
+        let maps: Vec<SemanticGraph> = (0..4).map(|i| random_map(12, c, seed + i, true)).collect();
+        let cfg = TopoNetConfig {
+            train_decompositions: 3,
+            train: TemplateTrainConfig {
+                em: toponet_spn::learn::EmConfig {
+                    iterations: 5,
+                    prior: 0.5,
+                },
+                seed,
+            },
+            ..TopoNetConfig::default()
+        };
+        TopoNet::train(&maps, &cfg).unwrap()
+    }
+
+    /// The instantiated SPN's value with every class clamped, per
+    /// decomposition: `log prod_k S_k(x_k, y_k)` (sum or max mode).
+    fn clamped_log(
+        model: &TopoNet,
+        g: &SemanticGraph,
+        parts: &[&crate::template::Part],
+        y: &[u32],
+        max: bool,
+    ) -> f64 {
+        let c = g.num_classes();
+        parts
+            .iter()
+            .map(|p| {
+                let spn = model.spn(p.template).unwrap();
+                let mut ev = Evidence::new(spn.network(), 1);
+                for (s, &n) in p.nodes.iter().enumerate() {
+                    let v = toponet_spn::VarId(s as u32);
+                    ev.set_soft(0, v, g.log_values(n)).unwrap();
+                    ev.set(0, v, y[n]).unwrap();
+                }
+                assert_eq!(g.log_values(p.nodes[0]).len(), c);
+                let r = if max {
+                    spn.network().log_max_values(&ev).unwrap()
+                } else {
+                    spn.network().log_values(&ev).unwrap()
+                };
+                r.get(0, 0)
+            })
+            .sum()
+    }
+
+    fn all_assignments(n: usize, c: usize) -> Vec<Vec<u32>> {
+        let total = c.pow(n as u32);
+        (0..total)
+            .map(|mut k| {
+                (0..n)
+                    .map(|_| {
+                        let v = (k % c) as u32;
+                        k /= c;
+                        v
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(12))]
+
+        /// Marginals, log P(x) and MPE of the instantiated SPN against brute
+        /// force enumeration of every class assignment (up to 8 nodes, 3
+        /// classes).
+        #[test]
+        fn map_inference_equals_brute_force_enumeration(n in 1usize..=8, seed in 0u64..1000, ndec in 1usize..6) {
+            let c = 3;
+            let model = trained_model(c, seed % 7);
+            let g = random_map(n, c, seed, seed % 2 == 0);
+            let decs = decompositions(&g, model.templates(), ndec, seed);
+            let inst = Instantiation::new(&decs).unwrap();
+            let r = model.infer(&g, &inst, InferenceRequest::ALL).unwrap();
+            let nd = decs.len();
+            let ys = all_assignments(n, c);
+            // joint[y] = log (1/N) sum_d prod_k S_k(x_k, y_k); max-product likewise with max.
+            let mut joint = Vec::with_capacity(ys.len());
+            let mut best = f64::NEG_INFINITY;
+            for y in &ys {
+                let mut per_d = Vec::with_capacity(nd);
+                for d in &decs {
+                    let parts: Vec<&crate::template::Part> = d.parts().iter().collect();
+                    per_d.push(clamped_log(&model, &g, &parts, y, false));
+                    best = best.max(clamped_log(&model, &g, &parts, y, true) - (nd as f64).ln());
+                }
+                joint.push(log_sum_exp(&per_d).unwrap() - (nd as f64).ln());
+            }
+            let lpx = log_sum_exp(&joint).unwrap();
+            prop_assert!((r.log_likelihood - lpx).abs() < 1e-6, "log P(x) {} vs {}", r.log_likelihood, lpx);
+            for i in 0..n {
+                for k in 0..c {
+                    let sel: Vec<f64> = ys.iter().zip(&joint).filter(|(y, _)| y[i] == k as u32).map(|(_, j)| *j).collect();
+                    let want = (log_sum_exp(&sel).unwrap() - lpx).exp();
+                    let got = r.marginal(i)[k];
+                    prop_assert!((got - want).abs() < 1e-6, "node {} class {}: {} vs {}", i, k, got, want);
+                }
+            }
+            let mpe = r.mpe.unwrap();
+            prop_assert!((mpe.log_value - best).abs() < 1e-6, "MPE {} vs {}", mpe.log_value, best);
+            // The assignment attains the optimum in its decomposition.
+            let parts: Vec<&crate::template::Part> = decs[mpe.decomposition].parts().iter().collect();
+            let at = clamped_log(&model, &g, &parts, &mpe.assignment, true) - (nd as f64).ln();
+            prop_assert!((at - best).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn clamping_known_classes_gives_point_marginals_and_a_lower_likelihood() {
+        let model = trained_model(3, 1);
+        let g = random_map(7, 3, 5, true);
+        let inst = model.instantiate(&g, 5, 2).unwrap();
+        let free = model.infer(&g, &inst, InferenceRequest::ALL).unwrap();
+        let req = InferenceRequest {
+            clamp_known: true,
+            ..InferenceRequest::ALL
+        };
+        let cl = model.infer(&g, &inst, req).unwrap();
+        assert!(cl.log_likelihood < free.log_likelihood);
+        for i in 0..g.len() {
+            let k = g.node(i).class.unwrap() as usize;
+            assert!((cl.marginal(i)[k] - 1.0).abs() < 1e-12);
+            assert_eq!(cl.mpe.as_ref().unwrap().assignment[i], k as u32);
+        }
+    }
+
+    #[test]
+    fn a_saved_model_loads_back_equal() {
+        let model = trained_model(3, 2);
+        let back = TopoNet::from_bytes(&model.to_bytes()).unwrap();
+        assert_eq!(back, model);
+        let mut b = model.to_bytes();
+        b.push(0);
+        assert!(TopoNet::from_bytes(&b).is_err());
+        assert!(TopoNet::from_bytes(&b[..20]).is_err());
+    }
+
+    #[test]
+    fn training_parts_come_in_both_orders() {
+        let g = random_map(10, 3, 3, false);
+        let cfg = TopoNetConfig {
+            train_decompositions: 2,
+            ..TopoNetConfig::default()
+        };
+        for (t, s) in training_samples(std::slice::from_ref(&g), &cfg) {
+            assert_eq!(s.len() % 2, 0);
+            for pair in s.chunks(2) {
+                let rev = t.reversed_slots();
+                for (slot, &r) in rev.iter().enumerate() {
+                    assert_eq!(pair[1].classes[slot], pair[0].classes[r]);
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,61 @@
+//! The place-worker's answer for one place: `log P(x | y = c)` per class
+//! (internal, key [`crate::keys::likelihood`]).
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{Internal, MessageKind};
+
+/// Most classes a model may have.
+pub const MAX_CLASSES: usize = 64;
+
+/// Per-class log-likelihoods of one place's observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub struct PlaceLikelihoods {
+    /// The place's node id.
+    pub place: u64,
+    /// The graph delta whose observation was evaluated.
+    pub graph_seq: u64,
+    /// Stamp (s) of that observation.
+    pub stamp: f64,
+    /// `log P(x | y = c)` in the model's class order; finite or `-inf`.
+    pub log_likelihoods: Vec<f64>,
+}
+
+impl PlaceLikelihoods {
+    /// A likelihood message.
+    pub fn new(place: u64, graph_seq: u64, stamp: f64, log_likelihoods: Vec<f64>) -> Self {
+        PlaceLikelihoods {
+            place,
+            graph_seq,
+            stamp,
+            log_likelihoods,
+        }
+    }
+}
+
+impl Internal for PlaceLikelihoods {
+    const KIND: MessageKind = MessageKind::PlaceLikelihoods;
+    fn validate(&self) -> Result<(), String> {
+        if !self.stamp.is_finite() {
+            return Err("stamp must be finite".into());
+        }
+        log_values("log_likelihoods", &self.log_likelihoods)?;
+        if !(2..=MAX_CLASSES).contains(&self.log_likelihoods.len()) {
+            return Err(format!(
+                "2..={MAX_CLASSES} classes, got {}",
+                self.log_likelihoods.len()
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `Err` if any value is NaN or `+inf` (a log-probability is at most finite).
+pub(crate) fn log_values(what: &str, values: &[f64]) -> Result<(), String> {
+    if values.iter().all(|v| !v.is_nan() && *v != f64::INFINITY) {
+        Ok(())
+    } else {
+        Err(format!("{what} must be finite or -inf"))
+    }
+}

@@ -1,0 +1,267 @@
+//! Round trips and strict decoding of every message.
+
+use proptest::prelude::*;
+use toponet_proto::*;
+
+fn polar() -> Vec<u8> {
+    (0..POLAR_CELLS).map(|i| (i % 3) as u8).collect()
+}
+
+fn delta() -> GraphDelta {
+    GraphDelta::new(
+        3,
+        10.5,
+        vec![
+            NodeRecord::new(1, NodeKind::Place, 0.0, 0.8, 10.5, Some(polar())),
+            NodeRecord::new(2, NodeKind::Placeholder, 0.8, 0.8, 10.5, None),
+        ],
+        vec![7],
+        vec![(1, 2)],
+    )
+}
+
+fn batch() -> PartBatch {
+    PartBatch::new(
+        9,
+        Name::new("pair").unwrap(),
+        2,
+        2,
+        vec![-1.0, -2.0, 0.0, f64::NEG_INFINITY],
+    )
+}
+
+fn results() -> PartResults {
+    PartResults::new(
+        9,
+        2,
+        2,
+        vec![-1.0],
+        vec![-1.5, -2.0, -1.2, -3.0],
+        vec![-1.7],
+        vec![0, 1],
+    )
+}
+
+fn reply() -> PolarReply {
+    PolarReply::new(
+        0.8,
+        1.6,
+        3.0,
+        polar(),
+        OccupancyPatch::new(-1.0, 0.0, 0.5, 2, vec![0, 1, 2, 1]),
+    )
+}
+
+fn round_trip<M: Internal + PartialEq + std::fmt::Debug>(m: &M) {
+    let bytes = encode(m);
+    assert_eq!(&decode::<M>(&bytes).unwrap(), m);
+    // Strictness: every frame shape that is not exactly the message fails.
+    let mut longer = bytes.clone();
+    longer.push(0);
+    assert_eq!(decode::<M>(&longer), Err(DecodeError::Trailing(1)));
+    for cut in 0..bytes.len() {
+        assert!(decode::<M>(&bytes[..cut]).is_err(), "cut at {cut}");
+    }
+    let mut version = bytes.clone();
+    version[0] = PROTOCOL_VERSION + 1;
+    assert!(matches!(
+        decode::<M>(&version),
+        Err(DecodeError::Version { .. })
+    ));
+    let mut kind = bytes.clone();
+    kind[1] ^= 0x40;
+    assert!(matches!(decode::<M>(&kind), Err(DecodeError::Kind { .. })));
+}
+
+#[test]
+fn every_internal_message_round_trips_strictly() {
+    round_trip(&PolarRequest::new(1.0, -2.0, 2.5, 7.0));
+    round_trip(&reply());
+    round_trip(&delta());
+    round_trip(&GraphSnapshot::new(3, 1.0, delta().nodes, vec![(1, 2)]));
+    round_trip(&PlaceLikelihoods::new(
+        1,
+        3,
+        2.0,
+        vec![-1.0, -2.0, f64::NEG_INFINITY],
+    ));
+    round_trip(&batch());
+    round_trip(&results());
+}
+
+#[test]
+fn a_frame_of_one_kind_is_not_another() {
+    let bytes = encode(&PartBatch::new(1, Name::new("pair").unwrap(), 2, 1, vec![]));
+    assert!(decode::<PartBatch>(&bytes).unwrap().is_empty());
+    assert!(matches!(
+        decode::<PartResults>(&bytes),
+        Err(DecodeError::Kind { .. })
+    ));
+}
+
+#[test]
+fn wrong_sizes_are_errors() {
+    let mut r = reply();
+    r.polar.pop();
+    assert!(matches!(
+        decode::<PolarReply>(&encode(&r)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut r = reply();
+    r.polar[5] = 3;
+    assert!(matches!(
+        decode::<PolarReply>(&encode(&r)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut r = reply();
+    r.patch.side = 3;
+    assert!(matches!(
+        decode::<PolarReply>(&encode(&r)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut b = batch();
+    b.log_values.push(0.0);
+    assert!(matches!(
+        decode::<PartBatch>(&encode(&b)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut b = batch();
+    b.log_values[0] = f64::NAN;
+    assert!(matches!(
+        decode::<PartBatch>(&encode(&b)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut r = results();
+    r.mpe_assignment[1] = 2;
+    assert!(matches!(
+        decode::<PartResults>(&encode(&r)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut r = results();
+    r.log_clamped.pop();
+    assert!(matches!(
+        decode::<PartResults>(&encode(&r)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut b = batch();
+    b.clamps = vec![0];
+    assert!(matches!(
+        decode::<PartBatch>(&encode(&b)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut d = delta();
+    d.nodes[1].polar = Some(polar());
+    assert!(matches!(
+        decode::<GraphDelta>(&encode(&d)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let mut d = delta();
+    d.edges = vec![(2, 1)];
+    assert!(matches!(
+        decode::<GraphDelta>(&encode(&d)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let s = GraphSnapshot::new(3, 1.0, delta().nodes, vec![(1, 5)]);
+    assert!(matches!(
+        decode::<GraphSnapshot>(&encode(&s)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let l = PlaceLikelihoods::new(1, 3, 2.0, vec![-1.0, f64::INFINITY]);
+    assert!(matches!(
+        decode::<PlaceLikelihoods>(&encode(&l)),
+        Err(DecodeError::Invalid(_))
+    ));
+}
+
+#[test]
+fn documented_json_examples_decode() {
+    let scan: ScanMessage = decode_json(include_bytes!("../src/examples/scan.json")).unwrap();
+    assert_eq!(scan.ranges[2], None);
+    decode_json::<PoseMessage>(include_bytes!("../src/examples/pose.json")).unwrap();
+    let node: NodeSemantics =
+        decode_json(include_bytes!("../src/examples/node_semantics.json")).unwrap();
+    assert_eq!(
+        (node.id, node.kind, node.mpe.as_str()),
+        (17, NodeKind::Place, "CR")
+    );
+    let n: Novelty = decode_json(include_bytes!("../src/examples/novelty.json")).unwrap();
+    assert_eq!(n.novel, Some(false));
+    let g: GraphView = decode_json(include_bytes!("../src/examples/graph.json")).unwrap();
+    assert_eq!(g.edges, vec![(1, 2)]);
+    decode_json::<Health>(include_bytes!("../src/examples/health.json")).unwrap();
+}
+
+#[test]
+fn public_json_is_validated() {
+    assert!(decode_json::<PoseMessage>(br#"{"stamp": 1, "x": 0, "y": 0, "theta": 0} x"#).is_err());
+    assert!(decode_json::<PoseMessage>(br#"{"stamp": 1, "x": 0, "y": 0}"#).is_err());
+    assert!(
+        decode_json::<PoseMessage>(br#"{"stamp": 1, "x": 1e300, "y": 0, "theta": 0}"#).is_err()
+    );
+    let bad =
+        br#"{"stamp": 0, "angle_min": 0, "angle_increment": 0.1, "range_max": 0, "ranges": [1.0]}"#;
+    assert!(decode_json::<ScanMessage>(bad).is_err());
+    let empty =
+        br#"{"stamp": 0, "angle_min": 0, "angle_increment": 0.1, "range_max": 5, "ranges": []}"#;
+    assert!(decode_json::<ScanMessage>(empty).is_err());
+    let node = NodeSemantics::new(
+        1,
+        NodeKind::Placeholder,
+        0.0,
+        0.0,
+        [("CR".to_string(), 0.4), ("DW".to_string(), 0.4)].into(),
+        "CR".into(),
+        None,
+        0.0,
+    );
+    assert!(
+        decode_json::<NodeSemantics>(&encode_json(&node)).is_err(),
+        "posterior sums to 0.8"
+    );
+    let mut node = node;
+    node.posterior = [("CR".into(), 1.0)].into();
+    let text = String::from_utf8(encode_json(&node)).unwrap();
+    assert!(
+        text.contains(r#""kind":"placeholder""#) && text.contains(r#""local":null"#),
+        "{text}"
+    );
+}
+
+fn any_frame() -> impl Strategy<Value = Vec<u8>> {
+    prop_oneof![
+        proptest::collection::vec(any::<u8>(), 0..64),
+        // Well-formed headers with random bodies reach the body decoder.
+        (1u8..=7, proptest::collection::vec(any::<u8>(), 0..256)).prop_map(|(k, mut b)| {
+            b.splice(0..0, [PROTOCOL_VERSION, k]);
+            b
+        }),
+        // Valid frames with bytes flipped.
+        (any::<usize>(), any::<u8>()).prop_map(|(i, x)| {
+            let mut b = encode(&delta());
+            let n = b.len();
+            b[i % n] ^= x | 1;
+            b
+        }),
+    ]
+}
+
+fn decodes_consistently<M: Internal + PartialEq + std::fmt::Debug>(bytes: &[u8]) {
+    if let Ok(m) = decode::<M>(bytes) {
+        assert_eq!(decode::<M>(&encode(&m)).as_ref(), Ok(&m));
+    }
+}
+
+proptest! {
+    #[test]
+    fn random_bytes_never_panic(bytes in any_frame()) {
+        decodes_consistently::<PolarRequest>(&bytes);
+        decodes_consistently::<PolarReply>(&bytes);
+        decodes_consistently::<GraphDelta>(&bytes);
+        decodes_consistently::<GraphSnapshot>(&bytes);
+        decodes_consistently::<PlaceLikelihoods>(&bytes);
+        decodes_consistently::<PartBatch>(&bytes);
+        decodes_consistently::<PartResults>(&bytes);
+        let _ = decode_json::<ScanMessage>(&bytes);
+        let _ = decode_json::<NodeSemantics>(&bytes);
+    }
+}

@@ -1,0 +1,393 @@
+//! The aggregator service: keeps N decompositions of a robot's growing
+//! graph, sends the parts whose results are not cached to the live
+//! template workers of each family, combines part results into exact
+//! posteriors, MPE labels and the map likelihood, and publishes them as
+//! JSON under `semantic/<robot>/...`, with a queryable answering
+//! `semantic/<robot>/**` from the latest state.
+//!
+//! # Layout
+//!
+//! - [`state`]: the map state, free of Zenoh: graph, decompositions,
+//!   part cache by content, and the step to public semantics.
+//! - [`dispatch`]: sharding part batches over live workers, with re-sends.
+//! - [`Config`] and [`run`]: the service loop.
+
+#![deny(missing_docs)]
+
+pub mod dispatch;
+pub mod state;
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use toponet_mapping::ClassSetup;
+use toponet_model::decompose::DEFAULT_DECOMPOSITIONS;
+use toponet_model::topo::TopoNet;
+use toponet_proto::{GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods, keys};
+use toponet_runtime::wire::read_binary;
+use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+use zenoh::query::{ConsolidationMode, Query};
+
+use crate::dispatch::Dispatcher;
+use crate::state::MapState;
+
+/// The service's name in health keys.
+pub const SERVICE: &str = "aggregator";
+
+/// Settings of the aggregator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Robot name.
+    pub robot: String,
+    /// Zenoh session (used by the binary).
+    pub session: SessionConfig,
+    /// The trained TopoNet file (read for its templates and classes only).
+    pub model: PathBuf,
+    /// Number of decompositions N.
+    pub decompositions: usize,
+    /// Seed of the decompositions.
+    pub seed: u64,
+    /// Timeout (ms) of one part batch on one worker before re-sending it.
+    pub batch_timeout_ms: u64,
+    /// Most parts per shard sent to one worker.
+    pub max_parts_per_shard: usize,
+    /// Novelty threshold on the per-place log-likelihood, if any.
+    pub novelty_threshold: Option<f64>,
+    /// Health report period (ms).
+    pub health_interval_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            robot: "r1".into(),
+            session: SessionConfig::default(),
+            model: PathBuf::from("toponet.model"),
+            decompositions: DEFAULT_DECOMPOSITIONS,
+            seed: 0,
+            batch_timeout_ms: 10_000,
+            max_parts_per_shard: 4096,
+            novelty_threshold: None,
+            health_interval_ms: 1000,
+        }
+    }
+}
+
+/// The latest public values, by key, as JSON.
+#[derive(Debug, Default)]
+struct Published {
+    values: BTreeMap<String, Vec<u8>>,
+}
+
+impl Published {
+    async fn answer(&self, q: Query) {
+        for (key, json) in &self.values {
+            let hit = zenoh::key_expr::KeyExpr::try_from(key.as_str())
+                .is_ok_and(|k| k.intersects(q.key_expr()));
+            if hit {
+                let _ = q
+                    .reply(key.clone(), json.clone())
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .await;
+            }
+        }
+        // Dropping the query sends the final reply.
+    }
+}
+
+/// Runs the aggregator on `session` until `shutdown` resolves.
+pub async fn run(
+    session: zenoh::Session,
+    config: Config,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), RuntimeError> {
+    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let model = TopoNet::load(&config.model).map_err(|e| {
+        RuntimeError::Config(format!("TopoNet model {}: {e}", config.model.display()))
+    })?;
+    let setup = ClassSetup::from_count(model.num_classes())
+        .map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed);
+    drop(model);
+    let health = Health::new(SERVICE, &session.zid().to_string());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health_task = tokio::spawn(toponet_runtime::serve_health(
+        session.clone(),
+        robot.clone(),
+        Name::new(SERVICE).expect("service name"),
+        health.clone(),
+        Duration::from_millis(config.health_interval_ms),
+        toponet_runtime::shutdown_of(stop_rx),
+    ));
+    let dispatcher = Dispatcher::start(
+        session.clone(),
+        health.clone(),
+        Duration::from_millis(config.batch_timeout_ms),
+        config.max_parts_per_shard,
+    )
+    .await?;
+    let deltas = session
+        .declare_subscriber(keys::graph_delta(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let likelihoods = session
+        .declare_subscriber(keys::likelihood_all(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let queryable = session
+        .declare_queryable(keys::semantic_all(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    tracing::info!(%robot, "aggregator up");
+    let mut published = Published::default();
+    let mut last: BTreeMap<u64, toponet_proto::NodeSemantics> = BTreeMap::new();
+    tokio::pin!(shutdown);
+    let mut dirty = false;
+    'outer: loop {
+        // Take one message (or wait), then whatever else is already queued.
+        tokio::select! {
+            s = deltas.recv_async() => {
+                let Ok(s) = s else { break };
+                dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
+            }
+            s = likelihoods.recv_async() => {
+                let Ok(s) = s else { break };
+                dirty |= on_likelihood(&mut state, &health, s.payload());
+            }
+            q = queryable.recv_async() => {
+                let Ok(q) = q else { break };
+                health.incr("queries");
+                published.answer(q).await;
+            }
+            () = &mut shutdown => break,
+        }
+        loop {
+            if let Ok(Some(s)) = deltas.try_recv() {
+                dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
+            } else if let Ok(Some(s)) = likelihoods.try_recv() {
+                dirty |= on_likelihood(&mut state, &health, s.payload());
+            } else {
+                break;
+            }
+        }
+        if !dirty {
+            continue;
+        }
+        dirty = false;
+        let plan = match state.plan() {
+            Ok(Some(p)) => p,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::error!("planning failed: {e}");
+                continue;
+            }
+        };
+        // Evaluate the uncached parts while still answering queries.
+        let requests = plan.requests.clone();
+        let evaluation = async {
+            let mut out = Vec::with_capacity(requests.len());
+            for r in &requests {
+                out.push(dispatcher.evaluate(r).await?);
+            }
+            Ok::<_, RuntimeError>(out)
+        };
+        tokio::pin!(evaluation);
+        let results = loop {
+            tokio::select! {
+                r = &mut evaluation => break r,
+                q = queryable.recv_async() => {
+                    let Ok(q) = q else { break 'outer };
+                    health.incr("queries");
+                    published.answer(q).await;
+                }
+                () = &mut shutdown => break 'outer,
+            }
+        };
+        let results = match results {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!("evaluation failed: {e}");
+                dirty = true;
+                continue;
+            }
+        };
+        let asked: usize = plan.requests.iter().map(|r| r.len()).sum();
+        health.add("parts_evaluated", asked as u64);
+        let inference = match state.complete(plan, &results) {
+            Ok(i) => i,
+            Err(e) => {
+                tracing::error!("aggregation failed: {e}");
+                continue;
+            }
+        };
+        health.incr("updates");
+        let stats = state.cache_stats();
+        health.add(
+            "cache_hits",
+            stats.hits.saturating_sub(health.counter("cache_hits")),
+        );
+        // Publish the nodes whose semantics changed, then novelty and graph.
+        for n in state.semantics(&inference) {
+            if last.get(&n.id) == Some(&n) {
+                continue;
+            }
+            let key = match n.kind {
+                NodeKind::Place => keys::semantic_place(&robot, n.id),
+                _ => keys::semantic_placeholder(&robot, n.id),
+            };
+            let other = match n.kind {
+                NodeKind::Place => keys::semantic_placeholder(&robot, n.id),
+                _ => keys::semantic_place(&robot, n.id),
+            };
+            if published.values.remove(&other).is_some() {
+                let _ = session.delete(other).await;
+            }
+            put(
+                &session,
+                &mut published,
+                key,
+                toponet_proto::encode_json(&n),
+            )
+            .await;
+            last.insert(n.id, n);
+        }
+        let novelty = state.novelty(&inference, config.novelty_threshold);
+        put(
+            &session,
+            &mut published,
+            keys::semantic_novelty(&robot),
+            toponet_proto::encode_json(&novelty),
+        )
+        .await;
+        put(
+            &session,
+            &mut published,
+            keys::semantic_graph(&robot),
+            toponet_proto::encode_json(&state.graph_view()),
+        )
+        .await;
+    }
+    let _ = stop_tx.send(true);
+    let _ = health_task.await;
+    Ok(())
+}
+
+async fn put(session: &zenoh::Session, published: &mut Published, key: String, json: Vec<u8>) {
+    if let Err(e) = session
+        .put(key.clone(), json.clone())
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
+        .await
+    {
+        tracing::warn!("put {key} failed: {e}");
+    }
+    published.values.insert(key, json);
+}
+
+async fn on_delta(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    payload: &zenoh::bytes::ZBytes,
+) -> bool {
+    let delta = match read_binary::<GraphDelta>(payload) {
+        Ok(d) => d,
+        Err(e) => {
+            health.reject("delta_decode", e);
+            return false;
+        }
+    };
+    health.incr("deltas");
+    if delta.seq <= state.seq() {
+        health.incr("deltas_duplicate");
+        return false;
+    }
+    if delta.seq == state.seq() + 1 {
+        match state.apply_delta(&delta) {
+            Ok(()) => return true,
+            Err(e) => health.reject("delta_invalid", e),
+        }
+    } else {
+        health.incr("delta_gaps");
+    }
+    // A gap or a delta that does not fit: start again from a snapshot.
+    match fetch_snapshot(session, robot).await {
+        Ok(s) => match state.reset(&s) {
+            Ok(()) => {
+                for l in fetch_likelihoods(session, robot).await {
+                    let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
+                }
+                true
+            }
+            Err(e) => {
+                health.reject("snapshot_invalid", e);
+                false
+            }
+        },
+        Err(e) => {
+            tracing::warn!("snapshot failed: {e}");
+            false
+        }
+    }
+}
+
+fn on_likelihood(state: &mut MapState, health: &Health, payload: &zenoh::bytes::ZBytes) -> bool {
+    match read_binary::<PlaceLikelihoods>(payload) {
+        Ok(l) => match state.set_likelihoods(l.place, l.log_likelihoods, l.stamp) {
+            Ok(()) => {
+                health.incr("likelihoods");
+                true
+            }
+            Err(e) => {
+                health.reject("likelihood_invalid", e);
+                false
+            }
+        },
+        Err(e) => {
+            health.reject("likelihood_decode", e);
+            false
+        }
+    }
+}
+
+async fn fetch_snapshot(session: &zenoh::Session, robot: &Name) -> Result<GraphSnapshot, String> {
+    let replies = session
+        .get(keys::graph_snapshot(robot))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+        .map_err(|e| e.to_string())?;
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            return read_binary::<GraphSnapshot>(s.payload()).map_err(|e| e.to_string());
+        }
+    }
+    Err("no snapshot".into())
+}
+
+async fn fetch_likelihoods(session: &zenoh::Session, robot: &Name) -> Vec<PlaceLikelihoods> {
+    let Ok(replies) = session
+        .get(keys::likelihood_all(robot))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result()
+            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
+        {
+            out.push(l);
+        }
+    }
+    out
+}

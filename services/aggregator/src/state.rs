@@ -1,0 +1,652 @@
+//! The aggregator's map state, free of Zenoh: the growing semantic graph,
+//! its N decompositions (extended, not redone, as the graph grows), a cache
+//! of part results by content, and the step from part results to the
+//! published per-node semantics.
+//!
+//! One update is [`MapState::plan`] (which parts are not cached, as one
+//! batch per template) then [`MapState::complete`] with their results. A
+//! part's cache key is its template and the exact bits of its nodes' place
+//! values, so a part is evaluated again only when its nodes or their
+//! likelihoods change, and the answer equals a from-scratch evaluation of
+//! the same decompositions.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use toponet_mapping::ClassSetup;
+use toponet_model::decompose::{Decomposition, decompose};
+use toponet_model::error::ModelError;
+use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
+use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob};
+use toponet_model::template::Template;
+use toponet_model::template_spn::{PartBatch, PartOutputs, PartResults};
+use toponet_proto::{
+    ClassDistribution, GraphDelta, GraphNode, GraphSnapshot, GraphView, NodeKind, NodeRecord,
+    NodeSemantics, Novelty,
+};
+
+/// What the aggregator knows of a node besides its place values.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NodeInfo {
+    /// Node id.
+    pub id: u64,
+    /// Place or placeholder.
+    pub kind: NodeKind,
+    /// Position (m).
+    pub x: f64,
+    /// Position (m).
+    pub y: f64,
+    /// Stamp (s) of its newest change or observation.
+    pub stamp: f64,
+    /// `log P(x | y = c)`, once the place-worker has sent it.
+    pub likelihoods: Option<Vec<f64>>,
+}
+
+/// A part's cached results.
+#[derive(Clone, Debug, PartialEq)]
+struct Cached {
+    log_value: f64,
+    clamped: Vec<f64>,
+    mpe_log_value: f64,
+    mpe: Vec<u32>,
+}
+
+type PartKey = (u8, Vec<u64>);
+
+/// The parts one update must evaluate, per template, and how to put the
+/// answers back together.
+#[derive(Debug)]
+pub struct Plan {
+    inst: Instantiation,
+    jobs: Vec<PartJob>,
+    keys: Vec<Vec<PartKey>>,
+    /// One batch per template of the parts not in the cache (possibly none).
+    pub requests: Vec<PartBatch>,
+    request_keys: Vec<Vec<PartKey>>,
+}
+
+/// Counters of cache use.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CacheStats {
+    /// Parts answered from the cache.
+    pub hits: u64,
+    /// Parts sent for evaluation.
+    pub misses: u64,
+}
+
+/// The aggregator's state for one robot.
+#[derive(Debug)]
+pub struct MapState {
+    setup: ClassSetup,
+    templates: Vec<Template>,
+    num_decompositions: usize,
+    seed: u64,
+    rngs: Vec<ChaCha8Rng>,
+    nodes: Vec<NodeInfo>,
+    index: HashMap<u64, usize>,
+    edges: Vec<(u64, u64)>,
+    graph: SemanticGraph,
+    decompositions: Vec<Decomposition>,
+    cache: HashMap<PartKey, Cached>,
+    pending: HashMap<u64, (Vec<f64>, f64)>,
+    seq: u64,
+    stamp: f64,
+    stats: CacheStats,
+}
+
+impl MapState {
+    /// An empty map over `setup`'s classes, decomposed `n` ways with
+    /// `templates` (largest first), reproducibly from `seed`.
+    pub fn new(setup: ClassSetup, templates: &[Template], n: usize, seed: u64) -> Self {
+        MapState {
+            setup,
+            templates: templates.to_vec(),
+            num_decompositions: n.max(1),
+            seed,
+            rngs: Vec::new(),
+            nodes: Vec::new(),
+            index: HashMap::new(),
+            edges: Vec::new(),
+            graph: SemanticGraph::new(setup.num_classes()),
+            decompositions: Vec::new(),
+            cache: HashMap::new(),
+            pending: HashMap::new(),
+            seq: 0,
+            stamp: 0.0,
+            stats: CacheStats::default(),
+        }
+    }
+
+    /// Last graph delta applied.
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// The nodes in arrival order (graph index order).
+    pub fn nodes(&self) -> &[NodeInfo] {
+        &self.nodes
+    }
+
+    /// The semantic graph the model sees.
+    pub fn graph(&self) -> &SemanticGraph {
+        &self.graph
+    }
+
+    /// The current decompositions.
+    pub fn decompositions(&self) -> &[Decomposition] {
+        &self.decompositions
+    }
+
+    /// Cache use so far.
+    pub fn cache_stats(&self) -> CacheStats {
+        self.stats
+    }
+
+    /// Applies the next delta (its `seq` must follow the last one): adds
+    /// nodes and edges, promotes placeholders, and extends every
+    /// decomposition over the new nodes.
+    pub fn apply_delta(&mut self, delta: &GraphDelta) -> Result<(), String> {
+        if delta.seq != self.seq + 1 {
+            return Err(format!("delta {} after {}", delta.seq, self.seq));
+        }
+        if !delta.removed.is_empty() {
+            return Err("node removal needs a snapshot".into());
+        }
+        self.apply(&delta.nodes, &delta.edges)?;
+        self.seq = delta.seq;
+        self.stamp = self.stamp.max(delta.stamp);
+        Ok(())
+    }
+
+    /// Replaces everything by a snapshot (after a gap); decompositions are
+    /// made afresh. Known likelihoods are kept.
+    pub fn reset(&mut self, snapshot: &GraphSnapshot) -> Result<(), String> {
+        let mut known: HashMap<u64, (Vec<f64>, f64)> = std::mem::take(&mut self.pending);
+        for n in &self.nodes {
+            if let Some(l) = &n.likelihoods {
+                known.insert(n.id, (l.clone(), n.stamp));
+            }
+        }
+        let fresh = MapState::new(
+            self.setup,
+            &self.templates,
+            self.num_decompositions,
+            self.seed,
+        );
+        let cache = std::mem::take(&mut self.cache);
+        let stats = self.stats;
+        *self = fresh;
+        self.cache = cache;
+        self.stats = stats;
+        self.pending = known;
+        self.apply(&snapshot.nodes, &snapshot.edges)?;
+        self.seq = snapshot.seq;
+        self.stamp = snapshot.stamp;
+        Ok(())
+    }
+
+    fn apply(&mut self, nodes: &[NodeRecord], edges: &[(u64, u64)]) -> Result<(), String> {
+        // Check before changing anything, so a bad message leaves no trace.
+        for &(a, b) in edges {
+            let known = |id: u64| self.index.contains_key(&id) || nodes.iter().any(|n| n.id == id);
+            if !(known(a) && known(b)) || a == b {
+                return Err(format!("edge ({a}, {b}) names an unknown node"));
+            }
+        }
+        let old = self.nodes.len();
+        for r in nodes {
+            match self.index.get(&r.id).copied() {
+                Some(i) => {
+                    let n = &mut self.nodes[i];
+                    n.kind = r.kind;
+                    n.x = r.x;
+                    n.y = r.y;
+                    n.stamp = n.stamp.max(r.stamp);
+                }
+                None => {
+                    let kind = match r.kind {
+                        NodeKind::Place => GraphKind::Place,
+                        _ => GraphKind::Placeholder,
+                    };
+                    let i = self
+                        .graph
+                        .add_node(r.id as i64, kind, None, None)
+                        .map_err(|e| e.to_string())?;
+                    self.index.insert(r.id, i);
+                    self.nodes.push(NodeInfo {
+                        id: r.id,
+                        kind: r.kind,
+                        x: r.x,
+                        y: r.y,
+                        stamp: r.stamp,
+                        likelihoods: None,
+                    });
+                }
+            }
+            if let Some((lv, stamp)) = self.pending.remove(&r.id) {
+                self.set_likelihoods(r.id, lv, stamp)?;
+            }
+        }
+        for &(a, b) in edges {
+            let (Some(&i), Some(&j)) = (self.index.get(&a), self.index.get(&b)) else {
+                return Err(format!("edge ({a}, {b}) names an unknown node"));
+            };
+            self.graph.add_edge(i, j).map_err(|e| e.to_string())?;
+            self.edges.push((a, b));
+        }
+        self.edges.sort_unstable();
+        self.edges.dedup();
+        self.redecompose(old).map_err(|e| e.to_string())
+    }
+
+    fn redecompose(&mut self, old: usize) -> Result<(), ModelError> {
+        if self.graph.nodes().is_empty() {
+            return Ok(());
+        }
+        if self.decompositions.is_empty() {
+            self.rngs = (0..self.num_decompositions)
+                .map(|d| ChaCha8Rng::seed_from_u64(self.seed.wrapping_add(d as u64)))
+                .collect();
+            self.decompositions = self
+                .rngs
+                .iter_mut()
+                .map(|rng| decompose(&self.graph, &self.templates, rng))
+                .collect();
+        } else if self.nodes.len() > old {
+            for (d, rng) in self.decompositions.iter_mut().zip(&mut self.rngs) {
+                *d = d.extend(&self.graph, &self.templates, rng)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Sets a place's likelihoods (kept for later if the node is not known yet).
+    pub fn set_likelihoods(&mut self, id: u64, lv: Vec<f64>, stamp: f64) -> Result<(), String> {
+        if lv.len() != self.setup.num_classes() {
+            return Err(format!(
+                "{} likelihoods for {} classes",
+                lv.len(),
+                self.setup.num_classes()
+            ));
+        }
+        let Some(&i) = self.index.get(&id) else {
+            self.pending.insert(id, (lv, stamp));
+            return Ok(());
+        };
+        self.graph
+            .set_log_values(i, Some(lv.clone()))
+            .map_err(|e| e.to_string())?;
+        let n = &mut self.nodes[i];
+        n.likelihoods = Some(lv);
+        n.stamp = n.stamp.max(stamp);
+        Ok(())
+    }
+
+    /// The parts of the current decompositions whose results are not cached.
+    pub fn plan(&self) -> Result<Option<Plan>, ModelError> {
+        if self.decompositions.is_empty() {
+            return Ok(None);
+        }
+        let inst = Instantiation::new(&self.decompositions)?;
+        let jobs = inst.jobs(&self.graph, false, PartOutputs::ALL)?;
+        let c = self.setup.num_classes();
+        let mut keys = Vec::with_capacity(jobs.len());
+        let mut requests = Vec::new();
+        let mut request_keys = Vec::new();
+        for job in &jobs {
+            let t = job.batch.template;
+            let per = t.size() * c;
+            let mut job_keys = Vec::with_capacity(job.part_ids.len());
+            let mut missing = PartBatch {
+                template: t,
+                num_classes: c as u32,
+                log_values: Vec::new(),
+                clamps: Vec::new(),
+                outputs: PartOutputs::ALL,
+            };
+            let mut missing_keys = Vec::new();
+            let mut asked: HashSet<PartKey> = HashSet::new();
+            for j in 0..job.part_ids.len() {
+                let values = &job.batch.log_values[j * per..(j + 1) * per];
+                let key = (
+                    t.code(),
+                    values.iter().map(|v| v.to_bits()).collect::<Vec<u64>>(),
+                );
+                if !self.cache.contains_key(&key) && asked.insert(key.clone()) {
+                    missing.log_values.extend_from_slice(values);
+                    missing_keys.push(key.clone());
+                }
+                job_keys.push(key);
+            }
+            if !missing_keys.is_empty() {
+                requests.push(missing);
+                request_keys.push(missing_keys);
+            }
+            keys.push(job_keys);
+        }
+        Ok(Some(Plan {
+            inst,
+            jobs,
+            keys,
+            requests,
+            request_keys,
+        }))
+    }
+
+    /// Finishes an update: caches `results` (one per `plan.requests`, in
+    /// order) and aggregates every part into the map-level answers.
+    pub fn complete(
+        &mut self,
+        plan: Plan,
+        results: &[PartResults],
+    ) -> Result<MapInference, ModelError> {
+        if results.len() != plan.requests.len() {
+            return Err(ModelError::Mismatch(format!(
+                "{} results for {} requests",
+                results.len(),
+                plan.requests.len()
+            )));
+        }
+        for ((req, keys), res) in plan.requests.iter().zip(&plan.request_keys).zip(results) {
+            let n = req.template.size();
+            let c = req.num_classes as usize;
+            let m = keys.len();
+            let fits = res.log_value.len() == m
+                && res.log_clamped.len() == m * n * c
+                && res.mpe_log_value.len() == m
+                && res.mpe_assignment.len() == m * n;
+            if !fits {
+                return Err(ModelError::Mismatch(format!(
+                    "results of a {} request do not fit it",
+                    req.template
+                )));
+            }
+            for (j, key) in keys.iter().enumerate() {
+                self.cache.insert(
+                    key.clone(),
+                    Cached {
+                        log_value: res.log_value[j],
+                        clamped: res.log_clamped[j * n * c..(j + 1) * n * c].to_vec(),
+                        mpe_log_value: res.mpe_log_value[j],
+                        mpe: res.mpe_assignment[j * n..(j + 1) * n].to_vec(),
+                    },
+                );
+            }
+            self.stats.misses += m as u64;
+        }
+        let mut full = Vec::with_capacity(plan.jobs.len());
+        for keys in &plan.keys {
+            let mut r = PartResults {
+                log_value: Vec::with_capacity(keys.len()),
+                log_clamped: Vec::new(),
+                mpe_log_value: Vec::with_capacity(keys.len()),
+                mpe_assignment: Vec::new(),
+            };
+            for key in keys {
+                let cached = self
+                    .cache
+                    .get(key)
+                    .ok_or_else(|| ModelError::Mismatch("a part has no result".into()))?;
+                r.log_value.push(cached.log_value);
+                r.log_clamped.extend_from_slice(&cached.clamped);
+                r.mpe_log_value.push(cached.mpe_log_value);
+                r.mpe_assignment.extend_from_slice(&cached.mpe);
+            }
+            full.push(r);
+        }
+        let total: u64 = plan.keys.iter().map(|k| k.len() as u64).sum();
+        let asked: u64 = plan.request_keys.iter().map(|k| k.len() as u64).sum();
+        self.stats.hits += total - asked;
+        // Keep only what the current decompositions use.
+        let used: HashSet<&PartKey> = plan.keys.iter().flatten().collect();
+        self.cache.retain(|k, _| used.contains(k));
+        let pairs: Vec<(&PartJob, &PartResults)> = plan.jobs.iter().zip(&full).collect();
+        plan.inst
+            .aggregate(self.setup.num_classes(), &pairs, InferenceRequest::ALL)
+    }
+
+    /// The public semantics of every node under `inference`.
+    pub fn semantics(&self, inference: &MapInference) -> Vec<NodeSemantics> {
+        let names = self.setup.classes();
+        let dist = |p: &[f64]| -> ClassDistribution {
+            names
+                .iter()
+                .zip(p)
+                .map(|(n, &v)| (n.to_string(), v))
+                .collect()
+        };
+        self.nodes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let posterior = dist(inference.marginal(i));
+                let mpe = inference
+                    .mpe
+                    .as_ref()
+                    .and_then(|m| m.assignment.get(i))
+                    .and_then(|&k| names.get(k as usize))
+                    .unwrap_or(&names[0])
+                    .to_string();
+                let local = n.likelihoods.as_ref().map(|lv| dist(&softmax(lv)));
+                NodeSemantics::new(n.id, n.kind, n.x, n.y, posterior, mpe, local, n.stamp)
+            })
+            .collect()
+    }
+
+    /// Novelty: `log P(x_explored)` of the map.
+    pub fn novelty(&self, inference: &MapInference, threshold: Option<f64>) -> Novelty {
+        let places = self
+            .nodes
+            .iter()
+            .filter(|n| n.likelihoods.is_some())
+            .count();
+        Novelty::new(
+            self.stamp_of_newest(),
+            inference.log_likelihood,
+            places as u64,
+            threshold,
+        )
+    }
+
+    /// The graph as published.
+    pub fn graph_view(&self) -> GraphView {
+        let nodes = self
+            .nodes
+            .iter()
+            .map(|n| GraphNode::new(n.id, n.kind, n.x, n.y))
+            .collect();
+        GraphView::new(self.stamp_of_newest(), nodes, self.edges.clone())
+    }
+
+    fn stamp_of_newest(&self) -> f64 {
+        self.nodes
+            .iter()
+            .map(|n| n.stamp)
+            .fold(self.stamp, f64::max)
+    }
+
+    /// Node ids by graph index.
+    pub fn ids(&self) -> BTreeMap<usize, u64> {
+        self.nodes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (i, n.id))
+            .collect()
+    }
+}
+
+/// `exp(lv - logsumexp(lv))`: the class posterior of a place under a uniform prior.
+pub fn softmax(lv: &[f64]) -> Vec<f64> {
+    let m = lv.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return vec![1.0 / lv.len().max(1) as f64; lv.len()];
+    }
+    let e: Vec<f64> = lv.iter().map(|v| (v - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.into_iter().map(|v| v / s).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+    use toponet_model::template_spn::{TemplateTrainConfig, evaluate_parts};
+    use toponet_model::topo::{TopoNet, TopoNetConfig};
+    use toponet_spn::learn::EmConfig;
+
+    /// A small TopoNet trained from a seed on a random labelled grid graph.
+    pub(crate) fn tiny_model(c: usize, seed: u64) -> TopoNet {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut g = SemanticGraph::new(c);
+        let side = 6;
+        for i in 0..side * side {
+            let class = (i / side * c / side) as u32;
+            let lv: Vec<f64> = (0..c)
+                .map(|k| if k as u32 == class { -1.0 } else { -3.0 } + rng.random_range(-0.5..0.5))
+                .collect();
+            g.add_node(i as i64, GraphKind::Place, Some(class), Some(lv))
+                .unwrap();
+        }
+        for i in 0..side {
+            for j in 0..side {
+                if i + 1 < side {
+                    g.add_edge(i * side + j, (i + 1) * side + j).unwrap();
+                }
+                if j + 1 < side {
+                    g.add_edge(i * side + j, i * side + j + 1).unwrap();
+                }
+            }
+        }
+        let cfg = TopoNetConfig {
+            train_decompositions: 3,
+            decompositions: 5,
+            train: TemplateTrainConfig {
+                em: EmConfig {
+                    iterations: 3,
+                    prior: 0.5,
+                },
+                seed,
+            },
+            ..TopoNetConfig::default()
+        };
+        TopoNet::train(&[g], &cfg).unwrap()
+    }
+
+    fn evaluate_locally(model: &TopoNet, plan: &Plan) -> Vec<PartResults> {
+        plan.requests
+            .iter()
+            .map(|b| evaluate_parts(model.spn(b.template).unwrap(), b).unwrap())
+            .collect()
+    }
+
+    /// A path that grows by one place (and a placeholder beside it) per delta.
+    fn delta(seq: u64) -> GraphDelta {
+        let place = 2 * seq - 1;
+        let ph = 2 * seq;
+        let mut edges = vec![(place, ph)];
+        if seq > 1 {
+            edges.push((place - 2, place));
+        }
+        GraphDelta::new(
+            seq,
+            seq as f64,
+            vec![
+                NodeRecord::new(
+                    place,
+                    NodeKind::Place,
+                    seq as f64,
+                    0.0,
+                    seq as f64,
+                    Some(vec![2; 1176]),
+                ),
+                NodeRecord::new(ph, NodeKind::Placeholder, seq as f64, 0.8, seq as f64, None),
+            ],
+            Vec::new(),
+            edges,
+        )
+    }
+
+    #[test]
+    fn incremental_updates_equal_a_from_scratch_evaluation() {
+        let setup = ClassSetup::Six;
+        let model = tiny_model(6, 3);
+        let mut state = MapState::new(setup, model.templates(), 8, 11);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut evaluated_total = 0u64;
+        for seq in 1..=12 {
+            state.apply_delta(&delta(seq)).unwrap();
+            let lv: Vec<f64> = (0..6).map(|_| rng.random_range(-6.0..-0.5)).collect();
+            state.set_likelihoods(2 * seq - 1, lv, seq as f64).unwrap();
+            let plan = state.plan().unwrap().unwrap();
+            evaluated_total += plan.requests.iter().map(|r| r.len() as u64).sum::<u64>();
+            let results = evaluate_locally(&model, &plan);
+            let online = state.complete(plan, &results).unwrap();
+            let inst = Instantiation::new(state.decompositions()).unwrap();
+            let scratch = model
+                .infer(state.graph(), &inst, InferenceRequest::ALL)
+                .unwrap();
+            assert!(
+                (online.log_likelihood - scratch.log_likelihood).abs() < 1e-9,
+                "step {seq}"
+            );
+            assert_eq!(online.marginals.len(), scratch.marginals.len());
+            for (a, b) in online.marginals.iter().zip(&scratch.marginals) {
+                assert!((a - b).abs() < 1e-9, "step {seq}: {a} vs {b}");
+            }
+            assert_eq!(
+                online.mpe.as_ref().map(|m| &m.assignment),
+                scratch.mpe.as_ref().map(|m| &m.assignment)
+            );
+            let sem = state.semantics(&online);
+            assert_eq!(sem.len(), 2 * seq as usize, "every node has a result");
+            for s in &sem {
+                assert!((s.posterior.values().sum::<f64>() - 1.0).abs() < 1e-9);
+                assert_eq!(s.local.is_some(), s.kind == NodeKind::Place);
+            }
+        }
+        let stats = state.cache_stats();
+        assert!(stats.hits > 0, "later updates reuse cached parts");
+        assert_eq!(stats.misses, evaluated_total);
+        // A likelihood change alone re-evaluates only the parts holding that node.
+        state.set_likelihoods(1, vec![-1.0; 6], 20.0).unwrap();
+        let plan = state.plan().unwrap().unwrap();
+        let asked: usize = plan.requests.iter().map(|r| r.len()).sum();
+        let containing: HashSet<Vec<usize>> = state
+            .decompositions()
+            .iter()
+            .flat_map(|d| {
+                d.parts()
+                    .iter()
+                    .filter(|p| p.nodes.contains(&0))
+                    .map(|p| p.nodes.clone())
+            })
+            .collect();
+        assert!(
+            asked <= containing.len(),
+            "{asked} parts asked, {} hold node 0",
+            containing.len()
+        );
+        assert!(asked > 0);
+    }
+
+    #[test]
+    fn bad_input_is_refused_without_harm() {
+        let model = tiny_model(6, 1);
+        let mut state = MapState::new(ClassSetup::Six, model.templates(), 4, 1);
+        assert!(state.apply_delta(&delta(2)).is_err(), "a gap");
+        state.apply_delta(&delta(1)).unwrap();
+        assert!(state.set_likelihoods(1, vec![0.0; 5], 0.0).is_err());
+        let mut bad = delta(2);
+        bad.edges.push((3, 99));
+        assert!(state.apply_delta(&bad).is_err());
+        // Likelihoods for a node not seen yet wait for it.
+        state.set_likelihoods(3, vec![-1.0; 6], 2.0).unwrap();
+        let mut s2 = MapState::new(ClassSetup::Six, model.templates(), 4, 1);
+        s2.apply_delta(&delta(1)).unwrap();
+        s2.set_likelihoods(3, vec![-1.0; 6], 2.0).unwrap();
+        s2.apply_delta(&delta(2)).unwrap();
+        assert!(s2.nodes()[2].likelihoods.is_some());
+        assert_eq!(softmax(&[0.0, 0.0]), vec![0.5, 0.5]);
+    }
+}

@@ -1,0 +1,209 @@
+//! The place-worker service: evaluates the local place model on each new
+//! place's polar grid and publishes its per-class log-likelihoods on
+//! `toponet/<robot>/likelihood/<place>` (the "local only" answer, and the
+//! place values of the TopoNet). A queryable on `toponet/<robot>/likelihood/*`
+//! serves every value computed, for late joiners.
+//!
+//! It follows the topo-mapper's deltas; on a gap in their numbering it
+//! reads a snapshot and evaluates whatever places it has not seen.
+//!
+//! # Layout
+//!
+//! - [`Config`]: what a deployment sets (TOML or flags).
+//! - [`run`]: the service loop.
+
+#![deny(missing_docs)]
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use toponet_mapping::PolarGrid;
+use toponet_model::PlaceModel;
+use toponet_proto::{
+    GraphDelta, GraphSnapshot, Name, NodeKind, NodeRecord, PlaceLikelihoods, keys,
+};
+use toponet_runtime::wire::read_binary;
+use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+use zenoh::query::ConsolidationMode;
+
+/// The service's name in health keys.
+pub const SERVICE: &str = "place-worker";
+
+/// Settings of the place-worker.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Robot name.
+    pub robot: String,
+    /// Zenoh session (used by the binary).
+    pub session: SessionConfig,
+    /// The trained place model file (`toponet place train`).
+    pub model: PathBuf,
+    /// Health report period (ms).
+    pub health_interval_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            robot: "r1".into(),
+            session: SessionConfig::default(),
+            model: PathBuf::from("place.model"),
+            health_interval_ms: 1000,
+        }
+    }
+}
+
+/// Runs the place-worker on `session` until `shutdown` resolves.
+pub async fn run(
+    session: zenoh::Session,
+    config: Config,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), RuntimeError> {
+    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let model = PlaceModel::load(&config.model).map_err(|e| {
+        RuntimeError::Config(format!("place model {}: {e}", config.model.display()))
+    })?;
+    let model = Arc::new(model);
+    let health = Health::new(SERVICE, &session.zid().to_string());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health_task = tokio::spawn(toponet_runtime::serve_health(
+        session.clone(),
+        robot.clone(),
+        Name::new(SERVICE).expect("service name"),
+        health.clone(),
+        Duration::from_millis(config.health_interval_ms),
+        toponet_runtime::shutdown_of(stop_rx),
+    ));
+    let deltas = session
+        .declare_subscriber(keys::graph_delta(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let served = session
+        .declare_queryable(keys::likelihood_all(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    tracing::info!(%robot, classes = model.setup().num_classes(), "place-worker up");
+    // Per place: the grid evaluated and the message published.
+    let mut done: BTreeMap<u64, (Vec<u8>, PlaceLikelihoods)> = BTreeMap::new();
+    let mut seq = 0u64;
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            s = deltas.recv_async() => {
+                let Ok(s) = s else { break };
+                let delta = match read_binary::<GraphDelta>(s.payload()) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        health.reject("delta_decode", e);
+                        continue;
+                    }
+                };
+                let (nodes, at) = if delta.seq == seq + 1 {
+                    (delta.nodes, delta.seq)
+                } else if delta.seq <= seq {
+                    health.incr("deltas_duplicate");
+                    continue;
+                } else {
+                    health.incr("delta_gaps");
+                    match snapshot(&session, &robot).await {
+                        Ok(s) => (s.nodes, s.seq.max(delta.seq)),
+                        Err(e) => {
+                            tracing::warn!("snapshot after a gap failed: {e}; using the delta alone");
+                            (delta.nodes, delta.seq)
+                        }
+                    }
+                };
+                seq = at;
+                let todo: Vec<NodeRecord> = nodes
+                    .into_iter()
+                    .filter(|n| n.kind == NodeKind::Place)
+                    .filter(|n| done.get(&n.id).is_none_or(|(g, _)| Some(g) != n.polar.as_ref()))
+                    .collect();
+                if todo.is_empty() {
+                    continue;
+                }
+                let m = Arc::clone(&model);
+                let grids: Vec<PolarGrid> = todo
+                    .iter()
+                    .filter_map(|n| n.polar.as_deref().and_then(PolarGrid::from_u8_slice))
+                    .collect();
+                if grids.len() != todo.len() {
+                    health.reject("polar_grid", "a place's grid has the wrong size");
+                    continue;
+                }
+                let values = tokio::task::spawn_blocking(move || {
+                    let refs: Vec<&PolarGrid> = grids.iter().collect();
+                    m.log_likelihoods(&refs)
+                })
+                .await;
+                let values = match values {
+                    Ok(Ok(v)) => v,
+                    Ok(Err(e)) => {
+                        health.reject("place_model", e);
+                        continue;
+                    }
+                    Err(e) => {
+                        health.reject("place_model_panic", e);
+                        continue;
+                    }
+                };
+                for (n, lv) in todo.into_iter().zip(values) {
+                    let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
+                    let key = keys::likelihood(&robot, n.id);
+                    if let Err(e) = session
+                        .put(key, toponet_proto::encode(&msg))
+                        .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                        .congestion_control(CongestionControl::Block)
+                        .await
+                    {
+                        tracing::warn!("likelihood put failed: {e}");
+                    }
+                    health.incr("places_evaluated");
+                    done.insert(n.id, (n.polar.unwrap_or_default(), msg));
+                }
+            }
+            q = served.recv_async() => {
+                let Ok(q) = q else { break };
+                health.incr("likelihood_queries");
+                for (id, (_, msg)) in &done {
+                    let key = keys::likelihood(&robot, *id);
+                    let ok = zenoh::key_expr::KeyExpr::try_from(key.as_str())
+                        .is_ok_and(|k| k.intersects(q.key_expr()));
+                    if ok {
+                        let _ = q
+                            .reply(key, toponet_proto::encode(msg))
+                            .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                            .await;
+                    }
+                }
+            }
+            () = &mut shutdown => break,
+        }
+    }
+    let _ = stop_tx.send(true);
+    let _ = health_task.await;
+    Ok(())
+}
+
+/// Reads the topo-mapper's snapshot.
+pub async fn snapshot(session: &zenoh::Session, robot: &Name) -> Result<GraphSnapshot, String> {
+    let replies = session
+        .get(keys::graph_snapshot(robot))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+        .map_err(|e| e.to_string())?;
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            return read_binary::<GraphSnapshot>(s.payload()).map_err(|e| e.to_string());
+        }
+    }
+    Err("no snapshot".into())
+}

@@ -1,0 +1,79 @@
+//! Flags every service binary has, and logging set-up.
+
+use std::path::PathBuf;
+
+use crate::SessionConfig;
+
+/// Common flags (flatten into a binary's clap arguments).
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct CommonArgs {
+    /// TOML configuration file; flags override its values.
+    #[arg(long, short = 'c', value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Robot name (the `<robot>` in every key).
+    #[arg(long)]
+    pub robot: Option<String>,
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Zenoh mode: peer (default) or client.
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// Turn multicast scouting on (off by default).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+}
+
+impl CommonArgs {
+    /// Applies the session flags over `session`.
+    pub fn apply(&self, session: &mut SessionConfig) {
+        if !self.listen.is_empty() {
+            session.listen = self.listen.clone();
+        }
+        if !self.connect.is_empty() {
+            session.connect = self.connect.clone();
+        }
+        if let Some(m) = &self.mode {
+            session.mode = m.clone();
+        }
+        if self.multicast_scouting {
+            session.multicast_scouting = true;
+        }
+    }
+}
+
+/// Logs to stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Resolves on Ctrl-C (or SIGTERM on Unix).
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}

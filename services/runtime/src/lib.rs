@@ -1,0 +1,58 @@
+//! What every TopoNet service shares: configuration files and flags, the
+//! Zenoh session, health reports, and the glue between Zenoh samples and
+//! the wire contract of `toponet-proto`.
+//!
+//! A service is `run(session, config, shutdown)` in its library and a thin
+//! binary around it; the session is handed in (as mini-redis hands in its
+//! listener) so one process can run every service on one session, or each
+//! on its own.
+//!
+//! # Layout
+//!
+//! - [`config`]: the session settings every service shares and TOML loading.
+//! - [`session`]: opening a peer session on explicit endpoints, multicast off.
+//! - [`health`]: counters, rejected-input counts, and the task that
+//!   publishes and serves them under `semantic/<robot>/health/<service>`.
+//! - [`wire`]: putting and reading proto messages on Zenoh, waiting for
+//!   matching subscribers or queryables before the first put.
+//! - [`cli`]: flags every binary has, and logging set-up.
+
+#![deny(missing_docs)]
+
+pub mod cli;
+pub mod config;
+pub mod health;
+pub mod session;
+pub mod wire;
+
+pub use config::{SessionConfig, load_toml};
+pub use health::{Health, serve_health};
+pub use session::open_session;
+pub use wire::shutdown_of;
+
+/// Errors of the runtime.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RuntimeError {
+    /// A Zenoh call failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// A configuration file or value is invalid.
+    #[error("config: {0}")]
+    Config(String),
+}
+
+impl RuntimeError {
+    /// Wraps a Zenoh error.
+    pub fn zenoh(e: impl std::fmt::Display) -> Self {
+        RuntimeError::Zenoh(e.to_string())
+    }
+}
+
+/// Seconds since the Unix epoch.
+pub fn wall_clock() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}

@@ -1,0 +1,133 @@
+//! Proto messages on Zenoh: one place that turns messages into payloads
+//! with the right encoding and congestion control, and samples back into
+//! messages; and waiting for the other side before the first put.
+
+use std::future::Future;
+
+use toponet_proto::{Internal, Public, decode, decode_json, encode, encode_json};
+use zenoh::bytes::Encoding;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+
+use crate::RuntimeError;
+
+/// Puts a public message as JSON (`application/json`).
+pub async fn put_json<M: Public>(
+    session: &zenoh::Session,
+    key: &str,
+    message: &M,
+    congestion: CongestionControl,
+) -> Result<(), RuntimeError> {
+    session
+        .put(key, encode_json(message))
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(congestion)
+        .await
+        .map_err(RuntimeError::zenoh)
+}
+
+/// Puts an internal message as a binary frame.
+pub async fn put_binary<M: Internal>(
+    session: &zenoh::Session,
+    key: &str,
+    message: &M,
+    congestion: CongestionControl,
+) -> Result<(), RuntimeError> {
+    session
+        .put(key, encode(message))
+        .encoding(Encoding::APPLICATION_OCTET_STREAM)
+        .congestion_control(congestion)
+        .await
+        .map_err(RuntimeError::zenoh)
+}
+
+/// Reads a public message from a payload.
+pub fn read_json<M: Public>(
+    payload: &zenoh::bytes::ZBytes,
+) -> Result<M, toponet_proto::DecodeError> {
+    decode_json(&payload.to_bytes())
+}
+
+/// Reads an internal message from a payload.
+pub fn read_binary<M: Internal>(
+    payload: &zenoh::bytes::ZBytes,
+) -> Result<M, toponet_proto::DecodeError> {
+    decode(&payload.to_bytes())
+}
+
+/// Waits until `publisher` has a matching subscriber (or `cancel` fires:
+/// then `false`). Declarations take time to travel; a put sent before they
+/// arrive is lost (DESIGN.md section 7).
+pub async fn wait_for_subscribers<'a>(
+    publisher: &Publisher<'a>,
+    cancel: impl Future<Output = ()>,
+) -> Result<bool, RuntimeError> {
+    let listener = publisher
+        .matching_listener()
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    if publisher
+        .matching_status()
+        .await
+        .map_err(RuntimeError::zenoh)?
+        .matching()
+    {
+        return Ok(true);
+    }
+    tokio::pin!(cancel);
+    loop {
+        tokio::select! {
+            status = listener.recv_async() => match status {
+                Ok(s) if s.matching() => return Ok(true),
+                Ok(_) => {}
+                Err(e) => return Err(RuntimeError::zenoh(e)),
+            },
+            () = &mut cancel => return Ok(false),
+        }
+    }
+}
+
+/// Waits until a queryable matching `key` exists (or `cancel` fires: then `false`).
+pub async fn wait_for_queryable(
+    session: &zenoh::Session,
+    key: &str,
+    cancel: impl Future<Output = ()>,
+) -> Result<bool, RuntimeError> {
+    let querier = session
+        .declare_querier(key.to_string())
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let listener = querier
+        .matching_listener()
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    if querier
+        .matching_status()
+        .await
+        .map_err(RuntimeError::zenoh)?
+        .matching()
+    {
+        return Ok(true);
+    }
+    tokio::pin!(cancel);
+    loop {
+        tokio::select! {
+            status = listener.recv_async() => match status {
+                Ok(s) if s.matching() => return Ok(true),
+                Ok(_) => {}
+                Err(e) => return Err(RuntimeError::zenoh(e)),
+            },
+            () = &mut cancel => return Ok(false),
+        }
+    }
+}
+
+/// A future that resolves once `rx` sees `true` (or its sender is gone):
+/// the shutdown signal services pass to their tasks.
+pub async fn shutdown_of(mut rx: tokio::sync::watch::Receiver<bool>) {
+    while !*rx.borrow_and_update() {
+        if rx.changed().await.is_err() {
+            return;
+        }
+    }
+}

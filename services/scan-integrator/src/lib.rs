@@ -1,0 +1,365 @@
+//! The scan-integrator service: subscribes to a robot's laser scans and
+//! poses, keeps the rolling occupancy grid around it, and answers
+//! polar-grid queries (`toponet/<robot>/polar`) with the polar grid seen
+//! from a point and a patch of the grid around it.
+//!
+//! A scan is integrated at the pose with the nearest stamp within
+//! `pose_tolerance_s`; a scan newer than every pose waits (bounded) for its
+//! pose. A query names the stamp it needs integrated, so the topo-mapper,
+//! which reacts to poses, gets the grid that includes the scan of that pose.
+//!
+//! # Layout
+//!
+//! - [`Config`]: what a deployment sets (TOML or flags).
+//! - [`run`]: the service loop.
+//! - `Integrator` (private): the pure pairing of scans with poses.
+
+#![deny(missing_docs)]
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use toponet_mapping::topo_growth::GridPatch;
+use toponet_mapping::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
+use toponet_proto::{
+    Name, OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys,
+};
+use toponet_runtime::wire::{read_binary, read_json};
+use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use zenoh::bytes::Encoding;
+use zenoh::query::Query;
+
+/// The service's name in health keys.
+pub const SERVICE: &str = "scan-integrator";
+
+/// Settings of the scan-integrator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Robot name.
+    pub robot: String,
+    /// Zenoh session (used by the binary).
+    pub session: SessionConfig,
+    /// The rolling grid.
+    pub grid: RollingGridConfig,
+    /// Largest |scan stamp - pose stamp| (s) for pairing.
+    pub pose_tolerance_s: f64,
+    /// Scans kept waiting for their pose.
+    pub max_pending_scans: usize,
+    /// Longest a polar query waits for its stamp (ms) before being answered anyway.
+    pub query_deadline_ms: u64,
+    /// Health report period (ms).
+    pub health_interval_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            robot: "r1".into(),
+            session: SessionConfig::default(),
+            grid: RollingGridConfig::default(),
+            pose_tolerance_s: 0.05,
+            max_pending_scans: 64,
+            query_deadline_ms: 1000,
+            health_interval_ms: 1000,
+        }
+    }
+}
+
+/// Pairs scans with poses and integrates them into the grid.
+struct Integrator {
+    grid: RollingGrid,
+    poses: VecDeque<PoseMessage>,
+    pending: VecDeque<ScanMessage>,
+    tolerance: f64,
+    max_pending: usize,
+    /// Stamp of the newest scan integrated.
+    integrated: f64,
+}
+
+/// What became of a scan.
+#[derive(Debug, PartialEq)]
+enum ScanFate {
+    Integrated,
+    Waiting,
+    NoPose,
+    Bad(String),
+}
+
+impl Integrator {
+    fn new(cfg: &Config) -> Result<Self, RuntimeError> {
+        Ok(Integrator {
+            grid: RollingGrid::new(cfg.grid).map_err(|e| RuntimeError::Config(e.to_string()))?,
+            poses: VecDeque::new(),
+            pending: VecDeque::new(),
+            tolerance: cfg.pose_tolerance_s,
+            max_pending: cfg.max_pending_scans,
+            integrated: f64::NEG_INFINITY,
+        })
+    }
+
+    /// Adds a pose; returns the fates of waiting scans it released.
+    fn pose(&mut self, p: PoseMessage) -> Vec<ScanFate> {
+        if self.poses.back().is_some_and(|last| p.stamp < last.stamp) {
+            // Out of order: keep the history sorted.
+            let at = self.poses.partition_point(|q| q.stamp <= p.stamp);
+            self.poses.insert(at, p);
+        } else {
+            self.poses.push_back(p);
+        }
+        while self.poses.len() > 256 {
+            self.poses.pop_front();
+        }
+        let waiting: Vec<ScanMessage> = self.pending.drain(..).collect();
+        let mut fates = Vec::new();
+        for s in waiting {
+            match self.scan(s) {
+                ScanFate::Waiting => {}
+                f => fates.push(f),
+            }
+        }
+        fates
+    }
+
+    fn scan(&mut self, s: ScanMessage) -> ScanFate {
+        let nearest = self
+            .poses
+            .iter()
+            .min_by(|a, b| {
+                (a.stamp - s.stamp)
+                    .abs()
+                    .total_cmp(&(b.stamp - s.stamp).abs())
+            })
+            .copied();
+        match nearest {
+            Some(p) if (p.stamp - s.stamp).abs() <= self.tolerance => {
+                let scan = LaserScan {
+                    angle_min: s.angle_min,
+                    angle_increment: s.angle_increment,
+                    ranges: s.ranges.iter().map(|r| r.unwrap_or(f32::NAN)).collect(),
+                    range_max: s.range_max,
+                    stamp: s.stamp,
+                };
+                match self.grid.integrate(&scan, Pose2::new(p.x, p.y, p.theta)) {
+                    Ok(_) => {
+                        self.integrated = self.integrated.max(s.stamp);
+                        ScanFate::Integrated
+                    }
+                    Err(e) => ScanFate::Bad(e.to_string()),
+                }
+            }
+            _ if self.poses.back().is_none_or(|p| p.stamp < s.stamp) => {
+                if self.pending.len() >= self.max_pending {
+                    self.pending.pop_front();
+                }
+                self.pending.push_back(s);
+                ScanFate::Waiting
+            }
+            _ => ScanFate::NoPose,
+        }
+    }
+
+    fn answer(&self, r: &PolarRequest) -> PolarReply {
+        let polar = self.grid.polar_grid(r.x, r.y).to_u8_vec();
+        let patch = GridPatch::from_map(&self.grid, r.x, r.y, r.patch_half_extent);
+        let (ox, oy) = patch.origin();
+        let cells = patch.cells().iter().map(|&c| c as u8).collect();
+        let stamp = if self.integrated.is_finite() {
+            self.integrated
+        } else {
+            0.0
+        };
+        PolarReply::new(
+            r.x,
+            r.y,
+            stamp,
+            polar,
+            OccupancyPatch::new(
+                ox,
+                oy,
+                self.grid.config().resolution,
+                patch.side() as u32,
+                cells,
+            ),
+        )
+    }
+}
+
+/// Runs the scan-integrator on `session` until `shutdown` resolves.
+pub async fn run(
+    session: zenoh::Session,
+    config: Config,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), RuntimeError> {
+    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let mut integrator = Integrator::new(&config)?;
+    let health = Health::new(SERVICE, &session.zid().to_string());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health_task = tokio::spawn(toponet_runtime::serve_health(
+        session.clone(),
+        robot.clone(),
+        Name::new(SERVICE).expect("service name"),
+        health.clone(),
+        Duration::from_millis(config.health_interval_ms),
+        toponet_runtime::shutdown_of(stop_rx),
+    ));
+    let scans = session
+        .declare_subscriber(keys::robot_scan(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let poses = session
+        .declare_subscriber(keys::robot_pose(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let polar_key = keys::polar(&robot);
+    let queryable = session
+        .declare_queryable(polar_key.clone())
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    tracing::info!(%robot, "scan-integrator up");
+    let deadline = Duration::from_millis(config.query_deadline_ms);
+    let mut waiting: Vec<(Query, PolarRequest, Instant)> = Vec::new();
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            s = poses.recv_async() => {
+                let Ok(s) = s else { break };
+                match read_json::<PoseMessage>(s.payload()) {
+                    Ok(p) => {
+                        health.incr("poses");
+                        for f in integrator.pose(p) {
+                            note(&health, f);
+                        }
+                    }
+                    Err(e) => health.reject("pose_decode", e),
+                }
+            }
+            s = scans.recv_async() => {
+                let Ok(s) = s else { break };
+                match read_json::<ScanMessage>(s.payload()) {
+                    Ok(m) => {
+                        health.incr("scans");
+                        let f = integrator.scan(m);
+                        note(&health, f);
+                    }
+                    Err(e) => health.reject("scan_decode", e),
+                }
+            }
+            q = queryable.recv_async() => {
+                let Ok(q) = q else { break };
+                let request = q.payload().map(read_binary::<PolarRequest>);
+                match request {
+                    Some(Ok(r)) => {
+                        health.incr("polar_queries");
+                        waiting.push((q, r, Instant::now()));
+                    }
+                    Some(Err(e)) => {
+                        health.reject("polar_request_decode", &e);
+                        let _ = q.reply_err(e.to_string()).await;
+                    }
+                    None => {
+                        health.reject("polar_request_empty", "query without payload");
+                        let _ = q.reply_err("a polar query needs a PolarRequest payload").await;
+                    }
+                }
+            }
+            _ = tick.tick() => {}
+            () = &mut shutdown => break,
+        }
+        // Answer every query whose stamp is integrated or whose deadline passed.
+        let mut i = 0;
+        while i < waiting.len() {
+            let (_, r, since) = &waiting[i];
+            if integrator.integrated >= r.min_stamp || since.elapsed() >= deadline {
+                let (q, r, _) = waiting.swap_remove(i);
+                if integrator.integrated < r.min_stamp {
+                    health.incr("polar_answered_late");
+                }
+                let reply = toponet_proto::encode(&integrator.answer(&r));
+                if let Err(e) = q
+                    .reply(polar_key.clone(), reply)
+                    .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                    .await
+                {
+                    tracing::warn!("polar reply failed: {e}");
+                }
+            } else {
+                i += 1;
+            }
+        }
+    }
+    let _ = stop_tx.send(true);
+    let _ = health_task.await;
+    Ok(())
+}
+
+fn note(health: &Health, fate: ScanFate) {
+    match fate {
+        ScanFate::Integrated => health.incr("scans_integrated"),
+        ScanFate::Waiting => {}
+        ScanFate::NoPose => health.reject("scan_without_pose", "no pose within tolerance"),
+        ScanFate::Bad(e) => health.reject("scan_invalid", e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use toponet_mapping::CellState;
+    use toponet_mapping::polar::OccupancyMap;
+
+    fn scan(stamp: f64) -> ScanMessage {
+        let n = 360;
+        ScanMessage::new(
+            stamp,
+            -std::f64::consts::PI,
+            std::f64::consts::TAU / n as f64,
+            10.0,
+            vec![Some(2.0); n],
+        )
+    }
+
+    #[test]
+    fn scans_pair_with_their_poses_and_wait_for_late_ones() {
+        let mut it = Integrator::new(&Config::default()).unwrap();
+        assert_eq!(it.scan(scan(1.0)), ScanFate::Waiting, "no pose yet");
+        let fates = it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0));
+        assert_eq!(fates, vec![ScanFate::Integrated]);
+        assert_eq!(it.integrated, 1.0);
+        it.pose(PoseMessage::new(2.0, 0.1, 0.0, 0.0));
+        assert_eq!(
+            it.scan(scan(1.5)),
+            ScanFate::NoPose,
+            "between poses, beyond tolerance"
+        );
+        assert_eq!(it.scan(scan(2.01)), ScanFate::Integrated);
+        let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0));
+        assert_eq!(reply.polar.len(), toponet_proto::POLAR_CELLS);
+        assert_eq!(reply.patch.side, 100);
+        // The ring of returns at 2 m: free inside, occupied on it.
+        let p = GridPatch::from_map(&it.grid, 0.0, 0.0, 2.5);
+        let at = |x: f64, y: f64| {
+            let (gx, gy) = p.world_to_grid(x, y);
+            p.state(gx.floor() as i64, gy.floor() as i64)
+        };
+        assert_eq!(at(1.0, 0.0), CellState::Free);
+        let ring = p
+            .cells()
+            .iter()
+            .enumerate()
+            .filter(|&(k, &c)| {
+                let (i, j) = ((k % p.side()) as f64, (k / p.side()) as f64);
+                let (x, y) = (
+                    p.origin().0 + (i + 0.5) * 0.02,
+                    p.origin().1 + (j + 0.5) * 0.02,
+                );
+                c == CellState::Occupied && (1.9..2.2).contains(&x.hypot(y))
+            })
+            .count();
+        assert!(ring > 200, "{ring} occupied cells on the ring");
+        assert_eq!(at(0.0, 2.4), CellState::Unknown, "behind the ring");
+    }
+}

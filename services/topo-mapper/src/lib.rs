@@ -1,0 +1,279 @@
+//! The topo-mapper service: grows the topological graph of a robot online
+//! from its poses and the occupancy the scan-integrator has seen, and
+//! publishes every change as a numbered [`GraphDelta`] on
+//! `toponet/<robot>/graph/delta`, with a [`GraphSnapshot`] queryable on
+//! `toponet/<robot>/graph/snapshot` for late joiners and gap repair.
+//!
+//! When a pose reaches a lattice point that is not a place yet, the mapper
+//! asks the scan-integrator (`toponet/<robot>/polar`) for the polar grid
+//! at the robot's position, stamped at least that pose, and a patch of the
+//! grid around it; the pure growth step (`toponet_mapping::topo_growth`)
+//! then decides the place, its edges and its placeholders.
+//!
+//! # Layout
+//!
+//! - [`Config`]: what a deployment sets (TOML or flags).
+//! - [`run`]: the service loop.
+//! - `Mapper` (private): growth state plus the polar grids of places, as messages.
+
+#![deny(missing_docs)]
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use toponet_mapping::CellState;
+use toponet_mapping::topo_growth::{GridPatch, GrownKind, GrowthConfig, TopoGrowth};
+use toponet_proto::{
+    GraphDelta, GraphSnapshot, Name, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage,
+    keys,
+};
+use toponet_runtime::wire::{read_binary, read_json, wait_for_queryable};
+use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+use zenoh::query::ConsolidationMode;
+
+/// The service's name in health keys.
+pub const SERVICE: &str = "topo-mapper";
+
+/// Settings of the topo-mapper.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Robot name.
+    pub robot: String,
+    /// Zenoh session (used by the binary).
+    pub session: SessionConfig,
+    /// Lattice and line-of-sight settings.
+    pub growth: GrowthConfig,
+    /// Half side (m) of the occupancy patch asked for around a new place.
+    pub patch_half_extent: f64,
+    /// Timeout (ms) of a polar query.
+    pub query_timeout_ms: u64,
+    /// Health report period (ms).
+    pub health_interval_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            robot: "r1".into(),
+            session: SessionConfig::default(),
+            growth: GrowthConfig::default(),
+            patch_half_extent: 2.0,
+            query_timeout_ms: 5000,
+            health_interval_ms: 1000,
+        }
+    }
+}
+
+/// Growth state and what has been published of it.
+struct Mapper {
+    growth: TopoGrowth,
+    polar: BTreeMap<u64, Vec<u8>>,
+    stamps: BTreeMap<u64, f64>,
+    seq: u64,
+    stamp: f64,
+}
+
+impl Mapper {
+    fn record(&self, id: u64) -> NodeRecord {
+        let n = self.growth.node(id).expect("a grown node");
+        let kind = match n.kind {
+            GrownKind::Place => NodeKind::Place,
+            GrownKind::Placeholder => NodeKind::Placeholder,
+        };
+        let polar = (kind == NodeKind::Place).then(|| self.polar[&id].clone());
+        NodeRecord::new(id, kind, n.x, n.y, self.stamps[&id], polar)
+    }
+
+    /// Applies a polar reply for a reached lattice point; `None` if growth refused it.
+    fn place(
+        &mut self,
+        p: toponet_mapping::topo_growth::LatticePoint,
+        pose: &PoseMessage,
+        reply: &PolarReply,
+    ) -> Result<GraphDelta, String> {
+        let cells = reply
+            .patch
+            .cells
+            .iter()
+            .map(|&c| CellState::from_u8(c))
+            .collect();
+        let patch = GridPatch::from_cells(
+            reply.patch.origin_x,
+            reply.patch.origin_y,
+            reply.patch.resolution,
+            reply.patch.side as usize,
+            cells,
+        )
+        .ok_or("malformed patch")?;
+        let d = self
+            .growth
+            .add_place(p, pose.x, pose.y, &patch)
+            .map_err(|e| e.to_string())?;
+        self.polar.insert(d.place, reply.polar.clone());
+        self.stamps.insert(d.place, pose.stamp);
+        for &ph in &d.placeholders {
+            self.stamps.insert(ph, pose.stamp);
+        }
+        self.seq += 1;
+        self.stamp = pose.stamp;
+        let mut nodes = vec![self.record(d.place)];
+        nodes.extend(d.placeholders.iter().map(|&id| self.record(id)));
+        Ok(GraphDelta::new(
+            self.seq,
+            pose.stamp,
+            nodes,
+            Vec::new(),
+            d.edges,
+        ))
+    }
+
+    fn snapshot(&self) -> GraphSnapshot {
+        let nodes = self
+            .growth
+            .nodes()
+            .keys()
+            .map(|&id| self.record(id))
+            .collect();
+        let edges = self.growth.edges().iter().copied().collect();
+        GraphSnapshot::new(self.seq, self.stamp, nodes, edges)
+    }
+}
+
+/// Runs the topo-mapper on `session` until `shutdown` resolves.
+pub async fn run(
+    session: zenoh::Session,
+    config: Config,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), RuntimeError> {
+    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let growth = TopoGrowth::new(config.growth).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let mut mapper = Mapper {
+        growth,
+        polar: BTreeMap::new(),
+        stamps: BTreeMap::new(),
+        seq: 0,
+        stamp: 0.0,
+    };
+    let health = Health::new(SERVICE, &session.zid().to_string());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let health_task = tokio::spawn(toponet_runtime::serve_health(
+        session.clone(),
+        robot.clone(),
+        Name::new(SERVICE).expect("service name"),
+        health.clone(),
+        Duration::from_millis(config.health_interval_ms),
+        toponet_runtime::shutdown_of(stop_rx.clone()),
+    ));
+    let poses = session
+        .declare_subscriber(keys::robot_pose(&robot))
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let snapshot_key = keys::graph_snapshot(&robot);
+    let snapshots = session
+        .declare_queryable(snapshot_key.clone())
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let deltas = session
+        .declare_publisher(keys::graph_delta(&robot))
+        .encoding(Encoding::APPLICATION_OCTET_STREAM)
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let polar_key = keys::polar(&robot);
+    tokio::pin!(shutdown);
+    tracing::info!(%robot, "topo-mapper up; waiting for the scan-integrator");
+    tokio::select! {
+        r = wait_for_queryable(&session, &polar_key, std::future::pending()) => { r?; }
+        () = &mut shutdown => return Ok(()),
+    }
+    loop {
+        tokio::select! {
+            s = poses.recv_async() => {
+                let Ok(s) = s else { break };
+                let pose = match read_json::<PoseMessage>(s.payload()) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        health.reject("pose_decode", e);
+                        continue;
+                    }
+                };
+                health.incr("poses");
+                let Some(p) = mapper.growth.reached(pose.x, pose.y) else { continue };
+                let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp);
+                let reply = tokio::select! {
+                    r = ask_polar(&session, &polar_key, &request, config.query_timeout_ms) => r,
+                    () = &mut shutdown => break,
+                };
+                let reply = match reply {
+                    Ok(r) => r,
+                    Err(e) => {
+                        health.reject("polar_reply", e);
+                        continue;
+                    }
+                };
+                match mapper.place(p, &pose, &reply) {
+                    Ok(delta) => {
+                        health.incr("places");
+                        health.add("placeholders", delta.nodes.len() as u64 - 1);
+                        if let Err(e) = deltas.put(toponet_proto::encode(&delta)).await {
+                            tracing::warn!("delta put failed: {e}");
+                        }
+                    }
+                    Err(e) => {
+                        health.incr("places_refused");
+                        tracing::debug!("lattice point {p:?} refused: {e}");
+                    }
+                }
+            }
+            q = snapshots.recv_async() => {
+                let Ok(q) = q else { break };
+                health.incr("snapshot_queries");
+                let bytes = toponet_proto::encode(&mapper.snapshot());
+                if let Err(e) = q
+                    .reply(snapshot_key.clone(), bytes)
+                    .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                    .await
+                {
+                    tracing::warn!("snapshot reply failed: {e}");
+                }
+            }
+            () = &mut shutdown => break,
+        }
+    }
+    let _ = stop_tx.send(true);
+    let _ = health_task.await;
+    Ok(())
+}
+
+async fn ask_polar(
+    session: &zenoh::Session,
+    key: &str,
+    request: &PolarRequest,
+    timeout_ms: u64,
+) -> Result<PolarReply, String> {
+    let replies = session
+        .get(key.to_string())
+        .payload(toponet_proto::encode(request))
+        .encoding(Encoding::APPLICATION_OCTET_STREAM)
+        .consolidation(ConsolidationMode::None)
+        .congestion_control(CongestionControl::Block)
+        .timeout(Duration::from_millis(timeout_ms))
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut last = "no reply".to_string();
+    while let Ok(reply) = replies.recv_async().await {
+        match reply.result() {
+            Ok(sample) => match read_binary::<PolarReply>(sample.payload()) {
+                Ok(r) => return Ok(r),
+                Err(e) => last = e.to_string(),
+            },
+            Err(e) => last = format!("error reply: {:?}", e.payload().to_bytes()),
+        }
+    }
+    Err(last)
+}

@@ -1,0 +1,61 @@
+//! Per-thread reuse of large `f64` work buffers.
+//!
+//! The place network's full activations are hundreds of MB per chunk; fresh
+//! `Vec`s of that size cost a page fault per 4 KiB every call (the kernel
+//! zeroes each page, then we zero or overwrite it again). Rayon's workers
+//! live as long as the pool, so handing buffers back to a thread-local free
+//! list makes the second and later calls fault-free. Buffers stay allocated
+//! for the life of the thread (bounded by [`MAX_KEPT`] per thread).
+
+use std::cell::RefCell;
+
+/// At most this many buffers are kept per thread.
+const MAX_KEPT: usize = 8;
+
+thread_local! {
+    static FREE: RefCell<Vec<Vec<f64>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A buffer of `len` elements whose contents are unspecified (stale data
+/// from an earlier use); the caller must write before reading.
+pub(crate) fn take(len: usize) -> Vec<f64> {
+    let mut v = FREE.with(|f| {
+        let mut f = f.borrow_mut();
+        // Best fit: the smallest buffer that is large enough, else the largest.
+        let fit = (0..f.len())
+            .filter(|&i| f[i].capacity() >= len)
+            .min_by_key(|&i| f[i].capacity())
+            .or_else(|| (0..f.len()).max_by_key(|&i| f[i].capacity()));
+        fit.map(|i| f.swap_remove(i)).unwrap_or_default()
+    });
+    if v.len() > len {
+        v.truncate(len);
+    } else {
+        v.resize(len, 0.0);
+    }
+    v
+}
+
+/// A buffer of `len` elements all equal to `x`.
+pub(crate) fn take_filled(len: usize, x: f64) -> Vec<f64> {
+    let mut v = take(len);
+    v.fill(x);
+    v
+}
+
+/// Returns a buffer to this thread's free list.
+pub(crate) fn give(v: Vec<f64>) {
+    if v.capacity() == 0 {
+        return;
+    }
+    FREE.with(|f| {
+        let mut f = f.borrow_mut();
+        if f.len() < MAX_KEPT {
+            f.push(v);
+        } else if let Some(i) = (0..f.len()).min_by_key(|&i| f[i].capacity())
+            && f[i].capacity() < v.capacity()
+        {
+            f[i] = v;
+        }
+    });
+}

@@ -1,0 +1,243 @@
+//! End to end: every service on loopback Zenoh sessions, a short COLD
+//! sequence replayed as a robot, and the published semantic map checked
+//! against the offline model on the same graph and likelihoods.
+
+use std::time::{Duration, Instant};
+
+use toponet_aggregator::state::MapState;
+use toponet_e2e::{
+    Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile, tiny_models,
+};
+use toponet_mapping::{
+    ClassSetup, Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory,
+};
+use toponet_model::template_spn::evaluate_parts;
+use toponet_model::topo::TopoNet;
+use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
+use toponet_runtime::wire::read_binary;
+use zenoh::query::ConsolidationMode;
+
+const DECOMPOSITIONS: usize = 8;
+const PLACES: usize = 10;
+
+struct Run {
+    deltas: Vec<GraphDelta>,
+    likelihoods: Vec<PlaceLikelihoods>,
+    collected: toponet_e2e::Collected,
+    latencies: Vec<f64>,
+}
+
+async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Result<(Run, TopoNet)> {
+    toponet_runtime::cli::init_tracing();
+    let dir = std::env::temp_dir().join(format!("toponet-e2e-{tag}-{}", std::process::id()));
+    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7)?;
+    let topo = TopoNet::load(&topo_model)?;
+    let templates: Vec<String> = topo
+        .templates()
+        .iter()
+        .map(|t| t.name().to_string())
+        .collect();
+    let mut pipeline = Pipeline::start(PipelineConfig {
+        robot: "r1".into(),
+        listen: format!("tcp/127.0.0.1:{}", free_port()),
+        place_model,
+        topo_model,
+        templates: templates.clone(),
+        workers_per_family: workers,
+        decompositions: DECOMPOSITIONS,
+        separate_sessions: true,
+    })
+    .await?;
+    let robot = pipeline.robot.clone();
+    let hub = pipeline.hub.clone();
+    let deltas = hub
+        .declare_subscriber(keys::graph_delta(&robot))
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (collector, _sub) = Collector::start(&hub, &robot).await?;
+
+    let data = Dataset::open_default()?;
+    let seq = data
+        .sequences_of_floor(4)
+        .next()
+        .expect("a floor-4 sequence");
+    let map = data.floor_map(4)?;
+    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+    let end = trajectory
+        .samples
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.visited_node.is_some())
+        .nth(PLACES)
+        .map(|(i, _)| i)
+        .unwrap_or(trajectory.samples.len());
+    let mut laser = LaserSimulator::new(LaserConfig::default())?;
+    let mut replayer = Replayer::new(&hub, &robot).await?;
+    for i in 0..end {
+        if kill_half_way && i == end / 2 {
+            for t in &templates {
+                pipeline.kill(&format!("worker-{t}-w0")).await?;
+            }
+        }
+        replayer.publish(&map, &mut laser, &trajectory, i).await?;
+        // Pace the robot (10x real time) so the pipeline sees a stream, not a burst.
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+
+    // Wait until the mapper's graph is whole in the published map.
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut recorded: Vec<GraphDelta> = Vec::new();
+    loop {
+        while let Ok(Some(s)) = deltas.try_recv() {
+            recorded.push(read_binary::<GraphDelta>(s.payload())?);
+        }
+        let likelihoods = fetch_likelihoods(&hub, &robot).await;
+        let c = collector.snapshot();
+        let nodes: std::collections::BTreeSet<u64> = recorded
+            .iter()
+            .flat_map(|d| d.nodes.iter().map(|n| n.id))
+            .collect();
+        let places: Vec<u64> = recorded
+            .iter()
+            .flat_map(|d| {
+                d.nodes
+                    .iter()
+                    .filter(|n| n.kind == NodeKind::Place)
+                    .map(|n| n.id)
+            })
+            .collect();
+        let complete = !nodes.is_empty()
+            && nodes.iter().all(|id| c.nodes.contains_key(id))
+            && places.iter().all(|id| {
+                c.nodes[id].local.is_some() && likelihoods.iter().any(|l| l.place == *id)
+            });
+        if complete {
+            let expected = offline(&topo, &recorded, &likelihoods);
+            let settled = expected
+                .iter()
+                .all(|e| c.nodes.get(&e.id).is_some_and(|n| close(n, e)));
+            if settled {
+                let latencies = latencies_ms(&c, &replayer.sent);
+                pipeline.stop().await?;
+                return Ok((
+                    Run {
+                        deltas: recorded,
+                        likelihoods,
+                        collected: c,
+                        latencies,
+                    },
+                    topo,
+                ));
+            }
+        }
+        anyhow::ensure!(
+            Instant::now() < give_up,
+            "the published map did not settle: {} nodes seen",
+            c.nodes.len()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn close(a: &toponet_proto::NodeSemantics, b: &toponet_proto::NodeSemantics) -> bool {
+    a.kind == b.kind
+        && a.mpe == b.mpe
+        && a.posterior.len() == b.posterior.len()
+        && a.posterior
+            .iter()
+            .zip(&b.posterior)
+            .all(|((ka, va), (kb, vb))| ka == kb && (va - vb).abs() < 1e-9)
+}
+
+/// The offline model on the same graph (the same deltas, so the same
+/// decompositions) and the same likelihoods, evaluated in this process.
+fn offline(
+    topo: &TopoNet,
+    deltas: &[GraphDelta],
+    likelihoods: &[PlaceLikelihoods],
+) -> Vec<toponet_proto::NodeSemantics> {
+    let mut state = MapState::new(ClassSetup::Six, topo.templates(), DECOMPOSITIONS, 0);
+    let mut sorted = deltas.to_vec();
+    sorted.sort_by_key(|d| d.seq);
+    for d in &sorted {
+        state.apply_delta(d).expect("recorded deltas apply");
+    }
+    for l in likelihoods {
+        state
+            .set_likelihoods(l.place, l.log_likelihoods.clone(), l.stamp)
+            .expect("likelihoods fit");
+    }
+    let plan = state.plan().expect("plan").expect("a graph");
+    let results: Vec<_> = plan
+        .requests
+        .iter()
+        .map(|b| evaluate_parts(topo.spn(b.template).expect("an SPN"), b).expect("evaluation"))
+        .collect();
+    let inference = state.complete(plan, &results).expect("aggregation");
+    state.semantics(&inference)
+}
+
+async fn fetch_likelihoods(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+) -> Vec<PlaceLikelihoods> {
+    let Ok(replies) = session
+        .get(keys::likelihood_all(robot))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result()
+            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
+        {
+            out.push(l);
+        }
+    }
+    out
+}
+
+fn check(run: &Run, topo: &TopoNet, what: &str) {
+    let expected = offline(topo, &run.deltas, &run.likelihoods);
+    assert!(
+        expected.len() >= PLACES,
+        "{what}: only {} nodes",
+        expected.len()
+    );
+    for e in &expected {
+        let got = run
+            .collected
+            .nodes
+            .get(&e.id)
+            .unwrap_or_else(|| panic!("{what}: node {} missing", e.id));
+        assert!(
+            close(got, e),
+            "{what}: node {} differs: {got:?} vs {e:?}",
+            e.id
+        );
+    }
+    let l = &run.latencies;
+    eprintln!(
+        "{what}: {} nodes, {} places; scan -> semantic latency p50 {:.1} ms, p99 {:.1} ms over {} places",
+        expected.len(),
+        run.likelihoods.len(),
+        quantile(l, 0.5),
+        quantile(l, 0.99),
+        l.len()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn published_posteriors_equal_the_offline_model() {
+    let (run, topo) = replay("one", 1, false).await.unwrap();
+    check(&run, &topo, "one worker per family");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_worker_killed_half_way_changes_nothing() {
+    let (run, topo) = replay("kill", 2, true).await.unwrap();
+    check(&run, &topo, "two workers per family, one killed");
+}
