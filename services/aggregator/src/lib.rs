@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use toponet_mapping::ClassSetup;
 use toponet_model::decompose::DEFAULT_DECOMPOSITIONS;
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods, keys};
+use toponet_proto::{GraphDelta, Name, NodeKind, PlaceLikelihoods, keys};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -62,6 +62,8 @@ pub struct Config {
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
+
+toponet_runtime::service_config!(Config);
 
 impl Default for Config {
     fn default() -> Self {
@@ -107,7 +109,7 @@ pub async fn run(
     config: Config,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let robot = toponet_runtime::config_name(config.robot.clone())?;
     let model = TopoNet::load(&config.model).map_err(|e| {
         RuntimeError::Config(format!("TopoNet model {}: {e}", config.model.display()))
     })?;
@@ -116,15 +118,13 @@ pub async fn run(
     let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed);
     drop(model);
     let health = Health::new(SERVICE, &session.zid().to_string());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health_task = tokio::spawn(toponet_runtime::serve_health(
-        session.clone(),
-        robot.clone(),
+    let health_task = toponet_runtime::HealthTask::spawn(
+        &session,
+        &robot,
         Name::new(SERVICE).expect("service name"),
-        health.clone(),
+        &health,
         Duration::from_millis(config.health_interval_ms),
-        toponet_runtime::shutdown_of(stop_rx),
-    ));
+    );
     let dispatcher = Dispatcher::start(
         session.clone(),
         health.clone(),
@@ -273,8 +273,7 @@ pub async fn run(
         )
         .await;
     }
-    let _ = stop_tx.send(true);
-    let _ = health_task.await;
+    health_task.stop().await;
     Ok(())
 }
 
@@ -318,7 +317,7 @@ async fn on_delta(
         health.incr("delta_gaps");
     }
     // A gap or a delta that does not fit: start again from a snapshot.
-    match fetch_snapshot(session, robot).await {
+    match toponet_runtime::wire::fetch_snapshot(session, robot).await {
         Ok(s) => match state.reset(&s) {
             Ok(()) => {
                 for l in fetch_likelihoods(session, robot).await {
@@ -355,21 +354,6 @@ fn on_likelihood(state: &mut MapState, health: &Health, payload: &zenoh::bytes::
             false
         }
     }
-}
-
-async fn fetch_snapshot(session: &zenoh::Session, robot: &Name) -> Result<GraphSnapshot, String> {
-    let replies = session
-        .get(keys::graph_snapshot(robot))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-        .map_err(|e| e.to_string())?;
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result() {
-            return read_binary::<GraphSnapshot>(s.payload()).map_err(|e| e.to_string());
-        }
-    }
-    Err("no snapshot".into())
 }
 
 async fn fetch_likelihoods(session: &zenoh::Session, robot: &Name) -> Vec<PlaceLikelihoods> {

@@ -23,14 +23,11 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use toponet_mapping::PolarGrid;
 use toponet_model::PlaceModel;
-use toponet_proto::{
-    GraphDelta, GraphSnapshot, Name, NodeKind, NodeRecord, PlaceLikelihoods, keys,
-};
+use toponet_proto::{GraphDelta, Name, NodeKind, NodeRecord, PlaceLikelihoods, keys};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
-use zenoh::query::ConsolidationMode;
 
 /// The service's name in health keys.
 pub const SERVICE: &str = "place-worker";
@@ -49,6 +46,8 @@ pub struct Config {
     pub health_interval_ms: u64,
 }
 
+toponet_runtime::service_config!(Config);
+
 impl Default for Config {
     fn default() -> Self {
         Config {
@@ -66,21 +65,19 @@ pub async fn run(
     config: Config,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let robot = toponet_runtime::config_name(config.robot.clone())?;
     let model = PlaceModel::load(&config.model).map_err(|e| {
         RuntimeError::Config(format!("place model {}: {e}", config.model.display()))
     })?;
     let model = Arc::new(model);
     let health = Health::new(SERVICE, &session.zid().to_string());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health_task = tokio::spawn(toponet_runtime::serve_health(
-        session.clone(),
-        robot.clone(),
+    let health_task = toponet_runtime::HealthTask::spawn(
+        &session,
+        &robot,
         Name::new(SERVICE).expect("service name"),
-        health.clone(),
+        &health,
         Duration::from_millis(config.health_interval_ms),
-        toponet_runtime::shutdown_of(stop_rx),
-    ));
+    );
     let deltas = session
         .declare_subscriber(keys::graph_delta(&robot))
         .await
@@ -112,7 +109,7 @@ pub async fn run(
                     continue;
                 } else {
                     health.incr("delta_gaps");
-                    match snapshot(&session, &robot).await {
+                    match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
                         Ok(s) => (s.nodes, s.seq.max(delta.seq)),
                         Err(e) => {
                             tracing::warn!("snapshot after a gap failed: {e}; using the delta alone");
@@ -187,23 +184,6 @@ pub async fn run(
             () = &mut shutdown => break,
         }
     }
-    let _ = stop_tx.send(true);
-    let _ = health_task.await;
+    health_task.stop().await;
     Ok(())
-}
-
-/// Reads the topo-mapper's snapshot.
-pub async fn snapshot(session: &zenoh::Session, robot: &Name) -> Result<GraphSnapshot, String> {
-    let replies = session
-        .get(keys::graph_snapshot(robot))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-        .map_err(|e| e.to_string())?;
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result() {
-            return read_binary::<GraphSnapshot>(s.payload()).map_err(|e| e.to_string());
-        }
-    }
-    Err("no snapshot".into())
 }

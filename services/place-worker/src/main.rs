@@ -2,7 +2,7 @@
 
 use clap::Parser;
 use toponet_place_worker::{Config, run};
-use toponet_runtime::cli::{CommonArgs, init_tracing, termination};
+use toponet_runtime::cli::{CommonArgs, serve};
 
 /// Evaluates the place model on each new place of toponet/<robot>/graph/delta
 /// and publishes toponet/<robot>/likelihood/<place>.
@@ -18,21 +18,16 @@ struct Args {
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    init_tracing();
     let args = Args::parse();
-    let mut config: Config = toponet_runtime::load_toml(args.common.config.as_deref())?;
-    args.common.apply(&mut config.session);
-    if let Some(r) = &args.common.robot {
-        config.robot = r.clone();
-    }
-    if let Some(m) = args.model {
-        config.model = m;
-    }
-    let session = toponet_runtime::open_session(&config.session).await?;
-    run(session.clone(), config, termination()).await?;
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    serve(
+        &args.common,
+        |config: &mut Config| {
+            if let Some(m) = args.model {
+                config.model = m;
+            }
+        },
+        run,
+    )
+    .await?;
     Ok(())
 }

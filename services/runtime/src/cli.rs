@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::SessionConfig;
+use crate::{RuntimeError, SessionConfig};
 
 /// Common flags (flatten into a binary's clap arguments).
 #[derive(Clone, Debug, Default, clap::Args)]
@@ -76,4 +76,52 @@ pub async fn termination() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
+}
+
+/// What the configuration of every service has: a robot name and a session.
+pub trait ServiceConfig: serde::de::DeserializeOwned + Default {
+    /// The robot name (the `<robot>` in every key).
+    fn robot_mut(&mut self) -> &mut String;
+    /// The Zenoh session settings.
+    fn session_mut(&mut self) -> &mut SessionConfig;
+}
+
+/// Implements [`ServiceConfig`] for a config struct with `robot` and `session` fields.
+#[macro_export]
+macro_rules! service_config {
+    ($t:ty) => {
+        impl $crate::cli::ServiceConfig for $t {
+            fn robot_mut(&mut self) -> &mut String {
+                &mut self.robot
+            }
+            fn session_mut(&mut self) -> &mut $crate::SessionConfig {
+                &mut self.session
+            }
+        }
+    };
+}
+
+/// The whole body of a service binary: logging, the TOML file, the common
+/// flags and then the service's own (`overrides`), the session, `run` until
+/// Ctrl-C or SIGTERM, and closing the session.
+pub async fn serve<C, F, Fut>(
+    common: &CommonArgs,
+    overrides: impl FnOnce(&mut C),
+    run: F,
+) -> Result<(), RuntimeError>
+where
+    C: ServiceConfig,
+    F: FnOnce(zenoh::Session, C, std::pin::Pin<Box<dyn Future<Output = ()> + Send>>) -> Fut,
+    Fut: Future<Output = Result<(), RuntimeError>>,
+{
+    init_tracing();
+    let mut config: C = crate::load_toml(common.config.as_deref())?;
+    common.apply(config.session_mut());
+    if let Some(r) = &common.robot {
+        *config.robot_mut() = r.clone();
+    }
+    overrides(&mut config);
+    let session = crate::open_session(config.session_mut()).await?;
+    run(session.clone(), config, Box::pin(termination())).await?;
+    session.close().await.map_err(RuntimeError::zenoh)
 }

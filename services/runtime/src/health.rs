@@ -134,6 +134,41 @@ pub async fn serve_health(
     Ok(())
 }
 
+/// A running [`serve_health`] task and the switch that stops it.
+pub struct HealthTask {
+    stop: tokio::sync::watch::Sender<bool>,
+    task: tokio::task::JoinHandle<Result<(), RuntimeError>>,
+}
+
+impl HealthTask {
+    /// Starts publishing and serving `health` under
+    /// `semantic/<robot>/health/<service>` every `interval`.
+    pub fn spawn(
+        session: &zenoh::Session,
+        robot: &Name,
+        service: Name,
+        health: &Health,
+        interval: Duration,
+    ) -> Self {
+        let (stop, rx) = tokio::sync::watch::channel(false);
+        let task = tokio::spawn(serve_health(
+            session.clone(),
+            robot.clone(),
+            service,
+            health.clone(),
+            interval,
+            crate::shutdown_of(rx),
+        ));
+        HealthTask { stop, task }
+    }
+
+    /// Stops the task and waits for it.
+    pub async fn stop(self) {
+        let _ = self.stop.send(true);
+        let _ = self.task.await;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

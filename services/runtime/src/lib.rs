@@ -26,7 +26,7 @@ pub mod session;
 pub mod wire;
 
 pub use config::{SessionConfig, load_toml};
-pub use health::{Health, serve_health};
+pub use health::{Health, HealthTask, serve_health};
 pub use session::open_session;
 pub use wire::shutdown_of;
 
@@ -55,4 +55,9 @@ pub fn wall_clock() -> f64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs_f64())
         .unwrap_or(0.0)
+}
+
+/// A key segment from a configured name (robot, worker), as a config error if invalid.
+pub fn config_name(s: impl Into<String>) -> Result<toponet_proto::Name, RuntimeError> {
+    toponet_proto::Name::new(s.into()).map_err(|e| RuntimeError::Config(e.to_string()))
 }

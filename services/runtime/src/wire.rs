@@ -66,25 +66,11 @@ pub async fn wait_for_subscribers<'a>(
         .matching_listener()
         .await
         .map_err(RuntimeError::zenoh)?;
-    if publisher
+    let now = publisher
         .matching_status()
         .await
-        .map_err(RuntimeError::zenoh)?
-        .matching()
-    {
-        return Ok(true);
-    }
-    tokio::pin!(cancel);
-    loop {
-        tokio::select! {
-            status = listener.recv_async() => match status {
-                Ok(s) if s.matching() => return Ok(true),
-                Ok(_) => {}
-                Err(e) => return Err(RuntimeError::zenoh(e)),
-            },
-            () = &mut cancel => return Ok(false),
-        }
-    }
+        .map_err(RuntimeError::zenoh)?;
+    until_matching(now.matching(), || listener.recv_async(), cancel).await
 }
 
 /// Waits until a queryable matching `key` exists (or `cancel` fires: then `false`).
@@ -101,18 +87,32 @@ pub async fn wait_for_queryable(
         .matching_listener()
         .await
         .map_err(RuntimeError::zenoh)?;
-    if querier
+    let now = querier
         .matching_status()
         .await
-        .map_err(RuntimeError::zenoh)?
-        .matching()
-    {
+        .map_err(RuntimeError::zenoh)?;
+    until_matching(now.matching(), || listener.recv_async(), cancel).await
+}
+
+/// The wait both of the above share: `true` as soon as a matching status
+/// arrives (or `already` is), `false` if `cancel` fires first.
+async fn until_matching<F, Fut, E>(
+    already: bool,
+    mut next: F,
+    cancel: impl Future<Output = ()>,
+) -> Result<bool, RuntimeError>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<zenoh::matching::MatchingStatus, E>>,
+    E: std::fmt::Display,
+{
+    if already {
         return Ok(true);
     }
     tokio::pin!(cancel);
     loop {
         tokio::select! {
-            status = listener.recv_async() => match status {
+            status = next() => match status {
                 Ok(s) if s.matching() => return Ok(true),
                 Ok(_) => {}
                 Err(e) => return Err(RuntimeError::zenoh(e)),
@@ -120,6 +120,27 @@ pub async fn wait_for_queryable(
             () = &mut cancel => return Ok(false),
         }
     }
+}
+
+/// Reads the topo-mapper's graph snapshot (`toponet/<robot>/graph/snapshot`):
+/// how a service that missed a delta catches up.
+pub async fn fetch_snapshot(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+) -> Result<toponet_proto::GraphSnapshot, String> {
+    let replies = session
+        .get(toponet_proto::keys::graph_snapshot(robot))
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(std::time::Duration::from_secs(5))
+        .await
+        .map_err(|e| e.to_string())?;
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            return read_binary::<toponet_proto::GraphSnapshot>(s.payload())
+                .map_err(|e| e.to_string());
+        }
+    }
+    Err("no snapshot".into())
 }
 
 /// A future that resolves once `rx` sees `true` (or its sender is gone):

@@ -1,7 +1,7 @@
 //! `toponet-scan-integrator`: the rolling occupancy grid of one robot as a service.
 
 use clap::Parser;
-use toponet_runtime::cli::{CommonArgs, init_tracing, termination};
+use toponet_runtime::cli::{CommonArgs, serve};
 use toponet_scan_integrator::{Config, run};
 
 /// Keeps the rolling occupancy grid of a robot from robot/<robot>/scan and
@@ -18,21 +18,16 @@ struct Args {
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    init_tracing();
     let args = Args::parse();
-    let mut config: Config = toponet_runtime::load_toml(args.common.config.as_deref())?;
-    args.common.apply(&mut config.session);
-    if let Some(r) = &args.common.robot {
-        config.robot = r.clone();
-    }
-    if let Some(t) = args.pose_tolerance {
-        config.pose_tolerance_s = t;
-    }
-    let session = toponet_runtime::open_session(&config.session).await?;
-    run(session.clone(), config, termination()).await?;
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    serve(
+        &args.common,
+        |config: &mut Config| {
+            if let Some(t) = args.pose_tolerance {
+                config.pose_tolerance_s = t;
+            }
+        },
+        run,
+    )
+    .await?;
     Ok(())
 }

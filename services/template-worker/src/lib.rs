@@ -50,6 +50,8 @@ pub struct Config {
     pub health_interval_ms: u64,
 }
 
+toponet_runtime::service_config!(Config);
+
 impl Default for Config {
     fn default() -> Self {
         Config {
@@ -114,7 +116,7 @@ pub async fn run(
     config: Config,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let robot = toponet_runtime::config_name(config.robot.clone())?;
     let template = Template::from_name(&config.template)
         .ok_or_else(|| RuntimeError::Config(format!("unknown template {:?}", config.template)))?;
     let model = TopoNet::load(&config.model).map_err(|e| {
@@ -137,16 +139,14 @@ pub async fn run(
     let worker = Name::new(worker).map_err(|e| RuntimeError::Config(e.to_string()))?;
     let family = Name::new(template.name()).expect("template names are key segments");
     let health = Health::new(&format!("{SERVICE}-{template}"), worker.as_str());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health_task = tokio::spawn(toponet_runtime::serve_health(
-        session.clone(),
-        robot,
+    let health_task = toponet_runtime::HealthTask::spawn(
+        &session,
+        &robot,
         Name::new(format!("{SERVICE}-{template}-{worker}"))
             .unwrap_or_else(|_| Name::new(format!("{SERVICE}-{template}")).expect("name")),
-        health.clone(),
+        &health,
         Duration::from_millis(config.health_interval_ms),
-        toponet_runtime::shutdown_of(stop_rx),
-    ));
+    );
     let key = keys::eval(&family, &worker);
     let queryable = session
         .declare_queryable(key.clone())
@@ -205,7 +205,6 @@ pub async fn run(
         }
     }
     drop(token);
-    let _ = stop_tx.send(true);
-    let _ = health_task.await;
+    health_task.stop().await;
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! `toponet-template-worker`: one instance of one template family.
 
 use clap::Parser;
-use toponet_runtime::cli::{CommonArgs, init_tracing, termination};
+use toponet_runtime::cli::{CommonArgs, serve};
 use toponet_template_worker::{Config, run};
 
 /// Answers part batches on toponet/eval/<template>/<worker> and announces
@@ -24,27 +24,22 @@ struct Args {
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    init_tracing();
     let args = Args::parse();
-    let mut config: Config = toponet_runtime::load_toml(args.common.config.as_deref())?;
-    args.common.apply(&mut config.session);
-    if let Some(r) = &args.common.robot {
-        config.robot = r.clone();
-    }
-    if let Some(t) = args.template {
-        config.template = t;
-    }
-    if let Some(w) = args.worker_id {
-        config.worker_id = Some(w);
-    }
-    if let Some(m) = args.model {
-        config.model = m;
-    }
-    let session = toponet_runtime::open_session(&config.session).await?;
-    run(session.clone(), config, termination()).await?;
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    serve(
+        &args.common,
+        |config: &mut Config| {
+            if let Some(t) = args.template {
+                config.template = t;
+            }
+            if let Some(w) = args.worker_id {
+                config.worker_id = Some(w);
+            }
+            if let Some(m) = args.model {
+                config.model = m;
+            }
+        },
+        run,
+    )
+    .await?;
     Ok(())
 }

@@ -56,6 +56,8 @@ pub struct Config {
     pub health_interval_ms: u64,
 }
 
+toponet_runtime::service_config!(Config);
+
 impl Default for Config {
     fn default() -> Self {
         Config {
@@ -150,7 +152,7 @@ pub async fn run(
     config: Config,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let robot = Name::new(config.robot.clone()).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    let robot = toponet_runtime::config_name(config.robot.clone())?;
     let growth = TopoGrowth::new(config.growth).map_err(|e| RuntimeError::Config(e.to_string()))?;
     let mut mapper = Mapper {
         growth,
@@ -160,15 +162,13 @@ pub async fn run(
         stamp: 0.0,
     };
     let health = Health::new(SERVICE, &session.zid().to_string());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let health_task = tokio::spawn(toponet_runtime::serve_health(
-        session.clone(),
-        robot.clone(),
+    let health_task = toponet_runtime::HealthTask::spawn(
+        &session,
+        &robot,
         Name::new(SERVICE).expect("service name"),
-        health.clone(),
+        &health,
         Duration::from_millis(config.health_interval_ms),
-        toponet_runtime::shutdown_of(stop_rx.clone()),
-    ));
+    );
     let poses = session
         .declare_subscriber(keys::robot_pose(&robot))
         .await
@@ -245,8 +245,7 @@ pub async fn run(
             () = &mut shutdown => break,
         }
     }
-    let _ = stop_tx.send(true);
-    let _ = health_task.await;
+    health_task.stop().await;
     Ok(())
 }
 
