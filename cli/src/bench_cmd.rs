@@ -15,7 +15,7 @@ use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, name_seed, semantic_graph};
 use crate::place_cmd::{
-    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, write_json,
+    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set, write_json,
 };
 use crate::places::{self, parse_split};
 
@@ -108,16 +108,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let mut floors = train.clone();
         floors.push(floor);
         let all = places::load(&data, &floors)?;
-        let mut grids = Vec::new();
-        let mut labels = Vec::new();
-        for sp in all.values().filter(|s| train.contains(&s.floor)) {
-            for (g, l) in sp.grids.iter().zip(sp.labels(setup)) {
-                if let Some(l) = l {
-                    grids.push(g);
-                    labels.push(l);
-                }
-            }
-        }
+        let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
         let (place, _) = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
         let graph_of = |n: &str| -> anyhow::Result<_> {

@@ -3,7 +3,6 @@
 //! placeholder classification (Table B) and novelty detection (AUC), with
 //! pictures like the paper's Fig. 6 and Fig. 7.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -26,9 +25,9 @@ use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_spn::learn::EmConfig;
 
 use crate::place_cmd::{
-    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, write_json,
+    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set, write_json,
 };
-use crate::places::{self, SequencePlaces, parse_split};
+use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
 
 /// The paper's figures (DESIGN.md section 6), as fractions.
@@ -168,26 +167,6 @@ pub fn semantic_graph(
     Ok(SemanticGraph::from_topo(&seq.topo, setup, &lv)?)
 }
 
-/// Training places (grids and class indices) of the given floors, in the
-/// order `toponet place eval` uses, so the cached place models are shared.
-fn training_set<'a>(
-    all: &'a BTreeMap<String, SequencePlaces>,
-    floors: &[u8],
-    setup: ClassSetup,
-) -> (Vec<&'a PolarGrid>, Vec<usize>) {
-    let mut grids = Vec::new();
-    let mut labels = Vec::new();
-    for sp in all.values().filter(|s| floors.contains(&s.floor)) {
-        for (g, l) in sp.grids.iter().zip(sp.labels(setup)) {
-            if let Some(l) = l {
-                grids.push(g);
-                labels.push(l);
-            }
-        }
-    }
-    (grids, labels)
-}
-
 fn graph_hash(h: &mut Sha256, g: &SemanticGraph) {
     h.update((g.len() as u64).to_le_bytes());
     for n in g.nodes() {
@@ -320,24 +299,11 @@ fn pct(m: &MeanStd) -> String {
 pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let data: Dataset = a.data.open()?;
-    let splits: Vec<(String, Vec<u8>, u8)> = a
-        .splits
-        .iter()
-        .map(|s| parse_split(s).map(|(tr, te)| (s.clone(), tr, te)))
-        .collect::<anyhow::Result<_>>()?;
-    let setups: Vec<ClassSetup> = a
-        .classes
-        .iter()
-        .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
-        .collect::<anyhow::Result<_>>()?;
-    let mut floors: Vec<u8> = splits
-        .iter()
-        .flat_map(|(_, tr, te)| tr.iter().copied().chain([*te]))
-        .collect();
-    floors.sort_unstable();
-    floors.dedup();
-    eprintln!("extracting polar grids of the places of floors {floors:?} ...");
-    let all = places::load(&data, &floors)?;
+    let Protocol {
+        splits,
+        setups,
+        places: all,
+    } = Protocol::load(&data, &a.splits, &a.classes)?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,
@@ -349,7 +315,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let nc = setup.num_classes();
         let pairs = swap_pairs(nc, paper_swap_count(nc), a.toponet.seed ^ nc as u64)?;
         let mut split_results: Vec<(String, Vec<u8>, u8, Vec<SeqResult>)> = Vec::new();
-        for (name, train, test) in &splits {
+        for Split { name, train, test } in &splits {
             let (grids, labels) = training_set(&all, train, setup);
             if grids.is_empty() {
                 bail!("split {name}: no labelled training places");

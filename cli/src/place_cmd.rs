@@ -16,7 +16,7 @@ use toponet_model::metrics::{Confusion, MeanStd, accuracy};
 use toponet_model::{PlaceModel, PlaceModelConfig, TrainConfig, UnknownCells};
 use toponet_spn::learn::AdamConfig;
 
-use crate::places::{self, SequencePlaces, parse_split};
+use crate::places::{self, Protocol, SequencePlaces, Split};
 use crate::render::{self, Canvas};
 
 /// The splits of the paper: train on three floors, test on the fourth.
@@ -196,7 +196,7 @@ fn parse_floors(s: &str) -> anyhow::Result<Vec<u8>> {
 }
 
 /// Training places (grids and class indices) of the given floors.
-fn training_set<'a>(
+pub fn training_set<'a>(
     all: &'a BTreeMap<String, SequencePlaces>,
     floors: &[u8],
     setup: ClassSetup,
@@ -357,30 +357,11 @@ struct SplitResult {
 pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let data = a.data.open()?;
-    let splits: Vec<(String, Vec<u8>, u8)> = a
-        .splits
-        .iter()
-        .map(|s| parse_split(s).map(|(tr, te)| (s.clone(), tr, te)))
-        .collect::<anyhow::Result<_>>()?;
-    let setups: Vec<ClassSetup> = a
-        .classes
-        .iter()
-        .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
-        .collect::<anyhow::Result<_>>()?;
-    let mut floors: Vec<u8> = splits
-        .iter()
-        .flat_map(|(_, tr, te)| tr.iter().copied().chain([*te]))
-        .collect();
-    floors.sort_unstable();
-    floors.dedup();
-    eprintln!("extracting polar grids of the places of floors {floors:?} ...");
-    let all = places::load(&data, &floors)?;
-    eprintln!(
-        "{} sequences, {} places, in {:.1} s",
-        all.len(),
-        all.values().map(|s| s.grids.len()).sum::<usize>(),
-        t0.elapsed().as_secs_f64()
-    );
+    let Protocol {
+        splits,
+        setups,
+        places: all,
+    } = Protocol::load(&data, &a.splits, &a.classes)?;
 
     let mut json_setups = Vec::new();
     println!();
@@ -394,7 +375,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
     for &setup in &setups {
         let mut results = Vec::new();
         let mut confusion = Confusion::new(setup.num_classes());
-        for (name, train, test) in &splits {
+        for Split { name, train, test } in &splits {
             let (grids, labels) = training_set(&all, train, setup);
             if grids.is_empty() {
                 bail!("split {name}: no labelled training places");

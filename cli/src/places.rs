@@ -89,3 +89,58 @@ pub fn load(data: &Dataset, floors: &[u8]) -> anyhow::Result<BTreeMap<String, Se
     }
     Ok(out)
 }
+
+/// One leave-one-floor-out split: its name (`456-7`), training floors, test floor.
+pub struct Split {
+    pub name: String,
+    pub train: Vec<u8>,
+    pub test: u8,
+}
+
+/// What every leave-one-floor-out command starts from: the parsed splits and
+/// class setups, and the places of every floor they touch.
+pub struct Protocol {
+    pub splits: Vec<Split>,
+    pub setups: Vec<ClassSetup>,
+    pub places: BTreeMap<String, SequencePlaces>,
+}
+
+impl Protocol {
+    /// Parses `splits` and `classes` and extracts the places of their floors.
+    pub fn load(data: &Dataset, splits: &[String], classes: &[usize]) -> anyhow::Result<Protocol> {
+        let t0 = std::time::Instant::now();
+        let splits: Vec<Split> = splits
+            .iter()
+            .map(|s| {
+                parse_split(s).map(|(train, test)| Split {
+                    name: s.clone(),
+                    train,
+                    test,
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let setups: Vec<ClassSetup> = classes
+            .iter()
+            .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
+            .collect::<anyhow::Result<_>>()?;
+        let mut floors: Vec<u8> = splits
+            .iter()
+            .flat_map(|s| s.train.iter().copied().chain([s.test]))
+            .collect();
+        floors.sort_unstable();
+        floors.dedup();
+        eprintln!("extracting polar grids of the places of floors {floors:?} ...");
+        let places = load(data, &floors)?;
+        eprintln!(
+            "{} sequences, {} places, in {:.1} s",
+            places.len(),
+            places.values().map(|s| s.grids.len()).sum::<usize>(),
+            t0.elapsed().as_secs_f64()
+        );
+        Ok(Protocol {
+            splits,
+            setups,
+            places,
+        })
+    }
+}
