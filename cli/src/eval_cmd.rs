@@ -16,7 +16,7 @@ use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
-use toponet_model::metrics::MeanStd;
+use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{paper_swap_count, per_node_score, roc, swap_pairs};
 use toponet_model::template::Template;
@@ -241,18 +241,7 @@ pub fn node_accuracy(g: &SemanticGraph, pred: &[usize], kind: NodeKind) -> Optio
 }
 
 fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
-    (0..g.len())
-        .map(|i| {
-            g.log_values(i)
-                .iter()
-                .enumerate()
-                .fold(
-                    (0, f64::NEG_INFINITY),
-                    |a, (k, &v)| if v > a.1 { (k, v) } else { a },
-                )
-                .0
-        })
-        .collect()
+    (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
 }
 
 /// Everything measured on one test sequence.

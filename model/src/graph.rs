@@ -249,6 +249,52 @@ fn check_values(lv: &[f64], c: usize, id: i64) -> Result<(), ModelError> {
     Ok(())
 }
 
+/// A random connected graph for tests: a random tree over `n` nodes plus
+/// `extra_edges` random chords, per-class log values uniform in
+/// `[offset - spread, offset]`, every node with a random known class, and
+/// placeholders (no observation) where `placeholder(i)`.
+#[cfg(test)]
+pub(crate) fn random_graph(
+    n: usize,
+    c: usize,
+    seed: u64,
+    (spread, offset): (f64, f64),
+    placeholder: impl Fn(usize) -> bool,
+    extra_edges: usize,
+) -> SemanticGraph {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut g = SemanticGraph::new(c);
+    for i in 0..n {
+        let lv: Vec<f64> = (0..c)
+            .map(|_| -spread * rng.random::<f64>() + offset)
+            .collect();
+        let ph = placeholder(i);
+        let kind = if ph {
+            NodeKind::Placeholder
+        } else {
+            NodeKind::Place
+        };
+        g.add_node(
+            i as i64,
+            kind,
+            Some(rng.random_range(0..c as u32)),
+            (!ph).then_some(lv),
+        )
+        .unwrap();
+    }
+    for i in 1..n {
+        g.add_edge(i, rng.random_range(0..i)).unwrap();
+    }
+    for _ in 0..extra_edges {
+        let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
+        if a != b {
+            g.add_edge(a, b).unwrap();
+        }
+    }
+    g
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -68,15 +68,7 @@ impl MapInference {
     pub fn argmax(&self) -> Vec<usize> {
         self.marginals
             .chunks(self.num_classes.max(1))
-            .map(|m| {
-                m.iter()
-                    .enumerate()
-                    .fold(
-                        (0, f64::NEG_INFINITY),
-                        |a, (k, &p)| if p > a.1 { (k, p) } else { a },
-                    )
-                    .0
-            })
+            .map(crate::metrics::argmax)
             .collect()
     }
 }

@@ -41,6 +41,18 @@ pub fn accuracy(predicted: &[usize], truth: &[Option<usize>]) -> Option<f64> {
     (n > 0).then(|| ok as f64 / n as f64)
 }
 
+/// Index of the largest value (the first on ties; NaN never wins; 0 for an
+/// empty or all-`-inf` row): the decision rule of every classifier here.
+pub fn argmax(row: &[f64]) -> usize {
+    let mut best = (0, f64::NEG_INFINITY);
+    for (k, &p) in row.iter().enumerate() {
+        if p > best.1 {
+            best = (k, p);
+        }
+    }
+    best.0
+}
+
 /// A confusion matrix: `counts[truth][predicted]`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Confusion {

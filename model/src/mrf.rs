@@ -74,15 +74,7 @@ impl BpResult {
     pub fn argmax(&self, num_classes: usize) -> Vec<usize> {
         self.marginals
             .chunks(num_classes.max(1))
-            .map(|m| {
-                m.iter()
-                    .enumerate()
-                    .fold(
-                        (0, f64::NEG_INFINITY),
-                        |a, (k, &p)| if p > a.1 { (k, p) } else { a },
-                    )
-                    .0
-            })
+            .map(crate::metrics::argmax)
             .collect()
     }
 }
@@ -306,35 +298,9 @@ mod tests {
     use rand::Rng;
     use toponet_spn::logspace::log_sum_exp;
 
+    /// A random tree plus `extra_edges` chords; every fourth node a placeholder.
     fn random_tree(n: usize, c: usize, seed: u64, extra_edges: usize) -> SemanticGraph {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut g = SemanticGraph::new(c);
-        for i in 0..n {
-            let ph = i % 4 == 3;
-            let lv: Vec<f64> = (0..c).map(|_| -4.0 * rng.random::<f64>() - 2.0).collect();
-            let kind = if ph {
-                NodeKind::Placeholder
-            } else {
-                NodeKind::Place
-            };
-            g.add_node(
-                i as i64,
-                kind,
-                Some(rng.random_range(0..c as u32)),
-                (!ph).then_some(lv),
-            )
-            .unwrap();
-        }
-        for i in 1..n {
-            g.add_edge(i, rng.random_range(0..i)).unwrap();
-        }
-        for _ in 0..extra_edges {
-            let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
-            if a != b {
-                g.add_edge(a, b).unwrap();
-            }
-        }
-        g
+        crate::graph::random_graph(n, c, seed, (4.0, -2.0), |i| i % 4 == 3, extra_edges)
     }
 
     fn random_mrf(c: usize, seed: u64) -> CooccurrenceMrf {

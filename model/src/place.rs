@@ -291,7 +291,7 @@ impl PlaceModel {
         Ok(self
             .log_likelihoods(grids)?
             .iter()
-            .map(|row| argmax(row))
+            .map(|row| crate::metrics::argmax(row))
             .collect())
     }
 
@@ -518,16 +518,6 @@ impl PlaceModel {
 
 const MAGIC: &[u8; 8] = b"TOPOPLC\0";
 const FORMAT_VERSION: u32 = 1;
-
-fn argmax(row: &[f64]) -> usize {
-    let mut best = 0;
-    for (i, &x) in row.iter().enumerate() {
-        if x > row[best] {
-            best = i;
-        }
-    }
-    best
-}
 
 fn build(
     setup: ClassSetup,

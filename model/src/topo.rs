@@ -278,45 +278,16 @@ impl TopoNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::{Adjacency, NodeKind};
+    use crate::graph::Adjacency;
     use crate::instantiate::Instantiation;
     use proptest::prelude::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
     use toponet_spn::Evidence;
     use toponet_spn::logspace::log_sum_exp;
 
     /// A random connected graph of `n` nodes with random evidence; node 0 a
     /// placeholder when `placeholder`.
     fn random_map(n: usize, c: usize, seed: u64, placeholder: bool) -> SemanticGraph {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut g = SemanticGraph::new(c);
-        for i in 0..n {
-            let lv: Vec<f64> = (0..c).map(|_| -3.0 * rng.random::<f64>() - 1.0).collect();
-            let ph = placeholder && i == 0;
-            let kind = if ph {
-                NodeKind::Placeholder
-            } else {
-                NodeKind::Place
-            };
-            g.add_node(
-                i as i64,
-                kind,
-                Some(rng.random_range(0..c as u32)),
-                (!ph).then_some(lv),
-            )
-            .unwrap();
-        }
-        for i in 1..n {
-            g.add_edge(i, rng.random_range(0..i)).unwrap();
-        }
-        for _ in 0..n / 2 {
-            let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
-            if a != b {
-                g.add_edge(a, b).unwrap();
-            }
-        }
-        g
+        crate::graph::random_graph(n, c, seed, (3.0, -1.0), |i| placeholder && i == 0, n / 2)
     }
 
     fn trained_model(c: usize, seed: u64) -> TopoNet {
