@@ -252,9 +252,9 @@ pub fn hard_em(
 }
 
 fn m_step(net: &mut Network, counts: &[f64], prior: f64) {
-    let blocks = net.blocks.clone();
-    let params = net.params_mut();
-    for b in &blocks {
+    // Disjoint field borrows: no copy of the structure per M-step.
+    let Network { blocks, params, .. } = net;
+    for b in blocks.iter() {
         let cols = b.inputs as usize;
         if b.num_params() == 0 {
             continue;
@@ -346,9 +346,9 @@ impl Adam {
         let scale = 1.0 / ev.len().max(1) as f64;
         let bc1 = 1.0 - c.beta1.powi(self.step as i32);
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
-        let blocks = net.blocks.clone();
-        let params = net.params_mut();
-        for b in &blocks {
+        // Disjoint field borrows: no copy of the structure per step.
+        let Network { blocks, params, .. } = net;
+        for b in blocks.iter() {
             let cols = b.inputs as usize;
             if b.num_params() == 0 {
                 continue;

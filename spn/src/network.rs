@@ -205,11 +205,6 @@ impl Network {
         Ok(())
     }
 
-    /// Mutable access to the parameters for learners in this crate.
-    pub(crate) fn params_mut(&mut self) -> &mut [f64] {
-        &mut self.params
-    }
-
     /// Builds a network from parts, validating everything (used by the loader).
     pub(crate) fn from_parts(
         vars: Vec<Variable>,

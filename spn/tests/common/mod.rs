@@ -34,11 +34,25 @@ pub fn dense_case(seed: u64, n: usize, arity: u32, roots: usize) -> Case {
         input_mixtures: r.random_range(0..=2),
     };
     let root = g.generate(&mut b, &leaves, roots, &mut r).unwrap();
+    hard_case(b, root, roots, &mut r, vars, arity)
+}
+
+/// Declares channels `0..roots` of `root` the outputs, builds, randomises
+/// the weights, and describes the hard variables `vars` of `arity`.
+fn hard_case(
+    mut b: NetworkBuilder,
+    root: BlockId,
+    roots: usize,
+    r: &mut ChaCha8Rng,
+    vars: Vec<VarId>,
+    arity: u32,
+) -> Case {
     for k in 0..roots {
         b.output(root, k as u32).unwrap();
     }
     let mut net = b.build().unwrap();
-    net.randomize(&mut r);
+    net.randomize(r);
+    let n = vars.len();
     Case {
         net,
         vars,
@@ -59,17 +73,7 @@ pub fn rat_case(seed: u64, n: usize, arity: u32, roots: usize) -> Case {
         leaves: r.random_range(1..=3),
     };
     let root = g.generate(&mut b, &vars, roots, &mut r).unwrap();
-    for k in 0..roots {
-        b.output(root, k as u32).unwrap();
-    }
-    let mut net = b.build().unwrap();
-    net.randomize(&mut r);
-    Case {
-        net,
-        vars,
-        arity: vec![arity; n],
-        soft: vec![false; n],
-    }
+    hard_case(b, root, roots, &mut r, vars, arity)
 }
 
 /// A random hand-built network over `n` variables of arity 2 or 3 (soft with
