@@ -52,7 +52,6 @@ impl Canvas {
         }
     }
 
-    #[allow(dead_code)] // used by the semantic-map pictures
     pub fn disk(&mut self, cx: i64, cy: i64, r: i64, c: Rgb<u8>) {
         for j in -r..=r {
             for i in -r..=r {

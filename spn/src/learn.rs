@@ -39,16 +39,7 @@ pub enum Objective {
 /// Objective value and parameter gradient `dF/dW` (linear weights) summed
 /// over the batch.
 pub fn gradient(net: &Network, ev: &Evidence, obj: &Objective) -> Result<(f64, Vec<f64>), Error> {
-    gradient_rows(net, ev, obj, None)
-}
-
-fn gradient_rows(
-    net: &Network,
-    ev: &Evidence,
-    obj: &Objective,
-    rows: Option<&[usize]>,
-) -> Result<(f64, Vec<f64>), Error> {
-    if !ev_matches(net, ev) {
+    if !ev.matches(net) {
         return Err(Error::Mismatch(
             "evidence was made for a different network".into(),
         ));
@@ -77,7 +68,6 @@ fn gradient_rows(
         }
         _ => {}
     }
-    let _ = rows;
     let len = ev.len();
     let chunk_list: Vec<(usize, usize)> = (0..len.div_ceil(DEFAULT_CHUNK))
         .map(|c| {
@@ -149,10 +139,6 @@ fn gradient_rows(
         }
     }
     Ok((total, grad))
-}
-
-fn ev_matches(net: &Network, ev: &Evidence) -> bool {
-    ev.num_vars() == net.vars.len()
 }
 
 /// Settings of EM.

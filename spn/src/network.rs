@@ -500,7 +500,7 @@ impl NetworkBuilder {
                 "a network needs at least one output".into(),
             ));
         }
-        validate(&self.vars, &self.blocks, &self.names)?;
+        validate(&self.blocks, &self.names)?;
         let mut params = vec![0.0; self.num_params];
         for b in &self.blocks {
             let n = b.num_params();
@@ -574,8 +574,7 @@ fn union_disjoint(a: &[u32], b: &[u32]) -> Option<Vec<u32>> {
 
 /// Completeness (children of a sum share one scope) and decomposability
 /// (children of a product have disjoint scopes); the error names the block.
-fn validate(vars: &[Variable], blocks: &[Block], names: &[String]) -> Result<(), Error> {
-    let _ = vars;
+fn validate(blocks: &[Block], names: &[String]) -> Result<(), Error> {
     let mut scopes: Vec<std::rc::Rc<Vec<u32>>> = Vec::with_capacity(blocks.len());
     for (i, b) in blocks.iter().enumerate() {
         let err = |reason: String| Error::Invalid {
