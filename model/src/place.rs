@@ -331,31 +331,33 @@ impl PlaceModel {
             samples.len().div_ceil(cfg.adam.batch_size.max(1)) * cfg.adam.epochs + gen_steps;
         let mut step = 0;
         if cfg.generative_iterations > 0 {
+            // Each class root's sub-network is disjoint from the others' (the
+            // shared indicator leaves have no parameters) and EM leaves rows
+            // it does not reach alone, so all rounds of one class can run
+            // back to back on evidence built once.
             let em = EmConfig {
-                iterations: 1,
+                iterations: cfg.generative_iterations,
                 prior: cfg.generative_prior,
             };
-            for it in 0..cfg.generative_iterations {
-                for class in 0..c {
-                    let g: Vec<&PolarGrid> = grids
-                        .iter()
-                        .zip(labels)
-                        .filter(|(_, l)| **l == class)
-                        .map(|(g, _)| *g)
-                        .collect();
-                    step += 1;
-                    if g.is_empty() {
-                        continue;
-                    }
-                    let ev = self.evidence(&g, &[])?;
-                    let ll = soft_em(&mut self.net, &ev, class, &em)?;
-                    progress(TrainProgress {
-                        epoch: it,
-                        step,
-                        total_steps,
-                        mean_log_posterior: ll.last().copied().unwrap_or(f64::NAN),
-                    });
+            for class in 0..c {
+                step += cfg.generative_iterations;
+                let g: Vec<&PolarGrid> = grids
+                    .iter()
+                    .zip(labels)
+                    .filter(|(_, l)| **l == class)
+                    .map(|(g, _)| *g)
+                    .collect();
+                if g.is_empty() {
+                    continue;
                 }
+                let ev = self.evidence(&g, &[])?;
+                let ll = soft_em(&mut self.net, &ev, class, &em)?;
+                progress(TrainProgress {
+                    epoch: 0,
+                    step,
+                    total_steps,
+                    mean_log_posterior: ll.last().copied().unwrap_or(f64::NAN),
+                });
             }
         }
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.adam.seed);
