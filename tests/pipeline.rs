@@ -5,12 +5,14 @@
 use std::time::{Duration, Instant};
 
 use toponet_aggregator::state::MapState;
+use toponet_e2e::score::{offline_graph, score_offline, score_online};
 use toponet_e2e::{
     Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile, tiny_models,
 };
 use toponet_mapping::{
     ClassSetup, Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory,
 };
+use toponet_model::PlaceModel;
 use toponet_model::template_spn::evaluate_parts;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
@@ -18,20 +20,30 @@ use toponet_runtime::wire::read_binary;
 use zenoh::query::ConsolidationMode;
 
 const DECOMPOSITIONS: usize = 8;
-const PLACES: usize = 10;
+/// Places of the floor-4 sequence replayed: enough that over 34 of the
+/// online places fall in a room of the 6-class setup, so one place is
+/// under 3 points of accuracy.
+const PLACES: usize = 50;
 
 struct Run {
+    graph: toponet_proto::GraphSnapshot,
     deltas: Vec<GraphDelta>,
     likelihoods: Vec<PlaceLikelihoods>,
     collected: toponet_e2e::Collected,
     latencies: Vec<f64>,
 }
 
-async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Result<(Run, TopoNet)> {
+struct Models {
+    place: PlaceModel,
+    topo: TopoNet,
+}
+
+async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Result<(Run, Models)> {
     toponet_runtime::cli::init_tracing();
     let dir = std::env::temp_dir().join(format!("toponet-e2e-{tag}-{}", std::process::id()));
     let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7)?;
     let topo = TopoNet::load(&topo_model)?;
+    let place = PlaceModel::load(&place_model)?;
     let templates: Vec<String> = topo
         .templates()
         .iter()
@@ -118,15 +130,19 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
                 .all(|e| c.nodes.get(&e.id).is_some_and(|n| close(n, e)));
             if settled {
                 let latencies = latencies_ms(&c, &replayer.sent);
+                let graph = toponet_runtime::wire::fetch_snapshot(&hub, &robot)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
                 pipeline.stop().await?;
                 return Ok((
                     Run {
+                        graph,
                         deltas: recorded,
                         likelihoods,
                         collected: c,
                         latencies,
                     },
-                    topo,
+                    Models { place, topo },
                 ));
             }
         }
@@ -200,8 +216,8 @@ async fn fetch_likelihoods(
     out
 }
 
-fn check(run: &Run, topo: &TopoNet, what: &str) {
-    let expected = offline(topo, &run.deltas, &run.likelihoods);
+fn check(run: &Run, models: &Models, what: &str) {
+    let expected = offline(&models.topo, &run.deltas, &run.likelihoods);
     assert!(
         expected.len() >= PLACES,
         "{what}: only {} nodes",
@@ -232,12 +248,34 @@ fn check(run: &Run, topo: &TopoNet, what: &str) {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn published_posteriors_equal_the_offline_model() {
-    let (run, topo) = replay("one", 1, false).await.unwrap();
-    check(&run, &topo, "one worker per family");
+    let (run, models) = replay("one", 1, false).await.unwrap();
+    check(&run, &models, "one worker per family");
+
+    // Online accuracy against the room outlines, beside the offline model
+    // on the same graph with grids raytraced in the floor map.
+    let data = Dataset::open_default().unwrap();
+    let (map, rooms) = (data.floor_map(4).unwrap(), data.rooms(4).unwrap());
+    let online = score_online(&run.graph, &run.collected, ClassSetup::Six, &rooms);
+    let g = offline_graph(&run.graph, &models.place, &map, &rooms).unwrap();
+    let offline = score_offline(&g, &models.topo, DECOMPOSITIONS, 0).unwrap();
+    eprintln!("online {online:?}\noffline {offline:?}");
+    assert!(online.scored_places > 34, "{online:?}");
+    for (what, on, off) in [
+        ("local", online.local, offline.local),
+        ("TopoNet places", online.places, offline.places),
+    ] {
+        let (on, off) = (on.unwrap(), off.unwrap());
+        assert!(
+            (on - off).abs() <= 0.03,
+            "{what}: online {:.1}% vs offline {:.1}%",
+            100.0 * on,
+            100.0 * off
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_worker_killed_half_way_changes_nothing() {
-    let (run, topo) = replay("kill", 2, true).await.unwrap();
-    check(&run, &topo, "two workers per family, one killed");
+    let (run, models) = replay("kill", 2, true).await.unwrap();
+    check(&run, &models, "two workers per family, one killed");
 }

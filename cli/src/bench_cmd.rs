@@ -110,7 +110,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let all = places::load(&data, &floors)?;
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
-        let (place, _) = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+        let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
         let graph_of = |n: &str| -> anyhow::Result<_> {
             let seq = data
                 .sequence(n)
@@ -122,7 +122,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             .filter(|s| train.contains(&s.floor))
             .map(|s| graph_of(&s.name))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let (toponet, _) = cached_toponet(&train_graphs, &cfg, &a.cache)?;
+        let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         let g = graph_of(&name)?;
         drop(train_graphs);

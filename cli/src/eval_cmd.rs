@@ -25,7 +25,8 @@ use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_spn::learn::EmConfig;
 
 use crate::place_cmd::{
-    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set, write_json,
+    CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set,
+    write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
@@ -189,7 +190,7 @@ pub fn cached_toponet(
     graphs: &[SemanticGraph],
     cfg: &TopoNetConfig,
     cache: &CacheArgs,
-) -> anyhow::Result<(TopoNet, bool)> {
+) -> anyhow::Result<Cached<TopoNet>> {
     let mut h = Sha256::new();
     h.update(b"toponet-v1");
     h.update(format!("{cfg:?}").as_bytes());
@@ -212,7 +213,13 @@ pub fn cached_toponet(
     let path = dir.join(format!("toponet-{key}.tpnt"));
     if !cache.no_cache && path.exists() {
         match TopoNet::load(&path) {
-            Ok(m) => return Ok((m, true)),
+            Ok(m) => {
+                return Ok(Cached {
+                    model: m,
+                    hit: true,
+                    path,
+                });
+            }
             Err(e) => eprintln!(
                 "warning: cached TopoNet {} unreadable ({e}); retraining",
                 path.display()
@@ -223,7 +230,11 @@ pub fn cached_toponet(
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     m.save(&path)
         .with_context(|| format!("caching the TopoNet at {}", path.display()))?;
-    Ok((m, false))
+    Ok(Cached {
+        model: m,
+        hit: false,
+        path,
+    })
 }
 
 /// Accuracy over the nodes of `kind` with a known class, if there are any.
@@ -240,7 +251,8 @@ pub fn node_accuracy(g: &SemanticGraph, pred: &[usize], kind: NodeKind) -> Optio
     (total > 0).then(|| right as f64 / total as f64)
 }
 
-fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
+/// The local model's answer: the argmax of each node's place values.
+pub fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
     (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
 }
 
@@ -310,8 +322,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 bail!("split {name}: no labelled training places");
             }
             let what = format!("{nc}cls {name} place");
-            let (place, cached) =
-                cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+            let Cached {
+                model: place,
+                hit: cached,
+                ..
+            } = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
             if cached {
                 eprintln!("{what}: using the cached place model");
             }
@@ -327,7 +342,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 .map(graph_of)
                 .collect::<anyhow::Result<_>>()?;
             let t_train = Instant::now();
-            let (toponet, cached) = cached_toponet(&train_graphs, &cfg, &a.cache)?;
+            let Cached {
+                model: toponet,
+                hit: cached,
+                ..
+            } = cached_toponet(&train_graphs, &cfg, &a.cache)?;
             eprintln!(
                 "{nc}cls {name}: TopoNet {} in {:.1} s",
                 if cached { "from the cache" } else { "trained" },

@@ -2,6 +2,7 @@
 //! the libraries; every figure it prints comes from `toponet-model`.
 
 mod bench_cmd;
+mod demo_cmd;
 mod eval_cmd;
 mod place_cmd;
 mod places;
@@ -25,6 +26,9 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Every service in one process on a loopback Zenoh session, a held-out
+    /// COLD-Stockholm sequence replayed as a robot, the online semantic map scored.
+    Demo(demo_cmd::DemoArgs),
     /// The local place model: one place's polar grid to room-class likelihoods.
     #[command(subcommand)]
     Place(PlaceCommand),
@@ -47,6 +51,7 @@ fn run() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,
         Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
+        Command::Demo(a) => demo_cmd::demo(&a)?,
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
     }

@@ -274,6 +274,15 @@ pub fn train_place_model(
 }
 
 /// Loads the cached model for this training set, or trains and caches it.
+/// A model from the cache, or trained and written to it.
+pub struct Cached<T> {
+    pub model: T,
+    /// Whether it was read from the cache (else trained now).
+    pub hit: bool,
+    /// Its file in the cache.
+    pub path: PathBuf,
+}
+
 pub fn cached_place_model(
     setup: ClassSetup,
     args: &PlaceModelArgs,
@@ -281,7 +290,7 @@ pub fn cached_place_model(
     grids: &[&PolarGrid],
     labels: &[usize],
     what: &str,
-) -> anyhow::Result<(PlaceModel, bool)> {
+) -> anyhow::Result<Cached<PlaceModel>> {
     let (mcfg, tcfg) = args.configs();
     let key = cache_key(
         "place-v1",
@@ -294,7 +303,13 @@ pub fn cached_place_model(
     let path = dir.join(format!("place-{key}.tplc"));
     if !cache.no_cache && path.exists() {
         match PlaceModel::load(&path) {
-            Ok(m) if m.setup() == setup => return Ok((m, true)),
+            Ok(m) if m.setup() == setup => {
+                return Ok(Cached {
+                    model: m,
+                    hit: true,
+                    path,
+                });
+            }
             Ok(_) => eprintln!(
                 "warning: cached model {} has another class setup; retraining",
                 path.display()
@@ -311,7 +326,11 @@ pub fn cached_place_model(
     model
         .save(&path)
         .with_context(|| format!("caching the model at {}", path.display()))?;
-    Ok((model, false))
+    Ok(Cached {
+        model,
+        hit: false,
+        path,
+    })
 }
 
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
@@ -381,8 +400,9 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
                 bail!("split {name}: no labelled training places");
             }
             let what = format!("{}cls {name} train", setup.num_classes());
-            let (model, cached) =
-                cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+            let Cached {
+                model, hit: cached, ..
+            } = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
             if cached {
                 eprintln!("{what}: using the cached model");
             }

@@ -47,8 +47,14 @@ impl CommonArgs {
 
 /// Logs to stderr, filtered by `RUST_LOG` (default `info`).
 pub fn init_tracing() {
+    init_tracing_or("info");
+}
+
+/// Logs to stderr, filtered by `RUST_LOG`, else by `default` (e.g. `warn`
+/// where a progress display owns the terminal).
+pub fn init_tracing_or(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

@@ -1,0 +1,449 @@
+//! `toponet demo`: the whole system in one process on a real sequence.
+//!
+//! Trains (or loads from the cache) a place model and a TopoNet on three
+//! floors, starts every service on a loopback Zenoh session, drives a
+//! robot through a held-out COLD-Stockholm sequence (simulated laser scans
+//! along its trajectory in the real floor map, published on the robot's
+//! input keys), and scores the semantic map the services publish against
+//! the ground-truth room outlines, beside the offline model on the same
+//! sequence's COLD map.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+use toponet_embedded::score::{Scores, offline_graph, score_offline, score_online, truth_at};
+use toponet_embedded::{
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, latencies_ms, quantile,
+};
+use toponet_mapping::{
+    ClassSetup, Dataset, LaserConfig, LaserSimulator, RoomOutlines, TrajectoryConfig,
+    plan_trajectory,
+};
+use toponet_model::graph::SemanticGraph;
+use toponet_proto::{GraphSnapshot, NodeKind};
+
+use crate::eval_cmd::{TopoNetArgs, cached_toponet, semantic_graph};
+use crate::place_cmd::{
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set, write_json,
+};
+use crate::places::{Protocol, Split};
+use crate::render_map::{self, DrawNode};
+
+/// `toponet demo`: every service in one process, a real sequence replayed.
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    #[command(flatten)]
+    pub model: PlaceModelArgs,
+    #[command(flatten)]
+    pub toponet: TopoNetArgs,
+    #[command(flatten)]
+    pub cache: CacheArgs,
+    /// Class setup: 6 or 10 classes.
+    #[arg(long, default_value_t = 6)]
+    pub classes: usize,
+    /// Train on these floors, replay a sequence of the last one (TRAIN-TEST).
+    #[arg(long, default_value = "456-7")]
+    pub split: String,
+    /// The sequence to replay (default: the first of the test floor by name).
+    #[arg(long, value_name = "NAME")]
+    pub sequence: Option<String>,
+    /// Robot name (the `<robot>` of every key).
+    #[arg(long, default_value = "r1")]
+    pub robot: String,
+    /// Endpoint the demo's Zenoh session listens on (any Zenoh client connects here).
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    pub listen: String,
+    /// Replay speed, in multiples of real time (the robot walks at 0.5 m/s).
+    #[arg(long, default_value_t = 10.0)]
+    pub speed: f64,
+    /// Template workers per template family.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Give every service its own Zenoh session (each listening on a free
+    /// loopback port) instead of sharing the demo's one session.
+    #[arg(long)]
+    pub separate_sessions: bool,
+    /// Seconds to wait for the map to settle after the replay.
+    #[arg(long, default_value_t = 120)]
+    pub settle_timeout: u64,
+    /// Directory for the semantic map picture.
+    #[arg(long, value_name = "DIR", default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Also write every figure as JSON (accuracies as fractions).
+    #[arg(long, value_name = "PATH")]
+    pub json: Option<PathBuf>,
+    /// Stay up after the replay, answering `semantic/**`, until Ctrl-C.
+    #[arg(long)]
+    pub linger: bool,
+}
+
+fn pct(x: Option<f64>) -> String {
+    x.map_or_else(|| "     -".into(), |v| format!("{:5.1}%", 100.0 * v))
+}
+
+pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    if a.toponet.place_value_scale != 1.0 {
+        bail!(
+            "--place-value-scale is an offline calibration; the place-worker publishes \
+             the model's likelihoods as trained, so the demo runs with 1"
+        );
+    }
+    if !(a.speed > 0.0 && a.speed.is_finite()) {
+        bail!("--speed must be a positive number, got {}", a.speed);
+    }
+    if a.workers == 0 {
+        bail!("--workers must be at least 1");
+    }
+    let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
+    let data: Dataset = a.data.open()?;
+    let Protocol {
+        splits,
+        places: all,
+        ..
+    } = Protocol::load(&data, std::slice::from_ref(&a.split), &[a.classes])?;
+    let Split { name, train, test } = &splits[0];
+    let seq_name = match &a.sequence {
+        Some(s) => s.clone(),
+        None => all
+            .values()
+            .find(|s| s.floor == *test)
+            .map(|s| s.name.clone())
+            .with_context(|| format!("floor {test} has no sequence"))?,
+    };
+    let sp = all.get(&seq_name).with_context(|| {
+        let names: Vec<&str> = all
+            .values()
+            .filter(|s| s.floor == *test)
+            .map(|s| s.name.as_str())
+            .collect();
+        format!(
+            "no sequence '{seq_name}' on test floor {test} of split {name} (there are: {})",
+            names.join(", ")
+        )
+    })?;
+    let seq = data
+        .sequence(&seq_name)
+        .with_context(|| format!("no sequence {seq_name}"))?;
+
+    // Models: trained on the split's training floors only, cached by content.
+    let nc = setup.num_classes();
+    let (grids, labels) = training_set(&all, train, setup);
+    if grids.is_empty() {
+        bail!("split {name}: no labelled training places");
+    }
+    let what = format!("{nc}cls {name} place");
+    let t = Instant::now();
+    let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+    report_model("place model", &place, t);
+    let train_graphs: Vec<SemanticGraph> = all
+        .values()
+        .filter(|s| train.contains(&s.floor))
+        .map(|s| {
+            let q = data
+                .sequence(&s.name)
+                .with_context(|| format!("no sequence {}", s.name))?;
+            semantic_graph(q, s, &place.model, setup, 1.0)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let cfg = a.toponet.config()?;
+    let t = Instant::now();
+    let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
+    report_model("TopoNet", &toponet, t);
+
+    // The offline reference: the same models on the sequence's COLD map.
+    let seed = a.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
+    let g = semantic_graph(seq, sp, &place.model, setup, 1.0)?;
+    let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed)?;
+
+    let map = data.floor_map(seq.floor)?;
+    let rooms = data.rooms(seq.floor)?;
+    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+    for w in &trajectory.warnings {
+        eprintln!("trajectory: skipped place {}: {}", w.node, w.message);
+    }
+    let visits = trajectory.visits().count();
+    let duration = trajectory.samples.len() as f64 / TrajectoryConfig::default().rate_hz;
+    eprintln!(
+        "replaying {seq_name} as robot '{}': {} places, {:.0} m, {:.0} s of walking, at {}x",
+        a.robot,
+        visits,
+        trajectory.length(),
+        duration,
+        a.speed
+    );
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let online = runtime.block_on(async {
+        // The progress bar owns the terminal; services log warnings only
+        // unless RUST_LOG says otherwise.
+        toponet_runtime::cli::init_tracing_or("warn");
+        let templates: Vec<String> = toponet
+            .model
+            .templates()
+            .iter()
+            .map(|t| t.name().to_string())
+            .collect();
+        let pipeline = Pipeline::start(PipelineConfig {
+            robot: a.robot.clone(),
+            listen: a.listen.clone(),
+            place_model: place.path.clone(),
+            topo_model: toponet.path.clone(),
+            templates: templates.clone(),
+            workers_per_family: a.workers,
+            decompositions: cfg.decompositions,
+            separate_sessions: a.separate_sessions,
+        })
+        .await
+        .with_context(|| {
+            format!(
+                "starting the services listening on {} (is another demo running? pass --listen)",
+                a.listen
+            )
+        })?;
+        eprintln!(
+            "services up on {} ({} template families x {} workers, {} decompositions)",
+            a.listen,
+            templates.len(),
+            a.workers,
+            cfg.decompositions
+        );
+        let (collector, _sub) = Collector::start(&pipeline.hub, &pipeline.robot).await?;
+        let mut replayer = Replayer::new(&pipeline.hub, &pipeline.robot).await?;
+        let mut laser = LaserSimulator::new(LaserConfig::default())?;
+
+        let pb = ProgressBar::new(trajectory.samples.len() as u64);
+        pb.set_style(
+            ProgressStyle::with_template(
+                "{prefix:>8} [{bar:30}] {percent:>3}% {elapsed_precise} eta {eta} {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        pb.set_prefix("replay");
+        let start = Instant::now();
+        let stamp0 = trajectory.samples.first().map_or(0.0, |s| s.stamp);
+        let mut visited = 0usize;
+        for (i, s) in trajectory.samples.iter().enumerate() {
+            let due = start + Duration::from_secs_f64((s.stamp - stamp0).max(0.0) / a.speed);
+            tokio::time::sleep_until(due.into()).await;
+            replayer.publish(&map, &mut laser, &trajectory, i).await?;
+            visited += s.visited_node.is_some() as usize;
+            if i % 10 == 0 {
+                let c = collector.snapshot();
+                pb.set_message(format!(
+                    "places visited {visited}/{visits}, nodes answered {}",
+                    c.nodes.len()
+                ));
+            }
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        eprintln!(
+            "replayed {} scans in {:.1} s; waiting for the map to settle ...",
+            trajectory.samples.len(),
+            start.elapsed().as_secs_f64()
+        );
+        let (graph, collected) = pipeline
+            .settle(
+                &collector,
+                Duration::from_millis(500),
+                Duration::from_secs(a.settle_timeout),
+            )
+            .await?;
+        let latencies = latencies_ms(&collected, &replayer.sent);
+        if a.linger {
+            let r = &a.robot;
+            println!();
+            println!("lingering on {}: the semantic map answers queries until Ctrl-C, e.g.", a.listen);
+            println!("  z_get -e {} -s 'semantic/{r}/**'", a.listen);
+            println!(
+                "  python3 -c \"import zenoh; c = zenoh.Config(); c.insert_json5('connect/endpoints', '[\\\"{}\\\"]'); s = zenoh.open(c); [print(r.ok.key_expr, r.ok.payload.to_string()) for r in s.get('semantic/{r}/**')]\"",
+                a.listen
+            );
+            tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+            eprintln!("stopping");
+        }
+        pipeline.stop().await?;
+        anyhow::Ok((graph, collected, latencies))
+    })?;
+    let (graph, collected, latencies) = online;
+
+    // Score the online map against the room outlines, and the offline
+    // model on the same graph (grids raytraced in the floor map).
+    let scores = score_online(&graph, &collected, setup, &rooms);
+    let same_graph = score_offline(
+        &offline_graph(&graph, &place.model, &map, &rooms)?,
+        &toponet.model,
+        cfg.decompositions,
+        seed,
+    )?;
+
+    println!();
+    println!(
+        "TopoNet demo: {seq_name} ({nc} classes, models trained on floors {}), online vs offline",
+        train.iter().map(|f| f.to_string()).collect::<String>()
+    );
+    println!(
+        "{:>34}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
+        "", "places", "local", "TopoNet", "holders", "TopoNet"
+    );
+    for (label, s) in [
+        ("online (services, laser scans)", &scores),
+        ("offline, same graph, map grids", &same_graph),
+        ("offline, the sequence's COLD map", &offline),
+    ] {
+        println!(
+            "{:>34}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
+            label,
+            s.num_places,
+            pct(s.local),
+            pct(s.places),
+            s.num_placeholders,
+            pct(s.placeholders)
+        );
+    }
+    if let Some(n) = &collected.novelty {
+        println!(
+            "novelty: log P(map) = {:.1} over {} places ({:.2} per place)",
+            n.log_likelihood, n.places, n.per_place
+        );
+    }
+    println!(
+        "latency scan -> semantic/**: p50 {:.1} ms, p99 {:.1} ms over {} places",
+        quantile(&latencies, 0.5),
+        quantile(&latencies, 0.99),
+        latencies.len()
+    );
+
+    let png = a.out.join(format!("demo-{nc}cls-{seq_name}.png"));
+    draw(&png, &seq_name, &map, &graph, &collected, setup, &rooms)?;
+    println!("wrote {}", png.display());
+    println!("total time {:.1} s", t0.elapsed().as_secs_f64());
+
+    if let Some(p) = &a.json {
+        let s = |s: &Scores| {
+            json!({
+                "places": s.num_places,
+                "placeholders": s.num_placeholders,
+                "scored_places": s.scored_places,
+                "scored_placeholders": s.scored_placeholders,
+                "local": s.local,
+                "toponet_places": s.places,
+                "toponet_placeholders": s.placeholders,
+            })
+        };
+        write_json(
+            p,
+            &json!({
+                "sequence": seq_name,
+                "classes": nc,
+                "split": name,
+                "online": s(&scores),
+                "offline_same_graph": s(&same_graph),
+                "offline_cold_map": s(&offline),
+                "latency_ms": {
+                    "p50": quantile(&latencies, 0.5),
+                    "p99": quantile(&latencies, 0.99),
+                    "count": latencies.len(),
+                },
+                "novelty": collected.novelty.as_ref().map(|n| json!({
+                    "log_likelihood": n.log_likelihood,
+                    "places": n.places,
+                    "per_place": n.per_place,
+                })),
+                "seconds": t0.elapsed().as_secs_f64(),
+            }),
+        )?;
+    }
+    Ok(())
+}
+
+fn report_model<T>(what: &str, m: &Cached<T>, since: Instant) {
+    eprintln!(
+        "{what}: {} {} in {:.1} s",
+        if m.hit {
+            "read from"
+        } else {
+            "trained and cached at"
+        },
+        m.path.display(),
+        since.elapsed().as_secs_f64()
+    );
+}
+
+fn draw(
+    png: &std::path::Path,
+    seq_name: &str,
+    map: &toponet_mapping::FloorMap,
+    graph: &GraphSnapshot,
+    collected: &Collected,
+    setup: ClassSetup,
+    rooms: &RoomOutlines,
+) -> anyhow::Result<()> {
+    let index: BTreeMap<u64, usize> = graph
+        .nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.id, i))
+        .collect();
+    let edges: Vec<(usize, usize)> = graph
+        .edges
+        .iter()
+        .filter_map(|(a, b)| Some((*index.get(a)?, *index.get(b)?)))
+        .collect();
+    let panel = |class: &dyn Fn(u64, f64, f64) -> Option<usize>| -> Vec<DrawNode> {
+        graph
+            .nodes
+            .iter()
+            .map(|n| DrawNode {
+                x: n.x,
+                y: n.y,
+                placeholder: n.kind != NodeKind::Place,
+                class: class(n.id, n.x, n.y),
+            })
+            .collect()
+    };
+    let mpe = |id: u64, _: f64, _: f64| {
+        collected
+            .nodes
+            .get(&id)
+            .and_then(|s| setup.index_of_name(&s.mpe))
+    };
+    let local = |id: u64, _: f64, _: f64| {
+        collected
+            .nodes
+            .get(&id)
+            .and_then(|s| s.local.as_ref())
+            .and_then(|d| {
+                d.iter()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .and_then(|(k, _)| setup.index_of_name(k))
+            })
+    };
+    render_map::semantic_map_png(
+        png,
+        &format!("{seq_name} ONLINE, {} CLASSES", setup.num_classes()),
+        map,
+        &edges,
+        &[
+            (
+                "GROUND TRUTH",
+                panel(&|_, x, y| truth_at(rooms, setup, x, y)),
+            ),
+            ("LOCAL ONLY", panel(&local)),
+            ("TOPONET MPE", panel(&mpe)),
+        ],
+        setup.classes(),
+    )
+}

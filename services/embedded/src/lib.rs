@@ -1,0 +1,467 @@
+//! The whole TopoNet in one process, for end-to-end tests and the demo:
+//! every service started on loopback Zenoh sessions (peer mode, multicast
+//! scouting off, explicit endpoints), a robot replayed into it, and the
+//! public output collected.
+//!
+//! # Layout
+//!
+//! - [`Pipeline`]: starts, waits for, kills and stops the services.
+//! - [`Replayer`]: publishes a trajectory's poses and simulated scans.
+//! - [`Collector`]: follows `semantic/<robot>/**` and times each place.
+//! - [`score`]: the published map against ground truth, beside the
+//!   offline model on the same graph.
+
+#![deny(missing_docs)]
+
+pub mod score;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use toponet_mapping::{FloorMap, LaserSimulator, Trajectory};
+use toponet_proto::{
+    GraphSnapshot, Name, NodeKind, NodeSemantics, Novelty, PoseMessage, ScanMessage, keys,
+};
+use toponet_runtime::wire::{fetch_snapshot, wait_for_queryable, wait_for_subscribers};
+use toponet_runtime::{SessionConfig, open_session, shutdown_of};
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+
+/// How to start a pipeline.
+#[derive(Clone, Debug)]
+pub struct PipelineConfig {
+    /// Robot name.
+    pub robot: String,
+    /// Endpoint the hub session listens on.
+    pub listen: String,
+    /// Place model file.
+    pub place_model: PathBuf,
+    /// TopoNet model file.
+    pub topo_model: PathBuf,
+    /// Template families to run workers for.
+    pub templates: Vec<String>,
+    /// Workers per family.
+    pub workers_per_family: usize,
+    /// Decompositions in the aggregator.
+    pub decompositions: usize,
+    /// Give every service its own session connected to the hub (else all share the hub's).
+    pub separate_sessions: bool,
+}
+
+struct Service {
+    name: String,
+    stop: watch::Sender<bool>,
+    task: JoinHandle<Result<(), toponet_runtime::RuntimeError>>,
+    session: zenoh::Session,
+}
+
+/// Every service of one robot, running in this process.
+pub struct Pipeline {
+    /// The hub session (listening on the configured endpoint).
+    pub hub: zenoh::Session,
+    /// The robot.
+    pub robot: Name,
+    config: PipelineConfig,
+    services: Vec<Service>,
+}
+
+/// A free TCP port on 127.0.0.1 (bound and released).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+impl Pipeline {
+    /// Starts every service and waits until each is reachable.
+    pub async fn start(config: PipelineConfig) -> anyhow::Result<Self> {
+        let robot = Name::new(config.robot.clone())?;
+        let hub = open_session(&SessionConfig {
+            listen: vec![config.listen.clone()],
+            ..SessionConfig::default()
+        })
+        .await?;
+        let mut p = Pipeline {
+            hub,
+            robot,
+            config: config.clone(),
+            services: Vec::new(),
+        };
+        let r = config.robot.clone();
+        let s = p.session().await?;
+        p.spawn("scan-integrator", s.clone(), |stop| {
+            toponet_scan_integrator::run(
+                s,
+                toponet_scan_integrator::Config {
+                    robot: r.clone(),
+                    ..Default::default()
+                },
+                stop,
+            )
+        });
+        let s = p.session().await?;
+        p.spawn("topo-mapper", s.clone(), |stop| {
+            toponet_topo_mapper::run(
+                s,
+                toponet_topo_mapper::Config {
+                    robot: r.clone(),
+                    ..Default::default()
+                },
+                stop,
+            )
+        });
+        let s = p.session().await?;
+        let model = config.place_model.clone();
+        p.spawn("place-worker", s.clone(), |stop| {
+            toponet_place_worker::run(
+                s,
+                toponet_place_worker::Config {
+                    robot: r.clone(),
+                    model,
+                    ..Default::default()
+                },
+                stop,
+            )
+        });
+        for t in &config.templates {
+            for k in 0..config.workers_per_family {
+                p.start_worker(t, k).await?;
+            }
+        }
+        let s = p.session().await?;
+        let agg = toponet_aggregator::Config {
+            robot: r.clone(),
+            model: config.topo_model.clone(),
+            decompositions: config.decompositions,
+            ..Default::default()
+        };
+        p.spawn("aggregator", s.clone(), |stop| {
+            toponet_aggregator::run(s, agg, stop)
+        });
+        p.wait_ready().await?;
+        Ok(p)
+    }
+
+    async fn session(&self) -> anyhow::Result<zenoh::Session> {
+        if self.config.separate_sessions {
+            // Peers do not route for each other: each listens on its own
+            // loopback port, and gossip through the hub meshes them.
+            Ok(open_session(&SessionConfig {
+                listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+                connect: vec![self.config.listen.clone()],
+                ..SessionConfig::default()
+            })
+            .await?)
+        } else {
+            Ok(self.hub.clone())
+        }
+    }
+
+    fn spawn<F, Fut>(&mut self, name: &str, session: zenoh::Session, f: F)
+    where
+        F: FnOnce(std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>>) -> Fut,
+        Fut: std::future::Future<Output = Result<(), toponet_runtime::RuntimeError>>
+            + Send
+            + 'static,
+    {
+        let (tx, rx) = watch::channel(false);
+        let task = tokio::spawn(f(Box::pin(shutdown_of(rx))));
+        self.services.push(Service {
+            name: name.into(),
+            stop: tx,
+            task,
+            session,
+        });
+    }
+
+    /// Starts worker `k` of family `template` (named `w<k>`).
+    pub async fn start_worker(&mut self, template: &str, k: usize) -> anyhow::Result<()> {
+        let s = self.session().await?;
+        let cfg = toponet_template_worker::Config {
+            robot: self.config.robot.clone(),
+            template: template.into(),
+            worker_id: Some(format!("w{k}")),
+            model: self.config.topo_model.clone(),
+            ..Default::default()
+        };
+        self.spawn(&format!("worker-{template}-w{k}"), s.clone(), |stop| {
+            toponet_template_worker::run(s, cfg, stop)
+        });
+        Ok(())
+    }
+
+    async fn wait_ready(&self) -> anyhow::Result<()> {
+        let never = std::future::pending::<()>;
+        for key in [
+            keys::polar(&self.robot),
+            keys::graph_snapshot(&self.robot),
+            keys::likelihood_all(&self.robot),
+            keys::semantic_all(&self.robot),
+        ] {
+            wait_for_queryable(&self.hub, &key, never()).await?;
+        }
+        let tokens = self
+            .hub
+            .liveliness()
+            .declare_subscriber(keys::worker_tokens())
+            .history(true)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let want = self.config.templates.len() * self.config.workers_per_family;
+        let mut seen = std::collections::BTreeSet::new();
+        while seen.len() < want {
+            let s = tokens
+                .recv_async()
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            seen.insert(s.key_expr().as_str().to_string());
+        }
+        Ok(())
+    }
+
+    /// Stops the service `name` (its session too, if it has its own).
+    pub async fn kill(&mut self, name: &str) -> anyhow::Result<()> {
+        let i = self
+            .services
+            .iter()
+            .position(|s| s.name == name)
+            .with_context(|| format!("no service {name}"))?;
+        let s = self.services.remove(i);
+        let _ = s.stop.send(true);
+        s.task.await??;
+        if self.config.separate_sessions {
+            s.session
+                .close()
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Waits until the published map is whole and quiet: every node of the
+    /// topo-mapper's graph has a published value of its kind, every place
+    /// with its local likelihoods, and no new value arrived for `quiet`.
+    /// Returns the graph and what was collected; an error after `timeout`
+    /// says how far the map got.
+    pub async fn settle(
+        &self,
+        collector: &Collector,
+        quiet: Duration,
+        timeout: Duration,
+    ) -> anyhow::Result<(GraphSnapshot, Collected)> {
+        let give_up = Instant::now() + timeout;
+        let mut last: Option<(u64, Instant)> = None;
+        loop {
+            let graph = fetch_snapshot(&self.hub, &self.robot)
+                .await
+                .map_err(|e| anyhow::anyhow!("reading the graph snapshot: {e}"))?;
+            let c = collector.snapshot();
+            let missing = missing_nodes(&graph, &c);
+            if missing == 0 && !graph.nodes.is_empty() {
+                match last {
+                    Some((n, since)) if n == c.samples => {
+                        if since.elapsed() >= quiet {
+                            return Ok((graph, c));
+                        }
+                    }
+                    _ => last = Some((c.samples, Instant::now())),
+                }
+            } else {
+                last = None;
+            }
+            anyhow::ensure!(
+                Instant::now() < give_up,
+                "the published map did not settle in {:.0} s: {missing} of {} graph nodes without a complete value",
+                timeout.as_secs_f64(),
+                graph.nodes.len()
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Stops everything.
+    pub async fn stop(mut self) -> anyhow::Result<()> {
+        let names: Vec<String> = self.services.iter().map(|s| s.name.clone()).collect();
+        for n in names {
+            self.kill(&n).await?;
+        }
+        self.hub.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    }
+}
+
+/// Publishes a trajectory as a robot would: for each sample its pose, then
+/// a simulated scan, both on the robot's input keys.
+pub struct Replayer {
+    pose: zenoh::pubsub::Publisher<'static>,
+    scan: zenoh::pubsub::Publisher<'static>,
+    /// When each stamp's scan was published.
+    pub sent: HashMap<u64, Instant>,
+}
+
+impl Replayer {
+    /// Declares the publishers and waits for subscribers on both.
+    pub async fn new(session: &zenoh::Session, robot: &Name) -> anyhow::Result<Self> {
+        let declare = |key: String| {
+            session
+                .declare_publisher(key)
+                .encoding(Encoding::APPLICATION_JSON)
+                .congestion_control(CongestionControl::Block)
+        };
+        let pose = declare(keys::robot_pose(robot))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let scan = declare(keys::robot_scan(robot))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        wait_for_subscribers(&pose, std::future::pending()).await?;
+        wait_for_subscribers(&scan, std::future::pending()).await?;
+        Ok(Replayer {
+            pose,
+            scan,
+            sent: HashMap::new(),
+        })
+    }
+
+    /// Publishes sample `i` of `trajectory` with a scan simulated in `map`.
+    pub async fn publish(
+        &mut self,
+        map: &FloorMap,
+        laser: &mut LaserSimulator,
+        trajectory: &Trajectory,
+        i: usize,
+    ) -> anyhow::Result<()> {
+        let s = &trajectory.samples[i];
+        let p = s.pose_true;
+        let scan = laser.scan(map, p, s.stamp);
+        let pose = PoseMessage::new(s.stamp, p.x, p.y, p.theta);
+        let ranges = scan
+            .ranges
+            .iter()
+            .map(|&r| (!r.is_nan()).then_some(r.min(scan.range_max)))
+            .collect();
+        let msg = ScanMessage::new(
+            s.stamp,
+            scan.angle_min,
+            scan.angle_increment,
+            scan.range_max,
+            ranges,
+        );
+        self.pose
+            .put(toponet_proto::encode_json(&pose))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        self.scan
+            .put(toponet_proto::encode_json(&msg))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        self.sent.insert(s.stamp.to_bits(), Instant::now());
+        Ok(())
+    }
+}
+
+/// Follows `semantic/<robot>/**`: the latest value of every node, and when
+/// each place first arrived with its local likelihoods.
+#[derive(Clone, Default)]
+pub struct Collector {
+    inner: Arc<Mutex<Collected>>,
+}
+
+/// What a [`Collector`] holds.
+#[derive(Clone, Debug, Default)]
+pub struct Collected {
+    /// Latest semantics per node id.
+    pub nodes: BTreeMap<u64, NodeSemantics>,
+    /// First arrival of each place with local likelihoods: (stamp, instant).
+    pub first_complete: BTreeMap<u64, (f64, Instant)>,
+    /// Latest novelty message.
+    pub novelty: Option<Novelty>,
+    /// Samples received.
+    pub samples: u64,
+}
+
+impl Collector {
+    /// Subscribes on `session`; the subscription lives as long as the returned handle.
+    pub async fn start(
+        session: &zenoh::Session,
+        robot: &Name,
+    ) -> anyhow::Result<(Self, zenoh::pubsub::Subscriber<()>)> {
+        let c = Collector::default();
+        let inner = Arc::clone(&c.inner);
+        let novelty_key = keys::semantic_novelty(robot);
+        let sub = session
+            .declare_subscriber(format!("semantic/{robot}/**"))
+            .callback(move |s| {
+                let key = s.key_expr().as_str();
+                let mut g = inner.lock().unwrap_or_else(|e| e.into_inner());
+                if key == novelty_key {
+                    if let Ok(n) = toponet_proto::decode_json::<Novelty>(&s.payload().to_bytes()) {
+                        g.novelty = Some(n);
+                    }
+                    return;
+                }
+                if !(key.contains("/places/") || key.contains("/placeholders/")) {
+                    return;
+                }
+                g.samples += 1;
+                if let Ok(n) = toponet_proto::decode_json::<NodeSemantics>(&s.payload().to_bytes())
+                {
+                    if n.local.is_some() && !g.first_complete.contains_key(&n.id) {
+                        g.first_complete.insert(n.id, (n.stamp, Instant::now()));
+                    }
+                    g.nodes.insert(n.id, n);
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok((c, sub))
+    }
+
+    /// A copy of what has been collected.
+    pub fn snapshot(&self) -> Collected {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+}
+
+/// Nodes of `graph` without a published value of their kind (places
+/// also need their local likelihoods).
+pub fn missing_nodes(graph: &GraphSnapshot, collected: &Collected) -> usize {
+    graph
+        .nodes
+        .iter()
+        .filter(|n| {
+            !collected.nodes.get(&n.id).is_some_and(|s| {
+                s.kind == n.kind && (n.kind != NodeKind::Place || s.local.is_some())
+            })
+        })
+        .count()
+}
+
+/// Latencies (ms) from a place's scan being published to its first
+/// complete semantic value arriving.
+pub fn latencies_ms(collected: &Collected, sent: &HashMap<u64, Instant>) -> Vec<f64> {
+    let mut v: Vec<f64> = collected
+        .first_complete
+        .values()
+        .filter_map(|(stamp, at)| {
+            sent.get(&stamp.to_bits())
+                .map(|t| at.duration_since(*t).as_secs_f64() * 1e3)
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// The `q`-quantile of sorted values (NaN if empty).
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}

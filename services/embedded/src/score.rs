@@ -1,0 +1,184 @@
+//! Scoring a published semantic map against ground truth, and the offline
+//! model on the same graph for comparison.
+//!
+//! Ground truth of a node is the class of the room outline containing its
+//! position. The *online* answer is what the services published; the
+//! *offline* answer is the same models on the same graph, with each
+//! place's polar grid raytraced in the floor map instead of integrated
+//! from scans, decomposed from scratch. Their difference is what the
+//! online sensing path (scans, rolling grid, incremental decompositions)
+//! costs or gains.
+
+use std::collections::BTreeMap;
+
+use toponet_mapping::{ClassSetup, FloorMap, PolarGrid, RoomOutlines};
+use toponet_model::PlaceModel;
+use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
+use toponet_model::instantiate::InferenceRequest;
+use toponet_model::topo::TopoNet;
+use toponet_proto::{GraphSnapshot, NodeKind};
+
+use crate::Collected;
+
+/// Accuracies of one map, as fractions (`None` where no node of that kind
+/// has a known class).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Scores {
+    /// Local place model alone, over places.
+    pub local: Option<f64>,
+    /// TopoNet posterior argmax, over places.
+    pub places: Option<f64>,
+    /// TopoNet posterior argmax, over placeholders.
+    pub placeholders: Option<f64>,
+    /// Places in the map.
+    pub num_places: usize,
+    /// Placeholders in the map.
+    pub num_placeholders: usize,
+    /// Places with a known ground-truth class (the denominator of `local`, `places`).
+    pub scored_places: usize,
+    /// Placeholders with a known ground-truth class.
+    pub scored_placeholders: usize,
+}
+
+/// Ground truth of a map point: the class of the room containing it.
+pub fn truth_at(rooms: &RoomOutlines, setup: ClassSetup, x: f64, y: f64) -> Option<usize> {
+    rooms
+        .room_at(x, y)
+        .and_then(|r| setup.class_of_code(&r.class_code))
+}
+
+#[derive(Default)]
+struct Tally {
+    right: usize,
+    total: usize,
+}
+
+impl Tally {
+    fn add(&mut self, truth: usize, answer: Option<usize>) {
+        self.total += 1;
+        self.right += (answer == Some(truth)) as usize;
+    }
+    fn fraction(&self) -> Option<f64> {
+        (self.total > 0).then(|| self.right as f64 / self.total as f64)
+    }
+}
+
+fn argmax_name(setup: ClassSetup, d: &BTreeMap<String, f64>) -> Option<usize> {
+    d.iter()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .and_then(|(k, _)| setup.index_of_name(k))
+}
+
+/// Scores the published map: every node of `graph` with a published value.
+pub fn score_online(
+    graph: &GraphSnapshot,
+    collected: &Collected,
+    setup: ClassSetup,
+    rooms: &RoomOutlines,
+) -> Scores {
+    let (mut local, mut places, mut holders) =
+        (Tally::default(), Tally::default(), Tally::default());
+    let mut s = Scores::default();
+    for n in &graph.nodes {
+        let Some(sem) = collected.nodes.get(&n.id) else {
+            continue;
+        };
+        let place = n.kind == NodeKind::Place;
+        if place {
+            s.num_places += 1;
+        } else {
+            s.num_placeholders += 1;
+        }
+        let Some(t) = truth_at(rooms, setup, n.x, n.y) else {
+            continue;
+        };
+        if place {
+            local.add(t, sem.local.as_ref().and_then(|d| argmax_name(setup, d)));
+            places.add(t, argmax_name(setup, &sem.posterior));
+        } else {
+            holders.add(t, argmax_name(setup, &sem.posterior));
+        }
+    }
+    s.local = local.fraction();
+    s.places = places.fraction();
+    s.placeholders = holders.fraction();
+    s.scored_places = places.total;
+    s.scored_placeholders = holders.total;
+    s
+}
+
+/// The semantic graph of a published graph: ground truth from `rooms`,
+/// place values from `place` on grids raytraced in `map` at each place.
+pub fn offline_graph(
+    graph: &GraphSnapshot,
+    place: &PlaceModel,
+    map: &FloorMap,
+    rooms: &RoomOutlines,
+) -> anyhow::Result<SemanticGraph> {
+    let setup = place.setup();
+    let grids: Vec<PolarGrid> = graph
+        .nodes
+        .iter()
+        .filter(|n| n.kind == NodeKind::Place)
+        .map(|n| PolarGrid::from_floor_map(map, n.x, n.y))
+        .collect();
+    let refs: Vec<&PolarGrid> = grids.iter().collect();
+    let mut values = place.log_likelihoods(&refs)?.into_iter();
+    let mut g = SemanticGraph::new(setup.num_classes());
+    let mut index = BTreeMap::new();
+    for n in &graph.nodes {
+        let (kind, lv) = match n.kind {
+            NodeKind::Place => (GraphKind::Place, values.next()),
+            _ => (GraphKind::Placeholder, None),
+        };
+        let class = truth_at(rooms, setup, n.x, n.y).map(|c| c as u32);
+        let id = i64::try_from(n.id)?;
+        index.insert(n.id, g.add_node(id, kind, class, lv)?);
+    }
+    for (a, b) in &graph.edges {
+        let (Some(&a), Some(&b)) = (index.get(a), index.get(b)) else {
+            anyhow::bail!("graph edge {a}-{b} names a missing node");
+        };
+        g.add_edge(a, b)?;
+    }
+    Ok(g)
+}
+
+/// Scores the offline model on a semantic graph whose classes are the
+/// ground truth: local argmax, and TopoNet marginals over `decompositions`
+/// decompositions drawn from `seed`.
+pub fn score_offline(
+    g: &SemanticGraph,
+    topo: &TopoNet,
+    decompositions: usize,
+    seed: u64,
+) -> anyhow::Result<Scores> {
+    let inst = topo.instantiate(g, decompositions, seed)?;
+    let pred = topo.infer(g, &inst, InferenceRequest::MARGINALS)?.argmax();
+    let (mut local, mut places, mut holders) =
+        (Tally::default(), Tally::default(), Tally::default());
+    let mut s = Scores::default();
+    for (i, (n, p)) in g.nodes().iter().zip(&pred).enumerate() {
+        let place = n.kind == GraphKind::Place;
+        if place {
+            s.num_places += 1;
+        } else {
+            s.num_placeholders += 1;
+        }
+        let Some(t) = n.class.map(|c| c as usize) else {
+            continue;
+        };
+        if place {
+            local.add(t, Some(toponet_model::metrics::argmax(g.log_values(i))));
+            places.add(t, Some(*p));
+        } else {
+            holders.add(t, Some(*p));
+        }
+    }
+    s.local = local.fraction();
+    s.places = places.fraction();
+    s.placeholders = holders.fraction();
+    s.scored_places = places.total;
+    s.scored_placeholders = holders.total;
+    Ok(s)
+}
