@@ -18,25 +18,30 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use toponet_embedded::score::{Scores, offline_graph, score_offline, score_online, truth_at};
 use toponet_embedded::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, latencies_ms, quantile,
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile,
+    settle, wait_for_services,
 };
 use toponet_mapping::{
     ClassSetup, Dataset, LaserConfig, LaserSimulator, RoomOutlines, TrajectoryConfig,
     plan_trajectory,
 };
+use toponet_model::PlaceModel;
 use toponet_model::graph::SemanticGraph;
+use toponet_model::topo::{TopoNet, TopoNetConfig};
+use toponet_proto::Name;
 use toponet_proto::{GraphSnapshot, NodeKind};
+use toponet_runtime::{SessionConfig, open_session};
 
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, semantic_graph};
 use crate::place_cmd::{
     CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set, write_json,
 };
-use crate::places::{Protocol, Split};
+use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
 
-/// `toponet demo`: every service in one process, a real sequence replayed.
+/// Which models the demo runs: data, class setup, split and training settings.
 #[derive(Args, Debug)]
-pub struct DemoArgs {
+pub struct DemoModelArgs {
     #[command(flatten)]
     pub data: DataArgs,
     #[command(flatten)]
@@ -51,6 +56,20 @@ pub struct DemoArgs {
     /// Train on these floors, replay a sequence of the last one (TRAIN-TEST).
     #[arg(long, default_value = "456-7")]
     pub split: String,
+}
+
+/// `toponet models`: train or load the demo's models and print their files.
+#[derive(Args, Debug)]
+pub struct ModelsArgs {
+    #[command(flatten)]
+    pub models: DemoModelArgs,
+}
+
+/// `toponet demo`: every service in one process, a real sequence replayed.
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub models: DemoModelArgs,
     /// The sequence to replay (default: the first of the test floor by name).
     #[arg(long, value_name = "NAME")]
     pub sequence: Option<String>,
@@ -60,6 +79,11 @@ pub struct DemoArgs {
     /// Endpoint the demo's Zenoh session listens on (any Zenoh client connects here).
     #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
     pub listen: String,
+    /// Start no services: replay into services already running and
+    /// reachable at ENDPOINT (e.g. started by deploy/run-local.sh, with the
+    /// files `toponet models` prints).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["workers", "separate_sessions", "linger"])]
+    pub connect: Option<String>,
     /// Replay speed, in multiples of real time (the robot walks at 0.5 m/s).
     #[arg(long, default_value_t = 10.0)]
     pub speed: f64,
@@ -88,52 +112,34 @@ fn pct(x: Option<f64>) -> String {
     x.map_or_else(|| "     -".into(), |v| format!("{:5.1}%", 100.0 * v))
 }
 
-pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
-    let t0 = Instant::now();
+/// The demo's data and models, trained on the split's training floors only
+/// and cached by content.
+struct Prepared {
+    data: Dataset,
+    setup: ClassSetup,
+    split: Split,
+    places: BTreeMap<String, SequencePlaces>,
+    place: Cached<PlaceModel>,
+    toponet: Cached<TopoNet>,
+    cfg: TopoNetConfig,
+}
+
+fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     if a.toponet.place_value_scale != 1.0 {
         bail!(
             "--place-value-scale is an offline calibration; the place-worker publishes \
              the model's likelihoods as trained, so the demo runs with 1"
         );
     }
-    if !(a.speed > 0.0 && a.speed.is_finite()) {
-        bail!("--speed must be a positive number, got {}", a.speed);
-    }
-    if a.workers == 0 {
-        bail!("--workers must be at least 1");
-    }
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let data: Dataset = a.data.open()?;
     let Protocol {
-        splits,
+        mut splits,
         places: all,
         ..
     } = Protocol::load(&data, std::slice::from_ref(&a.split), &[a.classes])?;
-    let Split { name, train, test } = &splits[0];
-    let seq_name = match &a.sequence {
-        Some(s) => s.clone(),
-        None => all
-            .values()
-            .find(|s| s.floor == *test)
-            .map(|s| s.name.clone())
-            .with_context(|| format!("floor {test} has no sequence"))?,
-    };
-    let sp = all.get(&seq_name).with_context(|| {
-        let names: Vec<&str> = all
-            .values()
-            .filter(|s| s.floor == *test)
-            .map(|s| s.name.as_str())
-            .collect();
-        format!(
-            "no sequence '{seq_name}' on test floor {test} of split {name} (there are: {})",
-            names.join(", ")
-        )
-    })?;
-    let seq = data
-        .sequence(&seq_name)
-        .with_context(|| format!("no sequence {seq_name}"))?;
-
-    // Models: trained on the split's training floors only, cached by content.
+    let split = splits.remove(0);
+    let Split { name, train, .. } = &split;
     let nc = setup.num_classes();
     let (grids, labels) = training_set(&all, train, setup);
     if grids.is_empty() {
@@ -157,9 +163,81 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);
+    Ok(Prepared {
+        data,
+        setup,
+        split,
+        places: all,
+        place,
+        toponet,
+        cfg,
+    })
+}
+
+/// Quotes a path for a POSIX shell.
+fn shell_quote(p: &std::path::Path) -> String {
+    format!("'{}'", p.display().to_string().replace('\'', "'\\''"))
+}
+
+pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
+    let p = prepare(&a.models)?;
+    let templates: Vec<&str> = p
+        .toponet
+        .model
+        .templates()
+        .iter()
+        .map(|t| t.name())
+        .collect();
+    println!("TOPONET_PLACE_MODEL={}", shell_quote(&p.place.path));
+    println!("TOPONET_MODEL={}", shell_quote(&p.toponet.path));
+    println!("TOPONET_TEMPLATES='{}'", templates.join(" "));
+    println!("TOPONET_DECOMPOSITIONS={}", p.cfg.decompositions);
+    Ok(())
+}
+
+pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    if !(a.speed > 0.0 && a.speed.is_finite()) {
+        bail!("--speed must be a positive number, got {}", a.speed);
+    }
+    if a.workers == 0 {
+        bail!("--workers must be at least 1");
+    }
+    let Prepared {
+        data,
+        setup,
+        split: Split { name, train, test },
+        places: all,
+        place,
+        toponet,
+        cfg,
+    } = prepare(&a.models)?;
+    let nc = setup.num_classes();
+    let seq_name = match &a.sequence {
+        Some(s) => s.clone(),
+        None => all
+            .values()
+            .find(|s| s.floor == test)
+            .map(|s| s.name.clone())
+            .with_context(|| format!("floor {test} has no sequence"))?,
+    };
+    let sp = all.get(&seq_name).with_context(|| {
+        let names: Vec<&str> = all
+            .values()
+            .filter(|s| s.floor == test)
+            .map(|s| s.name.as_str())
+            .collect();
+        format!(
+            "no sequence '{seq_name}' on test floor {test} of split {name} (there are: {})",
+            names.join(", ")
+        )
+    })?;
+    let seq = data
+        .sequence(&seq_name)
+        .with_context(|| format!("no sequence {seq_name}"))?;
 
     // The offline reference: the same models on the sequence's COLD map.
-    let seed = a.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
+    let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
     let g = semantic_graph(seq, sp, &place.model, setup, 1.0)?;
     let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed)?;
 
@@ -194,32 +272,64 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             .iter()
             .map(|t| t.name().to_string())
             .collect();
-        let pipeline = Pipeline::start(PipelineConfig {
-            robot: a.robot.clone(),
-            listen: a.listen.clone(),
-            place_model: place.path.clone(),
-            topo_model: toponet.path.clone(),
-            templates: templates.clone(),
-            workers_per_family: a.workers,
-            decompositions: cfg.decompositions,
-            separate_sessions: a.separate_sessions,
-        })
-        .await
-        .with_context(|| {
-            format!(
-                "starting the services listening on {} (is another demo running? pass --listen)",
-                a.listen
-            )
-        })?;
-        eprintln!(
-            "services up on {} ({} template families x {} workers, {} decompositions)",
-            a.listen,
-            templates.len(),
-            a.workers,
-            cfg.decompositions
-        );
-        let (collector, _sub) = Collector::start(&pipeline.hub, &pipeline.robot).await?;
-        let mut replayer = Replayer::new(&pipeline.hub, &pipeline.robot).await?;
+        let robot = Name::new(a.robot.clone())?;
+        let (pipeline, hub) = match &a.connect {
+            None => {
+                let pipeline = Pipeline::start(PipelineConfig {
+                    robot: a.robot.clone(),
+                    listen: a.listen.clone(),
+                    place_model: place.path.clone(),
+                    topo_model: toponet.path.clone(),
+                    templates: templates.clone(),
+                    workers_per_family: a.workers,
+                    decompositions: cfg.decompositions,
+                    separate_sessions: a.separate_sessions,
+                })
+                .await
+                .with_context(|| {
+                    format!(
+                        "starting the services listening on {} (is another demo running? pass --listen)",
+                        a.listen
+                    )
+                })?;
+                eprintln!(
+                    "services up on {} ({} template families x {} workers, {} decompositions)",
+                    a.listen,
+                    templates.len(),
+                    a.workers,
+                    cfg.decompositions
+                );
+                let hub = pipeline.hub.clone();
+                (Some(pipeline), hub)
+            }
+            Some(endpoint) => {
+                // A peer of the running services: it listens too, so the
+                // others can mesh with it (peers do not relay).
+                let hub = open_session(&SessionConfig {
+                    listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+                    connect: vec![endpoint.clone()],
+                    ..SessionConfig::default()
+                })
+                .await
+                .with_context(|| format!("connecting to {endpoint}"))?;
+                eprintln!("waiting for the services of robot '{robot}' at {endpoint} ...");
+                tokio::time::timeout(
+                    Duration::from_secs(60),
+                    wait_for_services(&hub, &robot, &templates, 1),
+                )
+                .await
+                .with_context(|| {
+                    format!(
+                        "no complete set of services for robot '{robot}' at {endpoint} within 60 s \
+                         (scan-integrator, topo-mapper, place-worker, aggregator, and a worker of \
+                         each of {templates:?})"
+                    )
+                })??;
+                (None, hub)
+            }
+        };
+        let (collector, _sub) = Collector::start(&hub, &robot).await?;
+        let mut replayer = Replayer::new(&hub, &robot).await?;
         let mut laser = LaserSimulator::new(LaserConfig::default())?;
 
         let pb = ProgressBar::new(trajectory.samples.len() as u64);
@@ -254,8 +364,9 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             trajectory.samples.len(),
             start.elapsed().as_secs_f64()
         );
-        let (graph, collected) = pipeline
-            .settle(
+        let (graph, collected) = settle(
+                &hub,
+                &robot,
                 &collector,
                 Duration::from_millis(500),
                 Duration::from_secs(a.settle_timeout),
@@ -274,7 +385,10 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
             eprintln!("stopping");
         }
-        pipeline.stop().await?;
+        match pipeline {
+            Some(p) => p.stop().await?,
+            None => hub.close().await.map_err(|e| anyhow::anyhow!("{e}"))?,
+        }
         anyhow::Ok((graph, collected, latencies))
     })?;
     let (graph, collected, latencies) = online;

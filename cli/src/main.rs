@@ -29,6 +29,9 @@ enum Command {
     /// Every service in one process on a loopback Zenoh session, a held-out
     /// COLD-Stockholm sequence replayed as a robot, the online semantic map scored.
     Demo(demo_cmd::DemoArgs),
+    /// Train (or load from the cache) the demo's models and print their files
+    /// as shell variables, for services started as separate processes.
+    Models(demo_cmd::ModelsArgs),
     /// The local place model: one place's polar grid to room-class likelihoods.
     #[command(subcommand)]
     Place(PlaceCommand),
@@ -52,6 +55,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,
         Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
         Command::Demo(a) => demo_cmd::demo(&a)?,
+        Command::Models(a) => demo_cmd::models(&a)?,
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
     }

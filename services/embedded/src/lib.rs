@@ -197,32 +197,13 @@ impl Pipeline {
     }
 
     async fn wait_ready(&self) -> anyhow::Result<()> {
-        let never = std::future::pending::<()>;
-        for key in [
-            keys::polar(&self.robot),
-            keys::graph_snapshot(&self.robot),
-            keys::likelihood_all(&self.robot),
-            keys::semantic_all(&self.robot),
-        ] {
-            wait_for_queryable(&self.hub, &key, never()).await?;
-        }
-        let tokens = self
-            .hub
-            .liveliness()
-            .declare_subscriber(keys::worker_tokens())
-            .history(true)
-            .await
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let want = self.config.templates.len() * self.config.workers_per_family;
-        let mut seen = std::collections::BTreeSet::new();
-        while seen.len() < want {
-            let s = tokens
-                .recv_async()
-                .await
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            seen.insert(s.key_expr().as_str().to_string());
-        }
-        Ok(())
+        wait_for_services(
+            &self.hub,
+            &self.robot,
+            &self.config.templates,
+            self.config.workers_per_family,
+        )
+        .await
     }
 
     /// Stops the service `name` (its session too, if it has its own).
@@ -244,45 +225,14 @@ impl Pipeline {
         Ok(())
     }
 
-    /// Waits until the published map is whole and quiet: every node of the
-    /// topo-mapper's graph has a published value of its kind, every place
-    /// with its local likelihoods, and no new value arrived for `quiet`.
-    /// Returns the graph and what was collected; an error after `timeout`
-    /// says how far the map got.
+    /// [`settle`] on the hub session.
     pub async fn settle(
         &self,
         collector: &Collector,
         quiet: Duration,
         timeout: Duration,
     ) -> anyhow::Result<(GraphSnapshot, Collected)> {
-        let give_up = Instant::now() + timeout;
-        let mut last: Option<(u64, Instant)> = None;
-        loop {
-            let graph = fetch_snapshot(&self.hub, &self.robot)
-                .await
-                .map_err(|e| anyhow::anyhow!("reading the graph snapshot: {e}"))?;
-            let c = collector.snapshot();
-            let missing = missing_nodes(&graph, &c);
-            if missing == 0 && !graph.nodes.is_empty() {
-                match last {
-                    Some((n, since)) if n == c.samples => {
-                        if since.elapsed() >= quiet {
-                            return Ok((graph, c));
-                        }
-                    }
-                    _ => last = Some((c.samples, Instant::now())),
-                }
-            } else {
-                last = None;
-            }
-            anyhow::ensure!(
-                Instant::now() < give_up,
-                "the published map did not settle in {:.0} s: {missing} of {} graph nodes without a complete value",
-                timeout.as_secs_f64(),
-                graph.nodes.len()
-            );
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        settle(&self.hub, &self.robot, collector, quiet, timeout).await
     }
 
     /// Stops everything.
@@ -427,6 +377,90 @@ impl Collector {
     pub fn snapshot(&self) -> Collected {
         self.inner.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
+}
+
+/// Waits until the published map is whole and quiet: every node of the
+/// topo-mapper's graph has a published value of its kind, every place
+/// with its local likelihoods, and no new value arrived for `quiet`.
+/// Returns the graph and what was collected; an error after `timeout`
+/// says how far the map got.
+pub async fn settle(
+    session: &zenoh::Session,
+    robot: &Name,
+    collector: &Collector,
+    quiet: Duration,
+    timeout: Duration,
+) -> anyhow::Result<(GraphSnapshot, Collected)> {
+    let give_up = Instant::now() + timeout;
+    let mut last: Option<(u64, Instant)> = None;
+    loop {
+        let graph = fetch_snapshot(session, robot)
+            .await
+            .map_err(|e| anyhow::anyhow!("reading the graph snapshot: {e}"))?;
+        let c = collector.snapshot();
+        let missing = missing_nodes(&graph, &c);
+        if missing == 0 && !graph.nodes.is_empty() {
+            match last {
+                Some((n, since)) if n == c.samples => {
+                    if since.elapsed() >= quiet {
+                        return Ok((graph, c));
+                    }
+                }
+                _ => last = Some((c.samples, Instant::now())),
+            }
+        } else {
+            last = None;
+        }
+        anyhow::ensure!(
+            Instant::now() < give_up,
+            "the published map did not settle in {:.0} s: {missing} of {} graph nodes without a complete value",
+            timeout.as_secs_f64(),
+            graph.nodes.len()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Waits until a robot's services answer on `session`: the
+/// scan-integrator's, topo-mapper's, place-worker's and aggregator's
+/// queryables, and `per_family` live workers of each template family.
+pub async fn wait_for_services(
+    session: &zenoh::Session,
+    robot: &Name,
+    families: &[String],
+    per_family: usize,
+) -> anyhow::Result<()> {
+    let never = std::future::pending::<()>;
+    for key in [
+        keys::polar(robot),
+        keys::graph_snapshot(robot),
+        keys::likelihood_all(robot),
+        keys::semantic_all(robot),
+    ] {
+        wait_for_queryable(session, &key, never()).await?;
+    }
+    let tokens = session
+        .liveliness()
+        .declare_subscriber(keys::worker_tokens())
+        .history(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut seen: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
+    while !families
+        .iter()
+        .all(|f| seen.get(f).is_some_and(|w| w.len() >= per_family))
+    {
+        let s = tokens
+            .recv_async()
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if let Some((family, worker)) = keys::parse_worker_token(s.key_expr().as_str()) {
+            seen.entry(family.as_str().to_string())
+                .or_default()
+                .insert(worker.as_str().to_string());
+        }
+    }
+    Ok(())
 }
 
 /// Nodes of `graph` without a published value of their kind (places
