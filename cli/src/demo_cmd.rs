@@ -106,6 +106,17 @@ pub struct DemoArgs {
     /// Stay up after the replay, answering `semantic/**`, until Ctrl-C.
     #[arg(long)]
     pub linger: bool,
+    /// Replay only up to the first N places of the sequence.
+    #[arg(long, value_name = "N")]
+    pub max_places: Option<usize>,
+    /// Write every node's published semantics (the JSON of
+    /// `semantic/<robot>/places|placeholders/<id>`, sorted by id) to PATH.
+    #[arg(long, value_name = "PATH")]
+    pub dump: Option<PathBuf>,
+    /// With --connect: join as a Zenoh client (through a router) instead
+    /// of as a peer of the services.
+    #[arg(long, requires = "connect")]
+    pub client: bool,
 }
 
 fn pct(x: Option<f64>) -> String {
@@ -243,7 +254,20 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
 
     let map = data.floor_map(seq.floor)?;
     let rooms = data.rooms(seq.floor)?;
-    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+    let mut trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+    if let Some(n) = a.max_places {
+        // Stop at the sample where place n+1 would be reached.
+        if let Some(end) = trajectory
+            .samples
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.visited_node.is_some())
+            .nth(n)
+            .map(|(i, _)| i)
+        {
+            trajectory.samples.truncate(end);
+        }
+    }
     for w in &trajectory.warnings {
         eprintln!("trajectory: skipped place {}: {}", w.node, w.message);
     }
@@ -303,12 +327,21 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                 (Some(pipeline), hub)
             }
             Some(endpoint) => {
-                // A peer of the running services: it listens too, so the
-                // others can mesh with it (peers do not relay).
-                let hub = open_session(&SessionConfig {
-                    listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
-                    connect: vec![endpoint.clone()],
-                    ..SessionConfig::default()
+                // A peer of the running services listens too, so the others
+                // can mesh with it (peers do not relay); a client goes
+                // through the router it connects to.
+                let hub = open_session(&if a.client {
+                    SessionConfig {
+                        mode: "client".into(),
+                        connect: vec![endpoint.clone()],
+                        ..SessionConfig::default()
+                    }
+                } else {
+                    SessionConfig {
+                        listen: vec![format!("tcp/127.0.0.1:{}", free_port())],
+                        connect: vec![endpoint.clone()],
+                        ..SessionConfig::default()
+                    }
                 })
                 .await
                 .with_context(|| format!("connecting to {endpoint}"))?;
@@ -440,6 +473,15 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         latencies.len()
     );
 
+    if let Some(p) = &a.dump {
+        let nodes: Vec<serde_json::Value> = collected
+            .nodes
+            .values()
+            .map(serde_json::to_value)
+            .collect::<Result<_, _>>()?;
+        write_json(p, &serde_json::Value::Array(nodes))?;
+        println!("wrote {} ({} nodes)", p.display(), collected.nodes.len());
+    }
     let png = a.out.join(format!("demo-{nc}cls-{seq_name}.png"));
     draw(&png, &seq_name, &map, &graph, &collected, setup, &rooms)?;
     println!("wrote {}", png.display());

@@ -4,6 +4,7 @@
 mod bench_cmd;
 mod demo_cmd;
 mod eval_cmd;
+mod get_cmd;
 mod place_cmd;
 mod places;
 mod render;
@@ -29,6 +30,8 @@ enum Command {
     /// Every service in one process on a loopback Zenoh session, a held-out
     /// COLD-Stockholm sequence replayed as a robot, the online semantic map scored.
     Demo(demo_cmd::DemoArgs),
+    /// Read the semantic map (or any key expression) from a running system.
+    Get(get_cmd::GetArgs),
     /// Train (or load from the cache) the demo's models and print their files
     /// as shell variables, for services started as separate processes.
     Models(demo_cmd::ModelsArgs),
@@ -56,6 +59,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
         Command::Demo(a) => demo_cmd::demo(&a)?,
         Command::Models(a) => demo_cmd::models(&a)?,
+        Command::Get(a) => get_cmd::get(&a)?,
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
     }

@@ -25,6 +25,11 @@ pub struct CommonArgs {
     /// Turn multicast scouting on (off by default).
     #[arg(long)]
     pub multicast_scouting: bool,
+    /// A Zenoh configuration file (json5, e.g. deploy/zenoh/*.json5): mode,
+    /// scouting, access control and TLS come from it; --listen and
+    /// --connect replace its endpoints.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["mode", "multicast_scouting"])]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 impl CommonArgs {
@@ -41,6 +46,9 @@ impl CommonArgs {
         }
         if self.multicast_scouting {
             session.multicast_scouting = true;
+        }
+        if let Some(f) = &self.zenoh_config {
+            session.zenoh_config = Some(f.clone());
         }
     }
 }

@@ -20,6 +20,10 @@ pub struct SessionConfig {
     pub connect: Vec<String>,
     /// Multicast scouting (off unless asked for).
     pub multicast_scouting: bool,
+    /// A Zenoh configuration file (json5), e.g. one of `deploy/zenoh/`.
+    /// With a file, the file decides mode, scouting, access control and
+    /// TLS; `listen` and `connect`, where non-empty, replace its endpoints.
+    pub zenoh_config: Option<std::path::PathBuf>,
 }
 
 impl Default for SessionConfig {
@@ -29,6 +33,7 @@ impl Default for SessionConfig {
             listen: Vec::new(),
             connect: Vec::new(),
             multicast_scouting: false,
+            zenoh_config: None,
         }
     }
 }

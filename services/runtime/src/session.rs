@@ -2,25 +2,46 @@
 
 use crate::{RuntimeError, SessionConfig};
 
-/// Opens a session: the configured mode, explicit listen and connect
-/// endpoints, multicast scouting as configured (off by default).
+/// Opens a session. Without a Zenoh configuration file: the configured
+/// mode, explicit listen and connect endpoints, multicast scouting as
+/// configured (off by default). With one (`zenoh_config`): the file, with
+/// its endpoints replaced by `listen` and `connect` where those are given.
 pub async fn open_session(cfg: &SessionConfig) -> Result<zenoh::Session, RuntimeError> {
-    if !matches!(cfg.mode.as_str(), "peer" | "client") {
-        return Err(RuntimeError::Config(format!(
-            "mode {:?}: expected \"peer\" or \"client\"",
-            cfg.mode
-        )));
+    zenoh::open(zenoh_config(cfg)?)
+        .await
+        .map_err(RuntimeError::zenoh)
+}
+
+/// The Zenoh configuration [`open_session`] opens.
+pub fn zenoh_config(cfg: &SessionConfig) -> Result<zenoh::Config, RuntimeError> {
+    let mut z = match &cfg.zenoh_config {
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| {
+            RuntimeError::Config(format!("Zenoh configuration {}: {e}", path.display()))
+        })?,
+        None => {
+            if !matches!(cfg.mode.as_str(), "peer" | "client" | "router") {
+                return Err(RuntimeError::Config(format!(
+                    "mode {:?}: expected \"peer\", \"client\" or \"router\"",
+                    cfg.mode
+                )));
+            }
+            let mut z = zenoh::Config::default();
+            set(&mut z, "mode", &cfg.mode)?;
+            set(
+                &mut z,
+                "scouting/multicast/enabled",
+                &cfg.multicast_scouting,
+            )?;
+            z
+        }
+    };
+    if cfg.zenoh_config.is_none() || !cfg.listen.is_empty() {
+        set(&mut z, "listen/endpoints", &cfg.listen)?;
     }
-    let mut z = zenoh::Config::default();
-    set(&mut z, "mode", &cfg.mode)?;
-    set(&mut z, "listen/endpoints", &cfg.listen)?;
-    set(&mut z, "connect/endpoints", &cfg.connect)?;
-    set(
-        &mut z,
-        "scouting/multicast/enabled",
-        &cfg.multicast_scouting,
-    )?;
-    zenoh::open(z).await.map_err(RuntimeError::zenoh)
+    if cfg.zenoh_config.is_none() || !cfg.connect.is_empty() {
+        set(&mut z, "connect/endpoints", &cfg.connect)?;
+    }
+    Ok(z)
 }
 
 fn set(

@@ -3,10 +3,15 @@
 //! polar-grid queries (`toponet/<robot>/polar`) with the polar grid seen
 //! from a point and a patch of the grid around it.
 //!
-//! A scan is integrated at the pose with the nearest stamp within
+//! A scan is paired with the pose of the nearest stamp within
 //! `pose_tolerance_s`; a scan newer than every pose waits (bounded) for its
-//! pose. A query names the stamp it needs integrated, so the topo-mapper,
-//! which reacts to poses, gets the grid that includes the scan of that pose.
+//! pose. Paired scans are integrated lazily, in stamp order: when a query
+//! needs them, or once they are `integration_lag_s` older than the newest
+//! paired scan. A query names a stamp, and is answered from the grid of
+//! exactly the scans stamped up to it, once a scan at least that new has
+//! been paired. So the grid the topo-mapper gets for a place is a function
+//! of the scan and pose streams alone, not of how fast messages travel:
+//! the same replay gives the same map in one process or across hosts.
 //!
 //! # Layout
 //!
@@ -50,6 +55,11 @@ pub struct Config {
     pub max_pending_scans: usize,
     /// Longest a polar query waits for its stamp (ms) before being answered anyway.
     pub query_deadline_ms: u64,
+    /// Paired scans wait this long (s, in scan time) behind the newest one
+    /// before being integrated without a query asking for them. A query
+    /// that arrives later than this after its stamp sees newer scans too
+    /// (counted as `polar_after_lag`).
+    pub integration_lag_s: f64,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -65,6 +75,7 @@ impl Default for Config {
             pose_tolerance_s: 0.05,
             max_pending_scans: 64,
             query_deadline_ms: 1000,
+            integration_lag_s: 0.5,
             health_interval_ms: 1000,
         }
     }
@@ -75,6 +86,8 @@ struct Integrator {
     grid: RollingGrid,
     poses: VecDeque<PoseMessage>,
     pending: VecDeque<ScanMessage>,
+    /// Paired scans not integrated yet, in stamp order.
+    ready: VecDeque<(LaserScan, Pose2)>,
     tolerance: f64,
     max_pending: usize,
     /// Stamp of the newest scan integrated.
@@ -84,6 +97,7 @@ struct Integrator {
 /// What became of a scan.
 #[derive(Debug, PartialEq)]
 enum ScanFate {
+    Paired,
     Integrated,
     Waiting,
     NoPose,
@@ -96,6 +110,7 @@ impl Integrator {
             grid: RollingGrid::new(cfg.grid).map_err(|e| RuntimeError::Config(e.to_string()))?,
             poses: VecDeque::new(),
             pending: VecDeque::new(),
+            ready: VecDeque::new(),
             tolerance: cfg.pose_tolerance_s,
             max_pending: cfg.max_pending_scans,
             integrated: f64::NEG_INFINITY,
@@ -137,6 +152,12 @@ impl Integrator {
             .copied();
         match nearest {
             Some(p) if (p.stamp - s.stamp).abs() <= self.tolerance => {
+                if s.stamp <= self.integrated {
+                    return ScanFate::Bad(format!(
+                        "scan stamped {} arrived after scans up to {} were integrated",
+                        s.stamp, self.integrated
+                    ));
+                }
                 let scan = LaserScan {
                     angle_min: s.angle_min,
                     angle_increment: s.angle_increment,
@@ -144,13 +165,9 @@ impl Integrator {
                     range_max: s.range_max,
                     stamp: s.stamp,
                 };
-                match self.grid.integrate(&scan, Pose2::new(p.x, p.y, p.theta)) {
-                    Ok(_) => {
-                        self.integrated = self.integrated.max(s.stamp);
-                        ScanFate::Integrated
-                    }
-                    Err(e) => ScanFate::Bad(e.to_string()),
-                }
+                let at = self.ready.partition_point(|(r, _)| r.stamp <= s.stamp);
+                self.ready.insert(at, (scan, Pose2::new(p.x, p.y, p.theta)));
+                ScanFate::Paired
             }
             _ if self.poses.back().is_none_or(|p| p.stamp < s.stamp) => {
                 if self.pending.len() >= self.max_pending {
@@ -161,6 +178,31 @@ impl Integrator {
             }
             _ => ScanFate::NoPose,
         }
+    }
+
+    /// Stamp of the newest scan paired (integrated or not).
+    fn newest(&self) -> f64 {
+        self.ready
+            .back()
+            .map_or(self.integrated, |(s, _)| s.stamp.max(self.integrated))
+    }
+
+    /// Integrates the paired scans stamped up to `upto`, in stamp order.
+    fn flush(&mut self, upto: f64) -> Vec<ScanFate> {
+        let mut fates = Vec::new();
+        while self.ready.front().is_some_and(|(s, _)| s.stamp <= upto) {
+            let Some((scan, pose)) = self.ready.pop_front() else {
+                break;
+            };
+            fates.push(match self.grid.integrate(&scan, pose) {
+                Ok(_) => {
+                    self.integrated = self.integrated.max(scan.stamp);
+                    ScanFate::Integrated
+                }
+                Err(e) => ScanFate::Bad(e.to_string()),
+            });
+        }
+        fates
     }
 
     fn answer(&self, r: &PolarRequest) -> PolarReply {
@@ -220,6 +262,7 @@ pub async fn run(
         .map_err(RuntimeError::zenoh)?;
     tracing::info!(%robot, "scan-integrator up");
     let deadline = Duration::from_millis(config.query_deadline_ms);
+    let lag = config.integration_lag_s;
     let mut waiting: Vec<(Query, PolarRequest, Instant)> = Vec::new();
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tokio::pin!(shutdown);
@@ -269,25 +312,39 @@ pub async fn run(
             _ = tick.tick() => {}
             () = &mut shutdown => break,
         }
-        // Answer every query whose stamp is integrated or whose deadline passed.
-        let mut i = 0;
-        while i < waiting.len() {
-            let (_, r, since) = &waiting[i];
-            if integrator.integrated >= r.min_stamp || since.elapsed() >= deadline {
-                let (q, r, _) = waiting.swap_remove(i);
-                if integrator.integrated < r.min_stamp {
-                    health.incr("polar_answered_late");
-                }
-                let reply = toponet_proto::encode(&integrator.answer(&r));
-                if let Err(e) = q
-                    .reply(polar_key.clone(), reply)
-                    .encoding(Encoding::APPLICATION_OCTET_STREAM)
-                    .await
-                {
-                    tracing::warn!("polar reply failed: {e}");
-                }
-            } else {
-                i += 1;
+        // Answer queries in stamp order, each from the grid of the scans
+        // up to its stamp, once a scan that new is paired (or on its
+        // deadline). A later query never jumps an earlier one, whose
+        // answer would then include scans it must not see.
+        waiting.sort_by(|a, b| a.1.min_stamp.total_cmp(&b.1.min_stamp));
+        while let Some((_, r, since)) = waiting.first() {
+            let due = integrator.newest() >= r.min_stamp;
+            if !due && since.elapsed() < deadline {
+                break;
+            }
+            let (q, r, _) = waiting.remove(0);
+            if !due {
+                health.incr("polar_answered_late");
+            }
+            if integrator.integrated > r.min_stamp {
+                health.incr("polar_after_lag");
+            }
+            for f in integrator.flush(r.min_stamp) {
+                note(&health, f);
+            }
+            let reply = toponet_proto::encode(&integrator.answer(&r));
+            if let Err(e) = q
+                .reply(polar_key.clone(), reply)
+                .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                .await
+            {
+                tracing::warn!("polar reply failed: {e}");
+            }
+        }
+        // Integrate what no query can still ask for.
+        if waiting.is_empty() {
+            for f in integrator.flush(integrator.newest() - lag) {
+                note(&health, f);
             }
         }
     }
@@ -298,7 +355,7 @@ pub async fn run(
 fn note(health: &Health, fate: ScanFate) {
     match fate {
         ScanFate::Integrated => health.incr("scans_integrated"),
-        ScanFate::Waiting => {}
+        ScanFate::Paired | ScanFate::Waiting => {}
         ScanFate::NoPose => health.reject("scan_without_pose", "no pose within tolerance"),
         ScanFate::Bad(e) => health.reject("scan_invalid", e),
     }
@@ -326,15 +383,27 @@ mod tests {
         let mut it = Integrator::new(&Config::default()).unwrap();
         assert_eq!(it.scan(scan(1.0)), ScanFate::Waiting, "no pose yet");
         let fates = it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0));
-        assert_eq!(fates, vec![ScanFate::Integrated]);
-        assert_eq!(it.integrated, 1.0);
+        assert_eq!(fates, vec![ScanFate::Paired]);
+        assert_eq!(it.newest(), 1.0);
+        assert_eq!(it.integrated, f64::NEG_INFINITY, "integrated lazily");
         it.pose(PoseMessage::new(2.0, 0.1, 0.0, 0.0));
         assert_eq!(
             it.scan(scan(1.5)),
             ScanFate::NoPose,
             "between poses, beyond tolerance"
         );
-        assert_eq!(it.scan(scan(2.01)), ScanFate::Integrated);
+        assert_eq!(it.scan(scan(2.01)), ScanFate::Paired);
+        assert_eq!(
+            it.flush(1.0),
+            vec![ScanFate::Integrated],
+            "only the scan up to 1.0"
+        );
+        assert_eq!(it.integrated, 1.0);
+        assert_eq!(it.flush(2.5), vec![ScanFate::Integrated]);
+        assert!(
+            matches!(it.scan(scan(2.0)), ScanFate::Bad(_)),
+            "older than what is integrated"
+        );
         let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0));
         assert_eq!(reply.polar.len(), toponet_proto::POLAR_CELLS);
         assert_eq!(reply.patch.side, 100);

@@ -1,0 +1,108 @@
+//! `toponet get`: read the semantic map (or any key) from a running system,
+//! as any Zenoh client would.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use toponet_proto::NodeSemantics;
+use toponet_runtime::{SessionConfig, open_session};
+use zenoh::query::ConsolidationMode;
+
+use crate::place_cmd::write_json;
+
+#[derive(Args, Debug)]
+pub struct GetArgs {
+    /// Key expression to get.
+    #[arg(default_value = "semantic/r1/**")]
+    pub key: String,
+    /// Endpoint of a TopoNet session or router.
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    pub connect: String,
+    /// Zenoh mode of this session: client (through a router or peer) or peer.
+    #[arg(long, default_value = "client")]
+    pub mode: String,
+    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
+    /// --connect replaces its endpoints.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Seconds to wait for replies.
+    #[arg(long, default_value_t = 10)]
+    pub timeout: u64,
+    /// Write the nodes' semantics (places and placeholders, sorted by id;
+    /// the format of `toponet demo --dump`) to PATH instead of printing.
+    #[arg(long, value_name = "PATH")]
+    pub nodes_out: Option<PathBuf>,
+}
+
+pub fn get(a: &GetArgs) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    runtime.block_on(async {
+        toponet_runtime::cli::init_tracing_or("warn");
+        let session = open_session(&SessionConfig {
+            mode: a.mode.clone(),
+            connect: vec![a.connect.clone()],
+            zenoh_config: a.zenoh_config.clone(),
+            ..SessionConfig::default()
+        })
+        .await
+        .with_context(|| format!("connecting to {}", a.connect))?;
+        let replies = session
+            .get(&a.key)
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(a.timeout))
+            .await
+            .map_err(|e| anyhow::anyhow!("get {}: {e}", a.key))?;
+        let mut values: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+        while let Ok(r) = replies.recv_async().await {
+            match r.result() {
+                Ok(s) => {
+                    values.insert(
+                        s.key_expr().as_str().to_string(),
+                        s.payload().to_bytes().to_vec(),
+                    );
+                }
+                Err(e) => eprintln!(
+                    "error reply: {}",
+                    e.payload().try_to_string().unwrap_or_default()
+                ),
+            }
+        }
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        match &a.nodes_out {
+            None => {
+                for (k, v) in &values {
+                    println!("{k} {}", String::from_utf8_lossy(v));
+                }
+                eprintln!("{} values", values.len());
+            }
+            Some(p) => {
+                let mut nodes: BTreeMap<u64, NodeSemantics> = BTreeMap::new();
+                for (k, v) in &values {
+                    if k.contains("/places/") || k.contains("/placeholders/") {
+                        let n: NodeSemantics = toponet_proto::decode_json(v)
+                            .with_context(|| format!("{k} is not a node's semantics"))?;
+                        nodes.insert(n.id, n);
+                    }
+                }
+                let list: Vec<serde_json::Value> = nodes
+                    .values()
+                    .map(serde_json::to_value)
+                    .collect::<Result<_, _>>()?;
+                write_json(p, &serde_json::Value::Array(list))?;
+                eprintln!(
+                    "wrote {} ({} nodes of {} values)",
+                    p.display(),
+                    nodes.len(),
+                    values.len()
+                );
+            }
+        }
+        anyhow::Ok(())
+    })
+}

@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# Runs one role of a multi-host TopoNet deployment on this host, in the
+# foreground, until SIGTERM or Ctrl-C (then stops its services cleanly).
+#
+#   role.sh router                      # the Zenoh router (toponet-router)
+#   role.sh robot      ROUTER_ENDPOINT  # scan-integrator + topo-mapper, next to the laser
+#   role.sh compute    ROUTER_ENDPOINT  # place-worker + one template worker per family
+#   role.sh workers    ROUTER_ENDPOINT  # one template worker per family only
+#   role.sh aggregator ROUTER_ENDPOINT  # the aggregator (publishes semantic/<robot>/**)
+#
+# ROUTER_ENDPOINT is e.g. tcp/10.0.0.1:7447. Environment (defaults in brackets):
+#   TOPONET_BIN          directory of the binaries [/usr/local/bin if toponet is there, else target/release]
+#   TOPONET_ROBOT        robot name [r1]
+#   TOPONET_WORKER_ID    worker id suffix of this host's template workers [hostname]
+#   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS
+#                        the model files and settings; default: what `toponet models` prints
+#   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
+#   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
+#   TOPONET_LOGS         where each service logs [stderr of this script]
+set -euo pipefail
+
+here=$(cd "$(dirname "$0")" && pwd)
+role=${1:-}
+router=${2:-}
+case "$role" in
+    -h|--help|"") sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
+    router|robot|compute|workers|aggregator) ;;
+    *) echo "role.sh: unknown role '$role' (router, robot, compute, workers, aggregator)" >&2; exit 2 ;;
+esac
+if [[ "$role" != router && -z "$router" ]]; then
+    echo "role.sh: role $role needs the router's endpoint, e.g. tcp/10.0.0.1:7447" >&2
+    exit 2
+fi
+
+if [[ -z "${TOPONET_BIN:-}" ]]; then
+    if [[ -x /usr/local/bin/toponet ]]; then TOPONET_BIN=/usr/local/bin
+    else TOPONET_BIN="${CARGO_TARGET_DIR:-$here/../../target}/release"; fi
+fi
+bin=$TOPONET_BIN
+zdir=${TOPONET_ZENOH_DIR:-$here/../zenoh}
+robot=${TOPONET_ROBOT:-r1}
+wid=${TOPONET_WORKER_ID:-$(hostname)}
+
+pids=()
+stop_all() {
+    local p
+    for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
+    for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+    pids=()
+}
+trap stop_all EXIT
+trap 'exit 130' INT TERM
+
+run() { # name, command...
+    local name=$1; shift
+    if [[ -n "${TOPONET_LOGS:-}" ]]; then
+        mkdir -p "$TOPONET_LOGS"
+        "$@" >"$TOPONET_LOGS/$name.log" 2>&1 &
+    else
+        "$@" &
+    fi
+    pids+=($!)
+    echo "role $role: started $name (pid $!)" >&2
+}
+
+service() { # name, binary, args...: a client of the router
+    local name=$1 b=$2; shift 2
+    run "$name" "$bin/$b" --zenoh-config "$zdir/client.json5" --connect "$router" --robot "$robot" "$@"
+}
+
+models() {
+    if [[ -z "${TOPONET_MODEL:-}" || -z "${TOPONET_PLACE_MODEL:-}" ]]; then
+        eval "$("$bin/toponet" models)"
+    fi
+}
+
+case "$role" in
+    router)
+        listen=()
+        [[ -n "${TOPONET_ROUTER_LISTEN:-}" ]] && listen=(--listen "$TOPONET_ROUTER_LISTEN")
+        run router "$bin/toponet-router" --zenoh-config "$zdir/router.json5" "${listen[@]}"
+        ;;
+    robot)
+        service scan-integrator toponet-scan-integrator
+        service topo-mapper toponet-topo-mapper
+        ;;
+    compute|workers)
+        models
+        [[ "$role" == compute ]] && service place-worker toponet-place-worker --model "$TOPONET_PLACE_MODEL"
+        for t in $TOPONET_TEMPLATES; do
+            service "worker-$t" toponet-template-worker --template "$t" --worker-id "$wid" \
+                --model "$TOPONET_MODEL"
+        done
+        ;;
+    aggregator)
+        models
+        service aggregator toponet-aggregator --model "$TOPONET_MODEL" \
+            --decompositions "$TOPONET_DECOMPOSITIONS"
+        ;;
+esac
+
+wait -n "${pids[@]}" || true
+echo "role $role: a service exited; stopping the others" >&2
+exit 1
