@@ -117,6 +117,11 @@ pub struct DemoArgs {
     /// of as a peer of the services.
     #[arg(long, requires = "connect")]
     pub client: bool,
+    /// With --connect: a Zenoh configuration file (json5) for this session
+    /// (e.g. deploy/zenoh/client-tls.json5 with this host's certificate);
+    /// --connect replaces its endpoints.
+    #[arg(long, value_name = "FILE", requires = "connect")]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 fn pct(x: Option<f64>) -> String {
@@ -330,7 +335,13 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                 // A peer of the running services listens too, so the others
                 // can mesh with it (peers do not relay); a client goes
                 // through the router it connects to.
-                let hub = open_session(&if a.client {
+                let hub = open_session(&if a.zenoh_config.is_some() {
+                    SessionConfig {
+                        connect: vec![endpoint.clone()],
+                        zenoh_config: a.zenoh_config.clone(),
+                        ..SessionConfig::default()
+                    }
+                } else if a.client {
                     SessionConfig {
                         mode: "client".into(),
                         connect: vec![endpoint.clone()],
@@ -363,6 +374,13 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         };
         let (collector, _sub) = Collector::start(&hub, &robot).await?;
         let mut replayer = Replayer::new(&hub, &robot).await?;
+        if a.connect.is_some() {
+            // Across a router the publisher matches as soon as the first
+            // subscriber's declaration arrives; give the others' (the
+            // scan-integrator and the topo-mapper both follow poses) a
+            // moment, so neither misses the robot's first messages.
+            tokio::time::sleep(Duration::from_secs(1)).await;
+        }
         let mut laser = LaserSimulator::new(LaserConfig::default())?;
 
         let pb = ProgressBar::new(trajectory.samples.len() as u64);
@@ -518,6 +536,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                     "places": n.places,
                     "per_place": n.per_place,
                 })),
+                "scans_published": trajectory.samples.len(),
                 "seconds": t0.elapsed().as_secs_f64(),
             }),
         )?;

@@ -37,21 +37,75 @@ pub struct GetArgs {
     pub nodes_out: Option<PathBuf>,
 }
 
-pub fn get(a: &GetArgs) -> anyhow::Result<()> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
+#[derive(Args, Debug)]
+pub struct PutArgs {
+    /// Key expression to put on.
+    pub key: String,
+    /// The payload (e.g. a JSON pose); `@FILE` reads it from a file.
+    pub payload: String,
+    /// Endpoint of a TopoNet session or router.
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    pub connect: String,
+    /// Zenoh mode of this session: client or peer.
+    #[arg(long, default_value = "client")]
+    pub mode: String,
+    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS).
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Put it this many times.
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
+}
+
+fn session_config(mode: &str, connect: &str, zenoh_config: &Option<PathBuf>) -> SessionConfig {
+    SessionConfig {
+        mode: mode.into(),
+        connect: vec![connect.into()],
+        zenoh_config: zenoh_config.clone(),
+        ..SessionConfig::default()
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
-        .context("starting the async runtime")?;
-    runtime.block_on(async {
+        .context("starting the async runtime")
+}
+
+/// `toponet put`: publishes a payload, as any Zenoh client could (the
+/// access-control test uses it as the intruder).
+pub fn put(a: &PutArgs) -> anyhow::Result<()> {
+    let payload = match a.payload.strip_prefix('@') {
+        Some(f) => std::fs::read(f).with_context(|| format!("reading {f}"))?,
+        None => a.payload.clone().into_bytes(),
+    };
+    runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or("warn");
-        let session = open_session(&SessionConfig {
-            mode: a.mode.clone(),
-            connect: vec![a.connect.clone()],
-            zenoh_config: a.zenoh_config.clone(),
-            ..SessionConfig::default()
-        })
-        .await
-        .with_context(|| format!("connecting to {}", a.connect))?;
+        let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
+            .await
+            .with_context(|| format!("connecting to {}", a.connect))?;
+        for _ in 0..a.repeat {
+            session
+                .put(&a.key, payload.clone())
+                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                .await
+                .map_err(|e| anyhow::anyhow!("put {}: {e}", a.key))?;
+        }
+        // Let the puts leave before the session closes.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        eprintln!("put {} x{} ({} bytes)", a.key, a.repeat, payload.len());
+        anyhow::Ok(())
+    })
+}
+
+pub fn get(a: &GetArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        toponet_runtime::cli::init_tracing_or("warn");
+        let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
+            .await
+            .with_context(|| format!("connecting to {}", a.connect))?;
         let replies = session
             .get(&a.key)
             .consolidation(ConsolidationMode::None)

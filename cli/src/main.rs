@@ -32,6 +32,8 @@ enum Command {
     Demo(demo_cmd::DemoArgs),
     /// Read the semantic map (or any key expression) from a running system.
     Get(get_cmd::GetArgs),
+    /// Publish a payload on a key expression, as any Zenoh client could.
+    Put(get_cmd::PutArgs),
     /// Train (or load from the cache) the demo's models and print their files
     /// as shell variables, for services started as separate processes.
     Models(demo_cmd::ModelsArgs),
@@ -60,6 +62,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Demo(a) => demo_cmd::demo(&a)?,
         Command::Models(a) => demo_cmd::models(&a)?,
         Command::Get(a) => get_cmd::get(&a)?,
+        Command::Put(a) => get_cmd::put(&a)?,
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
     }

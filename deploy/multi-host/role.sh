@@ -17,13 +17,18 @@
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
 #   TOPONET_LOGS         where each service logs [stderr of this script]
+#   TOPONET_TLS_DIR      a directory with ca.pem and <identity>.pem/.key (see
+#                        deploy/tls/make-test-certs.sh): run over mutual TLS
+#                        with access control (router-tls.json5, client-tls.json5);
+#                        the router endpoint is then tls/HOST:7447. Identities:
+#                        router, robot-<robot>, compute, aggregator.
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")" && pwd)
 role=${1:-}
 router=${2:-}
 case "$role" in
-    -h|--help|"") sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
+    -h|--help|"") sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
     router|robot|compute|workers|aggregator) ;;
     *) echo "role.sh: unknown role '$role' (router, robot, compute, workers, aggregator)" >&2; exit 2 ;;
 esac
@@ -36,8 +41,8 @@ if [[ -z "${TOPONET_BIN:-}" ]]; then
     if [[ -x /usr/local/bin/toponet ]]; then TOPONET_BIN=/usr/local/bin
     else TOPONET_BIN="${CARGO_TARGET_DIR:-$here/../../target}/release"; fi
 fi
-bin=$TOPONET_BIN
-zdir=${TOPONET_ZENOH_DIR:-$here/../zenoh}
+bin=$(cd "$TOPONET_BIN" && pwd)
+zdir=$(cd "${TOPONET_ZENOH_DIR:-$here/../zenoh}" && pwd)
 robot=${TOPONET_ROBOT:-r1}
 wid=${TOPONET_WORKER_ID:-$(hostname)}
 
@@ -51,13 +56,45 @@ stop_all() {
 trap stop_all EXIT
 trap 'exit 130' INT TERM
 
+# With TLS, each identity runs in a directory holding ca.pem and its own
+# certificate as host.pem/host.key (the names client-tls.json5 uses).
+tls=${TOPONET_TLS_DIR:-}
+client_cfg=$zdir/client.json5
+router_cfg=$zdir/router.json5
+if [[ -n "$tls" ]]; then
+    tls=$(cd "$tls" && pwd)
+    client_cfg=$zdir/client-tls.json5
+    router_cfg=$zdir/router-tls.json5
+fi
+identity_dir() { # identity -> a directory to run in
+    local id=$1 d
+    [[ -z "$tls" ]] && { pwd; return; }
+    [[ "$id" == router ]] && { echo "$tls"; return; }
+    d=$tls/run-$id
+    mkdir -p "$d"
+    ln -sf "$tls/ca.pem" "$d/ca.pem"
+    ln -sf "$tls/$id.pem" "$d/host.pem"
+    ln -sf "$tls/$id.key" "$d/host.key"
+    echo "$d"
+}
+case "$role" in
+    router) identity=router ;;
+    robot) identity="robot-$robot" ;;
+    compute|workers) identity=compute ;;
+    aggregator) identity=aggregator ;;
+esac
+rundir=$(identity_dir "$identity")
+if [[ -n "${TOPONET_LOGS:-}" ]]; then
+    mkdir -p "$TOPONET_LOGS"
+    TOPONET_LOGS=$(cd "$TOPONET_LOGS" && pwd)
+fi
+
 run() { # name, command...
     local name=$1; shift
     if [[ -n "${TOPONET_LOGS:-}" ]]; then
-        mkdir -p "$TOPONET_LOGS"
-        "$@" >"$TOPONET_LOGS/$name.log" 2>&1 &
+        (cd "$rundir" && exec "$@") >"$TOPONET_LOGS/$name.log" 2>&1 &
     else
-        "$@" &
+        (cd "$rundir" && exec "$@") &
     fi
     pids+=($!)
     echo "role $role: started $name (pid $!)" >&2
@@ -65,7 +102,7 @@ run() { # name, command...
 
 service() { # name, binary, args...: a client of the router
     local name=$1 b=$2; shift 2
-    run "$name" "$bin/$b" --zenoh-config "$zdir/client.json5" --connect "$router" --robot "$robot" "$@"
+    run "$name" "$bin/$b" --zenoh-config "$client_cfg" --connect "$router" --robot "$robot" "$@"
 }
 
 models() {
@@ -78,7 +115,7 @@ case "$role" in
     router)
         listen=()
         [[ -n "${TOPONET_ROUTER_LISTEN:-}" ]] && listen=(--listen "$TOPONET_ROUTER_LISTEN")
-        run router "$bin/toponet-router" --zenoh-config "$zdir/router.json5" "${listen[@]}"
+        run router "$bin/toponet-router" --zenoh-config "$router_cfg" "${listen[@]}"
         ;;
     robot)
         service scan-integrator toponet-scan-integrator
