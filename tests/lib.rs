@@ -1,12 +1,84 @@
 //! Support for the end-to-end tests: the embedded pipeline (re-exported
-//! from `toponet-embedded`) and small models trained from a seed.
+//! from `toponet-embedded`), small models trained from a seed, and the
+//! offline model the published map is compared with.
 
 #![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
+use toponet_aggregator::state::MapState;
 pub use toponet_embedded::*;
 use toponet_mapping::{ClassSetup, PolarGrid};
+use toponet_model::template_spn::evaluate_parts;
+use toponet_model::topo::TopoNet;
+use toponet_proto::{GraphDelta, Name, NodeSemantics, PlaceLikelihoods, keys};
+use toponet_runtime::wire::read_binary;
+use zenoh::query::ConsolidationMode;
+
+/// Whether two nodes' semantics agree: kind, MPE label, and every
+/// posterior probability within 1e-9.
+pub fn close(a: &NodeSemantics, b: &NodeSemantics) -> bool {
+    a.kind == b.kind
+        && a.mpe == b.mpe
+        && a.posterior.len() == b.posterior.len()
+        && a.posterior
+            .iter()
+            .zip(&b.posterior)
+            .all(|((ka, va), (kb, vb))| ka == kb && (va - vb).abs() < 1e-9)
+}
+
+/// The offline model on the same graph (the same deltas, so the same
+/// `decompositions` decompositions with the aggregator's default seed 0)
+/// and the same likelihoods, evaluated in this process.
+pub fn offline(
+    topo: &TopoNet,
+    deltas: &[GraphDelta],
+    likelihoods: &[PlaceLikelihoods],
+    decompositions: usize,
+) -> Vec<NodeSemantics> {
+    let setup = ClassSetup::from_count(topo.num_classes()).expect("a known class setup");
+    let mut state = MapState::new(setup, topo.templates(), decompositions, 0);
+    let mut sorted = deltas.to_vec();
+    sorted.sort_by_key(|d| d.seq);
+    for d in &sorted {
+        state.apply_delta(d).expect("recorded deltas apply");
+    }
+    for l in likelihoods {
+        state
+            .set_likelihoods(l.place, l.log_likelihoods.clone(), l.stamp)
+            .expect("likelihoods fit");
+    }
+    let plan = state.plan().expect("plan").expect("a graph");
+    let results: Vec<_> = plan
+        .requests
+        .iter()
+        .map(|b| evaluate_parts(topo.spn(b.template).expect("an SPN"), b).expect("evaluation"))
+        .collect();
+    let inference = state.complete(plan, &results).expect("aggregation");
+    state.semantics(&inference)
+}
+
+/// Every place's likelihoods as the place-worker serves them.
+pub async fn fetch_likelihoods(session: &zenoh::Session, robot: &Name) -> Vec<PlaceLikelihoods> {
+    let Ok(replies) = session
+        .get(keys::likelihood_all(robot))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result()
+            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
+        {
+            out.push(l);
+        }
+    }
+    out
+}
 
 /// Small models trained from `seed` on a few places of `floors`, written
 /// to `dir`: a place model and a TopoNet. For CI: seconds, not hours.

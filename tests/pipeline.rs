@@ -4,20 +4,18 @@
 
 use std::time::{Duration, Instant};
 
-use toponet_aggregator::state::MapState;
 use toponet_e2e::score::{offline_graph, score_offline, score_online};
 use toponet_e2e::{
-    Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile, tiny_models,
+    Collector, Pipeline, PipelineConfig, Replayer, close, fetch_likelihoods, free_port,
+    latencies_ms, offline, quantile, tiny_models,
 };
 use toponet_mapping::{
     ClassSetup, Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory,
 };
 use toponet_model::PlaceModel;
-use toponet_model::template_spn::evaluate_parts;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
 use toponet_runtime::wire::read_binary;
-use zenoh::query::ConsolidationMode;
 
 const DECOMPOSITIONS: usize = 8;
 /// Places of the floor-4 sequence replayed: enough that over 34 of the
@@ -124,7 +122,7 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
                 c.nodes[id].local.is_some() && likelihoods.iter().any(|l| l.place == *id)
             });
         if complete {
-            let expected = offline(&topo, &recorded, &likelihoods);
+            let expected = offline(&topo, &recorded, &likelihoods, DECOMPOSITIONS);
             let settled = expected
                 .iter()
                 .all(|e| c.nodes.get(&e.id).is_some_and(|n| close(n, e)));
@@ -155,69 +153,8 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
     }
 }
 
-fn close(a: &toponet_proto::NodeSemantics, b: &toponet_proto::NodeSemantics) -> bool {
-    a.kind == b.kind
-        && a.mpe == b.mpe
-        && a.posterior.len() == b.posterior.len()
-        && a.posterior
-            .iter()
-            .zip(&b.posterior)
-            .all(|((ka, va), (kb, vb))| ka == kb && (va - vb).abs() < 1e-9)
-}
-
-/// The offline model on the same graph (the same deltas, so the same
-/// decompositions) and the same likelihoods, evaluated in this process.
-fn offline(
-    topo: &TopoNet,
-    deltas: &[GraphDelta],
-    likelihoods: &[PlaceLikelihoods],
-) -> Vec<toponet_proto::NodeSemantics> {
-    let mut state = MapState::new(ClassSetup::Six, topo.templates(), DECOMPOSITIONS, 0);
-    let mut sorted = deltas.to_vec();
-    sorted.sort_by_key(|d| d.seq);
-    for d in &sorted {
-        state.apply_delta(d).expect("recorded deltas apply");
-    }
-    for l in likelihoods {
-        state
-            .set_likelihoods(l.place, l.log_likelihoods.clone(), l.stamp)
-            .expect("likelihoods fit");
-    }
-    let plan = state.plan().expect("plan").expect("a graph");
-    let results: Vec<_> = plan
-        .requests
-        .iter()
-        .map(|b| evaluate_parts(topo.spn(b.template).expect("an SPN"), b).expect("evaluation"))
-        .collect();
-    let inference = state.complete(plan, &results).expect("aggregation");
-    state.semantics(&inference)
-}
-
-async fn fetch_likelihoods(
-    session: &zenoh::Session,
-    robot: &toponet_proto::Name,
-) -> Vec<PlaceLikelihoods> {
-    let Ok(replies) = session
-        .get(keys::likelihood_all(robot))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-    else {
-        return Vec::new();
-    };
-    let mut out = Vec::new();
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
-        {
-            out.push(l);
-        }
-    }
-    out
-}
-
 fn check(run: &Run, models: &Models, what: &str) {
-    let expected = offline(&models.topo, &run.deltas, &run.likelihoods);
+    let expected = offline(&models.topo, &run.deltas, &run.likelihoods, DECOMPOSITIONS);
     assert!(
         expected.len() >= PLACES,
         "{what}: only {} nodes",

@@ -24,6 +24,8 @@
 //!   grid and scores its polar grids against the floor map's.
 //! - [`topo_growth`]: the online topological graph: places on the 0.8 m
 //!   lattice as the robot reaches them, edges in free line of sight, placeholders.
+//! - [`pose_gate`]: which poses of a robot's stream to believe (stamps in
+//!   order, no jumps faster than the robot can drive).
 //! - `raycast` (private): the exact grid traversal the others share.
 //!
 //! # Example
@@ -49,6 +51,7 @@ pub mod cold;
 pub mod laser;
 pub mod occupancy;
 pub mod polar;
+pub mod pose_gate;
 mod raycast;
 pub mod replay;
 pub mod topo_growth;
@@ -61,5 +64,6 @@ pub use cold::{
 pub use laser::{LaserConfig, LaserSimulator};
 pub use occupancy::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
 pub use polar::{Agreement, CellState, OccupancyMap, PolarExtractor, PolarGrid};
+pub use pose_gate::{PoseGate, PoseGateConfig, PoseRejection, PoseVerdict};
 pub use replay::{ReplayConfig, ReplayReport, replay_agreement};
 pub use trajectory::{Trajectory, TrajectoryConfig, TrajectorySample, plan_trajectory};

@@ -345,7 +345,8 @@ impl GridPatch {
         let mut cells = Vec::with_capacity(side * side);
         for j in 0..side as i64 {
             for i in 0..side as i64 {
-                cells.push(map.state(i0 + i, j0 + j));
+                // Saturating: a centre far outside any map reads unknown, never overflows.
+                cells.push(map.state(i0.saturating_add(i), j0.saturating_add(j)));
             }
         }
         GridPatch {
@@ -579,5 +580,16 @@ mod tests {
         );
         assert_eq!(back.as_ref(), Some(&p));
         assert!(GridPatch::from_cells(0.0, 0.0, 0.1, 3, vec![CellState::Free; 8]).is_none());
+    }
+
+    #[test]
+    fn a_patch_far_outside_the_map_is_unknown_not_a_panic() {
+        for (x, y) in [(1e300, 0.0), (0.0, -1e300), (9.2e17, 9.2e17)] {
+            let p = GridPatch::from_map(&Room, x, y, 0.5);
+            assert!(
+                p.cells().iter().all(|&c| c == CellState::Unknown),
+                "({x}, {y})"
+            );
+        }
     }
 }

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{Internal, MessageKind};
 use crate::keys::Name;
-use crate::place_worker_to_aggregator::{MAX_CLASSES, log_values};
+use crate::place_worker_to_aggregator::{MAX_CLASSES, log_values, place_values};
 
 /// Most nodes a template may have.
 pub const MAX_TEMPLATE_NODES: u32 = 16;
@@ -30,7 +30,9 @@ pub struct PartBatch {
     pub classes: u32,
     /// Nodes per part `n` (the template's size).
     pub nodes_per_part: u32,
-    /// `[(part * n + slot) * C + c]`: `log P(x | y = c)` of the node in that slot.
+    /// `[(part * n + slot) * C + c]`: `log P(x | y = c)` of the node in
+    /// that slot, `-inf` or finite within
+    /// [`MAX_LOG_MAGNITUDE`](crate::place_worker_to_aggregator::MAX_LOG_MAGNITUDE).
     pub log_values: Vec<f64>,
     /// Empty, or `[part * n + slot]`: a known class, `u32::MAX` where unknown.
     pub clamps: Vec<u32>,
@@ -87,7 +89,7 @@ impl Internal for PartBatch {
         if parts > MAX_PARTS {
             return Err(format!("at most {MAX_PARTS} parts per batch, got {parts}"));
         }
-        log_values("part values", &self.log_values)?;
+        place_values("part values", &self.log_values)?;
         let slots = parts * self.nodes_per_part as usize;
         if !self.clamps.is_empty() && self.clamps.len() != slots {
             return Err(format!("{} clamps for {slots} slots", self.clamps.len()));

@@ -47,6 +47,14 @@ pub enum DecodeError {
     /// The message decoded but its contents are inconsistent.
     #[error("invalid message: {0}")]
     Invalid(String),
+    /// The payload is larger than any valid message of its type.
+    #[error("{len} bytes is more than the {max} a message of this type may have")]
+    Oversized {
+        /// Bytes received.
+        len: usize,
+        /// Most bytes allowed.
+        max: usize,
+    },
 }
 
 /// Tags of internal messages, the second byte of a frame.
@@ -80,6 +88,10 @@ pub trait Internal: Serialize + DeserializeOwned {
 
 /// A message sent on a public key (`robot/...`, `semantic/...`) as JSON.
 pub trait Public: Serialize + DeserializeOwned {
+    /// Most bytes of JSON a valid message of this type can take; larger
+    /// payloads are refused before parsing (unknown fields are ignored, so
+    /// without a bound any size would parse).
+    const MAX_BYTES: usize = usize::MAX;
     /// Checks values beyond what the JSON's shape guarantees.
     fn validate(&self) -> Result<(), String>;
 }
@@ -122,8 +134,15 @@ pub fn encode_json<M: Public>(message: &M) -> Vec<u8> {
     serde_json::to_vec(message).expect("JSON of a public message")
 }
 
-/// Decodes JSON as public message `M` (trailing non-whitespace is an error).
+/// Decodes JSON as public message `M` (trailing non-whitespace is an
+/// error, and so is a payload over [`Public::MAX_BYTES`]).
 pub fn decode_json<M: Public>(bytes: &[u8]) -> Result<M, DecodeError> {
+    if bytes.len() > M::MAX_BYTES {
+        return Err(DecodeError::Oversized {
+            len: bytes.len(),
+            max: M::MAX_BYTES,
+        });
+    }
     let message: M = serde_json::from_slice(bytes).map_err(|e| DecodeError::Body(e.to_string()))?;
     message.validate().map_err(DecodeError::Invalid)?;
     Ok(message)

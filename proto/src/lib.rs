@@ -106,8 +106,10 @@ pub use codec::{
 pub use keys::{InvalidName, Name};
 pub use mapper_to_integrator::{OccupancyPatch, POLAR_CELLS, PolarReply, PolarRequest};
 pub use mapper_to_services::{GraphDelta, GraphSnapshot, NodeKind, NodeRecord};
-pub use place_worker_to_aggregator::PlaceLikelihoods;
-pub use robot_to_toponet::{PoseMessage, ScanMessage};
+pub use place_worker_to_aggregator::{MAX_LOG_MAGNITUDE, PlaceLikelihoods};
+pub use robot_to_toponet::{
+    MAX_BEAMS, MAX_COORDINATE, MAX_POSE_BYTES, MAX_SCAN_BYTES, PoseMessage, ScanMessage,
+};
 pub use toponet_to_clients::{
     ClassDistribution, GraphNode, GraphView, Health, NodeSemantics, Novelty,
 };

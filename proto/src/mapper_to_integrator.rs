@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{Internal, MessageKind, finite};
+use crate::robot_to_toponet::MAX_COORDINATE;
 
 /// Cells of a polar grid (56 angles x 21 rings).
 pub const POLAR_CELLS: usize = 56 * 21;
@@ -12,7 +13,8 @@ pub const POLAR_CELLS: usize = 56 * 21;
 /// Largest side (cells) of an occupancy patch.
 pub const MAX_PATCH_SIDE: u32 = 1024;
 
-/// Query payload: the point to look from.
+/// Query payload: the point to look from (within [`MAX_COORDINATE`] of
+/// the origin, like a pose).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[non_exhaustive]
 pub struct PolarRequest {
@@ -46,6 +48,9 @@ impl Internal for PolarRequest {
             "x, y, patch_half_extent, min_stamp",
             &[self.x, self.y, self.patch_half_extent, self.min_stamp],
         )?;
+        if self.x.abs() > MAX_COORDINATE || self.y.abs() > MAX_COORDINATE {
+            return Err(format!("x and y must be within {MAX_COORDINATE} m"));
+        }
         if !(0.0..=10.0).contains(&self.patch_half_extent) {
             return Err("patch_half_extent must be within 0..=10 m".into());
         }

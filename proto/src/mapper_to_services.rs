@@ -119,6 +119,19 @@ impl GraphDelta {
     }
 }
 
+impl GraphDelta {
+    /// The first edge with an end that is neither a node of this delta nor
+    /// `known` to the receiver: a delta that cannot follow the graph the
+    /// receiver has.
+    pub fn missing_endpoint(&self, known: impl Fn(u64) -> bool) -> Option<(u64, u64)> {
+        let here = |id: u64| self.nodes.iter().any(|n| n.id == id);
+        self.edges
+            .iter()
+            .copied()
+            .find(|&(a, b)| !(known(a) || here(a)) || !(known(b) || here(b)))
+    }
+}
+
 impl Internal for GraphDelta {
     const KIND: MessageKind = MessageKind::GraphDelta;
     fn validate(&self) -> Result<(), String> {

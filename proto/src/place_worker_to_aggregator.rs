@@ -8,6 +8,12 @@ use crate::codec::{Internal, MessageKind};
 /// Most classes a model may have.
 pub const MAX_CLASSES: usize = 64;
 
+/// Largest magnitude of a finite place value `log P(x | y = c)`: far
+/// beyond any observation's (a place model's are in the hundreds to
+/// thousands), small enough that sums over a template's nodes and the
+/// differences inference takes stay exact to well under 1e-6.
+pub const MAX_LOG_MAGNITUDE: f64 = 1e9;
+
 /// Per-class log-likelihoods of one place's observation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[non_exhaustive]
@@ -18,7 +24,9 @@ pub struct PlaceLikelihoods {
     pub graph_seq: u64,
     /// Stamp (s) of that observation.
     pub stamp: f64,
-    /// `log P(x | y = c)` in the model's class order; finite or `-inf`.
+    /// `log P(x | y = c)` in the model's class order; each within
+    /// [`MAX_LOG_MAGNITUDE`] or `-inf`, and not all `-inf` (the
+    /// observation is possible under some class).
     pub log_likelihoods: Vec<f64>,
 }
 
@@ -40,14 +48,31 @@ impl Internal for PlaceLikelihoods {
         if !self.stamp.is_finite() {
             return Err("stamp must be finite".into());
         }
-        log_values("log_likelihoods", &self.log_likelihoods)?;
+        place_values("log_likelihoods", &self.log_likelihoods)?;
         if !(2..=MAX_CLASSES).contains(&self.log_likelihoods.len()) {
             return Err(format!(
                 "2..={MAX_CLASSES} classes, got {}",
                 self.log_likelihoods.len()
             ));
         }
+        if self.log_likelihoods.iter().all(|&v| v == f64::NEG_INFINITY) {
+            return Err("log_likelihoods are all -inf: no class can explain the place".into());
+        }
         Ok(())
+    }
+}
+
+/// `Err` unless every value is `-inf` or finite within [`MAX_LOG_MAGNITUDE`].
+pub(crate) fn place_values(what: &str, values: &[f64]) -> Result<(), String> {
+    if values
+        .iter()
+        .all(|v| *v == f64::NEG_INFINITY || v.abs() <= MAX_LOG_MAGNITUDE)
+    {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what} must be -inf or finite within {MAX_LOG_MAGNITUDE:e}"
+        ))
     }
 }
 

@@ -8,10 +8,25 @@ use crate::codec::{Public, finite};
 /// Most beams a scan may carry.
 pub const MAX_BEAMS: usize = 16_384;
 
+/// Most bytes of a scan's JSON (16 384 beams of up to 60 characters each).
+pub const MAX_SCAN_BYTES: usize = 1 << 20;
+
+/// Most bytes of a pose's JSON.
+pub const MAX_POSE_BYTES: usize = 4096;
+
+/// Largest |x| or |y| (m) of a position in the map frame.
+pub const MAX_COORDINATE: f64 = 1e6;
+
+/// Tolerance (rad) on a scan's beams spanning one full turn.
+const TURN_TOLERANCE: f64 = 1e-6;
+
 /// A planar laser scan in the robot frame, on `robot/<robot>/scan`.
 ///
 /// A range `>= range_max` means no return within range (free up to
 /// `range_max`); `null` (or a range `<= 0`) is an invalid beam, skipped.
+/// `angle_min` is within one turn either way, and the beams span at most
+/// one turn: `|angle_increment| * (beams - 1) <= 2 pi`, with a non-zero
+/// increment when there is more than one beam.
 ///
 /// Example (`proto/src/examples/scan.json`):
 ///
@@ -53,11 +68,20 @@ impl ScanMessage {
 }
 
 impl Public for ScanMessage {
+    const MAX_BYTES: usize = MAX_SCAN_BYTES;
+
     fn validate(&self) -> Result<(), String> {
         finite(
             "stamp, angle_min, angle_increment",
             &[self.stamp, self.angle_min, self.angle_increment],
         )?;
+        let turn = std::f64::consts::TAU + TURN_TOLERANCE;
+        if self.angle_min.abs() > turn {
+            return Err(format!(
+                "angle_min {} is more than a turn from the heading",
+                self.angle_min
+            ));
+        }
         if !(self.range_max.is_finite() && self.range_max > 0.0) {
             return Err("range_max must be finite and positive".into());
         }
@@ -69,6 +93,20 @@ impl Public for ScanMessage {
         }
         if self.ranges.iter().flatten().any(|r| r.is_nan()) {
             return Err("ranges must be numbers or null".into());
+        }
+        let gaps = (self.ranges.len() - 1) as f64;
+        if gaps > 0.0 && self.angle_increment == 0.0 {
+            return Err(format!(
+                "{} beams with an angle_increment of 0",
+                self.ranges.len()
+            ));
+        }
+        if self.angle_increment.abs() * gaps > turn {
+            return Err(format!(
+                "{} beams {} rad apart span more than a turn",
+                self.ranges.len(),
+                self.angle_increment
+            ));
         }
         Ok(())
     }
@@ -102,13 +140,15 @@ impl PoseMessage {
 }
 
 impl Public for PoseMessage {
+    const MAX_BYTES: usize = MAX_POSE_BYTES;
+
     fn validate(&self) -> Result<(), String> {
         finite(
             "stamp, x, y, theta",
             &[self.stamp, self.x, self.y, self.theta],
         )?;
-        if self.x.abs() > 1e6 || self.y.abs() > 1e6 {
-            return Err("x and y must be within 1e6 m".into());
+        if self.x.abs() > MAX_COORDINATE || self.y.abs() > MAX_COORDINATE {
+            return Err(format!("x and y must be within {MAX_COORDINATE} m"));
         }
         Ok(())
     }

@@ -227,6 +227,103 @@ fn public_json_is_validated() {
     );
 }
 
+#[test]
+fn scans_whose_beams_do_not_fit_their_angles_are_errors() {
+    let scan = |angle_min: f64, increment: f64, beams: usize| {
+        let m = ScanMessage::new(1.0, angle_min, increment, 10.0, vec![Some(2.0); beams]);
+        decode_json::<ScanMessage>(&encode_json(&m))
+    };
+    let tau = std::f64::consts::TAU;
+    assert!(scan(-std::f64::consts::PI, tau / 360.0, 360).is_ok());
+    assert!(
+        scan(-std::f64::consts::PI, tau / 359.0, 360).is_ok(),
+        "both ends"
+    );
+    assert!(scan(0.0, 0.0, 1).is_ok(), "one beam needs no increment");
+    assert!(scan(-std::f64::consts::PI, 0.1, 360).is_err(), "5.7 turns");
+    assert!(
+        scan(-std::f64::consts::PI, -0.1, 360).is_err(),
+        "5.7 turns back"
+    );
+    assert!(
+        scan(-std::f64::consts::PI, 0.0, 360).is_err(),
+        "all beams one way"
+    );
+    assert!(
+        scan(1e300, tau / 360.0, 360).is_err(),
+        "angle_min beyond a turn"
+    );
+    assert!(
+        scan(-7.0, tau / 360.0, 360).is_err(),
+        "angle_min beyond a turn"
+    );
+}
+
+#[test]
+fn oversized_json_is_refused_before_parsing() {
+    let pose = br#"{"stamp": 1, "x": 0, "y": 0, "theta": 0}"#;
+    assert!(decode_json::<PoseMessage>(pose).is_ok());
+    let mut padded = pose[..pose.len() - 1].to_vec();
+    padded.extend_from_slice(br#", "pad": ""#);
+    padded.extend(std::iter::repeat_n(b'x', MAX_POSE_BYTES));
+    padded.extend_from_slice(br#""}"#);
+    assert!(matches!(
+        decode_json::<PoseMessage>(&padded),
+        Err(DecodeError::Oversized { .. })
+    ));
+    let beams = ScanMessage::new(1.0, -3.0, 1e-6, 10.0, vec![Some(1.5); MAX_BEAMS]);
+    assert!(decode_json::<ScanMessage>(&encode_json(&beams)).is_ok());
+    let too_many = vec![b' '; MAX_SCAN_BYTES + 1];
+    assert!(matches!(
+        decode_json::<ScanMessage>(&too_many),
+        Err(DecodeError::Oversized { .. })
+    ));
+}
+
+#[test]
+fn values_no_place_or_point_can_have_are_errors() {
+    for (x, y) in [(1e300, 0.0), (0.0, -1e7), (MAX_COORDINATE * 1.5, 0.0)] {
+        let r = PolarRequest::new(x, y, 1.0, 0.0);
+        assert!(
+            matches!(
+                decode::<PolarRequest>(&encode(&r)),
+                Err(DecodeError::Invalid(_))
+            ),
+            "({x}, {y})"
+        );
+    }
+    assert!(decode::<PolarRequest>(&encode(&PolarRequest::new(-9e5, 9e5, 10.0, 0.0))).is_ok());
+    let l = |v: Vec<f64>| decode::<PlaceLikelihoods>(&encode(&PlaceLikelihoods::new(1, 3, 2.0, v)));
+    assert!(l(vec![-1.0, f64::NEG_INFINITY]).is_ok());
+    assert!(
+        l(vec![f64::NEG_INFINITY; 2]).is_err(),
+        "no class explains it"
+    );
+    assert!(l(vec![-1.0, 1e300]).is_err());
+    assert!(l(vec![-1.0, -1e300]).is_err());
+    assert!(l(vec![-1.0, -MAX_LOG_MAGNITUDE]).is_ok());
+    let mut b = batch();
+    b.log_values[1] = 2.0 * MAX_LOG_MAGNITUDE;
+    assert!(matches!(
+        decode::<PartBatch>(&encode(&b)),
+        Err(DecodeError::Invalid(_))
+    ));
+}
+
+#[test]
+fn a_delta_names_the_edges_it_cannot_attach() {
+    let d = delta();
+    assert_eq!(
+        d.missing_endpoint(|_| false),
+        None,
+        "both ends in the delta"
+    );
+    let mut d = delta();
+    d.edges = vec![(1, 2), (2, 9)];
+    assert_eq!(d.missing_endpoint(|_| false), Some((2, 9)));
+    assert_eq!(d.missing_endpoint(|id| id == 9), None);
+}
+
 fn any_frame() -> impl Strategy<Value = Vec<u8>> {
     prop_oneof![
         proptest::collection::vec(any::<u8>(), 0..64),

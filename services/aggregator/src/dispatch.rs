@@ -234,7 +234,19 @@ impl Dispatcher {
                     Ok(r) if r.batch == batch.batch && r.log_value.len() == batch.len() => {
                         return Ok(r);
                     }
-                    Ok(_) => last = "results of another batch".into(),
+                    Ok(r) => {
+                        self.health.reject(
+                            "results_mismatch",
+                            format!(
+                                "{} results of batch {} for batch {} of {} parts",
+                                r.log_value.len(),
+                                r.batch,
+                                batch.batch,
+                                batch.len()
+                            ),
+                        );
+                        last = "results of another batch".into();
+                    }
                     Err(e) => {
                         self.health.reject("results_decode", &e);
                         last = e.to_string();

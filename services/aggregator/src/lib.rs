@@ -158,7 +158,7 @@ pub async fn run(
             }
             s = likelihoods.recv_async() => {
                 let Ok(s) = s else { break };
-                dirty |= on_likelihood(&mut state, &health, s.payload());
+                dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
             }
             q = queryable.recv_async() => {
                 let Ok(q) = q else { break };
@@ -171,7 +171,7 @@ pub async fn run(
             if let Ok(Some(s)) = deltas.try_recv() {
                 dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
             } else if let Ok(Some(s)) = likelihoods.try_recv() {
-                dirty |= on_likelihood(&mut state, &health, s.payload());
+                dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
             } else {
                 break;
             }
@@ -308,18 +308,37 @@ async fn on_delta(
         health.incr("deltas_duplicate");
         return false;
     }
-    if delta.seq == state.seq() + 1 {
-        match state.apply_delta(&delta) {
-            Ok(()) => return true,
-            Err(e) => health.reject("delta_invalid", e),
-        }
-    } else {
-        health.incr("delta_gaps");
+    if delta.seq == state.seq() + 1 && delta.removed.is_empty() {
+        // The next delta applies to the graph as it is, or it is not the
+        // mapper's (whose next delta is still to come): a reset here would
+        // only throw the decompositions away.
+        return match state.apply_delta(&delta) {
+            Ok(()) => true,
+            Err(e) => {
+                health.reject("delta_invalid", format!("delta {}: {e}", delta.seq));
+                false
+            }
+        };
     }
-    // A gap or a delta that does not fit: start again from a snapshot.
+    // A gap, or a removal: start again from a snapshot, if the mapper's
+    // graph has this delta at all.
+    let gap = delta.seq > state.seq() + 1;
     match toponet_runtime::wire::fetch_snapshot(session, robot).await {
+        Ok(s) if s.seq < delta.seq => {
+            health.reject(
+                "delta_seq_ahead",
+                format!(
+                    "delta {} is ahead of the mapper's graph at {}",
+                    delta.seq, s.seq
+                ),
+            );
+            false
+        }
         Ok(s) => match state.reset(&s) {
             Ok(()) => {
+                if gap {
+                    health.incr("delta_gaps");
+                }
                 for l in fetch_likelihoods(session, robot).await {
                     let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
                 }
@@ -337,20 +356,40 @@ async fn on_delta(
     }
 }
 
-fn on_likelihood(state: &mut MapState, health: &Health, payload: &zenoh::bytes::ZBytes) -> bool {
-    match read_binary::<PlaceLikelihoods>(payload) {
-        Ok(l) => match state.set_likelihoods(l.place, l.log_likelihoods, l.stamp) {
-            Ok(()) => {
-                health.incr("likelihoods");
-                true
-            }
-            Err(e) => {
-                health.reject("likelihood_invalid", e);
-                false
-            }
-        },
+fn on_likelihood(
+    state: &mut MapState,
+    health: &Health,
+    key: &str,
+    payload: &zenoh::bytes::ZBytes,
+) -> bool {
+    let l = match read_binary::<PlaceLikelihoods>(payload) {
+        Ok(l) => l,
         Err(e) => {
             health.reject("likelihood_decode", e);
+            return false;
+        }
+    };
+    // The key names the place (`toponet/<robot>/likelihood/<place>`).
+    let named = key.rsplit('/').next().and_then(|s| s.parse::<u64>().ok());
+    if named != Some(l.place) {
+        health.reject(
+            "likelihood_key",
+            format!("likelihoods of place {} on {key}", l.place),
+        );
+        return false;
+    }
+    match state.set_likelihoods(l.place, l.log_likelihoods, l.stamp) {
+        Ok(true) => {
+            health.incr("likelihoods");
+            true
+        }
+        Ok(false) => {
+            // Not a place (yet): kept until a delta makes it one.
+            health.incr("likelihoods_deferred");
+            false
+        }
+        Err(e) => {
+            health.reject("likelihood_invalid", e);
             false
         }
     }

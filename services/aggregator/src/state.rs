@@ -54,6 +54,10 @@ struct Cached {
 
 type PartKey = (u8, Vec<u64>);
 
+/// Most likelihoods kept for nodes that are not places yet (they arrive a
+/// moment before the delta that makes the node a place).
+pub const MAX_PENDING: usize = 4096;
+
 /// The parts one update must evaluate, per template, and how to put the
 /// answers back together.
 #[derive(Debug)]
@@ -194,6 +198,15 @@ impl MapState {
                 return Err(format!("edge ({a}, {b}) names an unknown node"));
             }
         }
+        for r in nodes {
+            let was_place = self
+                .index
+                .get(&r.id)
+                .is_some_and(|&i| self.nodes[i].kind == NodeKind::Place);
+            if was_place && r.kind != NodeKind::Place {
+                return Err(format!("place {} cannot become a placeholder", r.id));
+            }
+        }
         let old = self.nodes.len();
         for r in nodes {
             match self.index.get(&r.id).copied() {
@@ -224,7 +237,9 @@ impl MapState {
                     });
                 }
             }
-            if let Some((lv, stamp)) = self.pending.remove(&r.id) {
+            if r.kind == NodeKind::Place
+                && let Some((lv, stamp)) = self.pending.remove(&r.id)
+            {
                 self.set_likelihoods(r.id, lv, stamp)?;
             }
         }
@@ -261,8 +276,10 @@ impl MapState {
         Ok(())
     }
 
-    /// Sets a place's likelihoods (kept for later if the node is not known yet).
-    pub fn set_likelihoods(&mut self, id: u64, lv: Vec<f64>, stamp: f64) -> Result<(), String> {
+    /// Sets a place's likelihoods: `Ok(true)` once applied, `Ok(false)`
+    /// if kept until a delta makes node `id` a place (it is not known yet,
+    /// or still a placeholder: only places carry observations).
+    pub fn set_likelihoods(&mut self, id: u64, lv: Vec<f64>, stamp: f64) -> Result<bool, String> {
         if lv.len() != self.setup.num_classes() {
             return Err(format!(
                 "{} likelihoods for {} classes",
@@ -270,9 +287,19 @@ impl MapState {
                 self.setup.num_classes()
             ));
         }
-        let Some(&i) = self.index.get(&id) else {
+        let place = self
+            .index
+            .get(&id)
+            .copied()
+            .filter(|&i| self.nodes[i].kind == NodeKind::Place);
+        let Some(i) = place else {
+            if self.pending.len() >= MAX_PENDING && !self.pending.contains_key(&id) {
+                return Err(format!(
+                    "{MAX_PENDING} likelihoods already wait for their nodes"
+                ));
+            }
             self.pending.insert(id, (lv, stamp));
-            return Ok(());
+            return Ok(false);
         };
         self.graph
             .set_log_values(i, Some(lv.clone()))
@@ -280,7 +307,7 @@ impl MapState {
         let n = &mut self.nodes[i];
         n.likelihoods = Some(lv);
         n.stamp = n.stamp.max(stamp);
-        Ok(())
+        Ok(true)
     }
 
     /// The parts of the current decompositions whose results are not cached.
@@ -648,5 +675,47 @@ mod tests {
         s2.apply_delta(&delta(2)).unwrap();
         assert!(s2.nodes()[2].likelihoods.is_some());
         assert_eq!(softmax(&[0.0, 0.0]), vec![0.5, 0.5]);
+    }
+
+    #[test]
+    fn placeholders_get_no_observation_and_places_stay_places() {
+        let model = tiny_model(6, 1);
+        let mut state = MapState::new(ClassSetup::Six, model.templates(), 4, 1);
+        state.apply_delta(&delta(1)).unwrap();
+        // Node 2 is a placeholder: its values wait for it to become a place.
+        assert_eq!(state.set_likelihoods(2, vec![-1.0; 6], 1.0), Ok(false));
+        assert!(state.nodes()[1].likelihoods.is_none());
+        assert!(state.graph().node(1).log_values.is_none());
+        let mut promote = delta(2);
+        promote.nodes.push(NodeRecord::new(
+            2,
+            NodeKind::Place,
+            1.0,
+            0.8,
+            2.0,
+            Some(vec![2; 1176]),
+        ));
+        state.apply_delta(&promote).unwrap();
+        assert_eq!(state.nodes()[1].likelihoods, Some(vec![-1.0; 6]));
+        // A place cannot turn back into a placeholder; nothing changes.
+        let mut demote = delta(3);
+        demote.nodes.push(NodeRecord::new(
+            1,
+            NodeKind::Placeholder,
+            1.0,
+            0.0,
+            3.0,
+            None,
+        ));
+        let before = state.nodes().len();
+        assert!(state.apply_delta(&demote).is_err());
+        assert_eq!((state.seq(), state.nodes().len()), (2, before));
+        // Values for nodes never seen are kept, but not without bound.
+        for id in 0..MAX_PENDING as u64 {
+            state
+                .set_likelihoods(1_000 + id, vec![-1.0; 6], 0.0)
+                .unwrap();
+        }
+        assert!(state.set_likelihoods(99_999, vec![-1.0; 6], 0.0).is_err());
     }
 }

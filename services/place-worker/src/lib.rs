@@ -5,7 +5,11 @@
 //! serves every value computed, for late joiners.
 //!
 //! It follows the topo-mapper's deltas; on a gap in their numbering it
-//! reads a snapshot and evaluates whatever places it has not seen.
+//! reads a snapshot and evaluates whatever places it has not seen. A delta
+//! that cannot be the mapper's next one is counted and dropped without
+//! moving the numbering on, so the real one is still taken when it comes:
+//! one whose edges name nodes the graph does not have, or one numbered
+//! ahead of the mapper's own graph (its snapshot says so).
 //!
 //! # Layout
 //!
@@ -14,7 +18,7 @@
 
 #![deny(missing_docs)]
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -89,6 +93,8 @@ pub async fn run(
     tracing::info!(%robot, classes = model.setup().num_classes(), "place-worker up");
     // Per place: the grid evaluated and the message published.
     let mut done: BTreeMap<u64, (Vec<u8>, PlaceLikelihoods)> = BTreeMap::new();
+    // Every node of the graph so far, which a delta's edges must attach to.
+    let mut known: BTreeSet<u64> = BTreeSet::new();
     let mut seq = 0u64;
     tokio::pin!(shutdown);
     loop {
@@ -103,21 +109,50 @@ pub async fn run(
                     }
                 };
                 let (nodes, at) = if delta.seq == seq + 1 {
+                    if let Some((a, b)) = delta.missing_endpoint(|id| known.contains(&id)) {
+                        // Not the mapper's next delta, which is still to come.
+                        health.reject(
+                            "delta_invalid",
+                            format!(
+                                "delta {}: edge ({a}, {b}) names a node the graph does not have",
+                                delta.seq
+                            ),
+                        );
+                        continue;
+                    }
                     (delta.nodes, delta.seq)
                 } else if delta.seq <= seq {
                     health.incr("deltas_duplicate");
                     continue;
                 } else {
-                    health.incr("delta_gaps");
                     match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
-                        Ok(s) => (s.nodes, s.seq.max(delta.seq)),
+                        Ok(s) if s.seq < delta.seq => {
+                            health.reject(
+                                "delta_seq_ahead",
+                                format!(
+                                    "delta {} is ahead of the mapper's graph at {}",
+                                    delta.seq, s.seq
+                                ),
+                            );
+                            if s.seq <= seq {
+                                continue;
+                            }
+                            health.incr("delta_gaps");
+                            (s.nodes, s.seq)
+                        }
+                        Ok(s) => {
+                            health.incr("delta_gaps");
+                            (s.nodes, s.seq)
+                        }
                         Err(e) => {
+                            health.incr("delta_gaps");
                             tracing::warn!("snapshot after a gap failed: {e}; using the delta alone");
                             (delta.nodes, delta.seq)
                         }
                     }
                 };
                 seq = at;
+                known.extend(nodes.iter().map(|n| n.id));
                 let todo: Vec<NodeRecord> = nodes
                     .into_iter()
                     .filter(|n| n.kind == NodeKind::Place)

@@ -13,6 +13,11 @@
 //! of the scan and pose streams alone, not of how fast messages travel:
 //! the same replay gives the same map in one process or across hosts.
 //!
+//! Poses pass a [`PoseGate`] first (stamps in order, no jump faster than
+//! the robot drives), and scans must come in stamp order and not far
+//! ahead of the newest pose; whatever fails is counted in the health
+//! message under its reason and dropped.
+//!
 //! # Layout
 //!
 //! - [`Config`]: what a deployment sets (TOML or flags).
@@ -27,7 +32,9 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::GridPatch;
-use toponet_mapping::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
+use toponet_mapping::{
+    LaserScan, Pose2, PoseGate, PoseGateConfig, PoseVerdict, RollingGrid, RollingGridConfig,
+};
 use toponet_proto::{
     Name, OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys,
 };
@@ -60,6 +67,8 @@ pub struct Config {
     /// that arrives later than this after its stamp sees newer scans too
     /// (counted as `polar_after_lag`).
     pub integration_lag_s: f64,
+    /// Which poses to believe (the topo-mapper's gate should be the same).
+    pub pose_gate: PoseGateConfig,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -76,6 +85,7 @@ impl Default for Config {
             max_pending_scans: 64,
             query_deadline_ms: 1000,
             integration_lag_s: 0.5,
+            pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
         }
     }
@@ -90,6 +100,11 @@ struct Integrator {
     ready: VecDeque<(LaserScan, Pose2)>,
     tolerance: f64,
     max_pending: usize,
+    gate: PoseGate,
+    /// Largest step (s) a scan's stamp may be ahead of the newest pose.
+    max_ahead: f64,
+    /// Waiting scans dropped to make room, not yet counted.
+    evicted: u64,
     /// Stamp of the newest scan integrated.
     integrated: f64,
 }
@@ -101,6 +116,10 @@ enum ScanFate {
     Integrated,
     Waiting,
     NoPose,
+    /// Not newer than a scan already paired.
+    OutOfOrder(String),
+    /// Further ahead of the newest pose than any pose step may be.
+    Ahead(String),
     Bad(String),
 }
 
@@ -113,19 +132,25 @@ impl Integrator {
             ready: VecDeque::new(),
             tolerance: cfg.pose_tolerance_s,
             max_pending: cfg.max_pending_scans,
+            gate: PoseGate::new(cfg.pose_gate),
+            max_ahead: cfg.pose_gate.max_stamp_step_s,
+            evicted: 0,
             integrated: f64::NEG_INFINITY,
         })
     }
 
-    /// Adds a pose; returns the fates of waiting scans it released.
-    fn pose(&mut self, p: PoseMessage) -> Vec<ScanFate> {
-        if self.poses.back().is_some_and(|last| p.stamp < last.stamp) {
-            // Out of order: keep the history sorted.
-            let at = self.poses.partition_point(|q| q.stamp <= p.stamp);
-            self.poses.insert(at, p);
-        } else {
-            self.poses.push_back(p);
+    /// Adds a pose if the gate believes it; returns the verdict and the
+    /// fates of waiting scans it released.
+    fn pose(&mut self, p: PoseMessage) -> (PoseVerdict, Vec<ScanFate>) {
+        let verdict = self.gate.admit(p.stamp, p.x, p.y);
+        match verdict {
+            PoseVerdict::Rejected(_) => return (verdict, Vec::new()),
+            // The robot was moved: the poses before mean nothing now.
+            PoseVerdict::Relocked => self.poses.clear(),
+            PoseVerdict::Accepted => {}
         }
+        // The gate admits stamps in order only: the history stays sorted.
+        self.poses.push_back(p);
         while self.poses.len() > 256 {
             self.poses.pop_front();
         }
@@ -137,10 +162,25 @@ impl Integrator {
                 f => fates.push(f),
             }
         }
-        fates
+        (verdict, fates)
     }
 
     fn scan(&mut self, s: ScanMessage) -> ScanFate {
+        let newest = self.newest();
+        if s.stamp <= newest {
+            return ScanFate::OutOfOrder(format!(
+                "scan stamped {} after one stamped {newest}",
+                s.stamp
+            ));
+        }
+        if let Some(p) = self.poses.back()
+            && s.stamp - p.stamp > self.max_ahead
+        {
+            return ScanFate::Ahead(format!(
+                "scan stamped {} is more than {} s after the newest pose ({})",
+                s.stamp, self.max_ahead, p.stamp
+            ));
+        }
         let nearest = self
             .poses
             .iter()
@@ -152,12 +192,6 @@ impl Integrator {
             .copied();
         match nearest {
             Some(p) if (p.stamp - s.stamp).abs() <= self.tolerance => {
-                if s.stamp <= self.integrated {
-                    return ScanFate::Bad(format!(
-                        "scan stamped {} arrived after scans up to {} were integrated",
-                        s.stamp, self.integrated
-                    ));
-                }
                 let scan = LaserScan {
                     angle_min: s.angle_min,
                     angle_increment: s.angle_increment,
@@ -172,6 +206,7 @@ impl Integrator {
             _ if self.poses.back().is_none_or(|p| p.stamp < s.stamp) => {
                 if self.pending.len() >= self.max_pending {
                     self.pending.pop_front();
+                    self.evicted += 1;
                 }
                 self.pending.push_back(s);
                 ScanFate::Waiting
@@ -272,8 +307,17 @@ pub async fn run(
                 let Ok(s) = s else { break };
                 match read_json::<PoseMessage>(s.payload()) {
                     Ok(p) => {
-                        health.incr("poses");
-                        for f in integrator.pose(p) {
+                        let (verdict, fates) = integrator.pose(p);
+                        match verdict {
+                            PoseVerdict::Rejected(why) => health.reject(why.reason(), why),
+                            PoseVerdict::Relocked => {
+                                tracing::warn!(x = p.x, y = p.y, "relocalised: following the robot");
+                                health.incr("poses");
+                                health.incr("relocalised");
+                            }
+                            PoseVerdict::Accepted => health.incr("poses"),
+                        }
+                        for f in fates {
                             note(&health, f);
                         }
                     }
@@ -287,6 +331,9 @@ pub async fn run(
                         health.incr("scans");
                         let f = integrator.scan(m);
                         note(&health, f);
+                        for _ in 0..std::mem::take(&mut integrator.evicted) {
+                            health.reject("scan_pending_full", "a scan waited too long for its pose");
+                        }
                     }
                     Err(e) => health.reject("scan_decode", e),
                 }
@@ -357,6 +404,8 @@ fn note(health: &Health, fate: ScanFate) {
         ScanFate::Integrated => health.incr("scans_integrated"),
         ScanFate::Paired | ScanFate::Waiting => {}
         ScanFate::NoPose => health.reject("scan_without_pose", "no pose within tolerance"),
+        ScanFate::OutOfOrder(e) => health.reject("scan_out_of_order", e),
+        ScanFate::Ahead(e) => health.reject("scan_stamp_ahead", e),
         ScanFate::Bad(e) => health.reject("scan_invalid", e),
     }
 }
@@ -382,7 +431,8 @@ mod tests {
     fn scans_pair_with_their_poses_and_wait_for_late_ones() {
         let mut it = Integrator::new(&Config::default()).unwrap();
         assert_eq!(it.scan(scan(1.0)), ScanFate::Waiting, "no pose yet");
-        let fates = it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0));
+        let (verdict, fates) = it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0));
+        assert_eq!(verdict, PoseVerdict::Accepted);
         assert_eq!(fates, vec![ScanFate::Paired]);
         assert_eq!(it.newest(), 1.0);
         assert_eq!(it.integrated, f64::NEG_INFINITY, "integrated lazily");
@@ -401,7 +451,7 @@ mod tests {
         assert_eq!(it.integrated, 1.0);
         assert_eq!(it.flush(2.5), vec![ScanFate::Integrated]);
         assert!(
-            matches!(it.scan(scan(2.0)), ScanFate::Bad(_)),
+            matches!(it.scan(scan(2.0)), ScanFate::OutOfOrder(_)),
             "older than what is integrated"
         );
         let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0));
@@ -429,5 +479,54 @@ mod tests {
             .count();
         assert!(ring > 200, "{ring} occupied cells on the ring");
         assert_eq!(at(0.0, 2.4), CellState::Unknown, "behind the ring");
+    }
+
+    #[test]
+    fn poses_that_jump_and_scans_out_of_order_are_refused() {
+        let mut it = Integrator::new(&Config {
+            max_pending_scans: 2,
+            ..Config::default()
+        })
+        .unwrap();
+        let rejected = |v: PoseVerdict| match v {
+            PoseVerdict::Rejected(r) => r.reason(),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(
+            it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0)).0,
+            PoseVerdict::Accepted
+        );
+        assert_eq!(it.scan(scan(1.0)), ScanFate::Paired);
+        assert_eq!(
+            rejected(it.pose(PoseMessage::new(1.1, 1000.0, 0.0, 0.0)).0),
+            "pose_jump"
+        );
+        assert_eq!(
+            rejected(it.pose(PoseMessage::new(0.5, 0.0, 0.0, 0.0)).0),
+            "pose_out_of_order"
+        );
+        assert_eq!(
+            rejected(it.pose(PoseMessage::new(1e6, 0.0, 0.0, 0.0)).0),
+            "pose_stamp_gap"
+        );
+        assert_eq!(it.poses.len(), 1, "no rejected pose is kept");
+        assert!(
+            matches!(it.scan(scan(1.0)), ScanFate::OutOfOrder(_)),
+            "paired already"
+        );
+        assert!(matches!(it.scan(scan(0.2)), ScanFate::OutOfOrder(_)));
+        assert!(matches!(it.scan(scan(1e6)), ScanFate::Ahead(_)));
+        // A scan at the jump's stamp waits for a believable pose, not the jump.
+        assert_eq!(it.scan(scan(1.1)), ScanFate::Waiting);
+        assert_eq!(it.scan(scan(1.2)), ScanFate::Waiting);
+        assert_eq!(it.scan(scan(1.3)), ScanFate::Waiting);
+        assert_eq!(it.evicted, 1, "the oldest waiting scan made room");
+        let (v, fates) = it.pose(PoseMessage::new(1.2, 0.05, 0.0, 0.0));
+        assert_eq!(v, PoseVerdict::Accepted);
+        assert_eq!(fates, vec![ScanFate::Paired]);
+        assert_eq!(
+            it.ready.back().map(|(s, p)| (s.stamp, p.x)),
+            Some((1.2, 0.05))
+        );
     }
 }

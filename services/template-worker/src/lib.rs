@@ -75,6 +75,9 @@ pub enum EvalError {
     /// The model refused it.
     #[error(transparent)]
     Model(#[from] toponet_model::error::ModelError),
+    /// The results are not valid part results (a NaN, say).
+    #[error("results would be invalid: {0}")]
+    Results(String),
 }
 
 /// Evaluates a wire batch with `spn` (pure).
@@ -97,7 +100,7 @@ pub fn evaluate(spn: &TemplateSpn, batch: &PartBatch) -> Result<PartResults, Eva
         },
     };
     let r = template_spn::evaluate_parts(spn, &model_batch)?;
-    Ok(PartResults::new(
+    let results = PartResults::new(
         batch.batch,
         batch.classes,
         batch.nodes_per_part,
@@ -105,7 +108,10 @@ pub fn evaluate(spn: &TemplateSpn, batch: &PartBatch) -> Result<PartResults, Eva
         r.log_clamped,
         r.mpe_log_value,
         r.mpe_assignment,
-    ))
+    );
+    // What the aggregator would refuse is an error here, not a reply.
+    toponet_proto::Internal::validate(&results).map_err(EvalError::Results)?;
+    Ok(results)
 }
 
 static INSTANCES: AtomicU64 = AtomicU64::new(0);

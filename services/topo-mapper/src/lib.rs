@@ -10,6 +10,10 @@
 //! grid around it; the pure growth step (`toponet_mapping::topo_growth`)
 //! then decides the place, its edges and its placeholders.
 //!
+//! Poses pass the same [`PoseGate`] as in the scan-integrator: one that
+//! jumps, goes back in time or skips far ahead is counted and dropped, so
+//! it can neither grow a place where the robot is not nor hold up growth.
+//!
 //! # Layout
 //!
 //! - [`Config`]: what a deployment sets (TOML or flags).
@@ -23,8 +27,8 @@ use std::future::Future;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-use toponet_mapping::CellState;
 use toponet_mapping::topo_growth::{GridPatch, GrownKind, GrowthConfig, TopoGrowth};
+use toponet_mapping::{CellState, PoseGate, PoseGateConfig, PoseVerdict};
 use toponet_proto::{
     GraphDelta, GraphSnapshot, Name, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage,
     keys,
@@ -52,6 +56,8 @@ pub struct Config {
     pub patch_half_extent: f64,
     /// Timeout (ms) of a polar query.
     pub query_timeout_ms: u64,
+    /// Which poses to believe (the scan-integrator's gate should be the same).
+    pub pose_gate: PoseGateConfig,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -66,6 +72,7 @@ impl Default for Config {
             growth: GrowthConfig::default(),
             patch_half_extent: 2.0,
             query_timeout_ms: 5000,
+            pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
         }
     }
@@ -185,6 +192,7 @@ pub async fn run(
         .await
         .map_err(RuntimeError::zenoh)?;
     let polar_key = keys::polar(&robot);
+    let mut gate = PoseGate::new(config.pose_gate);
     tokio::pin!(shutdown);
     tracing::info!(%robot, "topo-mapper up; waiting for the scan-integrator");
     tokio::select! {
@@ -202,6 +210,17 @@ pub async fn run(
                         continue;
                     }
                 };
+                match gate.admit(pose.stamp, pose.x, pose.y) {
+                    PoseVerdict::Rejected(why) => {
+                        health.reject(why.reason(), why);
+                        continue;
+                    }
+                    PoseVerdict::Relocked => {
+                        tracing::warn!(x = pose.x, y = pose.y, "relocalised: following the robot");
+                        health.incr("relocalised");
+                    }
+                    PoseVerdict::Accepted => {}
+                }
                 health.incr("poses");
                 let Some(p) = mapper.growth.reached(pose.x, pose.y) else { continue };
                 let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp);
