@@ -17,8 +17,8 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, close, fetch_likelihoods, free_port,
-    offline, tiny_models,
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, close, free_port, offline,
+    tiny_models,
 };
 use toponet_mapping::{Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory};
 use toponet_model::template::Template;
@@ -30,6 +30,7 @@ use toponet_proto::{
     PlaceLikelihoods, PolarReply, PolarRequest, PoseMessage, ScanMessage, decode, decode_json,
     encode, encode_json, keys,
 };
+use toponet_runtime::wire::fetch_likelihoods;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
@@ -454,6 +455,7 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         workers_per_family: 1,
         decompositions: DECOMPOSITIONS,
         separate_sessions: true,
+        graph_log: None,
     })
     .await
     .unwrap();
@@ -1190,6 +1192,31 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
                 "{key}: a query with a garbage payload got {replies:?}"
             ));
         }
+    }
+
+    // The mapper's history: bad parameters get an error reply and a count;
+    // a start past the end gets no deltas; `from=1` gets all of them, in order.
+    for params in ["from=abc", "from=-1", "till=3", "from=1;x"] {
+        let key = format!("{}?{params}", keys::graph_history(&robot));
+        let replies = get(&hub, &key, None).await;
+        ledger.case(
+            &keys::graph_history(&robot),
+            &format!("parameters {params:?}"),
+        );
+        ledger.reject(&[TM], "history_query");
+        if !matches!(replies.as_slice(), [Err(_)]) {
+            ledger.problem(format!("{key}: got {replies:?}"));
+        }
+    }
+    let key = format!("{}?from={}", keys::graph_history(&robot), s + 1);
+    ledger.case(&keys::graph_history(&robot), "a start past the last delta");
+    let replies = get(&hub, &key, None).await;
+    if !replies.is_empty() {
+        ledger.problem(format!("{key}: got {} replies", replies.len()));
+    }
+    match toponet_runtime::wire::fetch_history(&hub, &robot, 1).await {
+        Ok(h) if h.len() as u64 == s => {}
+        other => ledger.problem(format!("the whole history: {other:?}")),
     }
 
     // Worker tokens: one that names no worker is refused; a worker that

@@ -5,16 +5,13 @@
 #![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use toponet_aggregator::state::MapState;
 pub use toponet_embedded::*;
 use toponet_mapping::{ClassSetup, PolarGrid};
 use toponet_model::template_spn::evaluate_parts;
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphDelta, Name, NodeSemantics, PlaceLikelihoods, keys};
-use toponet_runtime::wire::read_binary;
-use zenoh::query::ConsolidationMode;
+use toponet_proto::{GraphDelta, NodeSemantics, PlaceLikelihoods};
 
 /// Whether two nodes' semantics agree: kind, MPE label, and every
 /// posterior probability within 1e-9.
@@ -57,27 +54,6 @@ pub fn offline(
         .collect();
     let inference = state.complete(plan, &results).expect("aggregation");
     state.semantics(&inference)
-}
-
-/// Every place's likelihoods as the place-worker serves them.
-pub async fn fetch_likelihoods(session: &zenoh::Session, robot: &Name) -> Vec<PlaceLikelihoods> {
-    let Ok(replies) = session
-        .get(keys::likelihood_all(robot))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-    else {
-        return Vec::new();
-    };
-    let mut out = Vec::new();
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
-        {
-            out.push(l);
-        }
-    }
-    out
 }
 
 /// Small models trained from `seed` on a few places of `floors`, written

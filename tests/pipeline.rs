@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use toponet_e2e::score::{offline_graph, score_offline, score_online};
 use toponet_e2e::{
-    Collector, Pipeline, PipelineConfig, Replayer, close, fetch_likelihoods, free_port,
-    latencies_ms, offline, quantile, tiny_models,
+    Collector, Pipeline, PipelineConfig, Replayer, close, free_port, latencies_ms, offline,
+    quantile, tiny_models,
 };
 use toponet_mapping::{
     ClassSetup, Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory,
@@ -15,6 +15,7 @@ use toponet_mapping::{
 use toponet_model::PlaceModel;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
+use toponet_runtime::wire::fetch_likelihoods;
 use toponet_runtime::wire::read_binary;
 
 const DECOMPOSITIONS: usize = 8;
@@ -56,6 +57,7 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
         workers_per_family: workers,
         decompositions: DECOMPOSITIONS,
         separate_sessions: true,
+        graph_log: None,
     })
     .await?;
     let robot = pipeline.robot.clone();
@@ -215,4 +217,100 @@ async fn published_posteriors_equal_the_offline_model() {
 async fn a_worker_killed_half_way_changes_nothing() {
     let (run, models) = replay("kill", 2, true).await.unwrap();
     check(&run, &models, "two workers per family, one killed");
+}
+
+/// Two robots at once on one set of template workers: each its own
+/// services and sequence, both replayed together; each map whole and equal
+/// to the offline model on its own graph (no key of one robot reaches the
+/// other's services).
+#[tokio::test(flavor = "multi_thread")]
+async fn two_robots_share_the_template_workers() {
+    toponet_runtime::cli::init_tracing();
+    let dir = std::env::temp_dir().join(format!("toponet-e2e-robots-{}", std::process::id()));
+    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
+    let topo = TopoNet::load(&topo_model).unwrap();
+    let templates: Vec<String> = topo
+        .templates()
+        .iter()
+        .map(|t| t.name().to_string())
+        .collect();
+    let mut pipeline = Pipeline::start(PipelineConfig {
+        robot: "r1".into(),
+        listen: format!("tcp/127.0.0.1:{}", free_port()),
+        place_model,
+        topo_model,
+        templates,
+        workers_per_family: 1,
+        decompositions: DECOMPOSITIONS,
+        separate_sessions: true,
+        graph_log: None,
+    })
+    .await
+    .unwrap();
+    let r2 = pipeline.add_robot("r2").await.unwrap();
+    let robots = [pipeline.robot.clone(), r2];
+    let hub = pipeline.hub.clone();
+    let data = Dataset::open_default().unwrap();
+    let mut plans = Vec::new();
+    let mut collectors = Vec::new();
+    for (robot, floor) in robots.iter().zip([4u8, 5]) {
+        let seq = data.sequences_of_floor(floor).next().expect("a sequence");
+        let map = data.floor_map(floor).unwrap();
+        let mut t = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default()).unwrap();
+        let end = t
+            .samples
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.visited_node.is_some())
+            .nth(20)
+            .map_or(t.samples.len(), |(i, _)| i);
+        t.samples.truncate(end);
+        collectors.push(Collector::start(&hub, robot).await.unwrap());
+        plans.push((map, t, Replayer::new(&hub, robot).await.unwrap()));
+    }
+    let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
+    let longest = plans.iter().map(|(_, t, _)| t.samples.len()).max().unwrap();
+    for i in 0..longest {
+        for (map, t, replayer) in &mut plans {
+            if i < t.samples.len() {
+                replayer.publish(map, &mut laser, t, i).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    for (robot, (collector, _sub)) in robots.iter().zip(&collectors) {
+        let give_up = Instant::now() + Duration::from_secs(60);
+        loop {
+            let (graph, c) = toponet_e2e::settle(
+                &hub,
+                robot,
+                collector,
+                Duration::from_millis(500),
+                Duration::from_secs(60),
+            )
+            .await
+            .unwrap();
+            let deltas = toponet_runtime::wire::fetch_history(&hub, robot, 1)
+                .await
+                .unwrap();
+            let likelihoods = fetch_likelihoods(&hub, robot).await;
+            assert_eq!(toponet_e2e::missing_nodes(&graph, &c), 0, "{robot}");
+            let expected = offline(&topo, &deltas, &likelihoods, DECOMPOSITIONS);
+            if expected.len() == graph.nodes.len()
+                && expected
+                    .iter()
+                    .all(|e| c.nodes.get(&e.id).is_some_and(|n| close(n, e)))
+            {
+                eprintln!(
+                    "{robot}: {} nodes, equal to the offline model",
+                    graph.nodes.len()
+                );
+                assert!(graph.nodes.len() > 20, "{robot}: a short graph");
+                break;
+            }
+            assert!(Instant::now() < give_up, "{robot}: the map does not settle");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+    pipeline.stop().await.unwrap();
 }

@@ -130,17 +130,17 @@ fn pct(x: Option<f64>) -> String {
 
 /// The demo's data and models, trained on the split's training floors only
 /// and cached by content.
-struct Prepared {
-    data: Dataset,
-    setup: ClassSetup,
-    split: Split,
-    places: BTreeMap<String, SequencePlaces>,
-    place: Cached<PlaceModel>,
-    toponet: Cached<TopoNet>,
-    cfg: TopoNetConfig,
+pub(crate) struct Prepared {
+    pub(crate) data: Dataset,
+    pub(crate) setup: ClassSetup,
+    pub(crate) split: Split,
+    pub(crate) places: BTreeMap<String, SequencePlaces>,
+    pub(crate) place: Cached<PlaceModel>,
+    pub(crate) toponet: Cached<TopoNet>,
+    pub(crate) cfg: TopoNetConfig,
 }
 
-fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
+pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     if a.toponet.place_value_scale != 1.0 {
         bail!(
             "--place-value-scale is an offline calibration; the place-worker publishes \
@@ -313,6 +313,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                     workers_per_family: a.workers,
                     decompositions: cfg.decompositions,
                     separate_sessions: a.separate_sessions,
+                    graph_log: None,
                 })
                 .await
                 .with_context(|| {

@@ -252,7 +252,7 @@ pub fn node_accuracy(g: &SemanticGraph, pred: &[usize], kind: NodeKind) -> Optio
 }
 
 /// The local model's answer: the argmax of each node's place values.
-pub fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
+fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
     (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
 }
 

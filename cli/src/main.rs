@@ -5,6 +5,7 @@ mod bench_cmd;
 mod demo_cmd;
 mod eval_cmd;
 mod get_cmd;
+mod load_cmd;
 mod place_cmd;
 mod places;
 mod render;
@@ -44,6 +45,10 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Full-map inference time and memory on real test maps.
     Bench(bench_cmd::BenchArgs),
+    /// Many robots at once in one process (own services each, shared
+    /// template workers), replaying in real time: unanswered nodes,
+    /// latency, CPU.
+    Load(load_cmd::LoadArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -65,6 +70,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Put(a) => get_cmd::put(&a)?,
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
+        Command::Load(a) => load_cmd::load(&a)?,
     }
     Ok(ExitCode::SUCCESS)
 }

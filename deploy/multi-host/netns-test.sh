@@ -23,7 +23,15 @@
 # equal the single-process run, and the scan-integrator must have seen
 # exactly the robot's poses.
 #
-#   deploy/multi-host/netns-test.sh [--places N] [--tls] [--keep]
+# With --restart-router SECONDS the router is stopped that long into the
+# replay and started again a second later: every session must reconnect
+# (Zenoh clients retry their router), the services must repair what they
+# missed (deltas replayed from the mapper's history), and the replay must
+# finish with every node answered. Scans sent while the router is down are
+# lost, so the map is not compared with the single-process run; the time
+# until the aggregator answers through the new router is reported.
+#
+#   deploy/multi-host/netns-test.sh [--places N] [--tls] [--restart-router S] [--keep]
 # Environment: TOPONET_BIN (binaries, default $CARGO_TARGET_DIR/release or
 # target/release; built if missing), TOPONET_NETNS_OUT (logs and results,
 # default out/netns).
@@ -33,12 +41,14 @@ cd "$(dirname "$0")/../.."
 places=30
 keep=0
 tls=0
+restart=""
 while (($#)); do
     case "$1" in
         --places) places=$2; shift ;;
         --keep) keep=1 ;;
         --tls) tls=1 ;;
-        -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --restart-router) restart=$2; shift ;;
+        -h|--help) sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "netns-test.sh: unknown argument '$1'" >&2; exit 2 ;;
     esac
     shift
@@ -70,6 +80,9 @@ out=${TOPONET_NETNS_OUT:-out/netns}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 export TOPONET_BIN=$bin
+# A new map: the robot role's graph log starts empty.
+export TOPONET_STATE=$out/state
+rm -rf "$TOPONET_STATE"
 
 # Train (or read from the cache) the models once, before any namespace.
 eval "$("$bin/toponet" models)"
@@ -131,8 +144,8 @@ echo "netns-test.sh: ${#hosts[@]} hosts up on 10.77.0.0/24"
 
 role() { # host, role, [router]
     local h=$1; shift
-    TOPONET_LOGS="$out/$h" TOPONET_WORKER_ID="${h/compute/c}" TOPONET_ROUTER_LISTEN=$router \
-        ip netns exec "tn-$h" deploy/multi-host/role.sh "$@" >"$out/$h.role.log" 2>&1 &
+    TOPONET_LOGS="$out/$h${log_suffix:-}" TOPONET_WORKER_ID="${h/compute/c}" TOPONET_ROUTER_LISTEN=$router \
+        ip netns exec "tn-$h" deploy/multi-host/role.sh "$@" >"$out/$h${log_suffix:-}.role.log" 2>&1 &
     role_pids+=($!)
 }
 role router router
@@ -169,7 +182,28 @@ fi
 echo "netns-test.sh: replaying $places places from the robot namespace"
 in_dir robot-r1 ip netns exec tn-robot "$bin/toponet" demo --connect "$router" "${client_args[@]}" \
     --max-places "$places" --dump "$out/robot-view.json" --json "$out/multi-host.json" --out "$out" \
-    >"$out/replay.log" 2>&1 || { cat "$out/replay.log" >&2; exit 1; }
+    >"$out/replay.log" 2>&1 &
+replay_pid=$!
+if [[ -n "$restart" ]]; then
+    sleep "$restart"
+    kill -TERM "${role_pids[0]}"
+    wait "${role_pids[0]}" 2>/dev/null || true
+    echo "netns-test.sh: router stopped ${restart} s into the replay"
+    sleep 1
+    log_suffix=.restarted role router router
+    t0=$(date +%s.%N)
+    # Back when a fresh client, through the new router, gets the aggregator's answer.
+    probe=(--connect "$router")
+    ((tls)) && probe+=(--zenoh-config "$zdir/client-tls.json5")
+    until in_dir viewer ip netns exec tn-client "$bin/toponet" get "${probe[@]}" semantic/r1/novelty \
+        >/dev/null 2>&1; do
+        kill -0 "$replay_pid" 2>/dev/null || break
+        sleep 0.1
+    done
+    t1=$(date +%s.%N)
+    echo "netns-test.sh: router restarted; the aggregator answered through it after $(python3 -c "print(f'{$t1 - $t0:.2f}')") s"
+fi
+wait "$replay_pid" || { echo "netns-test.sh: FAIL: the replay did not finish" >&2; cat "$out/replay.log" >&2; exit 1; }
 get_args=(--connect "$router")
 ((tls)) && get_args+=(--zenoh-config "$zdir/client-tls.json5")
 in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" 'semantic/r1/**' \
@@ -186,6 +220,18 @@ if ((tls)); then
         exit 1
     fi
     echo "netns-test.sh: the scan-integrator saw $seen of the robot's $sent poses and none of the intruder's 20"
+fi
+
+if [[ -n "$restart" ]]; then
+    grep -E "online|latency|settled" "$out/replay.log" | sed 's/^/  after a router restart: /'
+    result=$(python3 -c "import json,sys; n=json.load(open(sys.argv[1])); print(len(n), sum(1 for x in n if x['kind']=='place' and x['local'] is None))" "$out/client-view.json")
+    read -r nodes unanswered <<<"$result"
+    if ((nodes < 10 || unanswered > 0)); then
+        echo "netns-test.sh: FAIL: after the router restart the client reads $nodes nodes, $unanswered places without likelihoods" >&2
+        exit 1
+    fi
+    echo "netns-test.sh: PASS: the replay finished across a router restart; the client reads $nodes nodes, every place answered"
+    exit 0
 fi
 
 # The real Python client, from the client namespace: every message under

@@ -17,6 +17,10 @@
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
 #   TOPONET_LOGS         where each service logs [stderr of this script]
+#   TOPONET_STATE        where the robot role keeps the topo-mapper's graph log,
+#                        <state>/<robot>/graph.log, replayed when the mapper
+#                        starts again [${XDG_STATE_HOME:-~/.local/state}/toponet];
+#                        remove the file to begin a new map
 #   TOPONET_TLS_DIR      a directory with ca.pem and <identity>.pem/.key (see
 #                        deploy/tls/make-test-certs.sh): run over mutual TLS
 #                        with access control (router-tls.json5, client-tls.json5);
@@ -28,7 +32,7 @@ here=$(cd "$(dirname "$0")" && pwd)
 role=${1:-}
 router=${2:-}
 case "$role" in
-    -h|--help|"") sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
+    -h|--help|"") sed -n '2,30p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
     router|robot|compute|workers|aggregator) ;;
     *) echo "role.sh: unknown role '$role' (router, robot, compute, workers, aggregator)" >&2; exit 2 ;;
 esac
@@ -119,7 +123,8 @@ case "$role" in
         ;;
     robot)
         service scan-integrator toponet-scan-integrator
-        service topo-mapper toponet-topo-mapper
+        state=${TOPONET_STATE:-${XDG_STATE_HOME:-$HOME/.local/state}/toponet}
+        service topo-mapper toponet-topo-mapper --graph-log "$state/$robot/graph.log"
         ;;
     compute|workers)
         models

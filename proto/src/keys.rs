@@ -84,6 +84,15 @@ pub fn graph_snapshot(robot: &Name) -> String {
     format!("toponet/{robot}/graph/snapshot")
 }
 
+/// `toponet/<robot>/graph/history`: the topo-mapper's queryable of every
+/// delta so far; the parameter `from=<seq>` asks for deltas `seq..`, each
+/// one reply. A service that missed deltas replays them and so grows
+/// exactly the state an undisturbed one has (a snapshot gives the same
+/// graph, but not the same history).
+pub fn graph_history(robot: &Name) -> String {
+    format!("toponet/{robot}/graph/history")
+}
+
 /// `toponet/<robot>/likelihood/<place>`: one place's class likelihoods.
 pub fn likelihood(robot: &Name, place: u64) -> String {
     format!("toponet/{robot}/likelihood/{place}")

@@ -31,7 +31,7 @@ use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
-use zenoh::query::{ConsolidationMode, Query};
+use zenoh::query::Query;
 
 use crate::dispatch::Dispatcher;
 use crate::state::MapState;
@@ -117,14 +117,8 @@ pub async fn run(
         .map_err(|e| RuntimeError::Config(e.to_string()))?;
     let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed);
     drop(model);
-    let health = Health::new(SERVICE, &session.zid().to_string());
-    let health_task = toponet_runtime::HealthTask::spawn(
-        &session,
-        &robot,
-        Name::new(SERVICE).expect("service name"),
-        &health,
-        Duration::from_millis(config.health_interval_ms),
-    );
+    let (health, health_task) =
+        toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
     let dispatcher = Dispatcher::start(
         session.clone(),
         health.clone(),
@@ -144,28 +138,37 @@ pub async fn run(
         .declare_queryable(keys::semantic_all(&robot))
         .await
         .map_err(RuntimeError::zenoh)?;
+    // A restarted aggregator replays the mapper's history: the same deltas
+    // in the same order give the same decompositions as an undisturbed run.
+    if catch_up(&session, &robot, &mut state, &health).await {
+        tracing::info!(%robot, seq = state.seq(), nodes = state.nodes().len(), "caught up with the mapper");
+    }
     tracing::info!(%robot, "aggregator up");
     let mut published = Published::default();
     let mut last: BTreeMap<u64, toponet_proto::NodeSemantics> = BTreeMap::new();
     tokio::pin!(shutdown);
-    let mut dirty = false;
+    let mut dirty = state.seq() > 0;
     'outer: loop {
-        // Take one message (or wait), then whatever else is already queued.
-        tokio::select! {
-            s = deltas.recv_async() => {
-                let Ok(s) = s else { break };
-                dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
+        // Take one message (or wait, unless there is work already: a
+        // catch-up at start, an evaluation to retry), then whatever else is
+        // already queued.
+        if !dirty {
+            tokio::select! {
+                s = deltas.recv_async() => {
+                    let Ok(s) = s else { break };
+                    dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
+                }
+                s = likelihoods.recv_async() => {
+                    let Ok(s) = s else { break };
+                    dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
+                }
+                q = queryable.recv_async() => {
+                    let Ok(q) = q else { break };
+                    health.incr("queries");
+                    published.answer(q).await;
+                }
+                () = &mut shutdown => break,
             }
-            s = likelihoods.recv_async() => {
-                let Ok(s) = s else { break };
-                dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
-            }
-            q = queryable.recv_async() => {
-                let Ok(q) = q else { break };
-                health.incr("queries");
-                published.answer(q).await;
-            }
-            () = &mut shutdown => break,
         }
         loop {
             if let Ok(Some(s)) = deltas.try_recv() {
@@ -212,8 +215,12 @@ pub async fn run(
         let results = match results {
             Ok(r) => r,
             Err(e) => {
-                tracing::error!("evaluation failed: {e}");
+                tracing::error!("evaluation failed: {e}; retrying in 1 s");
                 dirty = true;
+                tokio::select! {
+                    () = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    () = &mut shutdown => break 'outer,
+                }
                 continue;
             }
         };
@@ -320,9 +327,25 @@ async fn on_delta(
             }
         };
     }
-    // A gap, or a removal: start again from a snapshot, if the mapper's
-    // graph has this delta at all.
+    // A gap: replay the deltas missed, so the decompositions grow as they
+    // would have; failing that, or for a removal, start again from a
+    // snapshot, if the mapper's graph has this delta at all.
     let gap = delta.seq > state.seq() + 1;
+    if gap && delta.removed.is_empty() {
+        let before = state.seq();
+        catch_up(session, robot, state, health).await;
+        if state.seq() >= delta.seq {
+            health.incr("delta_gaps");
+            return true;
+        }
+        if state.seq() > before {
+            tracing::warn!(
+                "history reached {} only, short of delta {}",
+                state.seq(),
+                delta.seq
+            );
+        }
+    }
     match toponet_runtime::wire::fetch_snapshot(session, robot).await {
         Ok(s) if s.seq < delta.seq => {
             health.reject(
@@ -339,7 +362,7 @@ async fn on_delta(
                 if gap {
                     health.incr("delta_gaps");
                 }
-                for l in fetch_likelihoods(session, robot).await {
+                for l in toponet_runtime::wire::fetch_likelihoods(session, robot).await {
                     let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
                 }
                 true
@@ -354,6 +377,40 @@ async fn on_delta(
             false
         }
     }
+}
+
+/// Applies the mapper's deltas after the last one applied, then every
+/// place's likelihoods the place-worker serves; `true` if anything changed.
+async fn catch_up(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+) -> bool {
+    let history = match toponet_runtime::wire::fetch_history(session, robot, state.seq() + 1).await
+    {
+        Ok(h) => h,
+        Err(e) => {
+            health.reject("history_invalid", e);
+            return false;
+        }
+    };
+    let mut applied = 0u64;
+    for d in &history {
+        if let Err(e) = state.apply_delta(d) {
+            health.reject("history_invalid", format!("delta {}: {e}", d.seq));
+            break;
+        }
+        applied += 1;
+    }
+    health.add("history_replayed", applied);
+    if applied == 0 {
+        return false;
+    }
+    for l in toponet_runtime::wire::fetch_likelihoods(session, robot).await {
+        let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
+    }
+    true
 }
 
 fn on_likelihood(
@@ -393,24 +450,4 @@ fn on_likelihood(
             false
         }
     }
-}
-
-async fn fetch_likelihoods(session: &zenoh::Session, robot: &Name) -> Vec<PlaceLikelihoods> {
-    let Ok(replies) = session
-        .get(keys::likelihood_all(robot))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-    else {
-        return Vec::new();
-    };
-    let mut out = Vec::new();
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Ok(l) = read_binary::<PlaceLikelihoods>(s.payload())
-        {
-            out.push(l);
-        }
-    }
-    out
 }

@@ -51,6 +51,8 @@ pub struct PipelineConfig {
     pub decompositions: usize,
     /// Give every service its own session connected to the hub (else all share the hub's).
     pub separate_sessions: bool,
+    /// The topo-mapper's graph log (none: in memory only).
+    pub graph_log: Option<PathBuf>,
 }
 
 struct Service {
@@ -93,59 +95,116 @@ impl Pipeline {
             config: config.clone(),
             services: Vec::new(),
         };
-        let r = config.robot.clone();
-        let s = p.session().await?;
-        p.spawn("scan-integrator", s.clone(), |stop| {
-            toponet_scan_integrator::run(
-                s,
-                toponet_scan_integrator::Config {
-                    robot: r.clone(),
-                    ..Default::default()
-                },
-                stop,
-            )
-        });
-        let s = p.session().await?;
-        p.spawn("topo-mapper", s.clone(), |stop| {
-            toponet_topo_mapper::run(
-                s,
-                toponet_topo_mapper::Config {
-                    robot: r.clone(),
-                    ..Default::default()
-                },
-                stop,
-            )
-        });
-        let s = p.session().await?;
-        let model = config.place_model.clone();
-        p.spawn("place-worker", s.clone(), |stop| {
-            toponet_place_worker::run(
-                s,
-                toponet_place_worker::Config {
-                    robot: r.clone(),
-                    model,
-                    ..Default::default()
-                },
-                stop,
-            )
-        });
+        for name in ["scan-integrator", "topo-mapper", "place-worker"] {
+            p.start_service(name).await?;
+        }
         for t in &config.templates {
             for k in 0..config.workers_per_family {
                 p.start_worker(t, k).await?;
             }
         }
-        let s = p.session().await?;
-        let agg = toponet_aggregator::Config {
-            robot: r.clone(),
-            model: config.topo_model.clone(),
-            decompositions: config.decompositions,
-            ..Default::default()
-        };
-        p.spawn("aggregator", s.clone(), |stop| {
-            toponet_aggregator::run(s, agg, stop)
-        });
+        p.start_service("aggregator").await?;
         p.wait_ready().await?;
         Ok(p)
+    }
+
+    /// Starts service `name` (again, after [`Pipeline::kill`]): one of
+    /// `scan-integrator`, `topo-mapper`, `place-worker`, `aggregator`, or a
+    /// template worker `worker-<template>-w<k>`. A robot's service other
+    /// than the first robot's is named `<service>@<robot>`.
+    pub async fn start_service(&mut self, name: &str) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.services.iter().all(|s| s.name != name),
+            "{name} is running already"
+        );
+        let (service, r) = match name.split_once('@') {
+            Some((service, robot)) => (service, Name::new(robot)?.as_str().to_string()),
+            None => (name, self.config.robot.clone()),
+        };
+        let graph_log = self.config.graph_log.as_ref().map(|p| {
+            if r == self.config.robot {
+                p.clone()
+            } else {
+                let file = p.file_name().map(|f| f.to_string_lossy().into_owned());
+                p.with_file_name(format!("{r}-{}", file.unwrap_or_default()))
+            }
+        });
+        let s = self.session().await?;
+        match service {
+            "scan-integrator" => self.spawn(name, s.clone(), |stop| {
+                toponet_scan_integrator::run(
+                    s,
+                    toponet_scan_integrator::Config {
+                        robot: r,
+                        ..Default::default()
+                    },
+                    stop,
+                )
+            }),
+            "topo-mapper" => {
+                let cfg = toponet_topo_mapper::Config {
+                    robot: r,
+                    graph_log,
+                    ..Default::default()
+                };
+                self.spawn(name, s.clone(), |stop| {
+                    toponet_topo_mapper::run(s, cfg, stop)
+                })
+            }
+            "place-worker" => {
+                let cfg = toponet_place_worker::Config {
+                    robot: r,
+                    model: self.config.place_model.clone(),
+                    ..Default::default()
+                };
+                self.spawn(name, s.clone(), |stop| {
+                    toponet_place_worker::run(s, cfg, stop)
+                })
+            }
+            "aggregator" => {
+                let cfg = toponet_aggregator::Config {
+                    robot: r,
+                    model: self.config.topo_model.clone(),
+                    decompositions: self.config.decompositions,
+                    ..Default::default()
+                };
+                self.spawn(name, s.clone(), |stop| {
+                    toponet_aggregator::run(s, cfg, stop)
+                })
+            }
+            other => {
+                let worker = other
+                    .strip_prefix("worker-")
+                    .and_then(|w| w.rsplit_once("-w"))
+                    .and_then(|(t, k)| Some((t.to_string(), k.parse::<usize>().ok()?)));
+                let Some((template, k)) = worker else {
+                    anyhow::bail!("no service {other}");
+                };
+                // The session opened above is not needed: a worker opens its own.
+                if self.config.separate_sessions {
+                    s.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+                }
+                return self.start_worker(&template, k).await;
+            }
+        }
+        Ok(())
+    }
+
+    /// Starts the per-robot services of another robot (scan-integrator,
+    /// topo-mapper, place-worker, aggregator, named `<service>@<robot>`),
+    /// sharing this pipeline's template workers, and waits until they answer.
+    pub async fn add_robot(&mut self, robot: &str) -> anyhow::Result<Name> {
+        let name = Name::new(robot)?;
+        for service in [
+            "scan-integrator",
+            "topo-mapper",
+            "place-worker",
+            "aggregator",
+        ] {
+            self.start_service(&format!("{service}@{robot}")).await?;
+        }
+        wait_for_services(&self.hub, &name, &self.config.templates, 1).await?;
+        Ok(name)
     }
 
     async fn session(&self) -> anyhow::Result<zenoh::Session> {
@@ -330,6 +389,8 @@ pub struct Collected {
     pub nodes: BTreeMap<u64, NodeSemantics>,
     /// First arrival of each place with local likelihoods: (stamp, instant).
     pub first_complete: BTreeMap<u64, (f64, Instant)>,
+    /// When each node's latest value arrived.
+    pub updated: BTreeMap<u64, Instant>,
     /// Latest novelty message.
     pub novelty: Option<Novelty>,
     /// Samples received.
@@ -365,6 +426,7 @@ impl Collector {
                     if n.local.is_some() && !g.first_complete.contains_key(&n.id) {
                         g.first_complete.insert(n.id, (n.stamp, Instant::now()));
                     }
+                    g.updated.insert(n.id, Instant::now());
                     g.nodes.insert(n.id, n);
                 }
             })

@@ -40,6 +40,16 @@ pub struct Scores {
     pub scored_placeholders: usize,
 }
 
+impl Scores {
+    fn finish(&mut self, local: &Tally, places: &Tally, holders: &Tally) {
+        self.local = local.fraction();
+        self.places = places.fraction();
+        self.placeholders = holders.fraction();
+        self.scored_places = places.total;
+        self.scored_placeholders = holders.total;
+    }
+}
+
 /// Ground truth of a map point: the class of the room containing it.
 pub fn truth_at(rooms: &RoomOutlines, setup: ClassSetup, x: f64, y: f64) -> Option<usize> {
     rooms
@@ -99,11 +109,7 @@ pub fn score_online(
             holders.add(t, argmax_name(setup, &sem.posterior));
         }
     }
-    s.local = local.fraction();
-    s.places = places.fraction();
-    s.placeholders = holders.fraction();
-    s.scored_places = places.total;
-    s.scored_placeholders = holders.total;
+    s.finish(&local, &places, &holders);
     s
 }
 
@@ -175,10 +181,6 @@ pub fn score_offline(
             holders.add(t, Some(*p));
         }
     }
-    s.local = local.fraction();
-    s.places = places.fraction();
-    s.placeholders = holders.fraction();
-    s.scored_places = places.total;
-    s.scored_placeholders = holders.total;
+    s.finish(&local, &places, &holders);
     Ok(s)
 }

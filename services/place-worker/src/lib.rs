@@ -22,14 +22,13 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use toponet_mapping::PolarGrid;
 use toponet_model::PlaceModel;
-use toponet_proto::{GraphDelta, Name, NodeKind, NodeRecord, PlaceLikelihoods, keys};
+use toponet_proto::{GraphDelta, NodeKind, NodeRecord, PlaceLikelihoods, keys};
 use toponet_runtime::wire::read_binary;
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::{RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
@@ -74,14 +73,8 @@ pub async fn run(
         RuntimeError::Config(format!("place model {}: {e}", config.model.display()))
     })?;
     let model = Arc::new(model);
-    let health = Health::new(SERVICE, &session.zid().to_string());
-    let health_task = toponet_runtime::HealthTask::spawn(
-        &session,
-        &robot,
-        Name::new(SERVICE).expect("service name"),
-        &health,
-        Duration::from_millis(config.health_interval_ms),
-    );
+    let (health, health_task) =
+        toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
     let deltas = session
         .declare_subscriber(keys::graph_delta(&robot))
         .await
@@ -91,11 +84,20 @@ pub async fn run(
         .await
         .map_err(RuntimeError::zenoh)?;
     tracing::info!(%robot, classes = model.setup().num_classes(), "place-worker up");
-    // Per place: the grid evaluated and the message published.
-    let mut done: BTreeMap<u64, (Vec<u8>, PlaceLikelihoods)> = BTreeMap::new();
+    let mut done = Done::new();
     // Every node of the graph so far, which a delta's edges must attach to.
     let mut known: BTreeSet<u64> = BTreeSet::new();
     let mut seq = 0u64;
+    // A restarted worker evaluates the places the graph already has (a
+    // fresh one finds no mapper or an empty graph: nothing to do).
+    if let Ok(s) = toponet_runtime::wire::fetch_snapshot(&session, &robot).await
+        && s.seq > 0
+    {
+        tracing::info!(%robot, seq = s.seq, nodes = s.nodes.len(), "catching up with the mapper's graph");
+        seq = s.seq;
+        known.extend(s.nodes.iter().map(|n| n.id));
+        evaluate(&session, &robot, &model, &health, &mut done, s.nodes, seq).await;
+    }
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
@@ -153,53 +155,7 @@ pub async fn run(
                 };
                 seq = at;
                 known.extend(nodes.iter().map(|n| n.id));
-                let todo: Vec<NodeRecord> = nodes
-                    .into_iter()
-                    .filter(|n| n.kind == NodeKind::Place)
-                    .filter(|n| done.get(&n.id).is_none_or(|(g, _)| Some(g) != n.polar.as_ref()))
-                    .collect();
-                if todo.is_empty() {
-                    continue;
-                }
-                let m = Arc::clone(&model);
-                let grids: Vec<PolarGrid> = todo
-                    .iter()
-                    .filter_map(|n| n.polar.as_deref().and_then(PolarGrid::from_u8_slice))
-                    .collect();
-                if grids.len() != todo.len() {
-                    health.reject("polar_grid", "a place's grid has the wrong size");
-                    continue;
-                }
-                let values = tokio::task::spawn_blocking(move || {
-                    let refs: Vec<&PolarGrid> = grids.iter().collect();
-                    m.log_likelihoods(&refs)
-                })
-                .await;
-                let values = match values {
-                    Ok(Ok(v)) => v,
-                    Ok(Err(e)) => {
-                        health.reject("place_model", e);
-                        continue;
-                    }
-                    Err(e) => {
-                        health.reject("place_model_panic", e);
-                        continue;
-                    }
-                };
-                for (n, lv) in todo.into_iter().zip(values) {
-                    let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
-                    let key = keys::likelihood(&robot, n.id);
-                    if let Err(e) = session
-                        .put(key, toponet_proto::encode(&msg))
-                        .encoding(Encoding::APPLICATION_OCTET_STREAM)
-                        .congestion_control(CongestionControl::Block)
-                        .await
-                    {
-                        tracing::warn!("likelihood put failed: {e}");
-                    }
-                    health.incr("places_evaluated");
-                    done.insert(n.id, (n.polar.unwrap_or_default(), msg));
-                }
+                evaluate(&session, &robot, &model, &health, &mut done, nodes, seq).await;
             }
             q = served.recv_async() => {
                 let Ok(q) = q else { break };
@@ -221,4 +177,70 @@ pub async fn run(
     }
     health_task.stop().await;
     Ok(())
+}
+
+/// Per place: the grid evaluated and the message published.
+type Done = BTreeMap<u64, (Vec<u8>, PlaceLikelihoods)>;
+
+/// Evaluates the places among `nodes` whose grid is new and publishes
+/// their likelihoods, as of graph delta `seq`.
+async fn evaluate(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+    model: &Arc<PlaceModel>,
+    health: &toponet_runtime::Health,
+    done: &mut Done,
+    nodes: Vec<NodeRecord>,
+    seq: u64,
+) {
+    let todo: Vec<NodeRecord> = nodes
+        .into_iter()
+        .filter(|n| n.kind == NodeKind::Place)
+        .filter(|n| {
+            done.get(&n.id)
+                .is_none_or(|(g, _)| Some(g) != n.polar.as_ref())
+        })
+        .collect();
+    if todo.is_empty() {
+        return;
+    }
+    let m = Arc::clone(model);
+    let grids: Vec<PolarGrid> = todo
+        .iter()
+        .filter_map(|n| n.polar.as_deref().and_then(PolarGrid::from_u8_slice))
+        .collect();
+    if grids.len() != todo.len() {
+        health.reject("polar_grid", "a place's grid has the wrong size");
+        return;
+    }
+    let values = tokio::task::spawn_blocking(move || {
+        let refs: Vec<&PolarGrid> = grids.iter().collect();
+        m.log_likelihoods(&refs)
+    })
+    .await;
+    let values = match values {
+        Ok(Ok(v)) => v,
+        Ok(Err(e)) => {
+            health.reject("place_model", e);
+            return;
+        }
+        Err(e) => {
+            health.reject("place_model_panic", e);
+            return;
+        }
+    };
+    for (n, lv) in todo.into_iter().zip(values) {
+        let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
+        let key = keys::likelihood(robot, n.id);
+        if let Err(e) = session
+            .put(key, toponet_proto::encode(&msg))
+            .encoding(Encoding::APPLICATION_OCTET_STREAM)
+            .congestion_control(CongestionControl::Block)
+            .await
+        {
+            tracing::warn!("likelihood put failed: {e}");
+        }
+        health.incr("places_evaluated");
+        done.insert(n.id, (n.polar.unwrap_or_default(), msg));
+    }
 }

@@ -162,6 +162,28 @@ impl HealthTask {
         HealthTask { stop, task }
     }
 
+    /// The counters of service `service` of `robot` (instance: the
+    /// session id), published and served under
+    /// `semantic/<robot>/health/<service>` every `interval_ms`: what every
+    /// service does first.
+    pub fn start(
+        session: &zenoh::Session,
+        robot: &Name,
+        service: &str,
+        interval_ms: u64,
+    ) -> Result<(Health, Self), RuntimeError> {
+        let name = Name::new(service).map_err(|e| RuntimeError::Config(e.to_string()))?;
+        let health = Health::new(service, &session.zid().to_string());
+        let task = HealthTask::spawn(
+            session,
+            robot,
+            name,
+            &health,
+            Duration::from_millis(interval_ms),
+        );
+        Ok((health, task))
+    }
+
     /// Stops the task and waits for it.
     pub async fn stop(self) {
         let _ = self.stop.send(true);

@@ -143,6 +143,77 @@ pub async fn fetch_snapshot(
     Err("no snapshot".into())
 }
 
+/// Reads the topo-mapper's deltas numbered `from` and later
+/// (`toponet/<robot>/graph/history`), in order. `Ok` only when they are
+/// consecutive from `from` on; empty when the mapper has no newer ones or
+/// nobody answers; `Err` when a reply is bad or the answer has holes.
+pub async fn fetch_history(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+    from: u64,
+) -> Result<Vec<toponet_proto::GraphDelta>, String> {
+    let replies = session
+        .get(format!(
+            "{}?from={from}",
+            toponet_proto::keys::graph_history(robot)
+        ))
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(std::time::Duration::from_secs(5))
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        match r.result() {
+            Ok(s) => out.push(
+                read_binary::<toponet_proto::GraphDelta>(s.payload())
+                    .map_err(|e| format!("history: {e}"))?,
+            ),
+            Err(e) => {
+                return Err(format!(
+                    "history refused: {}",
+                    String::from_utf8_lossy(&e.payload().to_bytes())
+                ));
+            }
+        }
+    }
+    out.sort_by_key(|d| d.seq);
+    out.dedup_by_key(|d| d.seq);
+    if out
+        .iter()
+        .enumerate()
+        .any(|(k, d)| d.seq != from + k as u64)
+    {
+        return Err(format!("history from {from} has holes"));
+    }
+    Ok(out)
+}
+
+/// Reads every place's likelihoods as the place-worker serves them
+/// (`toponet/<robot>/likelihood/**`); empty if nobody answers in 5 s.
+/// Undecodable replies are skipped.
+pub async fn fetch_likelihoods(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+) -> Vec<toponet_proto::PlaceLikelihoods> {
+    let Ok(replies) = session
+        .get(toponet_proto::keys::likelihood_all(robot))
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(std::time::Duration::from_secs(5))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result()
+            && let Ok(l) = read_binary::<toponet_proto::PlaceLikelihoods>(s.payload())
+        {
+            out.push(l);
+        }
+    }
+    out
+}
+
 /// A future that resolves once `rx` sees `true` (or its sender is gone):
 /// the shutdown signal services pass to their tasks.
 pub async fn shutdown_of(mut rx: tokio::sync::watch::Receiver<bool>) {

@@ -35,9 +35,7 @@ use toponet_mapping::topo_growth::GridPatch;
 use toponet_mapping::{
     LaserScan, Pose2, PoseGate, PoseGateConfig, PoseVerdict, RollingGrid, RollingGridConfig,
 };
-use toponet_proto::{
-    Name, OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys,
-};
+use toponet_proto::{OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys};
 use toponet_runtime::wire::{read_binary, read_json};
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -274,14 +272,8 @@ pub async fn run(
 ) -> Result<(), RuntimeError> {
     let robot = toponet_runtime::config_name(config.robot.clone())?;
     let mut integrator = Integrator::new(&config)?;
-    let health = Health::new(SERVICE, &session.zid().to_string());
-    let health_task = toponet_runtime::HealthTask::spawn(
-        &session,
-        &robot,
-        Name::new(SERVICE).expect("service name"),
-        &health,
-        Duration::from_millis(config.health_interval_ms),
-    );
+    let (health, health_task) =
+        toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
     let scans = session
         .declare_subscriber(keys::robot_scan(&robot))
         .await

@@ -10,6 +10,13 @@
 //! grid around it; the pure growth step (`toponet_mapping::topo_growth`)
 //! then decides the place, its edges and its placeholders.
 //!
+//! With a graph log (`graph_log`), every place's inputs are fsynced to an
+//! append-only file before its delta goes out (`log`), and a restarted
+//! mapper replays them: the same graph, ids and numbered deltas, so no place
+//! is lost and the others need no reset. Every delta is kept and served on
+//! `toponet/<robot>/graph/history` (`from=<seq>`), so a service that missed
+//! some can replay them and grow exactly the state it would have had.
+//!
 //! Poses pass the same [`PoseGate`] as in the scan-integrator: one that
 //! jumps, goes back in time or skips far ahead is counted and dropped, so
 //! it can neither grow a place where the robot is not nor hold up growth.
@@ -22,19 +29,21 @@
 
 #![deny(missing_docs)]
 
+pub mod log;
+
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::{GridPatch, GrownKind, GrowthConfig, TopoGrowth};
 use toponet_mapping::{CellState, PoseGate, PoseGateConfig, PoseVerdict};
 use toponet_proto::{
-    GraphDelta, GraphSnapshot, Name, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage,
-    keys,
+    GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage, keys,
 };
 use toponet_runtime::wire::{read_binary, read_json, wait_for_queryable};
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::{RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
@@ -60,6 +69,9 @@ pub struct Config {
     pub pose_gate: PoseGateConfig,
     /// Health report period (ms).
     pub health_interval_ms: u64,
+    /// Append-only log of the graph's growth, replayed at start (none: the
+    /// graph lives in memory only and a restart begins a new one).
+    pub graph_log: Option<PathBuf>,
 }
 
 toponet_runtime::service_config!(Config);
@@ -74,6 +86,7 @@ impl Default for Config {
             query_timeout_ms: 5000,
             pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
+            graph_log: None,
         }
     }
 }
@@ -85,6 +98,8 @@ struct Mapper {
     stamps: BTreeMap<u64, f64>,
     seq: u64,
     stamp: f64,
+    /// Every delta published, `history[k]` numbered `k + 1`.
+    history: Vec<GraphDelta>,
 }
 
 impl Mapper {
@@ -98,13 +113,10 @@ impl Mapper {
         NodeRecord::new(id, kind, n.x, n.y, self.stamps[&id], polar)
     }
 
-    /// Applies a polar reply for a reached lattice point; `None` if growth refused it.
-    fn place(
-        &mut self,
-        p: toponet_mapping::topo_growth::LatticePoint,
-        pose: &PoseMessage,
-        reply: &PolarReply,
-    ) -> Result<GraphDelta, String> {
+    /// Applies a polar reply for a reached lattice point (`Err` if growth
+    /// refused it: then nothing changed).
+    fn place(&mut self, r: &log::Record) -> Result<&GraphDelta, String> {
+        let (p, reply) = (r.point, &r.reply);
         let cells = reply
             .patch
             .cells
@@ -121,24 +133,31 @@ impl Mapper {
         .ok_or("malformed patch")?;
         let d = self
             .growth
-            .add_place(p, pose.x, pose.y, &patch)
+            .add_place(p, r.x, r.y, &patch)
             .map_err(|e| e.to_string())?;
         self.polar.insert(d.place, reply.polar.clone());
-        self.stamps.insert(d.place, pose.stamp);
+        self.stamps.insert(d.place, r.stamp);
         for &ph in &d.placeholders {
-            self.stamps.insert(ph, pose.stamp);
+            self.stamps.insert(ph, r.stamp);
         }
         self.seq += 1;
-        self.stamp = pose.stamp;
+        self.stamp = r.stamp;
         let mut nodes = vec![self.record(d.place)];
         nodes.extend(d.placeholders.iter().map(|&id| self.record(id)));
-        Ok(GraphDelta::new(
+        self.history.push(GraphDelta::new(
             self.seq,
-            pose.stamp,
+            r.stamp,
             nodes,
             Vec::new(),
             d.edges,
-        ))
+        ));
+        Ok(self.history.last().expect("just pushed"))
+    }
+
+    /// Deltas numbered `from` and later.
+    fn history_from(&self, from: u64) -> &[GraphDelta] {
+        let k = (from.max(1) - 1).min(self.history.len() as u64) as usize;
+        &self.history[k..]
     }
 
     fn snapshot(&self) -> GraphSnapshot {
@@ -167,15 +186,36 @@ pub async fn run(
         stamps: BTreeMap::new(),
         seq: 0,
         stamp: 0.0,
+        history: Vec::new(),
     };
-    let health = Health::new(SERVICE, &session.zid().to_string());
-    let health_task = toponet_runtime::HealthTask::spawn(
-        &session,
-        &robot,
-        Name::new(SERVICE).expect("service name"),
-        &health,
-        Duration::from_millis(config.health_interval_ms),
-    );
+    let mut graph_log = match &config.graph_log {
+        None => None,
+        Some(path) => {
+            let (log, records) = log::GraphLog::open(path, robot.as_str(), config.growth)
+                .map_err(|e| RuntimeError::Config(e.to_string()))?;
+            for (k, r) in records.iter().enumerate() {
+                mapper.place(r).map_err(|e| {
+                    RuntimeError::Config(format!(
+                        "graph log {}: record {} no longer grows a place ({e}); \
+                         was it written by another version?",
+                        path.display(),
+                        k + 1
+                    ))
+                })?;
+            }
+            if !records.is_empty() {
+                tracing::info!(
+                    path = %path.display(),
+                    places = records.len(),
+                    nodes = mapper.growth.nodes().len(),
+                    "graph restored from its log"
+                );
+            }
+            Some(log)
+        }
+    };
+    let (health, health_task) =
+        toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
     let poses = session
         .declare_subscriber(keys::robot_pose(&robot))
         .await
@@ -183,6 +223,11 @@ pub async fn run(
     let snapshot_key = keys::graph_snapshot(&robot);
     let snapshots = session
         .declare_queryable(snapshot_key.clone())
+        .await
+        .map_err(RuntimeError::zenoh)?;
+    let history_key = keys::graph_history(&robot);
+    let histories = session
+        .declare_queryable(history_key.clone())
         .await
         .map_err(RuntimeError::zenoh)?;
     let deltas = session
@@ -235,11 +280,20 @@ pub async fn run(
                         continue;
                     }
                 };
-                match mapper.place(p, &pose, &reply) {
+                let record = log::Record { point: p, x: pose.x, y: pose.y, stamp: pose.stamp, reply };
+                match mapper.place(&record) {
                     Ok(delta) => {
                         health.incr("places");
                         health.add("placeholders", delta.nodes.len() as u64 - 1);
-                        if let Err(e) = deltas.put(toponet_proto::encode(&delta)).await {
+                        let bytes = toponet_proto::encode(delta);
+                        // On disk before anyone hears of it.
+                        if let Some(log) = &mut graph_log
+                            && let Err(e) = log.append(&record)
+                        {
+                            tracing::error!("{e}: place {} will not survive a restart", mapper.seq);
+                            health.incr("graph_log_failures");
+                        }
+                        if let Err(e) = deltas.put(bytes).await {
                             tracing::warn!("delta put failed: {e}");
                         }
                     }
@@ -261,11 +315,49 @@ pub async fn run(
                     tracing::warn!("snapshot reply failed: {e}");
                 }
             }
+            q = histories.recv_async() => {
+                let Ok(q) = q else { break };
+                health.incr("history_queries");
+                let from = match history_start(q.parameters().as_str()) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        health.reject("history_query", &e);
+                        let _ = q.reply_err(e).await;
+                        continue;
+                    }
+                };
+                for d in mapper.history_from(from) {
+                    if let Err(e) = q
+                        .reply(history_key.clone(), toponet_proto::encode(d))
+                        .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                        .await
+                    {
+                        tracing::warn!("history reply failed: {e}");
+                        break;
+                    }
+                }
+            }
             () = &mut shutdown => break,
         }
     }
     health_task.stop().await;
     Ok(())
+}
+
+/// The first delta a history query asks for: `from=<seq>` (default 1).
+fn history_start(parameters: &str) -> Result<u64, String> {
+    let mut from = 1;
+    for kv in parameters.split(';').filter(|kv| !kv.is_empty()) {
+        match kv.split_once('=') {
+            Some(("from", v)) => {
+                from = v
+                    .parse()
+                    .map_err(|_| format!("from={v:?} is not a delta number"))?;
+            }
+            _ => return Err(format!("unknown parameter {kv:?}; only from=<seq>")),
+        }
+    }
+    Ok(from)
 }
 
 async fn ask_polar(

@@ -5,7 +5,7 @@ use toponet_runtime::cli::{CommonArgs, serve};
 use toponet_topo_mapper::{Config, run};
 
 /// Grows the topological graph of a robot from robot/<robot>/pose and the
-/// scan-integrator's grid; publishes toponet/<robot>/graph/delta and a snapshot queryable.
+/// scan-integrator's grid; publishes toponet/<robot>/graph/delta, snapshot and history queryables.
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
@@ -14,6 +14,11 @@ struct Args {
     /// Lattice spacing (m).
     #[arg(long)]
     spacing: Option<f64>,
+    /// Append-only graph log: every place is fsynced here before its delta
+    /// goes out, and replayed when the mapper starts again (created if
+    /// missing). Without it a restart starts a new graph.
+    #[arg(long, value_name = "FILE")]
+    graph_log: Option<std::path::PathBuf>,
 }
 
 #[tokio::main]
@@ -24,6 +29,9 @@ async fn main() -> anyhow::Result<()> {
         |config: &mut Config| {
             if let Some(s) = args.spacing {
                 config.growth.spacing = s;
+            }
+            if let Some(p) = args.graph_log {
+                config.graph_log = Some(p);
             }
         },
         run,

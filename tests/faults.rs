@@ -1,0 +1,319 @@
+//! Faults: a service killed a third of the way through a replay and started
+//! again two thirds of the way through, while the robot goes on. The
+//! template worker (the only one of its family), the place-worker and the
+//! aggregator must leave a final map equal to an undisturbed run's (the
+//! same deltas, every node's semantics within 1e-9); the topo-mapper,
+//! restarted from its graph log, must lose no place and number its deltas
+//! on without a gap, and the map must be whole and equal to the offline
+//! model on its graph. Recovery times are printed (not asserted: tests
+//! check behaviour, not speed).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use toponet_e2e::{
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, close, free_port, missing_nodes,
+    offline, settle, tiny_models,
+};
+use toponet_mapping::{Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory};
+use toponet_model::topo::TopoNet;
+use toponet_proto::{GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods};
+use toponet_runtime::wire::{fetch_history, fetch_likelihoods, fetch_snapshot};
+
+const DECOMPOSITIONS: usize = 8;
+/// Places of the floor-4 sequence replayed.
+const PLACES: usize = 36;
+
+struct Models {
+    place: PathBuf,
+    topo: PathBuf,
+    templates: Vec<String>,
+    net: TopoNet,
+}
+
+struct Outcome {
+    deltas: Vec<GraphDelta>,
+    graph: GraphSnapshot,
+    likelihoods: Vec<PlaceLikelihoods>,
+    collected: Collected,
+    /// The mapper's graph when the service was killed.
+    at_kill: Option<GraphSnapshot>,
+    /// How long the service was down, and how long it took to catch up.
+    down: Option<Duration>,
+    recovery: Option<Duration>,
+}
+
+/// Polls until service `name`, restarted at `since`, has caught up with
+/// `graph` (the mapper's graph when it went down, or when it came back):
+/// the topo-mapper serves all of it again, the place-worker has every
+/// place's likelihoods, the aggregator has published every node anew, a
+/// template worker's family has let an update through.
+async fn caught_up(
+    hub: zenoh::Session,
+    robot: Name,
+    collector: Collector,
+    name: String,
+    graph: GraphSnapshot,
+    since: Instant,
+) -> Option<Duration> {
+    let give_up = since + Duration::from_secs(60);
+    while Instant::now() < give_up {
+        let done = match name.as_str() {
+            "topo-mapper" => fetch_snapshot(&hub, &robot).await.is_ok_and(|s| {
+                graph
+                    .nodes
+                    .iter()
+                    .all(|n| s.nodes.iter().any(|m| m.id == n.id))
+            }),
+            "place-worker" => {
+                let l = fetch_likelihoods(&hub, &robot).await;
+                graph
+                    .nodes
+                    .iter()
+                    .filter(|n| n.kind == NodeKind::Place)
+                    .all(|n| l.iter().any(|l| l.place == n.id))
+            }
+            "aggregator" => {
+                let c = collector.snapshot();
+                missing_nodes(&graph, &c) == 0
+                    && graph
+                        .nodes
+                        .iter()
+                        .all(|n| c.updated.get(&n.id).is_some_and(|t| *t > since))
+            }
+            _ => collector.snapshot().updated.values().any(|t| *t > since),
+        };
+        if done {
+            return Some(since.elapsed());
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    None
+}
+
+async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Result<Outcome> {
+    let dir = std::env::temp_dir().join(format!("toponet-faults-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut pipeline = Pipeline::start(PipelineConfig {
+        robot: "r1".into(),
+        listen: format!("tcp/127.0.0.1:{}", free_port()),
+        place_model: models.place.clone(),
+        topo_model: models.topo.clone(),
+        templates: models.templates.clone(),
+        workers_per_family: 1,
+        decompositions: DECOMPOSITIONS,
+        separate_sessions: true,
+        graph_log: Some(dir.join("graph.log")),
+    })
+    .await?;
+    let robot = pipeline.robot.clone();
+    let hub = pipeline.hub.clone();
+    let (collector, _sub) = Collector::start(&hub, &robot).await?;
+
+    let data = Dataset::open_default()?;
+    let seq = data
+        .sequences_of_floor(4)
+        .next()
+        .expect("a floor-4 sequence");
+    let map = data.floor_map(4)?;
+    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+    let end = trajectory
+        .samples
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.visited_node.is_some())
+        .nth(PLACES)
+        .map(|(i, _)| i)
+        .unwrap_or(trajectory.samples.len());
+    let mut laser = LaserSimulator::new(LaserConfig::default())?;
+    let mut replayer = Replayer::new(&hub, &robot).await?;
+    let (mut at_kill, mut killed, mut monitor, mut down) = (None, None, None, None);
+    for i in 0..end {
+        if let Some(name) = fault {
+            if i == end / 3 {
+                at_kill = Some(
+                    fetch_snapshot(&hub, &robot)
+                        .await
+                        .map_err(anyhow::Error::msg)?,
+                );
+                pipeline.kill(name).await?;
+                killed = Some(Instant::now());
+            }
+            if i == 2 * end / 3 {
+                // What it has to catch up with: the graph it left (the
+                // mapper's own) or the one it comes back to.
+                let graph = match name {
+                    "topo-mapper" => at_kill.clone().expect("killed"),
+                    _ => fetch_snapshot(&hub, &robot)
+                        .await
+                        .map_err(anyhow::Error::msg)?,
+                };
+                let since = Instant::now();
+                down = killed.map(|k: Instant| since - k);
+                pipeline.start_service(name).await?;
+                monitor = Some(tokio::spawn(caught_up(
+                    hub.clone(),
+                    robot.clone(),
+                    collector.clone(),
+                    name.to_string(),
+                    graph,
+                    since,
+                )));
+            }
+        }
+        replayer.publish(&map, &mut laser, &trajectory, i).await?;
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let recovery = match monitor {
+        Some(m) => m.await?,
+        None => None,
+    };
+
+    // Wait for the whole map, equal to the offline model on its graph.
+    let give_up = Instant::now() + Duration::from_secs(90);
+    loop {
+        let (graph, collected) = settle(
+            &hub,
+            &robot,
+            &collector,
+            Duration::from_millis(500),
+            Duration::from_secs(90),
+        )
+        .await?;
+        let deltas = fetch_history(&hub, &robot, 1)
+            .await
+            .map_err(anyhow::Error::msg)?;
+        let likelihoods = fetch_likelihoods(&hub, &robot).await;
+        let expected = offline(&models.net, &deltas, &likelihoods, DECOMPOSITIONS);
+        let settled = expected.len() == graph.nodes.len()
+            && expected
+                .iter()
+                .all(|e| collected.nodes.get(&e.id).is_some_and(|n| close(n, e)));
+        if settled {
+            pipeline.stop().await?;
+            let _ = std::fs::remove_dir_all(&dir);
+            return Ok(Outcome {
+                deltas,
+                graph,
+                likelihoods,
+                collected,
+                at_kill,
+                down,
+                recovery,
+            });
+        }
+        anyhow::ensure!(
+            Instant::now() < give_up,
+            "{tag}: the map is whole but does not equal the offline model on its graph"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+fn same_map(what: &str, got: &Outcome, reference: &Outcome) {
+    assert_eq!(
+        got.deltas, reference.deltas,
+        "{what}: the graph differs from the undisturbed run's"
+    );
+    let ids = |o: &Outcome| o.collected.nodes.keys().copied().collect::<Vec<_>>();
+    assert_eq!(ids(got), ids(reference), "{what}: other nodes published");
+    for (id, r) in &reference.collected.nodes {
+        let g = &got.collected.nodes[id];
+        assert!(close(g, r), "{what}: node {id} differs: {g:?} vs {r:?}");
+    }
+    let sorted = |o: &Outcome| {
+        let mut l: Vec<(u64, Vec<u64>)> = o
+            .likelihoods
+            .iter()
+            .map(|l| {
+                (
+                    l.place,
+                    l.log_likelihoods.iter().map(|v| v.to_bits()).collect(),
+                )
+            })
+            .collect();
+        l.sort();
+        l
+    };
+    assert_eq!(sorted(got), sorted(reference), "{what}: other likelihoods");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn killed_services_come_back_and_the_map_is_whole() {
+    toponet_runtime::cli::init_tracing_or("warn");
+    let dir = std::env::temp_dir().join(format!("toponet-faults-models-{}", std::process::id()));
+    let (place, topo) = tiny_models(&dir, &[5, 6], 7).unwrap();
+    let net = TopoNet::load(&topo).unwrap();
+    let templates: Vec<String> = net
+        .templates()
+        .iter()
+        .map(|t| t.name().to_string())
+        .collect();
+    let models = Models {
+        place,
+        topo,
+        templates: templates.clone(),
+        net,
+    };
+
+    let reference = replay("undisturbed", &models, None).await.unwrap();
+    assert!(reference.graph.nodes.len() > PLACES, "a short graph");
+    let mut table: BTreeMap<String, (Option<Duration>, Option<Duration>, usize)> = BTreeMap::new();
+
+    let worker = format!("worker-{}-w0", templates[0]);
+    for name in [worker.as_str(), "place-worker", "aggregator"] {
+        let got = replay(name, &models, Some(name)).await.unwrap();
+        same_map(name, &got, &reference);
+        assert!(got.recovery.is_some(), "{name} never caught up");
+        table.insert(name.into(), (got.down, got.recovery, got.graph.nodes.len()));
+    }
+
+    // The mapper: the robot moves on while it is down, so the graph is not
+    // the undisturbed one, but nothing it had is lost or renumbered.
+    let got = replay("topo-mapper", &models, Some("topo-mapper"))
+        .await
+        .unwrap();
+    let before = got.at_kill.as_ref().expect("a graph at the kill");
+    assert!(before.nodes.len() > 10, "killed too early to mean anything");
+    for n in &before.nodes {
+        let after = got
+            .graph
+            .nodes
+            .iter()
+            .find(|m| m.id == n.id)
+            .unwrap_or_else(|| panic!("node {} lost in the mapper's restart", n.id));
+        assert_eq!((after.x, after.y), (n.x, n.y), "node {} moved", n.id);
+        if n.kind == NodeKind::Place {
+            assert_eq!(after.kind, NodeKind::Place, "place {} demoted", n.id);
+            assert_eq!(after.polar, n.polar, "place {} got another grid", n.id);
+        }
+    }
+    for (k, d) in got.deltas.iter().enumerate() {
+        assert_eq!(d.seq, k as u64 + 1, "delta numbering after the restart");
+    }
+    assert_eq!(
+        got.deltas[..before.seq as usize],
+        reference.deltas[..before.seq as usize],
+        "the deltas before the kill are the undisturbed run's"
+    );
+    assert!(
+        got.graph.seq > before.seq,
+        "the mapper grew nothing after its restart"
+    );
+    assert!(got.recovery.is_some(), "the mapper never caught up");
+    table.insert(
+        "topo-mapper".into(),
+        (got.down, got.recovery, got.graph.nodes.len()),
+    );
+
+    eprintln!("service killed at 1/3, restarted at 2/3 of a {PLACES}-place replay:");
+    for (name, (down, recovery, nodes)) in &table {
+        eprintln!(
+            "  {name:<28} down {:>5.2} s   caught up {:>6.1} ms after restart   {nodes} nodes",
+            down.map_or(f64::NAN, |d| d.as_secs_f64()),
+            recovery.map_or(f64::NAN, |r| r.as_secs_f64() * 1e3),
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
