@@ -1,7 +1,8 @@
 //! `toponet load`: many robots at once on one machine. Every robot has its
 //! own scan-integrator, topo-mapper, place-worker and aggregator; the
 //! template workers are shared, as they would be on a compute host. Each
-//! robot replays its own COLD-Stockholm sequence in real time (scans at
+//! robot replays its own COLD-Stockholm sequence (the floors taken in
+//! turn) in real time (scans at
 //! 10 Hz) for a fixed time; then the command waits for every map to settle
 //! and reports whether any node went unanswered, the latency from a
 //! place's scan to its first complete `semantic/**` value, how far the
@@ -89,14 +90,25 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
     } = prepare(&a.models)?;
     let rate = TrajectoryConfig::default().rate_hz;
     let samples = (a.seconds * rate).ceil() as usize;
-    let sequences = data.sequences();
+    // Round-robin over the floors first, so robots map different buildings.
+    let mut floors: Vec<u8> = data.sequences().iter().map(|s| s.floor).collect();
+    floors.sort_unstable();
+    floors.dedup();
+    let by_floor: Vec<Vec<_>> = floors
+        .iter()
+        .map(|&f| data.sequences_of_floor(f).collect())
+        .collect();
+    let longest = by_floor.iter().map(Vec::len).max().unwrap_or(0);
+    let sequences: Vec<_> = (0..longest)
+        .flat_map(|k| by_floor.iter().filter_map(move |v| v.get(k).copied()))
+        .collect();
     if sequences.is_empty() {
         bail!("the data has no sequences");
     }
     // One trajectory per robot, cut to the replay time.
     let mut plans = Vec::new();
     for k in 0..a.robots {
-        let seq = &sequences[k % sequences.len()];
+        let seq = sequences[k % sequences.len()];
         let map = data.floor_map(seq.floor)?;
         let mut t = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())
             .with_context(|| format!("planning a trajectory through {}", seq.name))?;
