@@ -17,10 +17,9 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, close, free_port, offline,
-    tiny_models,
+    Collected, Collector, Pipeline, Replayer, Route, close, offline, test_pipeline, tiny_models,
 };
-use toponet_mapping::{Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory};
+use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::template::Template;
 use toponet_model::template_spn::{self, PartOutputs, evaluate_parts};
 use toponet_model::topo::TopoNet;
@@ -446,17 +445,13 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
     let topo = TopoNet::load(&topo_model).unwrap();
     let templates: Vec<Template> = topo.templates().to_vec();
-    let pipeline = Pipeline::start(PipelineConfig {
-        robot: "r1".into(),
-        listen: format!("tcp/127.0.0.1:{}", free_port()),
+    let pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,
-        templates: templates.iter().map(|t| t.name().to_string()).collect(),
-        workers_per_family: 1,
-        decompositions: DECOMPOSITIONS,
-        separate_sessions: true,
-        graph_log: None,
-    })
+        templates.iter().map(|t| t.name().to_string()).collect(),
+        1,
+        DECOMPOSITIONS,
+    ))
     .await
     .unwrap();
     let robot = pipeline.robot.clone();
@@ -472,31 +467,16 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     let (collector, _sub) = Collector::start(&hub, &robot).await.unwrap();
     let (public, _public_sub) = PublicCheck::start(&hub, &robot).await;
 
-    let data = Dataset::open_default().unwrap();
-    let seq = data
-        .sequences_of_floor(4)
-        .next()
-        .expect("a floor-4 sequence");
-    let map = data.floor_map(4).unwrap();
-    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default()).unwrap();
-    let visit = |k: usize| {
-        trajectory
-            .samples
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| s.visited_node.is_some())
-            .nth(k)
-            .map(|(i, _)| i)
-            .unwrap_or(trajectory.samples.len())
-    };
-    let (mid, end) = (visit(PLACES_BEFORE), visit(PLACES));
+    let route = Route::first_of_floor(4).unwrap();
+    let (map, trajectory) = (&route.map, &route.trajectory);
+    let (mid, end) = (route.visit(PLACES_BEFORE), route.visit(PLACES));
     let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
     let mut replayer = Replayer::new(&hub, &robot).await.unwrap();
 
     // 1. The robot's first stretch, settled.
     for i in 0..mid {
         replayer
-            .publish(&map, &mut laser, &trajectory, i)
+            .publish(map, &mut laser, trajectory, i)
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(10)).await;
@@ -1298,7 +1278,7 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     // 4. The robot goes on; the finished map is whole and right.
     for i in mid..end {
         replayer
-            .publish(&map, &mut laser, &trajectory, i)
+            .publish(map, &mut laser, trajectory, i)
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(10)).await;

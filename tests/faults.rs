@@ -13,10 +13,10 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, close, free_port, missing_nodes,
-    offline, settle, tiny_models,
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, missing_nodes, offline,
+    settle, test_pipeline, tiny_models,
 };
-use toponet_mapping::{Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory};
+use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods};
 use toponet_runtime::wire::{fetch_history, fetch_likelihoods, fetch_snapshot};
@@ -96,36 +96,22 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
     let dir = std::env::temp_dir().join(format!("toponet-faults-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mut pipeline = Pipeline::start(PipelineConfig {
-        robot: "r1".into(),
-        listen: format!("tcp/127.0.0.1:{}", free_port()),
-        place_model: models.place.clone(),
-        topo_model: models.topo.clone(),
-        templates: models.templates.clone(),
-        workers_per_family: 1,
-        decompositions: DECOMPOSITIONS,
-        separate_sessions: true,
         graph_log: Some(dir.join("graph.log")),
+        ..test_pipeline(
+            models.place.clone(),
+            models.topo.clone(),
+            models.templates.clone(),
+            1,
+            DECOMPOSITIONS,
+        )
     })
     .await?;
     let robot = pipeline.robot.clone();
     let hub = pipeline.hub.clone();
     let (collector, _sub) = Collector::start(&hub, &robot).await?;
 
-    let data = Dataset::open_default()?;
-    let seq = data
-        .sequences_of_floor(4)
-        .next()
-        .expect("a floor-4 sequence");
-    let map = data.floor_map(4)?;
-    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
-    let end = trajectory
-        .samples
-        .iter()
-        .enumerate()
-        .filter(|(_, s)| s.visited_node.is_some())
-        .nth(PLACES)
-        .map(|(i, _)| i)
-        .unwrap_or(trajectory.samples.len());
+    let route = Route::first_of_floor(4)?;
+    let end = route.visit(PLACES);
     let mut laser = LaserSimulator::new(LaserConfig::default())?;
     let mut replayer = Replayer::new(&hub, &robot).await?;
     let (mut at_kill, mut killed, mut monitor, mut down) = (None, None, None, None);
@@ -162,7 +148,9 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
                 )));
             }
         }
-        replayer.publish(&map, &mut laser, &trajectory, i).await?;
+        replayer
+            .publish(&route.map, &mut laser, &route.trajectory, i)
+            .await?;
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let recovery = match monitor {

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use toponet_aggregator::state::MapState;
 pub use toponet_embedded::*;
-use toponet_mapping::{ClassSetup, PolarGrid};
+use toponet_mapping::{
+    ClassSetup, Dataset, FloorMap, PolarGrid, Trajectory, TrajectoryConfig, plan_trajectory,
+};
 use toponet_model::template_spn::evaluate_parts;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeSemantics, PlaceLikelihoods};
@@ -154,4 +156,61 @@ pub fn tiny_models(dir: &Path, floors: &[u8], seed: u64) -> anyhow::Result<(Path
     place.save(&pp)?;
     topo.save(&tp)?;
     Ok((pp, tp))
+}
+
+/// A floor's first sequence as the tests drive it: the floor map and the
+/// trajectory through the sequence's places.
+pub struct Route {
+    /// The floor map the laser is simulated in.
+    pub map: FloorMap,
+    /// The robot's path.
+    pub trajectory: Trajectory,
+}
+
+impl Route {
+    /// The first sequence of `floor` in the vendored data.
+    pub fn first_of_floor(floor: u8) -> anyhow::Result<Route> {
+        let data = Dataset::open_default()?;
+        let seq = data
+            .sequences_of_floor(floor)
+            .next()
+            .ok_or_else(|| anyhow::anyhow!("no sequence of floor {floor}"))?;
+        let map = data.floor_map(floor)?;
+        let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
+        Ok(Route { map, trajectory })
+    }
+
+    /// The sample at which place visit `k` (from 0) happens; the sample
+    /// count if there are fewer visits.
+    pub fn visit(&self, k: usize) -> usize {
+        let samples = &self.trajectory.samples;
+        samples
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.visited_node.is_some())
+            .nth(k)
+            .map_or(samples.len(), |(i, _)| i)
+    }
+}
+
+/// The pipeline the end-to-end tests start: robot `r1` on a free loopback
+/// port, every service on its own session, no graph log.
+pub fn test_pipeline(
+    place_model: PathBuf,
+    topo_model: PathBuf,
+    templates: Vec<String>,
+    workers_per_family: usize,
+    decompositions: usize,
+) -> PipelineConfig {
+    PipelineConfig {
+        robot: "r1".into(),
+        listen: format!("tcp/127.0.0.1:{}", free_port()),
+        place_model,
+        topo_model,
+        templates,
+        workers_per_family,
+        decompositions,
+        separate_sessions: true,
+        graph_log: None,
+    }
 }

@@ -6,12 +6,10 @@ use std::time::{Duration, Instant};
 
 use toponet_e2e::score::{offline_graph, score_offline, score_online};
 use toponet_e2e::{
-    Collector, Pipeline, PipelineConfig, Replayer, close, free_port, latencies_ms, offline,
-    quantile, tiny_models,
+    Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, quantile, test_pipeline,
+    tiny_models,
 };
-use toponet_mapping::{
-    ClassSetup, Dataset, LaserConfig, LaserSimulator, TrajectoryConfig, plan_trajectory,
-};
+use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator};
 use toponet_model::PlaceModel;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
@@ -48,17 +46,13 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
         .iter()
         .map(|t| t.name().to_string())
         .collect();
-    let mut pipeline = Pipeline::start(PipelineConfig {
-        robot: "r1".into(),
-        listen: format!("tcp/127.0.0.1:{}", free_port()),
+    let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,
-        templates: templates.clone(),
-        workers_per_family: workers,
-        decompositions: DECOMPOSITIONS,
-        separate_sessions: true,
-        graph_log: None,
-    })
+        templates.clone(),
+        workers,
+        DECOMPOSITIONS,
+    ))
     .await?;
     let robot = pipeline.robot.clone();
     let hub = pipeline.hub.clone();
@@ -68,21 +62,9 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let (collector, _sub) = Collector::start(&hub, &robot).await?;
 
-    let data = Dataset::open_default()?;
-    let seq = data
-        .sequences_of_floor(4)
-        .next()
-        .expect("a floor-4 sequence");
-    let map = data.floor_map(4)?;
-    let trajectory = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())?;
-    let end = trajectory
-        .samples
-        .iter()
-        .enumerate()
-        .filter(|(_, s)| s.visited_node.is_some())
-        .nth(PLACES)
-        .map(|(i, _)| i)
-        .unwrap_or(trajectory.samples.len());
+    let route = Route::first_of_floor(4)?;
+    let (map, trajectory) = (&route.map, &route.trajectory);
+    let end = route.visit(PLACES);
     let mut laser = LaserSimulator::new(LaserConfig::default())?;
     let mut replayer = Replayer::new(&hub, &robot).await?;
     for i in 0..end {
@@ -91,7 +73,7 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
                 pipeline.kill(&format!("worker-{t}-w0")).await?;
             }
         }
-        replayer.publish(&map, &mut laser, &trajectory, i).await?;
+        replayer.publish(map, &mut laser, trajectory, i).await?;
         // Pace the robot (10x real time) so the pipeline sees a stream, not a burst.
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
@@ -234,39 +216,27 @@ async fn two_robots_share_the_template_workers() {
         .iter()
         .map(|t| t.name().to_string())
         .collect();
-    let mut pipeline = Pipeline::start(PipelineConfig {
-        robot: "r1".into(),
-        listen: format!("tcp/127.0.0.1:{}", free_port()),
+    let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,
         templates,
-        workers_per_family: 1,
-        decompositions: DECOMPOSITIONS,
-        separate_sessions: true,
-        graph_log: None,
-    })
+        1,
+        DECOMPOSITIONS,
+    ))
     .await
     .unwrap();
     let r2 = pipeline.add_robot("r2").await.unwrap();
     let robots = [pipeline.robot.clone(), r2];
     let hub = pipeline.hub.clone();
-    let data = Dataset::open_default().unwrap();
     let mut plans = Vec::new();
     let mut collectors = Vec::new();
     for (robot, floor) in robots.iter().zip([4u8, 5]) {
-        let seq = data.sequences_of_floor(floor).next().expect("a sequence");
-        let map = data.floor_map(floor).unwrap();
-        let mut t = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default()).unwrap();
-        let end = t
-            .samples
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| s.visited_node.is_some())
-            .nth(20)
-            .map_or(t.samples.len(), |(i, _)| i);
-        t.samples.truncate(end);
+        let mut route = Route::first_of_floor(floor).unwrap();
+        let end = route.visit(20);
+        route.trajectory.samples.truncate(end);
         collectors.push(Collector::start(&hub, robot).await.unwrap());
-        plans.push((map, t, Replayer::new(&hub, robot).await.unwrap()));
+        let replayer = Replayer::new(&hub, robot).await.unwrap();
+        plans.push((route.map, route.trajectory, replayer));
     }
     let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
     let longest = plans.iter().map(|(_, t, _)| t.samples.len()).max().unwrap();
