@@ -34,7 +34,7 @@
 #   deploy/multi-host/netns-test.sh [--places N] [--tls] [--restart-router S] [--keep]
 # Environment: TOPONET_BIN (binaries, default $CARGO_TARGET_DIR/release or
 # target/release; built if missing), TOPONET_NETNS_OUT (logs and results,
-# default out/netns).
+# default out/netns), TOPONET_NETNS_INTRUDER=0 (--tls without the intruder).
 set -euo pipefail
 
 cd "$(dirname "$0")/../.."
@@ -48,7 +48,7 @@ while (($#)); do
         --keep) keep=1 ;;
         --tls) tls=1 ;;
         --restart-router) restart=$2; shift ;;
-        -h|--help) sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "netns-test.sh: unknown argument '$1'" >&2; exit 2 ;;
     esac
     shift
@@ -161,7 +161,7 @@ role compute1 compute "$router"
 role compute2 workers "$router"
 role aggregator aggregator "$router"
 
-if ((tls)); then
+if ((tls)) && [[ "${TOPONET_NETNS_INTRUDER:-1}" != 0 ]]; then
     # The intruder: valid-looking robot input and internal messages, from
     # a session with the viewer's certificate, then from one without any.
     pose='{"stamp": 1.0, "x": 50.0, "y": 50.0, "theta": 0.0}'
