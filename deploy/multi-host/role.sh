@@ -32,7 +32,7 @@ here=$(cd "$(dirname "$0")" && pwd)
 role=${1:-}
 router=${2:-}
 case "$role" in
-    -h|--help|"") sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
+    -h|--help|"") sed -n '2,/^set -euo/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; [[ -n "$role" ]]; exit ;;
     router|robot|compute|workers|aggregator) ;;
     *) echo "role.sh: unknown role '$role' (router, robot, compute, workers, aggregator)" >&2; exit 2 ;;
 esac
