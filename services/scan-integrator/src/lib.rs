@@ -89,6 +89,38 @@ impl Default for Config {
     }
 }
 
+/// Notices scans that never arrived: a step between consecutive scan
+/// stamps over 1.5 times the usual period (a running mean of the steps
+/// that were not gaps) is counted (`scan_gaps`) and logged with its stamps,
+/// so an operator can tell a lossy link from a quiet laser.
+#[derive(Debug, Default)]
+struct GapWatch {
+    last: Option<f64>,
+    period: Option<f64>,
+}
+
+impl GapWatch {
+    fn see(&mut self, stamp: f64, health: &toponet_runtime::Health) {
+        let Some(last) = self.last.filter(|&l| stamp > l) else {
+            self.last = Some(self.last.map_or(stamp, |l| l.max(stamp)));
+            return;
+        };
+        let step = stamp - last;
+        match self.period {
+            Some(p) if step > 1.5 * p => {
+                health.incr("scan_gaps");
+                tracing::warn!(
+                    "about {:.0} scans missing between stamps {last} and {stamp}",
+                    step / p - 1.0
+                );
+            }
+            Some(p) => self.period = Some(0.9 * p + 0.1 * step),
+            None => self.period = Some(step),
+        }
+        self.last = Some(stamp);
+    }
+}
+
 /// Pairs scans with poses and integrates them into the grid.
 struct Integrator {
     grid: RollingGrid,
@@ -292,6 +324,7 @@ pub async fn run(
     let lag = config.integration_lag_s;
     let mut waiting: Vec<(Query, PolarRequest, Instant)> = Vec::new();
     let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut gaps = GapWatch::default();
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
@@ -321,6 +354,7 @@ pub async fn run(
                 match read_json::<ScanMessage>(s.payload()) {
                     Ok(m) => {
                         health.incr("scans");
+                        gaps.see(m.stamp, &health);
                         let f = integrator.scan(m);
                         note(&health, f);
                         for _ in 0..std::mem::take(&mut integrator.evicted) {
@@ -407,6 +441,20 @@ mod tests {
     use super::*;
     use toponet_mapping::CellState;
     use toponet_mapping::polar::OccupancyMap;
+
+    #[test]
+    fn missing_scans_are_counted_once_per_gap() {
+        let health = toponet_runtime::Health::new("scan-integrator", "test");
+        let mut w = GapWatch::default();
+        let stamps = (0..20).map(|k| 100.0 + 0.1 * k as f64);
+        // Scans 8 and 9, then 15, never arrive; one stamp comes twice.
+        for t in stamps.filter(|t| ![100.8, 100.9, 101.5].iter().any(|m| (t - m).abs() < 1e-9)) {
+            w.see(t, &health);
+            w.see(t, &health);
+        }
+        assert_eq!(health.counter("scan_gaps"), 2);
+        assert!((w.period.unwrap() - 0.1).abs() < 1e-9);
+    }
 
     fn scan(stamp: f64) -> ScanMessage {
         let n = 360;
