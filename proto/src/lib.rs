@@ -69,6 +69,7 @@
 //! | `toponet/<robot>/polar` | [`PolarRequest`] -> [`PolarReply`] | query |
 //! | `toponet/<robot>/graph/delta` | [`GraphDelta`] | put |
 //! | `toponet/<robot>/graph/snapshot` | [`GraphSnapshot`] | query |
+//! | `toponet/<robot>/graph/history?from=<seq>` | [`GraphDelta`], one reply per delta from `seq` | query |
 //! | `toponet/<robot>/likelihood/<place>` | [`PlaceLikelihoods`] | put |
 //! | `toponet/eval/<template>/<worker>` | [`PartBatch`] -> [`PartResults`] | query |
 //! | `toponet/workers/<template>/<worker>` | (liveliness token) | |
