@@ -91,8 +91,8 @@ impl Public for ScanMessage {
                 self.ranges.len()
             ));
         }
-        if self.ranges.iter().flatten().any(|r| r.is_nan()) {
-            return Err("ranges must be numbers or null".into());
+        if self.ranges.iter().flatten().any(|r| !r.is_finite()) {
+            return Err("ranges must be finite numbers or null".into());
         }
         let gaps = (self.ranges.len() - 1) as f64;
         if gaps > 0.0 && self.angle_increment == 0.0 {

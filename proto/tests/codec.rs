@@ -362,3 +362,18 @@ proptest! {
         let _ = decode_json::<NodeSemantics>(&bytes);
     }
 }
+
+/// Inputs the fuzzer found (fuzz/found/): public JSON must re-encode to
+/// the message it decoded to.
+#[test]
+fn json_numbers_round_trip_exactly() {
+    let novelty = br#"{"stamp":2.0,"log_likelihood":-120.0,"places":3,"per_place":-40.0,"threshold":-10.1777777777777777777,"novel":true}"#;
+    let pose = br#"{"stamp":1205846,"x":21.62,"y":-0.75,"theta":666666665565555555555555555555555555555555555555555555555555555555555550.571}"#;
+    let n = decode_json::<Novelty>(novelty).unwrap();
+    assert_eq!(decode_json::<Novelty>(&encode_json(&n)).unwrap(), n);
+    let p = decode_json::<PoseMessage>(pose).unwrap();
+    assert_eq!(decode_json::<PoseMessage>(&encode_json(&p)).unwrap(), p);
+    // A range too large for an f32 is an error, not an infinite beam.
+    let scan = br#"{"stamp":1,"angle_min":0,"angle_increment":0,"range_max":5,"ranges":[1e39]}"#;
+    assert!(decode_json::<ScanMessage>(scan).is_err());
+}
