@@ -448,7 +448,7 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     let pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,
-        templates.iter().map(|t| t.name().to_string()).collect(),
+        topo.template_names(),
         1,
         DECOMPOSITIONS,
     ))

@@ -233,11 +233,7 @@ async fn killed_services_come_back_and_the_map_is_whole() {
     let dir = std::env::temp_dir().join(format!("toponet-faults-models-{}", std::process::id()));
     let (place, topo) = tiny_models(&dir, &[5, 6], 7).unwrap();
     let net = TopoNet::load(&topo).unwrap();
-    let templates: Vec<String> = net
-        .templates()
-        .iter()
-        .map(|t| t.name().to_string())
-        .collect();
+    let templates = net.template_names();
     let models = Models {
         place,
         topo,

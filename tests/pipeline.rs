@@ -41,11 +41,7 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
     let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7)?;
     let topo = TopoNet::load(&topo_model)?;
     let place = PlaceModel::load(&place_model)?;
-    let templates: Vec<String> = topo
-        .templates()
-        .iter()
-        .map(|t| t.name().to_string())
-        .collect();
+    let templates = topo.template_names();
     let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,
@@ -211,11 +207,7 @@ async fn two_robots_share_the_template_workers() {
     let dir = std::env::temp_dir().join(format!("toponet-e2e-robots-{}", std::process::id()));
     let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
     let topo = TopoNet::load(&topo_model).unwrap();
-    let templates: Vec<String> = topo
-        .templates()
-        .iter()
-        .map(|t| t.name().to_string())
-        .collect();
+    let templates = topo.template_names();
     let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,

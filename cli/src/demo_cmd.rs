@@ -197,13 +197,7 @@ fn shell_quote(p: &std::path::Path) -> String {
 
 pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
     let p = prepare(&a.models)?;
-    let templates: Vec<&str> = p
-        .toponet
-        .model
-        .templates()
-        .iter()
-        .map(|t| t.name())
-        .collect();
+    let templates = p.toponet.model.template_names();
     println!("TOPONET_PLACE_MODEL={}", shell_quote(&p.place.path));
     println!("TOPONET_MODEL={}", shell_quote(&p.toponet.path));
     println!("TOPONET_TEMPLATES='{}'", templates.join(" "));
@@ -295,12 +289,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         // The progress bar owns the terminal; services log warnings only
         // unless RUST_LOG says otherwise.
         toponet_runtime::cli::init_tracing_or("warn");
-        let templates: Vec<String> = toponet
-            .model
-            .templates()
-            .iter()
-            .map(|t| t.name().to_string())
-            .collect();
+        let templates = toponet.model.template_names();
         let robot = Name::new(a.robot.clone())?;
         let (pipeline, hub) = match &a.connect {
             None => {

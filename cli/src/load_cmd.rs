@@ -130,12 +130,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     let (runs, cpu, wall) = runtime.block_on(async {
         toponet_runtime::cli::init_tracing_or("warn");
-        let templates: Vec<String> = toponet
-            .model
-            .templates()
-            .iter()
-            .map(|t| t.name().to_string())
-            .collect();
+        let templates = toponet.model.template_names();
         let mut pipeline = Pipeline::start(PipelineConfig {
             robot: "r1".into(),
             listen: a.listen.clone(),

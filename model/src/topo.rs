@@ -179,6 +179,14 @@ impl TopoNet {
         &self.templates
     }
 
+    /// The templates' names (the template-worker families), largest first.
+    pub fn template_names(&self) -> Vec<String> {
+        self.templates
+            .iter()
+            .map(|t| t.name().to_string())
+            .collect()
+    }
+
     /// The SPN of template `t`.
     pub fn spn(&self, t: Template) -> Option<&TemplateSpn> {
         self.spns.iter().find(|s| s.template() == t)

@@ -129,6 +129,23 @@ impl Pipeline {
                 p.with_file_name(format!("{r}-{}", file.unwrap_or_default()))
             }
         });
+        const ROBOT_SERVICES: [&str; 4] = [
+            "scan-integrator",
+            "topo-mapper",
+            "place-worker",
+            "aggregator",
+        ];
+        if !ROBOT_SERVICES.contains(&service) {
+            // A template worker opens its own session.
+            let worker = service
+                .strip_prefix("worker-")
+                .and_then(|w| w.rsplit_once("-w"))
+                .and_then(|(t, k)| Some((t.to_string(), k.parse::<usize>().ok()?)));
+            let Some((template, k)) = worker else {
+                anyhow::bail!("no service {name}");
+            };
+            return self.start_worker(&template, k).await;
+        }
         let s = self.session().await?;
         match service {
             "scan-integrator" => self.spawn(name, s.clone(), |stop| {
@@ -172,20 +189,7 @@ impl Pipeline {
                     toponet_aggregator::run(s, cfg, stop)
                 })
             }
-            other => {
-                let worker = other
-                    .strip_prefix("worker-")
-                    .and_then(|w| w.rsplit_once("-w"))
-                    .and_then(|(t, k)| Some((t.to_string(), k.parse::<usize>().ok()?)));
-                let Some((template, k)) = worker else {
-                    anyhow::bail!("no service {other}");
-                };
-                // The session opened above is not needed: a worker opens its own.
-                if self.config.separate_sessions {
-                    s.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
-                }
-                return self.start_worker(&template, k).await;
-            }
+            _ => unreachable!("template workers are started above"),
         }
         Ok(())
     }
