@@ -153,7 +153,12 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         mut splits,
         places: all,
         ..
-    } = Protocol::load(&data, std::slice::from_ref(&a.split), &[a.classes])?;
+    } = Protocol::load(
+        &data,
+        std::slice::from_ref(&a.split),
+        &[a.classes],
+        a.model.nearby(),
+    )?;
     let split = splits.remove(0);
     let Split { name, train, .. } = &split;
     let nc = setup.num_classes();

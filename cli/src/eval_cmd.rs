@@ -304,7 +304,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes)?;
+    } = Protocol::load(&data, &a.splits, &a.classes, a.model.nearby())?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,

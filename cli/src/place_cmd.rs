@@ -16,7 +16,7 @@ use toponet_model::metrics::{Confusion, MeanStd, accuracy};
 use toponet_model::{PlaceModel, PlaceModelConfig, TrainConfig, UnknownCells};
 use toponet_spn::learn::AdamConfig;
 
-use crate::places::{self, Protocol, SequencePlaces, Split};
+use crate::places::{self, Nearby, Protocol, SequencePlaces, Split};
 use crate::render::{self, Canvas};
 
 /// The splits of the paper: train on three floors, test on the fourth.
@@ -86,9 +86,28 @@ pub struct PlaceModelArgs {
     /// Seed of structure, initial weights and mini-batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Extra training views per place: grids seen from random free points
+    /// near it in the same room; each epoch trains on one view per place.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub nearby: usize,
+    /// Radius of the disc the nearby views are drawn from, metres.
+    #[arg(long, default_value_t = 0.4, value_name = "M")]
+    pub nearby_radius: f64,
 }
 
 impl PlaceModelArgs {
+    /// The nearby-view settings of the training grids.
+    pub fn nearby(&self) -> Nearby {
+        if self.nearby == 0 {
+            Nearby::NONE
+        } else {
+            Nearby {
+                count: self.nearby,
+                radius: self.nearby_radius,
+            }
+        }
+    }
+
     pub fn configs(&self) -> (PlaceModelConfig, TrainConfig) {
         let unknown = match self.unknown {
             UnknownArg::Marginalise => UnknownCells::Marginalise,
@@ -195,23 +214,27 @@ fn parse_floors(s: &str) -> anyhow::Result<Vec<u8>> {
     Ok(f)
 }
 
-/// Training places (grids and class indices) of the given floors.
+/// Training places of the given floors: the views of each (its own grid
+/// first, then any nearby views) and its class index.
 pub fn training_set<'a>(
     all: &'a BTreeMap<String, SequencePlaces>,
     floors: &[u8],
     setup: ClassSetup,
-) -> (Vec<&'a PolarGrid>, Vec<usize>) {
-    let mut grids = Vec::new();
+) -> (Vec<&'a [PolarGrid]>, Vec<usize>) {
+    let mut views = Vec::new();
     let mut labels = Vec::new();
     for sp in all.values().filter(|s| floors.contains(&s.floor)) {
-        for (g, l) in sp.grids.iter().zip(sp.labels(setup)) {
+        for (i, (g, l)) in sp.grids.iter().zip(sp.labels(setup)).enumerate() {
             if let Some(l) = l {
-                grids.push(g);
+                views.push(match sp.views.get(i) {
+                    Some(v) if !v.is_empty() => v.as_slice(),
+                    _ => std::slice::from_ref(g),
+                });
                 labels.push(l);
             }
         }
     }
-    (grids, labels)
+    (views, labels)
 }
 
 /// A key naming a trained model by everything that determines it.
@@ -219,15 +242,22 @@ pub fn cache_key(
     kind: &str,
     setup: ClassSetup,
     settings: &str,
-    grids: &[&PolarGrid],
+    views: &[&[PolarGrid]],
     labels: &[usize],
 ) -> String {
     let mut h = Sha256::new();
     h.update(kind.as_bytes());
     h.update([setup.num_classes() as u8]);
     h.update(settings.as_bytes());
-    for (g, l) in grids.iter().zip(labels) {
-        h.update(g.to_u8_vec());
+    for (v, l) in views.iter().zip(labels) {
+        // A single view hashes as before, so caches of models trained
+        // without nearby views stay valid.
+        for g in v.iter() {
+            h.update(g.to_u8_vec());
+        }
+        if v.len() > 1 {
+            h.update((v.len() as u32).to_le_bytes());
+        }
         h.update((*l as u32).to_le_bytes());
     }
     let d = h.finalize();
@@ -251,17 +281,17 @@ fn progress_bar(total: usize, what: &str) -> ProgressBar {
 pub fn train_place_model(
     setup: ClassSetup,
     args: &PlaceModelArgs,
-    grids: &[&PolarGrid],
+    views: &[&[PolarGrid]],
     labels: &[usize],
     what: &str,
 ) -> anyhow::Result<PlaceModel> {
     let (mcfg, tcfg) = args.configs();
     let mut model = PlaceModel::new(setup, mcfg)?;
     let rot = if tcfg.augment_rotations { 4 } else { 1 };
-    let steps = (grids.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs
+    let steps = (views.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs
         + tcfg.generative_iterations * setup.num_classes();
     let pb = progress_bar(steps, what);
-    model.train(grids, labels, &tcfg, &mut |p| {
+    model.train_views(views, labels, &tcfg, &mut |p| {
         pb.set_position(p.step as u64);
         pb.set_message(format!(
             "epoch {} log P(y|x) {:.3}",
@@ -287,7 +317,7 @@ pub fn cached_place_model(
     setup: ClassSetup,
     args: &PlaceModelArgs,
     cache: &CacheArgs,
-    grids: &[&PolarGrid],
+    views: &[&[PolarGrid]],
     labels: &[usize],
     what: &str,
 ) -> anyhow::Result<Cached<PlaceModel>> {
@@ -296,7 +326,7 @@ pub fn cached_place_model(
         "place-v1",
         setup,
         &format!("{mcfg:?}{tcfg:?}"),
-        grids,
+        views,
         labels,
     );
     let dir = cache.dir();
@@ -320,7 +350,7 @@ pub fn cached_place_model(
             ),
         }
     }
-    let model = train_place_model(setup, args, grids, labels, what)?;
+    let model = train_place_model(setup, args, views, labels, what)?;
     std::fs::create_dir_all(&dir)
         .with_context(|| format!("creating cache directory {}", dir.display()))?;
     model
@@ -338,8 +368,9 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let floors = parse_floors(&a.floors)?;
     let data = a.data.open()?;
     let t0 = Instant::now();
-    let all = places::load(&data, &floors)?;
-    let (grids, labels) = training_set(&all, &floors, setup);
+    let all = places::load(&data, &floors, a.model.nearby(), &floors)?;
+    let (views, labels) = training_set(&all, &floors, setup);
+    let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
     if grids.is_empty() {
         bail!("no labelled places on floors {floors:?}");
     }
@@ -350,7 +381,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
         floors,
         all.len()
     );
-    let model = train_place_model(setup, &a.model, &grids, &labels, "training")?;
+    let model = train_place_model(setup, &a.model, &views, &labels, "training")?;
     let pred = model.classify(&grids)?;
     let truth: Vec<Option<usize>> = labels.iter().map(|&l| Some(l)).collect();
     model
@@ -380,7 +411,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes)?;
+    } = Protocol::load(&data, &a.splits, &a.classes, a.model.nearby())?;
 
     let mut json_setups = Vec::new();
     println!();

@@ -4,6 +4,8 @@
 use std::collections::BTreeMap;
 
 use anyhow::{Context, bail};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::{ClassSetup, Dataset};
@@ -15,6 +17,56 @@ pub struct SequencePlaces {
     pub node_ids: Vec<i64>,
     pub codes: Vec<String>,
     pub grids: Vec<PolarGrid>,
+    /// Per place, when nearby views were asked for: its own grid first,
+    /// then the grids seen from points near it in the same room. Empty
+    /// otherwise (and for places on floors no split trains on).
+    pub views: Vec<Vec<PolarGrid>>,
+}
+
+/// Extra training views of each place: grids raytraced from points drawn
+/// uniformly in a disc around it, kept where the point is free on the
+/// floor map and inside the place's own room outline (so the label holds).
+/// A robot passing a place scans it from many such poses; the topological
+/// map keeps one. Seeded per (sequence, node), so the views do not depend
+/// on the order or the parallelism of extraction.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Nearby {
+    /// Views per place besides its own (0: none).
+    pub count: usize,
+    /// Radius of the disc, metres.
+    pub radius: f64,
+}
+
+impl Nearby {
+    /// No extra views.
+    pub const NONE: Nearby = Nearby {
+        count: 0,
+        radius: 0.0,
+    };
+}
+
+/// Points near (x, y) in `room` and free on `map`, up to `n`, drawn from
+/// `rng` (at most 8n tries: a place in a cramped corner gets fewer).
+fn nearby_points(
+    map: &toponet_mapping::cold::FloorMap,
+    room: &toponet_mapping::cold::Room,
+    (x, y): (f64, f64),
+    nearby: Nearby,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(nearby.count);
+    for _ in 0..8 * nearby.count {
+        if out.len() == nearby.count {
+            break;
+        }
+        let r = nearby.radius * rng.random::<f64>().sqrt();
+        let a = std::f64::consts::TAU * rng.random::<f64>();
+        let (px, py) = (x + r * a.cos(), y + r * a.sin());
+        if map.is_free(px, py) && room.contains(px, py) {
+            out.push((px, py));
+        }
+    }
+    out
 }
 
 impl SequencePlaces {
@@ -50,8 +102,15 @@ pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
     Ok((train, test[0]))
 }
 
-/// Extracts the places of every sequence on `floors`, keyed by sequence name.
-pub fn load(data: &Dataset, floors: &[u8]) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
+/// Extracts the places of every sequence on `floors`, keyed by sequence
+/// name, with `nearby` extra views of each place on the floors in
+/// `view_floors`.
+pub fn load(
+    data: &Dataset,
+    floors: &[u8],
+    nearby: Nearby,
+    view_floors: &[u8],
+) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
     let mut out = BTreeMap::new();
     for &f in floors {
         if !data.floors().contains(&f) {
@@ -64,6 +123,14 @@ pub fn load(data: &Dataset, floors: &[u8]) -> anyhow::Result<BTreeMap<String, Se
         let map = data
             .floor_map(f)
             .with_context(|| format!("loading the map of floor {f}"))?;
+        let rooms = if nearby.count > 0 && view_floors.contains(&f) {
+            Some(
+                data.rooms(f)
+                    .with_context(|| format!("loading the room outlines of floor {f}"))?,
+            )
+        } else {
+            None
+        };
         let seqs: Vec<_> = data.sequences_of_floor(f).collect();
         let done: Vec<SequencePlaces> = seqs
             .par_iter()
@@ -74,11 +141,25 @@ pub fn load(data: &Dataset, floors: &[u8]) -> anyhow::Result<BTreeMap<String, Se
                     node_ids: Vec::new(),
                     codes: Vec::new(),
                     grids: Vec::new(),
+                    views: Vec::new(),
                 };
                 for (_, n) in s.topo.places() {
                     sp.node_ids.push(n.id);
                     sp.codes.push(n.class_code.clone());
-                    sp.grids.push(PolarGrid::from_floor_map(&map, n.x, n.y));
+                    let own = PolarGrid::from_floor_map(&map, n.x, n.y);
+                    if let Some(rooms) = &rooms {
+                        let mut v = vec![own.clone()];
+                        let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
+                        if let Some(room) = room {
+                            let mut rng = ChaCha8Rng::seed_from_u64(view_seed(&s.name, n.id));
+                            for (px, py) in nearby_points(&map, room, (n.x, n.y), nearby, &mut rng)
+                            {
+                                v.push(PolarGrid::from_floor_map(&map, px, py));
+                            }
+                        }
+                        sp.views.push(v);
+                    }
+                    sp.grids.push(own);
                 }
                 sp
             })
@@ -88,6 +169,16 @@ pub fn load(data: &Dataset, floors: &[u8]) -> anyhow::Result<BTreeMap<String, Se
         }
     }
     Ok(out)
+}
+
+/// The seed of a place's nearby views: FNV-1a of the sequence name and node id.
+fn view_seed(sequence: &str, node: i64) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in sequence.bytes().chain(node.to_le_bytes()) {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }
 
 /// One leave-one-floor-out split: its name (`456-7`), training floors, test floor.
@@ -106,8 +197,14 @@ pub struct Protocol {
 }
 
 impl Protocol {
-    /// Parses `splits` and `classes` and extracts the places of their floors.
-    pub fn load(data: &Dataset, splits: &[String], classes: &[usize]) -> anyhow::Result<Protocol> {
+    /// Parses `splits` and `classes` and extracts the places of their
+    /// floors, with `nearby` extra views on the training floors.
+    pub fn load(
+        data: &Dataset,
+        splits: &[String],
+        classes: &[usize],
+        nearby: Nearby,
+    ) -> anyhow::Result<Protocol> {
         let t0 = std::time::Instant::now();
         let splits: Vec<Split> = splits
             .iter()
@@ -129,12 +226,21 @@ impl Protocol {
             .collect();
         floors.sort_unstable();
         floors.dedup();
+        let mut train: Vec<u8> = splits.iter().flat_map(|s| s.train.clone()).collect();
+        train.sort_unstable();
+        train.dedup();
         eprintln!("extracting polar grids of the places of floors {floors:?} ...");
-        let places = load(data, &floors)?;
+        let places = load(data, &floors, nearby, &train)?;
+        let views: usize = places.values().flat_map(|s| &s.views).map(Vec::len).sum();
         eprintln!(
-            "{} sequences, {} places, in {:.1} s",
+            "{} sequences, {} places{}, in {:.1} s",
             places.len(),
             places.values().map(|s| s.grids.len()).sum::<usize>(),
+            if views > 0 {
+                format!(" ({views} training views)")
+            } else {
+                String::new()
+            },
             t0.elapsed().as_secs_f64()
         );
         Ok(Protocol {

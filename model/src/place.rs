@@ -304,6 +304,28 @@ impl PlaceModel {
         cfg: &TrainConfig,
         progress: &mut dyn FnMut(TrainProgress),
     ) -> Result<Vec<f64>, PlaceModelError> {
+        let views: Vec<&[PolarGrid]> = grids.iter().map(|g| std::slice::from_ref(*g)).collect();
+        self.train_views(&views, labels, cfg, progress)
+    }
+
+    /// Like [`PlaceModel::train`] where each sample is a place seen from
+    /// several points near it (`views[i]`, none empty; the place's own grid
+    /// first by convention): every epoch uses one of them, drawn with the
+    /// optimiser's seed. A robot sees a place from many poses as it passes;
+    /// training on one pose per place per epoch gives the model that
+    /// variety at the cost of one grid per place. A sample with one view
+    /// draws nothing, so single-view training equals [`PlaceModel::train`].
+    pub fn train_views(
+        &mut self,
+        views: &[&[PolarGrid]],
+        labels: &[usize],
+        cfg: &TrainConfig,
+        progress: &mut dyn FnMut(TrainProgress),
+    ) -> Result<Vec<f64>, PlaceModelError> {
+        if let Some(i) = views.iter().position(|v| v.is_empty()) {
+            return Err(PlaceModelError::Input(format!("sample {i} has no grid")));
+        }
+        let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
         if grids.len() != labels.len() {
             return Err(PlaceModelError::Input(format!(
                 "{} grids but {} labels",
@@ -369,7 +391,13 @@ impl PlaceModel {
             samples.shuffle(&mut rng);
             let (mut total, mut count) = (0.0, 0usize);
             for batch in samples.chunks(bs) {
-                let g: Vec<&PolarGrid> = batch.iter().map(|&(i, _)| grids[i]).collect();
+                let g: Vec<&PolarGrid> = batch
+                    .iter()
+                    .map(|&(i, _)| match views[i] {
+                        [one] => one,
+                        many => &many[rng.random_range(0..many.len())],
+                    })
+                    .collect();
                 let rot: Vec<usize> = batch.iter().map(|&(_, r)| r).collect();
                 let mut ev = self.evidence(&g, &rot)?;
                 if cfg.cell_dropout > 0.0 {

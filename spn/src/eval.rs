@@ -39,12 +39,28 @@ pub(crate) enum Mode {
     Max,
 }
 
-/// The one place where a wider-SIMD dispatch would go. Runtime dispatch with
-/// pulp (AVX2/AVX-512 copies of the kernels) was measured at 0-14% on the
-/// place network and within noise elsewhere, for a several-times slower
-/// build, so the kernels run at the build target's width.
+/// Runs a kernel compiled for the widest vectors the CPU has: on x86-64
+/// with AVX2 (checked once at run time) `f` is inlined into a copy built
+/// with AVX2 enabled, else it runs at the build target's width (SSE2).
+/// Only the vector width changes: Rust never contracts a multiply and an
+/// add into an FMA on its own, and every reduction here has a fixed order,
+/// so both copies give the same bits. (An earlier trial with pulp's
+/// AVX2/AVX-512 dispatch gained 0-14% while the machine was loaded.)
+///
+/// The crate's one `unsafe`: calling a `target_feature` function, which is
+/// sound exactly when the CPU has the feature.
 #[inline(always)]
+#[allow(unsafe_code)]
 fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { wide(f) };
+    }
     f()
 }
 
@@ -76,28 +92,41 @@ fn exponent(m: f64) -> f64 {
     (((m.to_bits() >> 52) & 0x7ff) as i64 - 1023 - bias) as f64
 }
 
-/// The activations of one chunk of samples.
-pub(crate) struct Pass {
+/// The activations of one chunk of samples, stored as `layout` places them.
+pub(crate) struct Pass<'l> {
     pub start: usize,
     pub len: usize,
-    /// `[block * len + i]`: base-2 exponents.
+    pub layout: &'l LiveLayout,
+    /// `[layout.soff[block] * len + i]`: base-2 exponents.
     pub scale: Vec<f64>,
-    /// `[(channel_offset[block] + k) * len + i]`
+    /// `[(layout.voff[block] + k) * len + i]`
     pub val: Vec<f64>,
 }
 
-impl Drop for Pass {
+impl Drop for Pass<'_> {
     fn drop(&mut self) {
         pool::give(std::mem::take(&mut self.scale));
         pool::give(std::mem::take(&mut self.val));
     }
 }
 
-impl Pass {
+impl Pass<'_> {
     /// Log value of channel `k` of block `b` for sample `i` of the chunk.
-    pub fn log_value(&self, net: &Network, b: usize, k: usize, i: usize) -> f64 {
-        let v = self.val[(net.channel_offset[b] + k) * self.len + i];
-        log_of(self.scale[b * self.len + i], v)
+    pub fn log_value(&self, b: usize, k: usize, i: usize) -> f64 {
+        let v = self.val[(self.layout.voff[b] + k) * self.len + i];
+        log_of(self.scale[self.layout.soff[b] * self.len + i], v)
+    }
+
+    /// The scale row of block `b`.
+    #[inline(always)]
+    fn scale_of(&self, b: usize) -> &[f64] {
+        &self.scale[self.layout.soff[b] * self.len..][..self.len]
+    }
+
+    /// The `n` value rows of block `b`.
+    #[inline(always)]
+    fn val_of(&self, b: usize, n: usize) -> &[f64] {
+        &self.val[self.layout.voff[b] * self.len..][..n * self.len]
     }
 }
 
@@ -231,46 +260,33 @@ fn split_around(buf: &mut [f64], at: usize, n: usize) -> (Rows<'_>, &mut [f64]) 
 }
 
 /// The upward pass over samples `[start, start + len)`, keeping every
-/// block's activations (for a downward pass or a traceback).
-pub(crate) fn forward(net: &Network, ev: &Evidence, start: usize, len: usize, mode: Mode) -> Pass {
-    simd(
+/// block's activations where `layout` (from [`LiveLayout::stored`]) puts
+/// them, for a downward pass or a traceback.
+pub(crate) fn forward<'l>(
+    net: &Network,
+    ev: &Evidence,
+    layout: &'l LiveLayout,
+    start: usize,
+    len: usize,
+    mode: Mode,
+) -> Pass<'l> {
+    let (scale, val) = simd(
         #[inline(always)]
-        || forward_impl(net, ev, start, len, mode),
-    )
-}
-
-#[inline(always)]
-fn forward_impl(net: &Network, ev: &Evidence, start: usize, len: usize, mode: Mode) -> Pass {
-    let nb = net.blocks.len();
-    // Every block writes all of its rows, so stale pool contents are fine.
-    let mut scale = pool::take(nb * len);
-    let mut val = pool::take(net.total_channels * len);
-    let soff: Vec<usize> = (0..nb).collect();
-    let mut sc = Scratch::new(len);
-    for (bi, b) in net.blocks.iter().enumerate() {
-        let ch = b.channels as usize;
-        let (vals, out) = split_around(&mut val, net.channel_offset[bi] * len, ch * len);
-        let (scales, s_out) = split_around(&mut scale, bi * len, len);
-        block_forward(
-            net,
-            ev,
-            (start, len, mode, bi),
-            (vals, scales),
-            (&net.channel_offset, &soff, &[]),
-            (out, s_out),
-            &mut sc,
-        );
-    }
+        || upward_impl(net, ev, layout, start, len, mode),
+    );
     Pass {
         start,
         len,
+        layout,
         scale,
         val,
     }
 }
 
-/// Where an upward pass that keeps only live activations puts each block:
-/// a block's buffer is reused once its last parent has been computed.
+/// Where an upward pass puts each block's activations. For the outputs
+/// alone ([`LiveLayout::new`]) a block's buffer is reused once its last
+/// parent has been computed; for a downward pass ([`LiveLayout::stored`])
+/// every block keeps its own, in block order.
 pub(crate) struct LiveLayout {
     /// Offset of each block's channels, in channels.
     voff: Vec<usize>,
@@ -288,6 +304,26 @@ impl LiveLayout {
     /// slot is taken before its children are released, so it never aliases
     /// a child and the block can be computed straight into it.
     pub(crate) fn new(net: &Network) -> Self {
+        Self::plan(net, true, true)
+    }
+
+    /// Every block in its own slot, in block order (so a block's children
+    /// lie below it in both buffers). With `fuse`, a product read only by
+    /// a single-child sum gets no slot: its parent computes it on the fly,
+    /// upward and downward, which for the place network keeps four fifths
+    /// of the activations out of memory. A traceback reads the products'
+    /// children through their parent, so it needs `fuse` off.
+    pub(crate) fn stored(net: &Network, fuse: bool) -> Self {
+        Self::plan(net, false, fuse)
+    }
+
+    /// How many products are computed inside their parent.
+    #[cfg(test)]
+    pub(crate) fn fused_count(&self) -> usize {
+        self.fused.iter().filter(|&&f| f).count()
+    }
+
+    fn plan(net: &Network, reuse: bool, fuse: bool) -> Self {
         let nb = net.blocks.len();
         let mut last: Vec<usize> = (0..nb).collect();
         for (bi, b) in net.blocks.iter().enumerate() {
@@ -303,6 +339,9 @@ impl LiveLayout {
         }
         let mut fused = vec![false; nb];
         for (bi, b) in net.blocks.iter().enumerate() {
+            if !fuse {
+                break;
+            }
             if let [c] = b.children[..]
                 && b.kind == BlockKind::Sum
                 && net.blocks[c.index()].kind == BlockKind::Product
@@ -325,6 +364,14 @@ impl LiveLayout {
         let (mut voff, mut soff) = (vec![0; nb], vec![0; nb]);
         let (mut channels, mut rows) = (0usize, 0usize);
         for (bi, b) in net.blocks.iter().enumerate() {
+            if !reuse {
+                if !fused[bi] {
+                    (voff[bi], soff[bi]) = (channels, rows);
+                    channels += b.channels as usize;
+                    rows += 1;
+                }
+                continue;
+            }
             let slot = pool
                 .get_mut(&b.channels)
                 .and_then(Vec::pop)
@@ -385,6 +432,30 @@ fn forward_outputs_impl(
     mode: Mode,
     out: &mut [f64],
 ) {
+    let (scale, val) = upward_impl(net, ev, layout, start, len, mode);
+    for (k, o) in net.outputs.iter().enumerate() {
+        let b = o.block.index();
+        let v = &val[(layout.voff[b] + o.channel as usize) * len..][..len];
+        let s = &scale[layout.soff[b] * len..][..len];
+        for i in 0..len {
+            out[k * len + i] = log_of(s[i], v[i]);
+        }
+    }
+    pool::give(scale);
+    pool::give(val);
+}
+
+/// The upward pass into buffers placed by `layout`: (scales, values).
+#[inline(always)]
+fn upward_impl(
+    net: &Network,
+    ev: &Evidence,
+    layout: &LiveLayout,
+    start: usize,
+    len: usize,
+    mode: Mode,
+) -> (Vec<f64>, Vec<f64>) {
+    // Every block writes all of its rows, so stale pool contents are fine.
     let mut scale = pool::take(layout.rows * len);
     let mut val = pool::take(layout.channels * len);
     let mut sc = Scratch::new(len);
@@ -405,16 +476,7 @@ fn forward_outputs_impl(
             &mut sc,
         );
     }
-    for (k, o) in net.outputs.iter().enumerate() {
-        let b = o.block.index();
-        let v = &val[(layout.voff[b] + o.channel as usize) * len..][..len];
-        let s = &scale[layout.soff[b] * len..][..len];
-        for i in 0..len {
-            out[k * len + i] = log_of(s[i], v[i]);
-        }
-    }
-    pool::give(scale);
-    pool::give(val);
+    (scale, val)
 }
 
 /// Soft-evidence leaf: `v_k = exp(l_k - e ln 2)` with
@@ -886,6 +948,7 @@ fn dense_product(
 
 /// The adjoint of a sum's child: `out[j] = sum_k w[k, jo + j] u[k]` over the
 /// block's `ch` adjoint rows `u`, register-blocked like the upward product.
+#[inline(always)]
 fn dense_transposed(
     w: &[f64],
     j_all: usize,
@@ -1025,7 +1088,8 @@ fn row(v: &[f64], x: usize, len: usize) -> &[f64] {
 /// `u` (one per product channel): `d_q[x] = sum over the other digits of
 /// u[idx] * prod_{r != q} v_r[digit_r]`, written to `outs[q]` (zeroed here).
 /// Two and three children use partial contractions, so each product row is
-/// touched once; more children use the generic digit loop.
+/// touched once; more children are contracted one at a time
+/// ([`contract_backward`]).
 #[inline(always)]
 fn outer_product_backward(
     u: &[f64],
@@ -1080,32 +1144,281 @@ fn outer_product_backward(
                 }
             }
         }
-        n => {
-            tmp.clear();
-            tmp.resize(len, 0.0);
-            let total: usize = dims.iter().product();
-            let mut digits = vec![0usize; n];
-            for idx in 0..total {
-                for pos in 0..n {
-                    tmp.copy_from_slice(row(u, idx, len));
-                    for q in 0..n {
-                        if q != pos {
-                            for (x, &y) in tmp.iter_mut().zip(row(vals[q], digits[q], len)) {
-                                *x *= y;
-                            }
+        _ => contract_backward(u, vals, dims, len, outs),
+    }
+}
+
+/// [`outer_product_backward`] for any number of children, in time linear
+/// in the product's size: the last child's adjoint is
+/// `d_n[x] = sum_rest u[rest, x] P[rest]` with `P` the outer product of the
+/// other children's rows (built digit by digit from prefix products), and
+/// contracting `u` with the last child's rows leaves the adjoint rows of a
+/// product of one child fewer, handled the same way. `outs` are zero.
+fn contract_backward(
+    u: &[f64],
+    vals: &[&[f64]],
+    dims: &[usize],
+    len: usize,
+    outs: &mut [&mut [f64]],
+) {
+    let n = dims.len();
+    if n <= 3 {
+        let mut tmp = Vec::new();
+        outer_product_backward(u, vals, dims, len, outs, &mut tmp);
+        return;
+    }
+    let last = n - 1;
+    let dl = dims[last];
+    let rest: usize = dims[..last].iter().product();
+    let vl = vals[last];
+    let mut w = vec![0.0f64; rest * len];
+    // prefix[q] = v_0[d_0] * ... * v_q[d_q] for the current digits.
+    let mut prefix = vec![0.0f64; last * len];
+    let mut digits = vec![0usize; last];
+    let fill_prefix = |prefix: &mut [f64], digits: &[usize], from: usize| {
+        for q in from..digits.len() {
+            let r = row(vals[q], digits[q], len);
+            if q == 0 {
+                prefix[..len].copy_from_slice(r);
+            } else {
+                let (lo, hi) = prefix.split_at_mut(q * len);
+                mul_into(&mut hi[..len], &lo[(q - 1) * len..], r);
+            }
+        }
+    };
+    fill_prefix(&mut prefix, &digits, 0);
+    let (head, tail) = outs.split_at_mut(last);
+    let d_last = &mut *tail[0];
+    for r in 0..rest {
+        let p = &prefix[(last - 1) * len..last * len];
+        let wr = &mut w[r * len..(r + 1) * len];
+        for x in 0..dl {
+            let ur = row(u, r * dl + x, len);
+            mul_add(wr, ur, row(vl, x, len));
+            mul_add(&mut d_last[x * len..(x + 1) * len], ur, p);
+        }
+        // Next digits (last one fastest), and the prefixes they change.
+        let mut q = last;
+        while q > 0 {
+            q -= 1;
+            digits[q] += 1;
+            if digits[q] < dims[q] {
+                break;
+            }
+            digits[q] = 0;
+        }
+        fill_prefix(&mut prefix, &digits, q);
+    }
+    contract_backward(&w, &vals[..last], &dims[..last], len, head);
+}
+
+/// Work rows of [`fused_sum_product_backward`]. After a call, `da` at
+/// scales `ta` and `db` at scales `tbb` are the adjoints of the product's
+/// two children.
+#[derive(Default)]
+struct FusedScratch {
+    da: Vec<f64>,
+    db: Vec<f64>,
+    ta: Vec<f64>,
+    tbb: Vec<f64>,
+    up: Vec<f64>,
+    x: Vec<f64>,
+    uq: Vec<f64>,
+}
+
+/// The downward pass of a sum `S = W (A (x) B)` over a product that was
+/// never stored, from the sum's adjoint `2^t u`:
+/// - the product's adjoint rows `p_ab = sum_k w[k, ab] u_k`, at scale `t`,
+///   made one row at a time and dropped;
+/// - A's adjoint `2^(t + s_B) sum_b p_ab vB_b` and B's
+///   `2^(t + s_A) sum_a p_ab vA_a`, into `sc`;
+/// - with `grad`, `dF/dW[k, ab] += sum_i 2^(t + s_A + s_B) u_k vA_a vB_b`.
+///
+/// Every sum is taken in the same order as the stored sum-then-product
+/// pass takes it, so the results are bit for bit the same.
+#[inline(always)]
+fn fused_sum_product_backward(
+    w: &[f64],
+    (u, t): (&[f64], &[f64]),
+    (va, sa): (&[f64], &[f64]),
+    (vb, sb): (&[f64], &[f64]),
+    len: usize,
+    grad: Option<&mut [f64]>,
+    sc: &mut FusedScratch,
+) {
+    let (na, nb, ch) = (va.len() / len, vb.len() / len, u.len() / len);
+    let j_all = na * nb;
+    let FusedScratch {
+        da,
+        db,
+        ta,
+        tbb,
+        up,
+        x,
+        uq,
+    } = sc;
+    da.clear();
+    da.resize(na * len, 0.0);
+    db.clear();
+    db.resize(nb * len, 0.0);
+    ta.clear();
+    ta.extend(t.iter().zip(sb).map(|(&x, &y)| x + y));
+    tbb.clear();
+    tbb.extend(t.iter().zip(sa).map(|(&x, &y)| x + y));
+    up.resize(len, 0.0);
+    x.resize(len, 0.0);
+    if grad.is_some() {
+        // x doubles as the row of factors 2^(t + s_A + s_B) here.
+        for ((q, &ti), (&a, &b)) in x.iter_mut().zip(t).zip(sa.iter().zip(sb)) {
+            *q = pow2((ti + a) + b);
+        }
+        uq.clear();
+        uq.resize(ch * len, 0.0);
+        for k in 0..ch {
+            mul_into(&mut uq[k * len..(k + 1) * len], x, row(u, k, len));
+        }
+    }
+    let rows = FusedRows {
+        w,
+        u,
+        uq: if grad.is_some() { uq } else { &[] },
+        va,
+        vb,
+        len,
+    };
+    // The common channel counts get a copy with the channel loops unrolled
+    // and the accumulators in registers.
+    match ch {
+        1 => fused_rows::<1>(&rows, da, db, grad),
+        2 => fused_rows::<2>(&rows, da, db, grad),
+        3 => fused_rows::<3>(&rows, da, db, grad),
+        4 => fused_rows::<4>(&rows, da, db, grad),
+        5 => fused_rows::<5>(&rows, da, db, grad),
+        _ => {
+            let mut grad = grad;
+            for a in 0..na {
+                let ra = row(va, a, len);
+                for b in 0..nb {
+                    let rb = row(vb, b, len);
+                    let j = a * nb + b;
+                    let w0 = w[j];
+                    for (p, &x0) in up.iter_mut().zip(row(u, 0, len)) {
+                        *p = w0 * x0;
+                    }
+                    for k in 1..ch {
+                        axpy(up, w[k * j_all + j], row(u, k, len));
+                    }
+                    mul_add(&mut da[a * len..(a + 1) * len], up, rb);
+                    mul_add(&mut db[b * len..(b + 1) * len], up, ra);
+                    if let Some(g) = grad.as_deref_mut() {
+                        mul_into(x, ra, rb);
+                        for k in 0..ch {
+                            g[k * j_all + j] += dot(row(uq, k, len), x);
                         }
                     }
-                    let d = digits[pos];
-                    for (x, &y) in outs[pos][d * len..(d + 1) * len].iter_mut().zip(tmp.iter()) {
-                        *x += y;
+                }
+            }
+        }
+    }
+}
+
+/// The inputs of [`fused_rows`].
+struct FusedRows<'a> {
+    w: &'a [f64],
+    u: &'a [f64],
+    /// `u` times `2^(t + s_A + s_B)` (empty without a gradient).
+    uq: &'a [f64],
+    va: &'a [f64],
+    vb: &'a [f64],
+    len: usize,
+}
+
+/// Lanes of [`fused_rows`]; the same as [`dot`]'s, so the gradient sums
+/// come out in the same order.
+const LANES: usize = 8;
+
+/// The loops of [`fused_sum_product_backward`] for `CH` channels, one pass
+/// over the samples per product row: in each strip of [`LANES`] samples
+/// the product's adjoint, both children's adjoints and the weight
+/// gradients' partial sums are formed in registers. Sums are taken in the
+/// order the row-at-a-time loops take them (the gradient's exactly as
+/// [`dot`] does), so the results are the same bits.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lanes and channels index several arrays at once
+fn fused_rows<const CH: usize>(
+    r: &FusedRows<'_>,
+    da: &mut [f64],
+    db: &mut [f64],
+    mut grad: Option<&mut [f64]>,
+) {
+    let len = r.len;
+    let (na, nb) = (r.va.len() / len, r.vb.len() / len);
+    let j_all = na * nb;
+    let full = len / LANES * LANES;
+    let want = grad.is_some();
+    for a in 0..na {
+        let ra = row(r.va, a, len);
+        for b in 0..nb {
+            let rb = row(r.vb, b, len);
+            let j = a * nb + b;
+            let wj: [f64; CH] = std::array::from_fn(|k| r.w[k * j_all + j]);
+            let mut gacc = [[0.0f64; LANES]; CH];
+            let (da_a, db_b) = (
+                &mut da[a * len..(a + 1) * len],
+                &mut db[b * len..(b + 1) * len],
+            );
+            for i0 in (0..full).step_by(LANES) {
+                let xa: &[f64; LANES] = ra[i0..i0 + LANES].try_into().unwrap();
+                let xb: &[f64; LANES] = rb[i0..i0 + LANES].try_into().unwrap();
+                let mut up = [0.0f64; LANES];
+                for k in 0..CH {
+                    let uk = &r.u[k * len + i0..k * len + i0 + LANES];
+                    for s in 0..LANES {
+                        up[s] = if k == 0 {
+                            wj[0] * uk[s]
+                        } else {
+                            up[s] + wj[k] * uk[s]
+                        };
                     }
                 }
-                for q in (0..n).rev() {
-                    digits[q] += 1;
-                    if digits[q] < dims[q] {
-                        break;
+                for s in 0..LANES {
+                    da_a[i0 + s] += up[s] * xb[s];
+                    db_b[i0 + s] += up[s] * xa[s];
+                }
+                if want {
+                    let mut x = [0.0f64; LANES];
+                    for s in 0..LANES {
+                        x[s] = xa[s] * xb[s];
                     }
-                    digits[q] = 0;
+                    for (k, acc) in gacc.iter_mut().enumerate() {
+                        let q = &r.uq[k * len + i0..k * len + i0 + LANES];
+                        for s in 0..LANES {
+                            acc[s] += q[s] * x[s];
+                        }
+                    }
+                }
+            }
+            let mut tail = [0.0f64; CH];
+            for i in full..len {
+                let mut up = wj[0] * r.u[i];
+                for k in 1..CH {
+                    up += wj[k] * r.u[k * len + i];
+                }
+                da_a[i] += up * rb[i];
+                db_b[i] += up * ra[i];
+                if want {
+                    let x = ra[i] * rb[i];
+                    for k in 0..CH {
+                        tail[k] += r.uq[k * len + i] * x;
+                    }
+                }
+            }
+            if let Some(g) = grad.as_deref_mut() {
+                for k in 0..CH {
+                    let acc = &gacc[k];
+                    g[k * j_all + j] += ((acc[0] + acc[4]) + (acc[1] + acc[5]))
+                        + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+                        + tail[k];
                 }
             }
         }
@@ -1117,7 +1430,7 @@ fn outer_product_backward(
 pub(crate) fn backward(
     net: &Network,
     ev: &Evidence,
-    pass: &Pass,
+    pass: &Pass<'_>,
     seed: &dyn Fn(usize, usize) -> f64,
     want_grad: bool,
     want_leaf: bool,
@@ -1132,7 +1445,7 @@ pub(crate) fn backward(
 fn backward_impl(
     net: &Network,
     ev: &Evidence,
-    pass: &Pass,
+    pass: &Pass<'_>,
     seed: &dyn Fn(usize, usize) -> f64,
     want_grad: bool,
     want_leaf: bool,
@@ -1140,8 +1453,11 @@ fn backward_impl(
     let len = pass.len;
     let start = pass.start;
     let nb = net.blocks.len();
-    let mut t = pool::take_filled(nb * len, f64::NEG_INFINITY);
-    let mut u = pool::take_filled(net.total_channels * len, 0.0);
+    let lay = pass.layout;
+    let (voff, soff) = (&lay.voff, &lay.soff);
+    // Adjoints `2^t u` of every stored block, placed like the activations.
+    let mut t = pool::take_filled(lay.rows * len, f64::NEG_INFINITY);
+    let mut u = pool::take_filled(lay.channels * len, 0.0);
     let mut grad = if want_grad {
         vec![0.0; net.params.len()]
     } else {
@@ -1163,8 +1479,8 @@ fn backward_impl(
         un.resize(ch * len, 0.0);
         for i in 0..len {
             let g = seed(o, i);
-            let s = pass.scale[bi * len + i];
-            let v = pass.val[(net.channel_offset[bi] + k) * len + i];
+            let s = pass.scale[soff[bi] * len + i];
+            let v = pass.val[(voff[bi] + k) * len + i];
             if g == 0.0 || s == f64::NEG_INFINITY || !(v > 0.0 && v.is_finite()) {
                 tn[i] = f64::NEG_INFINITY;
             } else {
@@ -1173,10 +1489,10 @@ fn backward_impl(
                 un[k * len + i] = g / (v * pow2(-e));
             }
         }
-        let off = net.channel_offset[bi] * len;
+        let off = voff[bi] * len;
         accumulate(
             (
-                &mut t[bi * len..(bi + 1) * len],
+                &mut t[soff[bi] * len..(soff[bi] + 1) * len],
                 &mut u[off..off + ch * len],
             ),
             (&tn, &un),
@@ -1196,22 +1512,33 @@ fn backward_impl(
 
     let mut partial = vec![0.0f64; len];
     let mut tb = vec![0.0f64; len];
+    let mut fused_bufs = FusedScratch::default();
     for bi in (0..nb).rev() {
+        if lay.fused[bi] {
+            // Its parent sum took care of it.
+            continue;
+        }
         let b = &net.blocks[bi];
         let ch = b.channels as usize;
-        tb.copy_from_slice(&t[bi * len..(bi + 1) * len]);
+        tb.copy_from_slice(&t[soff[bi] * len..(soff[bi] + 1) * len]);
         if tb.iter().all(|&x| x == f64::NEG_INFINITY) {
             continue;
         }
-        let off = net.channel_offset[bi] * len;
+        let off = voff[bi] * len;
         let (u_lo, u_hi) = u.split_at_mut(off);
         let ub = &u_hi[..ch * len];
-        let (t_lo, _) = t.split_at_mut(bi * len);
-        let scale_of = |c: usize| &pass.scale[c * len..(c + 1) * len];
-        let val_of = |c: usize, n: usize| {
-            let o = net.channel_offset[c] * len;
-            &pass.val[o..o + n * len]
-        };
+        let (t_lo, _) = t.split_at_mut(soff[bi] * len);
+        let scale_of = |c: usize| pass.scale_of(c);
+        let val_of = |c: usize, n: usize| pass.val_of(c, n);
+        // The adjoint rows of stored child `c` (of `n` channels).
+        macro_rules! child_adjoint {
+            ($c:expr, $n:expr) => {
+                (
+                    &mut t_lo[soff[$c] * len..(soff[$c] + 1) * len],
+                    &mut u_lo[voff[$c] * len..(voff[$c] + $n) * len],
+                )
+            };
+        }
         match b.kind {
             BlockKind::Indicator(v) => {
                 if want_leaf {
@@ -1324,14 +1651,52 @@ fn backward_impl(
             BlockKind::Sum => {
                 let j_all = b.inputs as usize;
                 let w = &net.params[b.param_offset..b.param_offset + ch * j_all];
+                if let [p] = b.children[..]
+                    && lay.fused[p.index()]
+                {
+                    // Sum over a product computed on the fly (see
+                    // `LiveLayout::stored`).
+                    let pb = &net.blocks[p.index()];
+                    let (ca, cb) = (pb.children[0].index(), pb.children[1].index());
+                    let (na, nbc) = (
+                        net.blocks[ca].channels as usize,
+                        net.blocks[cb].channels as usize,
+                    );
+                    let g = if want_grad {
+                        Some(&mut grad[b.param_offset..b.param_offset + ch * j_all])
+                    } else {
+                        None
+                    };
+                    fused_sum_product_backward(
+                        w,
+                        (ub, &tb),
+                        (val_of(ca, na), scale_of(ca)),
+                        (val_of(cb, nbc), scale_of(cb)),
+                        len,
+                        g,
+                        &mut fused_bufs,
+                    );
+                    let FusedScratch {
+                        da, db, ta, tbb, ..
+                    } = &fused_bufs;
+                    accumulate(child_adjoint!(ca, na), (ta, da), na, (&mut fa, &mut fb));
+                    accumulate(child_adjoint!(cb, nbc), (tbb, db), nbc, (&mut fa, &mut fb));
+                    continue;
+                }
                 let mut jo = 0usize;
                 for c in &b.children {
                     let ci = c.index();
                     let cn = net.blocks[ci].channels as usize;
+                    // An indicator's adjoint is only ever read for leaf
+                    // derivatives.
+                    let need_child =
+                        want_leaf || !matches!(net.blocks[ci].kind, BlockKind::Indicator(_));
                     // Adjoint of the child: W^T u.
-                    un.clear();
-                    un.resize(cn * len, 0.0);
-                    dense_transposed(w, j_all, jo, ub, ch, len, &mut un);
+                    if need_child {
+                        un.clear();
+                        un.resize(cn * len, 0.0);
+                        dense_transposed(w, j_all, jo, ub, ch, len, &mut un);
+                    }
                     if want_grad {
                         // dF/dW[k,j] = sum_i 2^(t + s_c) u[k] v_c[j].
                         for ((p, &x), &y) in partial.iter_mut().zip(&tb).zip(scale_of(ci)) {
@@ -1349,16 +1714,9 @@ fn backward_impl(
                             }
                         }
                     }
-                    let oc = net.channel_offset[ci] * len;
-                    accumulate(
-                        (
-                            &mut t_lo[ci * len..(ci + 1) * len],
-                            &mut u_lo[oc..oc + cn * len],
-                        ),
-                        (&tb, &un),
-                        cn,
-                        (&mut fa, &mut fb),
-                    );
+                    if need_child {
+                        accumulate(child_adjoint!(ci, cn), (&tb, &un), cn, (&mut fa, &mut fb));
+                    }
                     jo += cn;
                 }
             }
@@ -1400,12 +1758,8 @@ fn backward_impl(
                             }
                         }
                     }
-                    let oc = net.channel_offset[ci] * len;
                     accumulate(
-                        (
-                            &mut t_lo[ci * len..(ci + 1) * len],
-                            &mut u_lo[oc..oc + cn * len],
-                        ),
+                        child_adjoint!(ci, cn),
                         (&tn, &un[at * len..(at + cn) * len]),
                         cn,
                         (&mut fa, &mut fb),
@@ -1429,16 +1783,7 @@ fn backward_impl(
                             }
                         }
                     }
-                    let oc = net.channel_offset[ci] * len;
-                    accumulate(
-                        (
-                            &mut t_lo[ci * len..(ci + 1) * len],
-                            &mut u_lo[oc..oc + ch * len],
-                        ),
-                        (&tn, &un),
-                        ch,
-                        (&mut fa, &mut fb),
-                    );
+                    accumulate(child_adjoint!(ci, ch), (&tn, &un), ch, (&mut fa, &mut fb));
                 }
             }
         }
@@ -1473,11 +1818,15 @@ fn backward_impl(
 pub(crate) fn traceback(
     net: &Network,
     ev: &Evidence,
-    pass: &Pass,
+    pass: &Pass<'_>,
     o: usize,
     assign: &mut [u32],
     on_param: &mut dyn FnMut(usize),
 ) {
+    debug_assert!(
+        !pass.layout.fused.iter().any(|&f| f),
+        "a traceback needs every block stored"
+    );
     let len = pass.len;
     let start = pass.start;
     let nb = net.blocks.len();
@@ -1536,7 +1885,7 @@ pub(crate) fn traceback(
                     let ms = b
                         .children
                         .iter()
-                        .map(|c| pass.scale[c.index() * len + i])
+                        .map(|c| pass.scale[pass.layout.soff[c.index()] * len + i])
                         .fold(f64::NEG_INFINITY, f64::max);
                     let mut best = (f64::NEG_INFINITY, 0usize, 0usize);
                     let mut jo = 0;
@@ -1546,9 +1895,9 @@ pub(crate) fn traceback(
                         let f = if ms == f64::NEG_INFINITY {
                             0.0
                         } else {
-                            pow2(pass.scale[ci * len + i] - ms)
+                            pow2(pass.scale[pass.layout.soff[ci] * len + i] - ms)
                         };
-                        let vo = (net.channel_offset[ci]) * len;
+                        let vo = pass.layout.voff[ci] * len;
                         for j in 0..cn {
                             let s = f * w[jo + j] * pass.val[vo + j * len + i];
                             if s > best.0 {

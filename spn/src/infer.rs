@@ -175,14 +175,15 @@ impl Network {
         self.check_evidence(ev)?;
         let len = ev.len();
         let no = self.outputs.len();
+        let layout = eval::LiveLayout::stored(self, true);
         let parts: Vec<DerivativeChunk> = chunks(len, DEFAULT_CHUNK)
             .into_par_iter()
             .map(|(start, n)| {
-                let pass = eval::forward(self, ev, start, n, Mode::Sum);
+                let pass = eval::forward(self, ev, &layout, start, n, Mode::Sum);
                 let mut v = Vec::with_capacity(no * n);
                 for out in &self.outputs {
                     for i in 0..n {
-                        v.push(pass.log_value(self, out.block.index(), out.channel as usize, i));
+                        v.push(pass.log_value(out.block.index(), out.channel as usize, i));
                     }
                 }
                 let bw = eval::backward(self, ev, &pass, &|oo, i| seed(oo, start + i), false, true);
@@ -255,12 +256,13 @@ impl Network {
         let len = ev.len();
         let nv = self.vars.len();
         let out = self.outputs[o];
+        let layout = eval::LiveLayout::stored(self, false);
         let parts: Vec<(usize, usize, Vec<f64>, Vec<u32>)> = chunks(len, DEFAULT_CHUNK)
             .into_par_iter()
             .map(|(start, n)| {
-                let pass = eval::forward(self, ev, start, n, Mode::Max);
+                let pass = eval::forward(self, ev, &layout, start, n, Mode::Max);
                 let vals: Vec<f64> = (0..n)
-                    .map(|i| pass.log_value(self, out.block.index(), out.channel as usize, i))
+                    .map(|i| pass.log_value(out.block.index(), out.channel as usize, i))
                     .collect();
                 let mut assign = vec![MISSING; nv * n];
                 for v in 0..nv {

@@ -39,6 +39,17 @@ pub enum Objective {
 /// Objective value and parameter gradient `dF/dW` (linear weights) summed
 /// over the batch.
 pub fn gradient(net: &Network, ev: &Evidence, obj: &Objective) -> Result<(f64, Vec<f64>), Error> {
+    gradient_fused(net, ev, obj, true)
+}
+
+/// [`gradient`] with products fused into their sums (see
+/// `LiveLayout::stored`) or every block stored; both give the same bits.
+fn gradient_fused(
+    net: &Network,
+    ev: &Evidence,
+    obj: &Objective,
+    fuse: bool,
+) -> Result<(f64, Vec<f64>), Error> {
     if !ev.matches(net) {
         return Err(Error::Mismatch(
             "evidence was made for a different network".into(),
@@ -77,13 +88,14 @@ pub fn gradient(net: &Network, ev: &Evidence, obj: &Objective) -> Result<(f64, V
             )
         })
         .collect();
+    let layout = eval::LiveLayout::stored(net, fuse);
     let parts: Vec<(f64, Vec<f64>)> = chunk_list
         .into_par_iter()
         .map(|(start, n)| {
-            let pass = eval::forward(net, ev, start, n, Mode::Sum);
+            let pass = eval::forward(net, ev, &layout, start, n, Mode::Sum);
             let lv = |o: usize, i: usize| {
                 let out = net.outputs[o];
-                pass.log_value(net, out.block.index(), out.channel as usize, i)
+                pass.log_value(out.block.index(), out.channel as usize, i)
             };
             match obj {
                 Objective::Generative { output } => {
@@ -212,10 +224,11 @@ pub fn hard_em(
             })
             .collect();
         let net_ref: &Network = net;
+        let layout = eval::LiveLayout::stored(net_ref, false);
         let parts: Vec<Vec<f64>> = chunk_list
             .into_par_iter()
             .map(|(start, k)| {
-                let pass = eval::forward(net_ref, ev, start, k, Mode::Max);
+                let pass = eval::forward(net_ref, ev, &layout, start, k, Mode::Max);
                 let mut assign = vec![MISSING; net_ref.vars.len() * k];
                 let mut counts = vec![0.0; net_ref.params.len()];
                 eval::traceback(net_ref, ev, &pass, output, &mut assign, &mut |p| {
@@ -407,4 +420,70 @@ pub fn subset(net: &Network, ev: &Evidence, idx: &[usize]) -> Result<Evidence, E
         out.copy_sample(to, ev, from)?;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generate::Dense;
+    use crate::{NetworkBuilder, VarId};
+    use rand::Rng;
+
+    /// Fusing a product into its sum changes where values live, not what
+    /// is computed: the gradient is the same to the bit.
+    #[test]
+    fn fused_and_stored_gradients_are_identical() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut b = NetworkBuilder::new();
+        let vars: Vec<VarId> = (0..24).map(|_| b.variable(3)).collect();
+        let leaves: Vec<_> = vars.iter().map(|&v| b.indicator(v).unwrap()).collect();
+        let g = Dense {
+            decompositions: 2,
+            subsets: 2,
+            mixtures: 3,
+            input_mixtures: 2,
+        };
+        let mut roots = Vec::new();
+        for _ in 0..3 {
+            roots.push(g.generate(&mut b, &leaves, 1, &mut rng).unwrap());
+        }
+        for r in roots {
+            b.output(r, 0).unwrap();
+        }
+        let mut net = b.build().unwrap();
+        net.randomize(&mut rng);
+        let n = 150;
+        let mut ev = Evidence::new(&net, n);
+        for i in 0..n {
+            for &v in &vars {
+                let x = if rng.random::<f64>() < 0.2 {
+                    MISSING
+                } else {
+                    rng.random_range(0..3)
+                };
+                ev.set(i, v, x).unwrap();
+            }
+        }
+        let layout = eval::LiveLayout::stored(&net, true);
+        assert!(
+            layout.fused_count() > 0,
+            "the test network must have fusable products"
+        );
+        let objs = [
+            Objective::Generative { output: 1 },
+            Objective::Discriminative {
+                classes: vec![0, 1, 2],
+                labels: (0..n).map(|i| (i % 3) as u32).collect(),
+            },
+        ];
+        for obj in &objs {
+            let (f1, g1) = gradient_fused(&net, &ev, obj, true).unwrap();
+            let (f0, g0) = gradient_fused(&net, &ev, obj, false).unwrap();
+            assert_eq!(f1.to_bits(), f0.to_bits());
+            assert_eq!(g1.len(), g0.len());
+            for (k, (a, b)) in g1.iter().zip(&g0).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "weight {k}: {a} vs {b}");
+            }
+        }
+    }
 }

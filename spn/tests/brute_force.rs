@@ -193,6 +193,15 @@ fn dense_binary_twelve_variables() {
     }
 }
 
+/// Products of four and five children (the place model's top SPN has
+/// four): their downward pass contracts one child at a time.
+#[test]
+fn dense_wide_products_binary_ten_variables() {
+    for seed in 0..6 {
+        check_case(&dense_case_up_to(200 + seed, 10, 2, 2, 5), 300 + seed, 12);
+    }
+}
+
 #[test]
 fn dense_ternary_seven_variables() {
     for seed in 0..4 {

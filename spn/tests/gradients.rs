@@ -91,6 +91,13 @@ fn dense_gradients_match_finite_differences() {
 }
 
 #[test]
+fn dense_wide_product_gradients_match_finite_differences() {
+    for seed in 0..3 {
+        check_gradient(&dense_case_up_to(40 + seed, 8, 2, 2, 5), 50 + seed);
+    }
+}
+
+#[test]
 fn rat_spn_gradients_match_finite_differences() {
     for seed in 0..3 {
         check_gradient(&rat_case(seed, 8, 2, 3), 20 + seed);

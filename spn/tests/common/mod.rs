@@ -23,13 +23,18 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 
 /// A dense SPN with random weights over `n` indicator leaves of `arity`.
 pub fn dense_case(seed: u64, n: usize, arity: u32, roots: usize) -> Case {
+    dense_case_up_to(seed, n, arity, roots, 3)
+}
+
+/// [`dense_case`] with products of up to `max_subsets` children.
+pub fn dense_case_up_to(seed: u64, n: usize, arity: u32, roots: usize, max_subsets: usize) -> Case {
     let mut r = rng(seed);
     let mut b = NetworkBuilder::new();
     let vars: Vec<VarId> = (0..n).map(|_| b.variable(arity)).collect();
     let leaves: Vec<BlockId> = vars.iter().map(|&v| b.indicator(v).unwrap()).collect();
     let g = Dense {
         decompositions: r.random_range(1..=3),
-        subsets: r.random_range(2..=3),
+        subsets: r.random_range(2..=max_subsets),
         mixtures: r.random_range(1..=3),
         input_mixtures: r.random_range(0..=2),
     };
