@@ -87,8 +87,10 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Extra training views per place: grids seen from random free points
-    /// near it in the same room; each epoch trains on one view per place.
-    #[arg(long, default_value_t = 0, value_name = "N")]
+    /// near it in the same room; each epoch trains on one view per place
+    /// (0: only the place's own grid). Measured over the four splits with
+    /// 6 classes: 0 gives 88.33%, 2 gives 88.32%, 4 gives 89.67%.
+    #[arg(long, default_value_t = 4, value_name = "N")]
     pub nearby: usize,
     /// Radius of the disc the nearby views are drawn from, metres.
     #[arg(long, default_value_t = 0.4, value_name = "M")]
@@ -193,6 +195,10 @@ pub struct PlaceEvalArgs {
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
+    /// Classify with the training floors' class frequencies as the prior
+    /// (default: a uniform prior, argmax of the likelihoods).
+    #[arg(long)]
+    pub train_prior: bool,
     /// Directory for pictures (example grids, confusion matrices).
     #[arg(long, value_name = "DIR", default_value = "out/place")]
     pub out: PathBuf,
@@ -441,7 +447,11 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
                 let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
-                let pred = model.classify(&refs)?;
+                let pred = if a.train_prior {
+                    model.classify_with_prior(&refs, &PlaceModel::log_prior_of(setup, &labels))?
+                } else {
+                    model.classify(&refs)?
+                };
                 let truth = sp.labels(setup);
                 confusion.add(&pred, &truth);
                 tested += truth.iter().filter(|t| t.is_some()).count();

@@ -250,3 +250,57 @@ impl Protocol {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use toponet_mapping::cold::{FloorMap, Room};
+    use toponet_mapping::polar::CellState;
+
+    /// A 4 m x 4 m free map with a wall at x = 2 m; a room outline over
+    /// the left half.
+    fn map_and_room() -> (FloorMap, Room) {
+        let (w, h, res) = (200, 200, 0.02);
+        let cells: Vec<CellState> = (0..w * h)
+            .map(|k| {
+                if k % w == 100 {
+                    CellState::Occupied
+                } else {
+                    CellState::Free
+                }
+            })
+            .collect();
+        let map = FloorMap::from_cells(w, h, res, [0.0, 0.0, 0.0], &cells).unwrap();
+        let room = Room::new(
+            "4-1PO-1",
+            vec![(0.0, 0.0), (1.99, 0.0), (1.99, 4.0), (0.0, 4.0)],
+        )
+        .unwrap();
+        (map, room)
+    }
+
+    #[test]
+    fn nearby_points_stay_in_the_disc_the_room_and_free_space() {
+        let (map, room) = map_and_room();
+        let nearby = Nearby {
+            count: 50,
+            radius: 0.5,
+        };
+        // A place 0.2 m from the wall: about half the disc is across it.
+        let (x, y) = (1.8, 2.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let pts = nearby_points(&map, &room, (x, y), nearby, &mut rng);
+        assert!(pts.len() > 10, "only {} points", pts.len());
+        for &(px, py) in &pts {
+            assert!(((px - x).powi(2) + (py - y).powi(2)).sqrt() <= 0.5 + 1e-12);
+            assert!(room.contains(px, py) && map.is_free(px, py), "({px}, {py})");
+        }
+        // Seeded: the same seed gives the same points.
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        assert_eq!(pts, nearby_points(&map, &room, (x, y), nearby, &mut rng));
+        assert_ne!(
+            view_seed("floor4_cloudy_a1", 3),
+            view_seed("floor4_cloudy_a1", 4)
+        );
+    }
+}

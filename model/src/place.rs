@@ -295,6 +295,45 @@ impl PlaceModel {
             .collect())
     }
 
+    /// The most likely class of every grid under the class prior
+    /// `log_prior` (one log-probability per class): `argmax_c log P(x | c)
+    /// + log P(c)`.
+    pub fn classify_with_prior(
+        &self,
+        grids: &[&PolarGrid],
+        log_prior: &[f64],
+    ) -> Result<Vec<usize>, PlaceModelError> {
+        if log_prior.len() != self.setup.num_classes() {
+            return Err(PlaceModelError::Input(format!(
+                "a prior over {} classes for a {}-class model",
+                log_prior.len(),
+                self.setup.num_classes()
+            )));
+        }
+        Ok(self
+            .log_likelihoods(grids)?
+            .iter()
+            .map(|row| {
+                let post: Vec<f64> = row.iter().zip(log_prior).map(|(l, p)| l + p).collect();
+                crate::metrics::argmax(&post)
+            })
+            .collect())
+    }
+
+    /// The class prior of a training set: label frequencies with one
+    /// pseudo-count per class, as log-probabilities.
+    pub fn log_prior_of(setup: ClassSetup, labels: &[usize]) -> Vec<f64> {
+        let c = setup.num_classes();
+        let mut n = vec![1.0f64; c];
+        for &l in labels {
+            if l < c {
+                n[l] += 1.0;
+            }
+        }
+        let total: f64 = n.iter().sum();
+        n.iter().map(|x| (x / total).ln()).collect()
+    }
+
     /// Trains discriminatively on `grids` with class indices `labels`;
     /// returns the mean log-posterior of each epoch.
     pub fn train(
@@ -692,5 +731,36 @@ mod tests {
         assert!(PlaceModel::from_bytes(&c).is_err());
         assert!(m.log_likelihoods_of_cells(&[vec![0; 10]]).is_err());
         assert!(m.log_likelihoods_of_cells(&[vec![7; NUM_CELLS]]).is_err());
+        let g = grid(|_, _| CellState::Free);
+        assert!(m.classify_with_prior(&[&g], &[0.0; 3]).is_err());
+        let mut m = m;
+        let views: Vec<&[PolarGrid]> = vec![std::slice::from_ref(&g), &[]];
+        let err = m
+            .train_views(&views, &[0, 1], &TrainConfig::default(), &mut |_| {})
+            .unwrap_err();
+        assert!(err.to_string().contains("sample 1 has no grid"), "{err}");
+    }
+
+    /// A strong prior overrides weak likelihoods; a uniform one changes
+    /// nothing.
+    #[test]
+    fn class_prior_shifts_the_decision() {
+        let m = PlaceModel::new(ClassSetup::Six, small()).unwrap();
+        let g = grid(|a, r| {
+            if (a + r) % 3 == 0 {
+                CellState::Occupied
+            } else {
+                CellState::Free
+            }
+        });
+        let plain = m.classify(&[&g]).unwrap();
+        assert_eq!(plain, m.classify_with_prior(&[&g], &[0.0; 6]).unwrap());
+        let other = (plain[0] + 1) % 6;
+        let mut prior = vec![-1e6; 6];
+        prior[other] = 0.0;
+        assert_eq!(m.classify_with_prior(&[&g], &prior).unwrap(), vec![other]);
+        let p = PlaceModel::log_prior_of(ClassSetup::Six, &[0, 0, 0, 1]);
+        let total: f64 = p.iter().map(|x| x.exp()).sum();
+        assert!((total - 1.0).abs() < 1e-12 && p[0] > p[1] && p[1] > p[2]);
     }
 }
