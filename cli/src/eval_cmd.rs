@@ -89,6 +89,10 @@ pub struct TopoNetArgs {
     /// the discriminatively trained place model, shared by every method; 1 = as trained).
     #[arg(long, default_value_t = 1.0)]
     pub place_value_scale: f64,
+    /// Mixes the node marginals over decompositions by P(x | d)^T: 1 is the
+    /// exact posterior of the mixture, 0 averages the decompositions equally.
+    #[arg(long, default_value_t = 1.0, value_name = "T")]
+    pub decomposition_temperature: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
     pub seed: u64,
@@ -364,7 +368,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let bp_r = mrf.infer(&g, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
                     let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
-                    let r = toponet.infer(&g, &inst, InferenceRequest::MARGINALS)?;
+                    let r = toponet.infer_tempered(
+                        &g,
+                        &inst,
+                        InferenceRequest::MARGINALS,
+                        a.toponet.decomposition_temperature,
+                    )?;
                     let pred = r.argmax();
                     if std::env::var_os("TOPONET_DIAG").is_some() {
                         diagnose(&sp.name, &g, &inst, &r, &pred);

@@ -267,6 +267,29 @@ impl Instantiation {
         jobs: &[(&PartJob, &PartResults)],
         request: InferenceRequest,
     ) -> Result<MapInference, ModelError> {
+        self.aggregate_tempered(num_classes, jobs, request, 1.0)
+    }
+
+    /// [`Instantiation::aggregate`] with the marginals mixed over the
+    /// decompositions by weights `w_d` proportional to `P(x | d)^temperature`.
+    /// Temperature 1 is the exact posterior of the mixture (what
+    /// `aggregate` does); 0 averages every decomposition's marginals with
+    /// equal weight. Below 1 the marginals are no longer those of the
+    /// instantiated SPN: a knob against the posterior collapsing onto one
+    /// decomposition when the parts' likelihoods are overconfident.
+    /// `log P(x)` and the MPE are exact whatever the temperature.
+    pub fn aggregate_tempered(
+        &self,
+        num_classes: usize,
+        jobs: &[(&PartJob, &PartResults)],
+        request: InferenceRequest,
+        temperature: f64,
+    ) -> Result<MapInference, ModelError> {
+        if !(temperature.is_finite() && temperature >= 0.0) {
+            return Err(ModelError::Mismatch(format!(
+                "decomposition temperature {temperature} is not a finite number >= 0"
+            )));
+        }
         let c = num_classes;
         let np = self.parts.len();
         let mut log_value = vec![f64::NAN; np];
@@ -348,8 +371,22 @@ impl Instantiation {
             }
             let w: Vec<f64> = if lse == f64::NEG_INFINITY {
                 vec![0.0; nd]
-            } else {
+            } else if temperature == 1.0 {
                 l.iter().map(|x| (x - lse).exp()).collect()
+            } else {
+                // Decompositions of probability 0 stay out at any temperature.
+                let t: Vec<f64> = l
+                    .iter()
+                    .map(|&x| {
+                        if x == f64::NEG_INFINITY {
+                            x
+                        } else {
+                            temperature * x
+                        }
+                    })
+                    .collect();
+                let z = log_sum_exp(&t);
+                t.iter().map(|x| (x - z).exp()).collect()
             };
             marginals = vec![0.0; self.num_nodes * c];
             for (d, &wd) in w.iter().enumerate() {

@@ -211,6 +211,18 @@ impl TopoNet {
         inst: &Instantiation,
         request: InferenceRequest,
     ) -> Result<MapInference, ModelError> {
+        self.infer_tempered(g, inst, request, 1.0)
+    }
+
+    /// [`TopoNet::infer`] with the marginals mixed over decompositions at
+    /// `temperature` (see [`Instantiation::aggregate_tempered`]).
+    pub fn infer_tempered(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+        temperature: f64,
+    ) -> Result<MapInference, ModelError> {
         if g.num_classes() != self.num_classes {
             return Err(ModelError::Mismatch(format!(
                 "a map over {} classes for a model over {}",
@@ -230,7 +242,7 @@ impl TopoNet {
             })
             .collect::<Result<_, _>>()?;
         let pairs: Vec<_> = jobs.iter().zip(&results).collect();
-        inst.aggregate(self.num_classes, &pairs, request)
+        inst.aggregate_tempered(self.num_classes, &pairs, request, temperature)
     }
 
     /// Serialises every template SPN.
@@ -423,6 +435,43 @@ mod tests {
             let k = g.node(i).class.unwrap() as usize;
             assert!((cl.marginal(i)[k] - 1.0).abs() < 1e-12);
             assert_eq!(cl.mpe.as_ref().unwrap().assignment[i], k as u32);
+        }
+    }
+
+    /// Temperature 1 is `infer` itself; temperature 0 is the plain average
+    /// of each decomposition's own marginals; log P(x) never changes.
+    #[test]
+    fn tempered_marginals_span_the_posterior_and_the_plain_average() {
+        let model = trained_model(3, 1);
+        let g = random_map(8, 3, 4, false);
+        let ds = decompositions(&g, &model.templates, 4, 3);
+        let inst = Instantiation::new(&ds).unwrap();
+        let exact = model.infer(&g, &inst, InferenceRequest::ALL).unwrap();
+        let t1 = model
+            .infer_tempered(&g, &inst, InferenceRequest::ALL, 1.0)
+            .unwrap();
+        assert_eq!(exact.marginals, t1.marginals);
+        let t0 = model
+            .infer_tempered(&g, &inst, InferenceRequest::ALL, 0.0)
+            .unwrap();
+        assert_eq!(exact.log_likelihood, t0.log_likelihood);
+        let mut avg = vec![0.0; g.len() * 3];
+        for d in 0..ds.len() {
+            let one = Instantiation::new(&ds[d..d + 1]).unwrap();
+            let r = model.infer(&g, &one, InferenceRequest::MARGINALS).unwrap();
+            for (a, m) in avg.iter_mut().zip(&r.marginals) {
+                *a += m / ds.len() as f64;
+            }
+        }
+        for (a, b) in avg.iter().zip(&t0.marginals) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        for bad in [-0.5, f64::NAN, f64::INFINITY] {
+            assert!(
+                model
+                    .infer_tempered(&g, &inst, InferenceRequest::MARGINALS, bad)
+                    .is_err()
+            );
         }
     }
 
