@@ -57,6 +57,14 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// Resident set size now (`VmRSS`), bytes.
+fn current_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// Resets the peak RSS counter (Linux `clear_refs` 5), so the peak of the
 /// timed inference is measured apart from data loading and training.
 fn reset_peak_rss() -> bool {
@@ -125,10 +133,15 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         let g = graph_of(&name)?;
+        // From here on only the models and the map's cached place values
+        // are needed: free the grids and the place model first.
         drop(train_graphs);
+        drop(all);
+        drop(place);
         let seed = a.toponet.seed ^ name_seed(&name);
         let peak_before = peak_rss();
         let reset = reset_peak_rss();
+        let rss_start = current_rss();
         let t = Instant::now();
         let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
         let decompose_s = t.elapsed().as_secs_f64();
@@ -165,6 +178,8 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             "peak_rss_bytes": peak,
             "peak_rss_bytes_before_inference": peak_before,
             "peak_rss_reset": reset,
+            "rss_bytes_at_start_of_inference": rss_start,
+            "peak_rss_growth_during_inference_bytes": peak.zip(rss_start).map(|(p, s)| p.saturating_sub(s)),
         });
         println!("{}", serde_json::to_string_pretty(&m)?);
         maps.push(m);
