@@ -148,26 +148,12 @@ pub async fn run(
     let mut last: BTreeMap<u64, toponet_proto::NodeSemantics> = BTreeMap::new();
     tokio::pin!(shutdown);
     let mut dirty = state.seq() > 0;
-    // Only nodes whose semantics changed are published. A (re)started
-    // aggregator's first values can leave before zenoh has routed every
-    // subscriber to its new session (a catch-up takes milliseconds, the
-    // declarations a moment longer), and a node that then never changes
-    // would never reach them. So once, a second after its first
-    // publication, it sends everything it has published again.
-    let mut republish_at: Option<tokio::time::Instant> = None;
-    let mut republished = false;
     'outer: loop {
-        if republish_at.is_some_and(|t| tokio::time::Instant::now() >= t) {
-            republish_at = None;
-            republished = true;
-            republish_all(&session, &published).await;
-        }
         // Take one message (or wait, unless there is work already: a
         // catch-up at start, an evaluation to retry), then whatever else is
         // already queued.
         if !dirty {
             tokio::select! {
-                () = sleep_until(republish_at) => continue,
                 s = deltas.recv_async() => {
                     let Ok(s) = s else { break };
                     dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
@@ -293,38 +279,9 @@ pub async fn run(
             toponet_proto::encode_json(&state.graph_view()),
         )
         .await;
-        if !republished && republish_at.is_none() {
-            republish_at = Some(tokio::time::Instant::now() + REPUBLISH_AFTER);
-        }
     }
     health_task.stop().await;
     Ok(())
-}
-
-/// How long after its first publication the aggregator sends everything
-/// once more (see `run`).
-const REPUBLISH_AFTER: Duration = Duration::from_secs(1);
-
-/// Sleeps until `t`, or forever without one.
-async fn sleep_until(t: Option<tokio::time::Instant>) {
-    match t {
-        Some(t) => tokio::time::sleep_until(t).await,
-        None => std::future::pending().await,
-    }
-}
-
-/// Sends every published value again, unchanged.
-async fn republish_all(session: &zenoh::Session, published: &Published) {
-    for (key, json) in &published.values {
-        if let Err(e) = session
-            .put(key.clone(), json.clone())
-            .encoding(Encoding::APPLICATION_JSON)
-            .congestion_control(CongestionControl::Block)
-            .await
-        {
-            tracing::warn!("re-put {key} failed: {e}");
-        }
-    }
 }
 
 async fn put(session: &zenoh::Session, published: &mut Published, key: String, json: Vec<u8>) {
