@@ -13,8 +13,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, missing_nodes, offline,
-    settle, test_pipeline, tiny_models,
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, offline, settle,
+    test_pipeline, tiny_models,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::topo::TopoNet;
@@ -75,12 +75,17 @@ async fn caught_up(
                     .all(|n| l.iter().any(|l| l.place == n.id))
             }
             "aggregator" => {
+                // Every node it came back to has a value published since
+                // the restart, a place with its local likelihoods. Kinds are
+                // not compared with `graph`: the robot moves on, and a
+                // placeholder of the restart graph may be a place by now.
                 let c = collector.snapshot();
-                missing_nodes(&graph, &c) == 0
-                    && graph
-                        .nodes
-                        .iter()
-                        .all(|n| c.updated.get(&n.id).is_some_and(|t| *t > since))
+                graph.nodes.iter().all(|n| {
+                    c.updated.get(&n.id).is_some_and(|t| *t > since)
+                        && c.nodes
+                            .get(&n.id)
+                            .is_some_and(|s| s.kind != NodeKind::Place || s.local.is_some())
+                })
             }
             _ => collector.snapshot().updated.values().any(|t| *t > since),
         };
