@@ -371,8 +371,6 @@ impl Instantiation {
             }
             let w: Vec<f64> = if lse == f64::NEG_INFINITY {
                 vec![0.0; nd]
-            } else if temperature == 1.0 {
-                l.iter().map(|x| (x - lse).exp()).collect()
             } else {
                 // Decompositions of probability 0 stay out at any temperature.
                 let t: Vec<f64> = l

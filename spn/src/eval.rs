@@ -404,9 +404,9 @@ impl LiveLayout {
     }
 }
 
-/// The upward pass over samples `[start, start + len)` keeping only live
-/// activations; writes the log value of every output to `out[o * len + i]`.
-/// Computes exactly what [`forward`] computes.
+/// The upward pass over samples `[start, start + len)` with `layout`
+/// (from [`LiveLayout::new`]: only live activations kept); writes the log
+/// value of every output to `out[o * len + i]`.
 pub(crate) fn forward_outputs(
     net: &Network,
     ev: &Evidence,
@@ -416,33 +416,12 @@ pub(crate) fn forward_outputs(
     mode: Mode,
     out: &mut [f64],
 ) {
-    simd(
-        #[inline(always)]
-        || forward_outputs_impl(net, ev, layout, start, len, mode, out),
-    )
-}
-
-#[inline(always)]
-fn forward_outputs_impl(
-    net: &Network,
-    ev: &Evidence,
-    layout: &LiveLayout,
-    start: usize,
-    len: usize,
-    mode: Mode,
-    out: &mut [f64],
-) {
-    let (scale, val) = upward_impl(net, ev, layout, start, len, mode);
+    let pass = forward(net, ev, layout, start, len, mode);
     for (k, o) in net.outputs.iter().enumerate() {
-        let b = o.block.index();
-        let v = &val[(layout.voff[b] + o.channel as usize) * len..][..len];
-        let s = &scale[layout.soff[b] * len..][..len];
         for i in 0..len {
-            out[k * len + i] = log_of(s[i], v[i]);
+            out[k * len + i] = pass.log_value(o.block.index(), o.channel as usize, i);
         }
     }
-    pool::give(scale);
-    pool::give(val);
 }
 
 /// The upward pass into buffers placed by `layout`: (scales, values).
