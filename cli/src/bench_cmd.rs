@@ -1,17 +1,24 @@
 //! `toponet bench`: full-map inference time and memory on real test maps:
 //! all marginals, the MPE and log P(x) of the instantiated TopoNet, and the
 //! loopy-BP MRF baseline on the same map, with place values cached.
+//!
+//! The TopoNet queries run in a child process (the same executable with
+//! `--inference-map`) that loads only the trained TopoNet and the map with
+//! its place values, as a deployed aggregator and its workers hold them; so
+//! its peak resident memory is that of inference, not of the dataset, polar
+//! grids and place model this process needed to produce the values.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
 use serde_json::json;
 use toponet_mapping::ClassSetup;
-use toponet_model::graph::Adjacency;
+use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
+use toponet_model::topo::TopoNet;
 
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, name_seed, semantic_graph};
 use crate::place_cmd::{
@@ -35,12 +42,24 @@ pub struct BenchArgs {
     /// Timed repetitions of each query.
     #[arg(long, default_value_t = 30)]
     pub repeats: usize,
-    /// Node count of the second map (the sequence closest to it is used).
-    #[arg(long, default_value_t = 105)]
-    pub near: usize,
+    /// Besides the largest map, the maps closest to these node counts
+    /// (comma-separated; the paper timed 105 and 155 nodes).
+    #[arg(long, value_delimiter = ',', default_values_t = [155usize, 105])]
+    pub near: Vec<usize>,
     /// Write the figures as JSON.
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
+    /// Internal: time inference on this saved map (written by `toponet
+    /// bench` itself) in a fresh process, so its peak memory is that of
+    /// inference with cached place values alone, and print the figures.
+    #[arg(long, value_name = "FILE", hide = true, requires = "inference_model")]
+    pub inference_map: Option<PathBuf>,
+    /// Internal: the TopoNet file for --inference-map.
+    #[arg(long, value_name = "FILE", hide = true)]
+    pub inference_model: Option<PathBuf>,
+    /// Internal: the decomposition seed for --inference-map.
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub inference_seed: u64,
 }
 
 fn stats(mut xs: Vec<f64>) -> serde_json::Value {
@@ -57,20 +76,6 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// Resident set size now (`VmRSS`), bytes.
-fn current_rss() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
-/// Resets the peak RSS counter (Linux `clear_refs` 5), so the peak of the
-/// timed inference is measured apart from data loading and training.
-fn reset_peak_rss() -> bool {
-    std::fs::write("/proc/self/clear_refs", "5").is_ok()
-}
-
 fn time<T>(reps: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow::Result<Vec<f64>> {
     let mut out = Vec::with_capacity(reps);
     f()?; // warm-up
@@ -82,7 +87,105 @@ fn time<T>(reps: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow::Res
     Ok(out)
 }
 
+/// A semantic graph as a file, for the inference process: classes, nodes
+/// (kind, known class, place values as `f64` bit patterns, so the child
+/// sees exactly the parent's values, `-inf` included) and edges.
+fn graph_to_json(g: &SemanticGraph) -> serde_json::Value {
+    let nodes: Vec<_> = g
+        .nodes()
+        .iter()
+        .map(|n| {
+            json!({
+                "id": n.id,
+                "placeholder": n.kind == NodeKind::Placeholder,
+                "class": n.class,
+                "log_value_bits": n.log_values.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()),
+            })
+        })
+        .collect();
+    json!({"classes": g.num_classes(), "nodes": nodes, "edges": g.edges()})
+}
+
+fn graph_from_json(v: &serde_json::Value) -> anyhow::Result<SemanticGraph> {
+    #[derive(serde::Deserialize)]
+    struct Node {
+        id: i64,
+        placeholder: bool,
+        class: Option<u32>,
+        log_value_bits: Option<Vec<u64>>,
+    }
+    #[derive(serde::Deserialize)]
+    struct File {
+        classes: usize,
+        nodes: Vec<Node>,
+        edges: Vec<(usize, usize)>,
+    }
+    let f: File = serde::Deserialize::deserialize(v).context("not a saved bench map")?;
+    let mut g = SemanticGraph::new(f.classes);
+    for n in f.nodes {
+        let kind = if n.placeholder {
+            NodeKind::Placeholder
+        } else {
+            NodeKind::Place
+        };
+        let lv = n
+            .log_value_bits
+            .map(|b| b.into_iter().map(f64::from_bits).collect());
+        g.add_node(n.id, kind, n.class, lv)?;
+    }
+    for (a, b) in f.edges {
+        g.add_edge(a, b)?;
+    }
+    Ok(g)
+}
+
+/// The timed part, run in a process of its own (`--inference-map`): loads
+/// the TopoNet and the map with its cached place values, decomposes, and
+/// times every query; prints the figures as one JSON object.
+fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()> {
+    let text =
+        std::fs::read_to_string(map).with_context(|| format!("reading {}", map.display()))?;
+    let g = graph_from_json(
+        &serde_json::from_str(&text).with_context(|| format!("parsing {}", map.display()))?,
+    )?;
+    drop(text);
+    let toponet = TopoNet::load(model).with_context(|| format!("loading {}", model.display()))?;
+    let decompositions = a.toponet.decompositions;
+    let t = Instant::now();
+    let inst = toponet.instantiate(&g, decompositions, a.inference_seed)?;
+    let decompose_s = t.elapsed().as_secs_f64();
+    let reps = a.repeats.max(1);
+    let marg = time(reps, || {
+        Ok(toponet.infer(&g, &inst, InferenceRequest::MARGINALS)?)
+    })?;
+    let mpe = time(reps, || {
+        Ok(toponet.infer(&g, &inst, InferenceRequest::MPE)?)
+    })?;
+    let ll = time(reps, || {
+        Ok(toponet.infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?)
+    })?;
+    let log_likelihood = toponet
+        .infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?
+        .log_likelihood;
+    let m = json!({
+        "nodes": g.len(),
+        "decompositions": inst.num_decompositions(),
+        "distinct_parts": inst.parts().len(),
+        "decompose_s": decompose_s,
+        "marginals_s": stats(marg),
+        "mpe_s": stats(mpe),
+        "loglik_s": stats(ll),
+        "log_likelihood": log_likelihood,
+        "peak_rss_bytes": peak_rss(),
+    });
+    println!("{}", serde_json::to_string(&m)?);
+    Ok(())
+}
+
 pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
+    if let (Some(map), Some(model)) = (&a.inference_map, &a.inference_model) {
+        return inference_only(a, map, model);
+    }
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let data = a.data.open()?;
     let sizes: Vec<(usize, String, u8)> = data
@@ -95,14 +198,23 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         .max_by_key(|s| s.0)
         .context("no sequences")?
         .clone();
-    let near = sizes
-        .iter()
-        .min_by_key(|s| s.0.abs_diff(a.near))
-        .context("no sequences")?
-        .clone();
+    let mut chosen = vec![largest];
+    for &n in &a.near {
+        let near = sizes
+            .iter()
+            .min_by_key(|s| s.0.abs_diff(n))
+            .context("no sequences")?
+            .clone();
+        if !chosen.iter().any(|c| c.1 == near.1) {
+            chosen.push(near);
+        }
+    }
     let cfg = a.toponet.config()?;
+    let exe = std::env::current_exe().context("locating the toponet executable")?;
+    let tmp = std::env::temp_dir().join(format!("toponet-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut maps = Vec::new();
-    for (nodes, name, floor) in [largest, near] {
+    for (nodes, name, floor) in chosen {
         let split = PAPER_SPLITS
             .iter()
             .map(|s| parse_split(s).map(|(tr, te)| (s.to_string(), tr, te)))
@@ -123,70 +235,106 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             let seq = data
                 .sequence(n)
                 .with_context(|| format!("no sequence {n}"))?;
-            semantic_graph(seq, &all[n], &place, setup, a.toponet.place_value_scale)
+            semantic_graph(seq, &all[n], &place, setup)
         };
         let train_graphs = all
             .values()
             .filter(|s| train.contains(&s.floor))
             .map(|s| graph_of(&s.name))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?.model;
+        let cached = cached_toponet(&train_graphs, &cfg, &a.cache)?;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         let g = graph_of(&name)?;
-        // From here on only the models and the map's cached place values
-        // are needed: free the grids and the place model first.
         drop(train_graphs);
         drop(all);
         drop(place);
         let seed = a.toponet.seed ^ name_seed(&name);
-        let peak_before = peak_rss();
-        let reset = reset_peak_rss();
-        let rss_start = current_rss();
-        let t = Instant::now();
-        let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
-        let decompose_s = t.elapsed().as_secs_f64();
-        let reps = a.repeats.max(1);
-        let marg = time(reps, || {
-            Ok(toponet.infer(&g, &inst, InferenceRequest::MARGINALS)?)
-        })?;
-        let mpe = time(reps, || {
-            Ok(toponet.infer(&g, &inst, InferenceRequest::MPE)?)
-        })?;
-        let ll = time(reps, || {
-            Ok(toponet.infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?)
-        })?;
+
+        // TopoNet inference in a fresh process that holds only the model and
+        // this map's place values: its peak RSS is inference's footprint.
+        let map_file = tmp.join(format!("{name}.json"));
+        write_json(&map_file, &graph_to_json(&g))?;
+        let out = std::process::Command::new(&exe)
+            .arg("bench")
+            .arg("--inference-map")
+            .arg(&map_file)
+            .arg("--inference-model")
+            .arg(&cached.path)
+            .arg("--inference-seed")
+            .arg(seed.to_string())
+            .arg("--decompositions")
+            .arg(cfg.decompositions.to_string())
+            .arg("--repeats")
+            .arg(a.repeats.to_string())
+            .stderr(std::process::Stdio::inherit())
+            .output()
+            .with_context(|| format!("running {}", exe.display()))?;
+        if !out.status.success() {
+            bail!("the inference process for {name} failed ({})", out.status);
+        }
+        let mut m: serde_json::Value = serde_json::from_slice(&out.stdout)
+            .context("reading the inference process's figures")?;
+        // The child must have computed what this process computes.
+        let inst = cached.model.instantiate(&g, cfg.decompositions, seed)?;
+        let here = cached
+            .model
+            .infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?
+            .log_likelihood;
+        let there = m["log_likelihood"].as_f64().unwrap_or(f64::NAN);
+        if here.to_bits() != there.to_bits() {
+            bail!("{name}: the inference process got log P(x) = {there}, this one {here}");
+        }
+
         let bp = BpConfig {
             seed,
             ..BpConfig::default()
         };
         let bp_r = mrf.infer(&g, &bp)?;
-        let mrf_t = time(reps.min(10), || Ok(mrf.infer(&g, &bp)?))?;
-        let peak = peak_rss();
-        let m = json!({
-            "sequence": name,
-            "nodes": g.len(),
-            "decompositions": inst.num_decompositions(),
-            "distinct_parts": inst.parts().len(),
-            "classes": a.classes,
-            "decompose_s": decompose_s,
-            "marginals_s": stats(marg),
-            "mpe_s": stats(mpe),
-            "loglik_s": stats(ll),
-            "mrf_s": stats(mrf_t),
-            "mrf_iterations": bp_r.iterations,
-            "mrf_converged": bp_r.converged,
-            "peak_rss_bytes": peak,
-            "peak_rss_bytes_before_inference": peak_before,
-            "peak_rss_reset": reset,
-            "rss_bytes_at_start_of_inference": rss_start,
-            "peak_rss_growth_during_inference_bytes": peak.zip(rss_start).map(|(p, s)| p.saturating_sub(s)),
-        });
+        let mrf_t = time(a.repeats.clamp(1, 10), || Ok(mrf.infer(&g, &bp)?))?;
+        if let Some(o) = m.as_object_mut() {
+            o.insert("sequence".into(), json!(name));
+            o.insert("classes".into(), json!(a.classes));
+            o.insert("mrf_s".into(), stats(mrf_t));
+            o.insert("mrf_iterations".into(), json!(bp_r.iterations));
+            o.insert("mrf_converged".into(), json!(bp_r.converged));
+            o.insert("bench_process_peak_rss_bytes".into(), json!(peak_rss()));
+        }
         println!("{}", serde_json::to_string_pretty(&m)?);
         maps.push(m);
     }
+    let _ = std::fs::remove_dir_all(&tmp);
     if let Some(p) = &a.json {
         write_json(p, &json!({"maps": maps}))?;
         eprintln!("wrote {}", p.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_saved_bench_map_reads_back_bit_for_bit() {
+        let mut g = SemanticGraph::new(3);
+        g.add_node(
+            7,
+            NodeKind::Place,
+            Some(2),
+            Some(vec![-0.1, f64::NEG_INFINITY, -1e-300]),
+        )
+        .unwrap();
+        g.add_node(9, NodeKind::Placeholder, None, None).unwrap();
+        g.add_node(4, NodeKind::Place, None, Some(vec![-1.0 / 3.0, -2.5, 0.0]))
+            .unwrap();
+        g.add_edge(0, 1).unwrap();
+        g.add_edge(1, 2).unwrap();
+        let text = serde_json::to_string(&graph_to_json(&g)).unwrap();
+        let back = graph_from_json(&serde_json::from_str(&text).unwrap()).unwrap();
+        assert_eq!(back.nodes(), g.nodes());
+        assert_eq!(back.edges(), g.edges());
+        assert!(graph_from_json(&json!({"classes": 3})).is_err());
+        let bad_edge = json!({"classes": 2, "nodes": [], "edges": [[0, 1]]});
+        assert!(graph_from_json(&bad_edge).is_err());
+    }
 }

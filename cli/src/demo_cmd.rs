@@ -177,7 +177,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
             let q = data
                 .sequence(&s.name)
                 .with_context(|| format!("no sequence {}", s.name))?;
-            semantic_graph(q, s, &place.model, setup, 1.0)
+            semantic_graph(q, s, &place.model, setup)
         })
         .collect::<anyhow::Result<_>>()?;
     let cfg = a.toponet.config()?;
@@ -253,7 +253,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
 
     // The offline reference: the same models on the sequence's COLD map.
     let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
-    let g = semantic_graph(seq, sp, &place.model, setup, 1.0)?;
+    let g = semantic_graph(seq, sp, &place.model, setup)?;
     let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed)?;
 
     let map = data.floor_map(seq.floor)?;

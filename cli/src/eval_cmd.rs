@@ -18,7 +18,7 @@ use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
 use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
-use toponet_model::novelty::{paper_swap_count, per_node_score, roc, swap_pairs};
+use toponet_model::novelty::{paper_swap_count, per_node_score, roc, structure_score, swap_pairs};
 use toponet_model::template::Template;
 use toponet_model::template_spn::TemplateTrainConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
@@ -85,12 +85,16 @@ pub struct TopoNetArgs {
     /// singleton, pair, three, star3, star4.
     #[arg(long, value_delimiter = ',', default_values_t = ["star4".to_string(), "star3".to_string(), "three".to_string(), "pair".to_string()])]
     pub templates: Vec<String>,
-    /// Multiplies every place value log P(x | y) (a temperature calibration of
-    /// the discriminatively trained place model, shared by every method; 1 = as trained).
+    /// Multiplies every place value log P(x | y) of a test map (a tempering of
+    /// the discriminatively trained place model's evidence; 1 = as trained).
+    /// Models are always trained on the values as the place model gives them.
+    /// `toponet eval` chooses it per method on held-out floors unless
+    /// --calibration-folds is 0.
     #[arg(long, default_value_t = 1.0)]
     pub place_value_scale: f64,
     /// Mixes the node marginals over decompositions by P(x | d)^T: 1 is the
-    /// exact posterior of the mixture, 0 averages the decompositions equally.
+    /// exact posterior of the mixture, 0 averages the decompositions equally
+    /// (calibrated by `toponet eval` unless --calibration-folds is 0).
     #[arg(long, default_value_t = 1.0, value_name = "T")]
     pub decomposition_temperature: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
@@ -142,6 +146,27 @@ pub struct EvalArgs {
     /// Directory for pictures (semantic maps, ROC curves).
     #[arg(long, value_name = "DIR", default_value = "out/eval")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub calibration: CalibrationArgs,
+}
+
+/// Held-out calibration of the test-time knobs (place-value scale per
+/// method, decomposition temperature), chosen on the training floors only.
+#[derive(Args, Clone, Debug)]
+pub struct CalibrationArgs {
+    /// Inner folds per split: each holds out one training floor (the last
+    /// ones of the split's list first), trains the place model, TopoNet and
+    /// MRF on the other training floors, and scores every grid point on the
+    /// held-out floor. 0 turns calibration off and uses --place-value-scale
+    /// and --decomposition-temperature as given.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub calibration_folds: usize,
+    /// Place-value scales tried by the calibration (each method gets its own).
+    #[arg(long, value_delimiter = ',', default_values_t = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0])]
+    pub scale_grid: Vec<f64>,
+    /// Decomposition temperatures tried by the calibration (TopoNet only).
+    #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.1, 0.3, 1.0])]
+    pub temperature_grid: Vec<f64>,
 }
 
 /// Stable 64-bit hash of a name (FNV-1a), for per-sequence seeds.
@@ -149,19 +174,16 @@ pub fn name_seed(name: &str) -> u64 {
     toponet_spn::io::fnv1a(name.as_bytes())
 }
 
-/// The semantic graph of `seq` with place values from `model`.
+/// The semantic graph of `seq` with place values from `model`, as the model
+/// gives them (scale with [`SemanticGraph::scaled`]).
 pub fn semantic_graph(
     seq: &Sequence,
     sp: &SequencePlaces,
     model: &PlaceModel,
     setup: ClassSetup,
-    scale: f64,
 ) -> anyhow::Result<SemanticGraph> {
     let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
-    let mut ll = model.log_likelihoods(&refs)?;
-    if scale != 1.0 {
-        ll.iter_mut().flatten().for_each(|v| *v *= scale);
-    }
+    let ll = model.log_likelihoods(&refs)?;
     let mut lv: Vec<Option<Vec<f64>>> = vec![None; seq.topo.len()];
     for (n, ((idx, node), v)) in seq.topo.places().zip(ll).enumerate() {
         if sp.node_ids.get(n) != Some(&node.id) {
@@ -270,10 +292,216 @@ struct SeqResult {
     ph_toponet: Option<f64>,
     bp_iterations: usize,
     bp_converged: bool,
-    /// Novelty scores (per-node log-likelihoods): original, then swapped maps.
-    nov_toponet: (f64, Vec<f64>),
-    nov_mrf: (f64, Vec<f64>),
+    /// Novelty scores of both methods.
+    nov: NoveltyScores,
     toponet_pred: Vec<usize>,
+}
+
+/// One method's novelty scores of a test map: the original map, then its
+/// class-swapped copies; structure scores (the AUC reported) and raw
+/// per-node log-likelihoods (reported beside them).
+#[derive(Default)]
+struct MethodScores {
+    structure: (f64, Vec<f64>),
+    raw: (f64, Vec<f64>),
+    pushed: usize,
+}
+
+impl MethodScores {
+    /// Adds the scores of the next map (the original first) whose model gave
+    /// `log_likelihood`.
+    fn push(&mut self, log_likelihood: f64, g: &SemanticGraph, observed: usize) {
+        let s = structure_score(log_likelihood, g);
+        let r = per_node_score(log_likelihood, observed);
+        if self.pushed == 0 {
+            self.structure.0 = s;
+            self.raw.0 = r;
+        } else {
+            self.structure.1.push(s);
+            self.raw.1.push(r);
+        }
+        self.pushed += 1;
+    }
+}
+
+#[derive(Default)]
+struct NoveltyScores {
+    toponet: MethodScores,
+    mrf: MethodScores,
+}
+
+/// A split's name, training floors, test floor, calibration and results.
+type SplitResult = (String, Vec<u8>, u8, Calibration, Vec<SeqResult>);
+
+/// The test-time knobs of one split.
+#[derive(Clone, Copy, Debug)]
+struct Calibration {
+    toponet_scale: f64,
+    temperature: f64,
+    mrf_scale: f64,
+    /// Held-out objective reached (mean of place and placeholder accuracy),
+    /// `NaN` when not calibrated.
+    toponet_objective: f64,
+    mrf_objective: f64,
+}
+
+impl Calibration {
+    fn fixed(t: &TopoNetArgs) -> Self {
+        Calibration {
+            toponet_scale: t.place_value_scale,
+            temperature: t.decomposition_temperature,
+            mrf_scale: t.place_value_scale,
+            toponet_objective: f64::NAN,
+            mrf_objective: f64::NAN,
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let f = |x: f64| x.is_finite().then_some(x);
+        json!({"toponet": {"place_value_scale": self.toponet_scale,
+                           "decomposition_temperature": self.temperature,
+                           "held_out_objective": f(self.toponet_objective)},
+               "mrf": {"place_value_scale": self.mrf_scale,
+                       "held_out_objective": f(self.mrf_objective)}})
+    }
+}
+
+/// The calibration objective of one map: the mean of its place and
+/// placeholder accuracies (whichever exist).
+fn objective(g: &SemanticGraph, pred: &[usize]) -> Option<f64> {
+    let v: Vec<f64> = [NodeKind::Place, NodeKind::Placeholder]
+        .into_iter()
+        .filter_map(|k| node_accuracy(g, pred, k))
+        .collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// Chooses the place-value scale of each method and the decomposition
+/// temperature on held-out training floors: for each inner fold, trains a
+/// place model, TopoNet and MRF on the other training floors (cached like
+/// the outer models) and scores every grid point on the held-out floor's
+/// maps by [`objective`], averaged over maps and folds. Ties go to the
+/// larger scale and temperature (closer to the models as trained).
+fn calibrate(
+    data: &Dataset,
+    all: &std::collections::BTreeMap<String, SequencePlaces>,
+    setup: ClassSetup,
+    train: &[u8],
+    a: &EvalArgs,
+    cfg: &TopoNetConfig,
+    bp: &BpConfig,
+) -> anyhow::Result<Calibration> {
+    let c = &a.calibration;
+    let nc = setup.num_classes();
+    if train.len() < 2 {
+        bail!("calibration needs at least two training floors (or --calibration-folds 0)");
+    }
+    let bad = |x: &f64| !(x.is_finite() && *x > 0.0);
+    if c.scale_grid.is_empty() || c.scale_grid.iter().any(bad) {
+        bail!("--scale-grid needs finite scales > 0");
+    }
+    if c.temperature_grid.is_empty()
+        || c.temperature_grid
+            .iter()
+            .any(|t| !(t.is_finite() && *t >= 0.0))
+    {
+        bail!("--temperature-grid needs finite temperatures >= 0");
+    }
+    let (ns, nt) = (c.scale_grid.len(), c.temperature_grid.len());
+    let mut sum_t = vec![0.0; ns * nt];
+    let mut sum_m = vec![0.0; ns];
+    let mut maps = 0usize;
+    for &held in train.iter().rev().take(c.calibration_folds) {
+        let inner: Vec<u8> = train.iter().copied().filter(|&f| f != held).collect();
+        let name = format!(
+            "{}-{held}",
+            inner.iter().map(|f| f.to_string()).collect::<String>()
+        );
+        let (grids, labels) = training_set(all, &inner, setup);
+        if grids.is_empty() {
+            bail!("calibration fold {name}: no labelled training places");
+        }
+        let what = format!("{nc}cls calibration {name} place");
+        let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
+        let graph_of = |sp: &SequencePlaces| -> anyhow::Result<SemanticGraph> {
+            let seq = data
+                .sequence(&sp.name)
+                .with_context(|| format!("no sequence {}", sp.name))?;
+            semantic_graph(seq, sp, &place, setup)
+        };
+        let train_graphs: Vec<SemanticGraph> = all
+            .values()
+            .filter(|s| inner.contains(&s.floor))
+            .map(graph_of)
+            .collect::<anyhow::Result<_>>()?;
+        let toponet = cached_toponet(&train_graphs, cfg, &a.cache)?.model;
+        let mrf = CooccurrenceMrf::train(&train_graphs)?;
+        drop(train_graphs);
+        let held_out: Vec<&SequencePlaces> = all.values().filter(|s| s.floor == held).collect();
+        let scores: Vec<(Vec<f64>, Vec<f64>)> = held_out
+            .par_iter()
+            .map(|sp| -> anyhow::Result<_> {
+                let g = graph_of(sp)?;
+                let seed = a.toponet.seed ^ name_seed(&sp.name);
+                let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
+                let mut t_scores = Vec::with_capacity(ns * nt);
+                let mut m_scores = Vec::with_capacity(ns);
+                for &scale in &c.scale_grid {
+                    let gs = g.scaled(scale)?;
+                    for &temp in &c.temperature_grid {
+                        let r = toponet.infer_tempered(
+                            &gs,
+                            &inst,
+                            InferenceRequest::MARGINALS,
+                            temp,
+                        )?;
+                        t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
+                    }
+                    let b = mrf.infer(&gs, &BpConfig { seed, ..*bp })?;
+                    m_scores.push(objective(&gs, &b.argmax(nc)).unwrap_or(0.0));
+                }
+                Ok((t_scores, m_scores))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        for (t, m) in &scores {
+            sum_t.iter_mut().zip(t).for_each(|(s, x)| *s += x);
+            sum_m.iter_mut().zip(m).for_each(|(s, x)| *s += x);
+        }
+        maps += scores.len();
+    }
+    if maps == 0 {
+        bail!("calibration: no held-out maps");
+    }
+    let bt = best_point(&sum_t, |i| {
+        (c.scale_grid[i / nt], c.temperature_grid[i % nt])
+    });
+    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0));
+    let best_t = (bt, sum_t[bt]);
+    let best_m = (bm, sum_m[bm]);
+    Ok(Calibration {
+        toponet_scale: c.scale_grid[best_t.0 / nt],
+        temperature: c.temperature_grid[best_t.0 % nt],
+        mrf_scale: c.scale_grid[best_m.0],
+        toponet_objective: best_t.1 / maps as f64,
+        mrf_objective: best_m.1 / maps as f64,
+    })
+}
+
+/// The index of the best of `scores` (not empty): the highest, and among
+/// scores equal to within 1e-12 the one whose `key` (scale, temperature) is
+/// largest, lexicographically.
+fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64)) -> usize {
+    let mut best = 0;
+    for i in 1..scores.len() {
+        let (x, y) = (scores[i], scores[best]);
+        let tie = (x - y).abs() <= 1e-12;
+        if (!tie && x > y)
+            || (tie && key(i).partial_cmp(&key(best)) == Some(std::cmp::Ordering::Greater))
+        {
+            best = i;
+        }
+    }
+    best
 }
 
 fn ms(xs: impl Iterator<Item = Option<f64>>) -> MeanStd {
@@ -319,7 +547,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     for &setup in &setups {
         let nc = setup.num_classes();
         let pairs = swap_pairs(nc, paper_swap_count(nc), a.toponet.seed ^ nc as u64)?;
-        let mut split_results: Vec<(String, Vec<u8>, u8, Vec<SeqResult>)> = Vec::new();
+        let mut split_results: Vec<SplitResult> = Vec::new();
         for Split { name, train, test } in &splits {
             let (grids, labels) = training_set(&all, train, setup);
             if grids.is_empty() {
@@ -338,7 +566,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 let seq = data
                     .sequence(&sp.name)
                     .with_context(|| format!("no sequence {}", sp.name))?;
-                semantic_graph(seq, sp, &place, setup, a.toponet.place_value_scale)
+                semantic_graph(seq, sp, &place, setup)
             };
             let train_graphs: Vec<SemanticGraph> = all
                 .values()
@@ -357,6 +585,16 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 t_train.elapsed().as_secs_f64()
             );
             let mrf = CooccurrenceMrf::train(&train_graphs)?;
+            drop(train_graphs);
+            let cal = if a.calibration.calibration_folds == 0 {
+                Calibration::fixed(&a.toponet)
+            } else {
+                calibrate(&data, &all, setup, train, a, &cfg, &bp)?
+            };
+            eprintln!(
+                "{nc}cls {name}: calibration: TopoNet scale {} temperature {}, MRF scale {}",
+                cal.toponet_scale, cal.temperature, cal.mrf_scale
+            );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
             let results: Vec<SeqResult> = test_seqs
@@ -365,28 +603,32 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let g = graph_of(sp)?;
                     let seed = a.toponet.seed ^ name_seed(&sp.name);
                     let local = local_argmax(&g);
-                    let bp_r = mrf.infer(&g, &BpConfig { seed, ..bp })?;
+                    let gm = g.scaled(cal.mrf_scale)?;
+                    let gt = g.scaled(cal.toponet_scale)?;
+                    let bp_r = mrf.infer(&gm, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
-                    let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
+                    let inst = toponet.instantiate(&gt, cfg.decompositions, seed)?;
                     let r = toponet.infer_tempered(
-                        &g,
+                        &gt,
                         &inst,
                         InferenceRequest::MARGINALS,
-                        a.toponet.decomposition_temperature,
+                        cal.temperature,
                     )?;
                     let pred = r.argmax();
                     if std::env::var_os("TOPONET_DIAG").is_some() {
-                        diagnose(&sp.name, &g, &inst, &r, &pred);
+                        diagnose(&sp.name, &gt, &inst, &r, &pred);
                     }
                     let nobs = g.num_observed();
-                    let mut nov_t = Vec::new();
-                    let mut nov_m = Vec::new();
+                    let mut nov = NoveltyScores::default();
+                    nov.toponet.push(r.log_likelihood, &gt, nobs);
+                    nov.mrf.push(bp_r.log_partition, &gm, nobs);
                     for &(x, y) in &pairs {
-                        let s = g.with_swapped_classes(x, y)?;
+                        let s = gt.with_swapped_classes(x, y)?;
                         let l = toponet.infer(&s, &inst, InferenceRequest::LOG_LIKELIHOOD)?;
-                        nov_t.push(per_node_score(l.log_likelihood, nobs));
+                        nov.toponet.push(l.log_likelihood, &s, nobs);
+                        let s = gm.with_swapped_classes(x, y)?;
                         let b = mrf.infer(&s, &BpConfig { seed, ..bp })?;
-                        nov_m.push(per_node_score(b.log_partition, nobs));
+                        nov.mrf.push(b.log_partition, &s, nobs);
                     }
                     Ok(SeqResult {
                         name: sp.name.clone(),
@@ -397,8 +639,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         ph_toponet: node_accuracy(&g, &pred, NodeKind::Placeholder),
                         bp_iterations: bp_r.iterations,
                         bp_converged: bp_r.converged,
-                        nov_toponet: (per_node_score(r.log_likelihood, nobs), nov_t),
-                        nov_mrf: (per_node_score(bp_r.log_partition, nobs), nov_m),
+                        nov,
                         toponet_pred: pred,
                     })
                 })
@@ -437,7 +678,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 )?;
                 eprintln!("wrote {}", png.display());
             }
-            split_results.push((name.clone(), train.clone(), *test, results));
+            split_results.push((name.clone(), train.clone(), *test, cal, results));
         }
 
         // Tables.
@@ -451,7 +692,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let mut wins_a = 0;
         let mut wins_b = 0;
         let mut json_splits = Vec::new();
-        for (name, train, test, rs) in &split_results {
+        for (name, train, test, cal, rs) in &split_results {
             let (l, m, t) = (
                 ms(rs.iter().map(|r| r.local)),
                 ms(rs.iter().map(|r| r.mrf)),
@@ -474,8 +715,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             wins_b += (pt.mean > pm.mean) as usize;
             let refs: Vec<&SeqResult> = rs.iter().collect();
             let (at, am) = (
-                auc_of(&refs, |r| &r.nov_toponet).map(|r| r.auc),
-                auc_of(&refs, |r| &r.nov_mrf).map(|r| r.auc),
+                auc_of(&refs, |r| &r.nov.toponet.structure).map(|r| r.auc),
+                auc_of(&refs, |r| &r.nov.mrf.structure).map(|r| r.auc),
             );
             let seqs: serde_json::Map<String, serde_json::Value> = rs
                 .iter()
@@ -485,8 +726,9 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         json!({
                             "places": {"local": r.local, "mrf": r.mrf, "toponet": r.toponet},
                             "placeholders": {"mrf": r.ph_mrf, "toponet": r.ph_toponet},
-                            "novelty_score": {"toponet": r.nov_toponet.0, "mrf": r.nov_mrf.0,
-                                              "toponet_swapped": r.nov_toponet.1, "mrf_swapped": r.nov_mrf.1},
+                            "novelty_score": {"toponet": r.nov.toponet.structure.0, "mrf": r.nov.mrf.structure.0,
+                                              "toponet_swapped": r.nov.toponet.structure.1, "mrf_swapped": r.nov.mrf.structure.1,
+                                              "toponet_raw": r.nov.toponet.raw.0, "mrf_raw": r.nov.mrf.raw.0},
                             "bp_iterations": r.bp_iterations,
                             "bp_converged": r.bp_converged,
                         }),
@@ -498,10 +740,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
                 "novelty_auc": {"mrf": am, "toponet": at},
+                "calibration": cal.json(),
                 "sequences": seqs,
             }));
         }
-        let every: Vec<&SeqResult> = split_results.iter().flat_map(|s| s.3.iter()).collect();
+        let every: Vec<&SeqResult> = split_results.iter().flat_map(|s| s.4.iter()).collect();
         let (l, m, t) = (
             ms(every.iter().map(|r| r.local)),
             ms(every.iter().map(|r| r.mrf)),
@@ -530,7 +773,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             "{:>8}  {:>18}  {:>18}  {:>6}",
             "split", "SPNs + MRF", "TopoNet", "> MRF"
         );
-        for (name, _, _, rs) in &split_results {
+        for (name, _, _, _, rs) in &split_results {
             let (pm, pt) = (
                 ms(rs.iter().map(|r| r.ph_mrf)),
                 ms(rs.iter().map(|r| r.ph_toponet)),
@@ -562,8 +805,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 format!("{:.2}%", 100.0 * p.ph_toponet)
             );
         }
-        let roc_t = auc_of(&every, |r| &r.nov_toponet);
-        let roc_m = auc_of(&every, |r| &r.nov_mrf);
+        let roc_t = auc_of(&every, |r| &r.nov.toponet.structure);
+        let roc_m = auc_of(&every, |r| &r.nov.mrf.structure);
+        let raw_t = auc_of(&every, |r| &r.nov.toponet.raw).map(|r| r.auc);
+        let raw_m = auc_of(&every, |r| &r.nov.mrf.raw).map(|r| r.auc);
         let (at, am) = (roc_t.as_ref().map(|r| r.auc), roc_m.as_ref().map(|r| r.auc));
         let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.3}"));
         println!();
@@ -574,6 +819,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             fmt(at),
             fmt(p.as_ref().and_then(|p| p.auc_mrf)),
             fmt(p.as_ref().and_then(|p| p.auc_toponet))
+        );
+        println!(
+            "  (structure score: log-likelihood ratio per place against independent places; \
+             the raw per-place log-likelihood gives MRF {}  TopoNet {})",
+            fmt(raw_m),
+            fmt(raw_t)
         );
         let iters: Vec<usize> = every.iter().map(|r| r.bp_iterations).collect();
         println!(
@@ -603,6 +854,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
                 "novelty_auc": {"mrf": am, "toponet": at},
+                "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
             },
             "paper": p.as_ref().map(|p| json!({
                 "places": {"local": p.local, "mrf": p.mrf, "toponet": p.toponet},
@@ -629,7 +881,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let doc = json!({
             "setups": json_setups,
             "settings": {"place_model": format!("{m:?}"), "place_training": format!("{t:?}"),
-                         "toponet": format!("{cfg:?}"), "bp": format!("{bp:?}")},
+                         "toponet": format!("{cfg:?}"), "bp": format!("{bp:?}"),
+                         "calibration": format!("{:?}", a.calibration)},
             "seconds": secs,
         });
         write_json(p, &doc)?;
@@ -687,4 +940,35 @@ fn diagnose(
         multi.0,
         multi.1
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_best_point_wins_and_ties_go_to_the_larger_knobs() {
+        let keys = [(0.1, 0.0), (0.1, 1.0), (0.5, 0.0), (1.0, 0.0)];
+        let key = |i: usize| keys[i];
+        assert_eq!(best_point(&[0.2, 0.9, 0.3, 0.1], key), 1);
+        assert_eq!(best_point(&[0.5, 0.5, 0.5, 0.1], key), 2);
+        assert_eq!(best_point(&[0.7, 0.7, 0.1, 0.1], key), 1);
+        assert_eq!(best_point(&[0.1], key), 0);
+    }
+
+    #[test]
+    fn the_objective_averages_place_and_placeholder_accuracy() {
+        let mut g = SemanticGraph::new(2);
+        g.add_node(0, NodeKind::Place, Some(0), Some(vec![0.0, -1.0]))
+            .unwrap();
+        g.add_node(1, NodeKind::Place, Some(1), Some(vec![0.0, -1.0]))
+            .unwrap();
+        g.add_node(2, NodeKind::Placeholder, Some(1), None).unwrap();
+        g.add_node(3, NodeKind::Placeholder, None, None).unwrap();
+        // Places 1/2 right, the labelled placeholder right: (0.5 + 1) / 2.
+        assert_eq!(objective(&g, &[0, 0, 1, 0]), Some(0.75));
+        let mut h = SemanticGraph::new(2);
+        h.add_node(0, NodeKind::Place, None, None).unwrap();
+        assert_eq!(objective(&h, &[0]), None);
+    }
 }

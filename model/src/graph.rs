@@ -204,6 +204,38 @@ impl SemanticGraph {
         self.nodes.iter().filter(|n| n.log_values.is_some()).count()
     }
 
+    /// A copy with every place value multiplied by `scale` (a tempering of
+    /// the local evidence: `P(x_i | y_i)^scale`). `scale` must be finite and
+    /// positive; 1 gives the same graph.
+    pub fn scaled(&self, scale: f64) -> Result<Self, ModelError> {
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(ModelError::Mismatch(format!(
+                "place-value scale {scale} is not a finite number > 0"
+            )));
+        }
+        let mut g = self.clone();
+        if scale != 1.0 {
+            for lv in g.nodes.iter_mut().filter_map(|n| n.log_values.as_mut()) {
+                lv.iter_mut().for_each(|v| *v *= scale);
+            }
+        }
+        Ok(g)
+    }
+
+    /// `sum_i log sum_c P(x_i | y_i = c)` over the observed nodes: `log P(x)`
+    /// of a reference model in which every node is independent with a
+    /// uniform class prior. Subtracting it from a structured model's
+    /// `log P(x)` leaves what the structure adds (see [`crate::novelty`]);
+    /// it is the same for a graph and any class-swapped copy of it.
+    pub fn log_reference_likelihood(&self) -> f64 {
+        let ln_c = (self.num_classes as f64).ln();
+        self.nodes
+            .iter()
+            .filter_map(|n| n.log_values.as_deref())
+            .map(|lv| toponet_spn::logspace::log_sum_exp(lv).unwrap_or(f64::NEG_INFINITY) - ln_c)
+            .sum()
+    }
+
     /// A copy in which the evidence of classes `a` and `b` is swapped in every
     /// node: `log P(x_i | y_i = a)` and `log P(x_i | y_i = b)` trade places, as
     /// if every place of class `a` looked like one of class `b` and back (the
@@ -311,6 +343,44 @@ mod tests {
         assert_eq!(s.log_values(1), &[0.0, 0.0, 0.0]);
         assert_eq!(s.node(0).class, Some(0));
         assert_eq!(s.edges(), vec![(0, 1)]);
+    }
+
+    #[test]
+    fn scaling_multiplies_observed_values_and_rejects_bad_scales() {
+        let g = random_graph(6, 3, 4, (5.0, -1.0), |i| i % 3 == 0, 2);
+        let h = g.scaled(0.25).unwrap();
+        for i in 0..g.len() {
+            let want: Vec<f64> = g.log_values(i).iter().map(|v| v * 0.25).collect();
+            assert_eq!(h.log_values(i), want.as_slice());
+            assert_eq!(
+                h.node(i).log_values.is_some(),
+                g.node(i).log_values.is_some()
+            );
+        }
+        assert_eq!(g.scaled(1.0).unwrap(), g);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(g.scaled(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn reference_likelihood_is_independent_uniform_and_swap_invariant() {
+        let mut g = SemanticGraph::new(2);
+        g.add_node(
+            1,
+            NodeKind::Place,
+            None,
+            Some(vec![(0.2f64).ln(), (0.6f64).ln()]),
+        )
+        .unwrap();
+        g.add_node(2, NodeKind::Placeholder, None, None).unwrap();
+        g.add_node(3, NodeKind::Place, None, Some(vec![f64::NEG_INFINITY, 0.0]))
+            .unwrap();
+        // (0.2 + 0.6) / 2 times (0 + 1) / 2; the placeholder contributes 1.
+        let want = (0.4f64).ln() + (0.5f64).ln();
+        assert!((g.log_reference_likelihood() - want).abs() < 1e-12);
+        let s = g.with_swapped_classes(0, 1).unwrap();
+        assert_eq!(s.log_reference_likelihood(), g.log_reference_likelihood());
     }
 
     #[test]

@@ -1,11 +1,23 @@
-//! Novelty detection: a per-node map likelihood score, the class-swap
+//! Novelty detection: per-node map likelihood scores, the class-swap
 //! protocol that makes out-of-distribution maps, and ROC curves with AUC.
 //!
-//! The score of a map is `log P(x_explored) / n_observed`: the log
-//! likelihood of the explored places' observations (placeholders
-//! marginalised), divided by the number of observed places so maps of
-//! different sizes compare. Higher means more familiar; novelty detectors
-//! threshold its negation.
+//! Two scores, higher meaning more familiar (novelty detectors threshold
+//! the negation):
+//!
+//! - [`per_node_score`]: `log P(x_explored) / n_observed`, the raw log
+//!   likelihood of the explored places' observations (placeholders
+//!   marginalised) per observed place, so maps of different sizes compare.
+//! - [`structure_score`]: the same after subtracting the log likelihood of a
+//!   reference model that treats every place as independent with a uniform
+//!   class prior (`SemanticGraph::log_reference_likelihood`): a per-place log
+//!   likelihood *ratio*. The place values are the outputs of a
+//!   discriminatively trained place model, so `sum_i log max_c P(x_i | c)`
+//!   varies from map to map by far more than the structure term
+//!   `log P(y)` does; the raw score then ranks maps by how sharp their
+//!   place values are, not by how plausible their semantic layout is. The
+//!   ratio removes that per-map term exactly (it is invariant under a class
+//!   swap, so it changes no comparison of a map with its swapped copy) and
+//!   leaves only what the structure model says about the layout.
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -50,6 +62,16 @@ pub fn per_node_score(log_likelihood: f64, observed_nodes: usize) -> f64 {
         return f64::NAN;
     }
     log_likelihood / observed_nodes as f64
+}
+
+/// The structure score `(log P(x) - log P_ref(x)) / n` of a map `g` whose
+/// model gave `log_likelihood` (see the module docs); `NaN` for a map with no
+/// observed place.
+pub fn structure_score(log_likelihood: f64, g: &crate::graph::SemanticGraph) -> f64 {
+    per_node_score(
+        log_likelihood - g.log_reference_likelihood(),
+        g.num_observed(),
+    )
 }
 
 /// A receiver operating characteristic.
@@ -121,6 +143,23 @@ mod tests {
         assert_eq!(p, swap_pairs(6, 10, 3).unwrap());
         assert_eq!(swap_pairs(10, paper_swap_count(10), 1).unwrap().len(), 30);
         assert!(swap_pairs(3, 4, 0).is_err());
+    }
+
+    #[test]
+    fn structure_score_removes_the_reference_model() {
+        use crate::graph::{NodeKind, SemanticGraph};
+        let mut g = SemanticGraph::new(2);
+        g.add_node(1, NodeKind::Place, None, Some(vec![-1.0, -3.0]))
+            .unwrap();
+        g.add_node(2, NodeKind::Place, None, Some(vec![-2.0, -2.0]))
+            .unwrap();
+        g.add_node(3, NodeKind::Placeholder, None, None).unwrap();
+        // A model with a uniform prior over independent nodes scores 0.
+        let ll = g.log_reference_likelihood();
+        assert!(structure_score(ll, &g).abs() < 1e-12);
+        // Otherwise the score is the per-place log ratio.
+        assert!((structure_score(ll - 1.0, &g) + 0.5).abs() < 1e-12);
+        assert!(structure_score(0.0, &SemanticGraph::new(2)).is_nan());
     }
 
     #[test]
