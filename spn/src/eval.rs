@@ -67,17 +67,16 @@ fn simd<R>(f: impl FnOnce() -> R) -> R {
 /// `2^k` for an integer-valued `k`, exactly, built from the exponent bits.
 /// Below the normal range (or for `-inf`/NaN) it is 0: such a factor only
 /// ever scales a term that is below `2^-1022` relative to the largest one.
+///
+/// Branch-free, so loops over it vectorise: `k` is clamped to
+/// `[-1023, 1024]` (NaN to -1023), and `k + 1023 + 2^52` holds the biased
+/// exponent in its low mantissa bits, which the shift moves into place
+/// (-1023 gives the bits of 0, 1024 those of infinity).
 #[inline(always)]
 fn pow2(k: f64) -> f64 {
-    if k >= -1022.0 {
-        if k <= 1023.0 {
-            f64::from_bits(((k as i64 + 1023) as u64) << 52)
-        } else {
-            f64::INFINITY
-        }
-    } else {
-        0.0
-    }
+    let k = if k >= -1023.0 { k } else { -1023.0 };
+    let k = if k <= 1024.0 { k } else { 1024.0 };
+    f64::from_bits(((k + 1023.0) + 4503599627370496.0).to_bits() << 52)
 }
 
 /// The base-2 exponent `e` of a positive finite `m`, so `m * 2^-e` lies in
@@ -211,6 +210,7 @@ struct Scratch {
     tmp: Vec<f64>,
     tmp2: Vec<f64>,
     fac: Vec<f64>,
+    wt: Vec<f64>,
 }
 
 impl Scratch {
@@ -219,6 +219,7 @@ impl Scratch {
             tmp: Vec::with_capacity(len),
             tmp2: vec![0.0; len],
             fac: Vec::with_capacity(len),
+            wt: Vec::new(),
         }
     }
 }
@@ -565,7 +566,7 @@ fn block_forward(
 ) {
     let b = &net.blocks[bi];
     let ch = b.channels as usize;
-    let Scratch { tmp, tmp2, fac } = sc;
+    let Scratch { tmp, tmp2, fac, wt } = sc;
     let child_scale = |c: usize| scale.get(soff[c] * len, len);
     match b.kind {
         BlockKind::Indicator(v) => {
@@ -662,7 +663,7 @@ fn block_forward(
                 );
                 let va = val.get(voff[ca] * len, na * len);
                 let vb = val.get(voff[cb] * len, nb * len);
-                dense_product(w, j_all, (va, vb), nb, len, mode, out);
+                dense_product(w, j_all, (va, vb), nb, len, mode, out, wt);
             } else if single {
                 let c = b.children[0].index();
                 s_out.copy_from_slice(child_scale(c));
@@ -864,6 +865,9 @@ fn strip_step(
 /// Like [`dense_forward`] over the rows of a two-child outer product
 /// computed on the fly, `x_(a nb + b) = vA[a] vB[b]`, exactly as the product
 /// block would have stored them: the product's rows never touch memory.
+///
+/// The common channel counts get a copy with the channel loop unrolled:
+/// see [`dense_product_ch`]; `wt` is its scratch.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn dense_product(
@@ -874,7 +878,125 @@ fn dense_product(
     len: usize,
     mode: Mode,
     out: &mut [f64],
+    wt: &mut Vec<f64>,
 ) {
+    let ch = out.len() / len.max(1);
+    let na = j_all / nb.max(1);
+    let full = match (ch, mode) {
+        (1, Mode::Sum) => dense_product_ch::<1, true>(w, (va, vb), nb, len, out, wt),
+        (2, Mode::Sum) => dense_product_ch::<2, true>(w, (va, vb), nb, len, out, wt),
+        (3, Mode::Sum) => dense_product_ch::<3, true>(w, (va, vb), nb, len, out, wt),
+        (4, Mode::Sum) => dense_product_ch::<4, true>(w, (va, vb), nb, len, out, wt),
+        (5, Mode::Sum) => dense_product_ch::<5, true>(w, (va, vb), nb, len, out, wt),
+        (1, Mode::Max) => dense_product_ch::<1, false>(w, (va, vb), nb, len, out, wt),
+        (2, Mode::Max) => dense_product_ch::<2, false>(w, (va, vb), nb, len, out, wt),
+        (3, Mode::Max) => dense_product_ch::<3, false>(w, (va, vb), nb, len, out, wt),
+        (4, Mode::Max) => dense_product_ch::<4, false>(w, (va, vb), nb, len, out, wt),
+        (5, Mode::Max) => dense_product_ch::<5, false>(w, (va, vb), nb, len, out, wt),
+        _ => dense_product_strips(w, j_all, (va, vb), nb, len, mode, out),
+    };
+    // The tail samples (fewer than a strip) one at a time, same order.
+    for i in full..len {
+        for k in 0..ch {
+            let mut acc = 0.0f64;
+            for a in 0..na {
+                for b in 0..nb {
+                    let t = w[k * j_all + a * nb + b] * (va[a * len + i] * vb[b * len + i]);
+                    acc = match mode {
+                        Mode::Sum => acc + t,
+                        Mode::Max => {
+                            if t > acc {
+                                t
+                            } else {
+                                acc
+                            }
+                        }
+                    };
+                }
+            }
+            out[k * len + i] = acc;
+        }
+    }
+}
+
+/// Samples `i0..i0 + LANES` of row `r` of `v` (rows of `len`).
+#[inline(always)]
+fn strip_of(v: &[f64], r: usize, len: usize, i0: usize) -> &[f64; LANES] {
+    v[r * len + i0..r * len + i0 + LANES].try_into().unwrap()
+}
+
+/// [`dense_product`]'s full strips of [`LANES`] samples for `CH` outputs
+/// (`SUM`: sum mode, else max mode): the strip of all `CH` outputs is
+/// accumulated in registers over every `(a, b)`, with the weights of one
+/// `(a, b)` side by side in `wt`. Returns where the full strips end.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lanes and channels index several arrays at once
+fn dense_product_ch<const CH: usize, const SUM: bool>(
+    w: &[f64],
+    (va, vb): (&[f64], &[f64]),
+    nb: usize,
+    len: usize,
+    out: &mut [f64],
+    wt: &mut Vec<f64>,
+) -> usize {
+    if len == 0 {
+        return 0;
+    }
+    let na = va.len() / len;
+    let j_all = na * nb;
+    // Every element is written, so the old contents may stay.
+    wt.resize(j_all * CH, 0.0);
+    for (j, c) in wt.chunks_exact_mut(CH).enumerate() {
+        for k in 0..CH {
+            c[k] = w[k * j_all + j];
+        }
+    }
+    let full = len / LANES * LANES;
+    for i0 in (0..full).step_by(LANES) {
+        let mut acc = [[0.0f64; LANES]; CH];
+        for (a, wa) in wt.chunks_exact(nb * CH).enumerate() {
+            let xa = strip_of(va, a, len, i0);
+            for (b, wj) in wa.chunks_exact(CH).enumerate() {
+                let xb = strip_of(vb, b, len, i0);
+                let mut x = [0.0f64; LANES];
+                for s in 0..LANES {
+                    x[s] = xa[s] * xb[s];
+                }
+                for k in 0..CH {
+                    let wk = wj[k];
+                    for s in 0..LANES {
+                        let t = wk * x[s];
+                        acc[k][s] = if SUM {
+                            acc[k][s] + t
+                        } else if t > acc[k][s] {
+                            t
+                        } else {
+                            acc[k][s]
+                        };
+                    }
+                }
+            }
+        }
+        for (k, a) in acc.iter().enumerate() {
+            out[k * len + i0..k * len + i0 + LANES].copy_from_slice(a);
+        }
+    }
+    full
+}
+
+/// [`dense_product`]'s full strips for any number of outputs, in blocks of
+/// [`ROWS`]; returns where they end.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dense_product_strips(
+    w: &[f64],
+    j_all: usize,
+    (va, vb): (&[f64], &[f64]),
+    nb: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+) -> usize {
     let ch = out.len() / len.max(1);
     let na = j_all / nb.max(1);
     let full = len / STRIP * STRIP;
@@ -901,28 +1023,7 @@ fn dense_product(
         }
         k0 += kb;
     }
-    // The tail samples (fewer than a strip) one at a time, same order.
-    for i in full..len {
-        for k in 0..ch {
-            let mut acc = 0.0f64;
-            for a in 0..na {
-                for b in 0..nb {
-                    let t = w[k * j_all + a * nb + b] * (va[a * len + i] * vb[b * len + i]);
-                    acc = match mode {
-                        Mode::Sum => acc + t,
-                        Mode::Max => {
-                            if t > acc {
-                                t
-                            } else {
-                                acc
-                            }
-                        }
-                    };
-                }
-            }
-            out[k * len + i] = acc;
-        }
-    }
+    full
 }
 
 /// The adjoint of a sum's child: `out[j] = sum_k w[k, jo + j] u[k]` over the
@@ -968,7 +1069,19 @@ fn dot(x: &[f64], y: &[f64]) -> f64 {
     for (a, b) in xr.iter().zip(yr) {
         tail += a * b;
     }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+    lane_sum(&acc) + tail
+}
+
+/// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: the lanes of
+/// [`dot`] and [`fused_rows`], added in one fixed order.
+///
+/// Not inlined on purpose: the accumulators must be stored for the call,
+/// and from those stores the compiler vectorises the loops that fill them
+/// across lanes. Inlined, it pairs lanes `i` and `i + 4` into
+/// half-width vectors and shuffles every product.
+#[inline(never)]
+fn lane_sum(a: &[f64; 8]) -> f64 {
+    ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]))
 }
 
 /// [`dense_forward`] over stored input rows `child` (`[j][sample]`).
@@ -999,18 +1112,20 @@ fn dense_rows(
     );
 }
 
-/// The downward pass of one chunk: adjoints of every block, optionally the
-/// gradient of every parameter, and per-variable leaf derivatives.
+/// The downward pass of one chunk: adjoints of every block and
+/// per-variable leaf derivatives (the parameter gradient, when asked for,
+/// goes to the caller's buffer).
 pub(crate) struct Backward {
-    /// `dF/dparam` accumulated over the chunk (empty unless requested).
-    pub grad: Vec<f64>,
     /// Per variable `[value * len + i]` log of `dF/d lambda_{v,value}`
     /// (empty unless requested).
     pub leaf: Vec<Vec<f64>>,
 }
 
 /// Adds a scaled contribution `2^t_new * u_new` into `2^t * u`, aligning on
-/// the larger exponent with exact power-of-two factors.
+/// the larger exponent with exact power-of-two factors. Selects only, so
+/// the loops vectorise: where `t_new` is `-inf` (or NaN) the contribution
+/// is dropped (`u * 1 + u_new * 0`), where `t` is `-inf` it is taken
+/// (`u * 0 + u_new * 1`).
 #[inline(always)]
 fn accumulate(
     (t, u): (&mut [f64], &mut [f64]),
@@ -1021,39 +1136,66 @@ fn accumulate(
     let len = t.len();
     fa.clear();
     fb.clear();
-    fa.resize(len, 1.0);
+    fa.resize(len, 0.0);
     fb.resize(len, 0.0);
-    for i in 0..len {
-        let (a, b) = (t[i], t_new[i]);
-        if b == f64::NEG_INFINITY || b.is_nan() {
-            fa[i] = 1.0;
-            fb[i] = 0.0;
-        } else if a == f64::NEG_INFINITY {
-            fa[i] = 0.0;
-            fb[i] = 1.0;
-            t[i] = b;
-        } else if b > a {
-            fa[i] = pow2(a - b);
-            fb[i] = 1.0;
-            t[i] = b;
-        } else {
-            fa[i] = 1.0;
-            fb[i] = pow2(b - a);
-        }
+    for (((a, &b), x), y) in t
+        .iter_mut()
+        .zip(t_new)
+        .zip(fa.iter_mut())
+        .zip(fb.iter_mut())
+    {
+        let up = b > *a;
+        *x = if up { pow2(*a - b) } else { 1.0 };
+        *y = if up { 1.0 } else { pow2(b - *a) };
+        *a = if up { b } else { *a };
     }
-    // A first contribution (the usual case: most blocks have one parent)
-    // lands on zeros, where `u fa + n fb` is just `n fb`.
-    let first = fa.iter().all(|&x| x == 0.0);
     for k in 0..channels {
         let uk = &mut u[k * len..(k + 1) * len];
         let nk = &u_new[k * len..(k + 1) * len];
-        if first {
-            mul_into(uk, nk, fb);
-        } else {
-            for i in 0..len {
-                uk[i] = uk[i] * fa[i] + nk[i] * fb[i];
-            }
+        for (((o, &n), &x), &y) in uk.iter_mut().zip(nk).zip(fa.iter()).zip(fb.iter()) {
+            *o = *o * x + n * y;
         }
+    }
+}
+
+/// `2^t_new * u_new` into a block's adjoint slot `(t, u)`: added in with
+/// [`accumulate`] if the slot already holds a contribution (`*touched`),
+/// else written over whatever the slot held, exactly as [`accumulate`]
+/// would add it to a zero adjoint: `-inf` (and NaN) exponents become `-inf`
+/// with rows 0. The slots are never zero-filled.
+#[inline(always)]
+fn deposit(
+    (t, u): (&mut [f64], &mut [f64]),
+    touched: &mut bool,
+    (t_new, u_new): (&[f64], &[f64]),
+    channels: usize,
+    bufs: (&mut Vec<f64>, &mut Vec<f64>),
+) {
+    if *touched {
+        accumulate((t, u), (t_new, u_new), channels, bufs);
+        return;
+    }
+    *touched = true;
+    let len = t.len();
+    for (a, &b) in t.iter_mut().zip(t_new) {
+        *a = live_exponent(b);
+    }
+    for k in 0..channels {
+        let uk = &mut u[k * len..(k + 1) * len];
+        let nk = &u_new[k * len..(k + 1) * len];
+        for ((o, &n), &b) in uk.iter_mut().zip(nk).zip(t_new) {
+            *o = if b > f64::NEG_INFINITY { n } else { 0.0 };
+        }
+    }
+}
+
+/// `t` where it is above `-inf`, else (`-inf` or NaN) `-inf`.
+#[inline(always)]
+fn live_exponent(t: f64) -> f64 {
+    if t > f64::NEG_INFINITY {
+        t
+    } else {
+        f64::NEG_INFINITY
     }
 }
 
@@ -1191,30 +1333,32 @@ fn contract_backward(
     contract_backward(&w, &vals[..last], &dims[..last], len, head);
 }
 
-/// Work rows of [`fused_sum_product_backward`]. After a call, `da` at
-/// scales `ta` and `db` at scales `tbb` are the adjoints of the product's
-/// two children.
+/// A block's adjoint rows: its exponents `t` and its values `u`.
+type Slot<'a> = (&'a mut [f64], &'a mut [f64]);
+
+/// Work rows of [`fused_sum_product_backward`].
 #[derive(Default)]
 struct FusedScratch {
-    da: Vec<f64>,
-    db: Vec<f64>,
-    ta: Vec<f64>,
-    tbb: Vec<f64>,
     up: Vec<f64>,
     x: Vec<f64>,
     uq: Vec<f64>,
+    /// `u` and `uq` strip by strip (see [`fused_rows`]).
+    uz: Vec<f64>,
+    qz: Vec<f64>,
 }
 
 /// The downward pass of a sum `S = W (A (x) B)` over a product that was
 /// never stored, from the sum's adjoint `2^t u`:
 /// - the product's adjoint rows `p_ab = sum_k w[k, ab] u_k`, at scale `t`,
 ///   made one row at a time and dropped;
-/// - A's adjoint `2^(t + s_B) sum_b p_ab vB_b` and B's
-///   `2^(t + s_A) sum_a p_ab vA_a`, into `sc`;
+/// - A's adjoint `2^(t + s_B) sum_b p_ab vB_b` into `(ta, da)` and B's
+///   `2^(t + s_A) sum_a p_ab vA_a` into `(tb, db)` (written over, with
+///   `-inf` where an exponent is NaN, as [`deposit`] would);
 /// - with `grad`, `dF/dW[k, ab] += sum_i 2^(t + s_A + s_B) u_k vA_a vB_b`.
 ///
 /// Every sum is taken in the same order as the stored sum-then-product
 /// pass takes it, so the results are bit for bit the same.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn fused_sum_product_backward(
     w: &[f64],
@@ -1223,27 +1367,20 @@ fn fused_sum_product_backward(
     (vb, sb): (&[f64], &[f64]),
     len: usize,
     grad: Option<&mut [f64]>,
+    ((ta, da), (tb, db)): (Slot<'_>, Slot<'_>),
     sc: &mut FusedScratch,
 ) {
     let (na, nb, ch) = (va.len() / len, vb.len() / len, u.len() / len);
     let j_all = na * nb;
-    let FusedScratch {
-        da,
-        db,
-        ta,
-        tbb,
-        up,
-        x,
-        uq,
-    } = sc;
-    da.clear();
-    da.resize(na * len, 0.0);
-    db.clear();
-    db.resize(nb * len, 0.0);
-    ta.clear();
-    ta.extend(t.iter().zip(sb).map(|(&x, &y)| x + y));
-    tbb.clear();
-    tbb.extend(t.iter().zip(sa).map(|(&x, &y)| x + y));
+    let FusedScratch { up, x, uq, uz, qz } = sc;
+    da.fill(0.0);
+    db.fill(0.0);
+    for ((o, &x), &y) in ta.iter_mut().zip(t).zip(sb) {
+        *o = live_exponent(x + y);
+    }
+    for ((o, &x), &y) in tb.iter_mut().zip(t).zip(sa) {
+        *o = live_exponent(x + y);
+    }
     up.resize(len, 0.0);
     x.resize(len, 0.0);
     if grad.is_some() {
@@ -1251,29 +1388,53 @@ fn fused_sum_product_backward(
         for ((q, &ti), (&a, &b)) in x.iter_mut().zip(t).zip(sa.iter().zip(sb)) {
             *q = pow2((ti + a) + b);
         }
-        uq.clear();
+        // Every element is written, so the old contents may stay.
         uq.resize(ch * len, 0.0);
         for k in 0..ch {
             mul_into(&mut uq[k * len..(k + 1) * len], x, row(u, k, len));
+        }
+    }
+    if (1..=5).contains(&ch) {
+        // Strip-major copies: the `ch` rows' samples `i0..i0 + LANES` side
+        // by side, for every full strip.
+        #[inline(always)]
+        fn strip_major(z: &mut Vec<f64>, rows: &[f64], ch: usize, len: usize) {
+            z.resize(len / LANES * ch * LANES, 0.0);
+            for (c, zc) in z.chunks_exact_mut(ch * LANES).enumerate() {
+                for (k, zk) in zc.chunks_exact_mut(LANES).enumerate() {
+                    zk.copy_from_slice(&rows[k * len + c * LANES..][..LANES]);
+                }
+            }
+        }
+        strip_major(uz, u, ch, len);
+        if grad.is_some() {
+            strip_major(qz, uq, ch, len);
         }
     }
     let rows = FusedRows {
         w,
         u,
         uq: if grad.is_some() { uq } else { &[] },
+        uz,
+        qz: if grad.is_some() { qz } else { uz },
         va,
         vb,
         len,
     };
     // The common channel counts get a copy with the channel loops unrolled
     // and the accumulators in registers.
-    match ch {
-        1 => fused_rows::<1>(&rows, da, db, grad),
-        2 => fused_rows::<2>(&rows, da, db, grad),
-        3 => fused_rows::<3>(&rows, da, db, grad),
-        4 => fused_rows::<4>(&rows, da, db, grad),
-        5 => fused_rows::<5>(&rows, da, db, grad),
-        _ => {
+    match (ch, grad) {
+        (1, Some(g)) => fused_rows::<1, true>(&rows, da, db, g),
+        (2, Some(g)) => fused_rows::<2, true>(&rows, da, db, g),
+        (3, Some(g)) => fused_rows::<3, true>(&rows, da, db, g),
+        (4, Some(g)) => fused_rows::<4, true>(&rows, da, db, g),
+        (5, Some(g)) => fused_rows::<5, true>(&rows, da, db, g),
+        (1, None) => fused_rows::<1, false>(&rows, da, db, &mut []),
+        (2, None) => fused_rows::<2, false>(&rows, da, db, &mut []),
+        (3, None) => fused_rows::<3, false>(&rows, da, db, &mut []),
+        (4, None) => fused_rows::<4, false>(&rows, da, db, &mut []),
+        (5, None) => fused_rows::<5, false>(&rows, da, db, &mut []),
+        (_, grad) => {
             let mut grad = grad;
             for a in 0..na {
                 let ra = row(va, a, len);
@@ -1307,75 +1468,88 @@ struct FusedRows<'a> {
     u: &'a [f64],
     /// `u` times `2^(t + s_A + s_B)` (empty without a gradient).
     uq: &'a [f64],
+    /// The full strips of `u` and `uq`, strip-major: `[strip][k][lane]`
+    /// (`qz` is `uz` without a gradient).
+    uz: &'a [f64],
+    qz: &'a [f64],
     va: &'a [f64],
     vb: &'a [f64],
     len: usize,
 }
 
-/// Lanes of [`fused_rows`]; the same as [`dot`]'s, so the gradient sums
-/// come out in the same order.
+/// Lanes of [`fused_rows`] and [`dense_product_ch`]; the same as
+/// [`dot`]'s, so the gradient sums come out in the same order.
 const LANES: usize = 8;
 
-/// The loops of [`fused_sum_product_backward`] for `CH` channels, one pass
-/// over the samples per product row: in each strip of [`LANES`] samples
-/// the product's adjoint, both children's adjoints and the weight
-/// gradients' partial sums are formed in registers. Sums are taken in the
-/// order the row-at-a-time loops take them (the gradient's exactly as
-/// [`dot`] does), so the results are the same bits.
+/// The loops of [`fused_sum_product_backward`] for `CH` channels, with the
+/// gradient (`GRAD`, into `grad`) or without: one pass over the samples
+/// per product row, in strips of [`LANES`] samples in which the product's
+/// adjoint, both children's adjoints and the weight gradients' partial
+/// sums are formed in registers. Sums are taken in the order the
+/// row-at-a-time loops take them (the gradient's exactly as [`dot`] does),
+/// so the results are the same bits.
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // lanes and channels index several arrays at once
-fn fused_rows<const CH: usize>(
+fn fused_rows<const CH: usize, const GRAD: bool>(
     r: &FusedRows<'_>,
     da: &mut [f64],
     db: &mut [f64],
-    mut grad: Option<&mut [f64]>,
+    grad: &mut [f64],
 ) {
     let len = r.len;
     let (na, nb) = (r.va.len() / len, r.vb.len() / len);
     let j_all = na * nb;
     let full = len / LANES * LANES;
-    let want = grad.is_some();
-    for a in 0..na {
-        let ra = row(r.va, a, len);
-        for b in 0..nb {
-            let rb = row(r.vb, b, len);
+    for (a, (ra, da_a)) in
+        r.va.chunks_exact(len)
+            .zip(da.chunks_exact_mut(len))
+            .enumerate()
+    {
+        for (b, rb) in r.vb.chunks_exact(len).enumerate() {
+            let db_b = &mut db[b * len..(b + 1) * len];
             let j = a * nb + b;
-            let wj: [f64; CH] = std::array::from_fn(|k| r.w[k * j_all + j]);
+            let mut wj = [0.0f64; CH];
+            for k in 0..CH {
+                wj[k] = r.w[k * j_all + j];
+            }
             let mut gacc = [[0.0f64; LANES]; CH];
-            let (da_a, db_b) = (
-                &mut da[a * len..(a + 1) * len],
-                &mut db[b * len..(b + 1) * len],
-            );
-            for i0 in (0..full).step_by(LANES) {
-                let xa: &[f64; LANES] = ra[i0..i0 + LANES].try_into().unwrap();
-                let xb: &[f64; LANES] = rb[i0..i0 + LANES].try_into().unwrap();
+            let strips = ra
+                .chunks_exact(LANES)
+                .zip(rb.chunks_exact(LANES))
+                .zip(da_a.chunks_exact_mut(LANES))
+                .zip(db_b.chunks_exact_mut(LANES))
+                .zip(r.uz.chunks_exact(CH * LANES))
+                .zip(r.qz.chunks_exact(CH * LANES));
+            for (((((xa, xb), sa), sb), uc), qc) in strips {
+                // Every load of the strip before its two stores, so the
+                // compiler need not prove the rows apart to vectorise.
                 let mut up = [0.0f64; LANES];
-                for k in 0..CH {
-                    let uk = &r.u[k * len + i0..k * len + i0 + LANES];
+                for s in 0..LANES {
+                    up[s] = wj[0] * uc[s];
+                }
+                for k in 1..CH {
                     for s in 0..LANES {
-                        up[s] = if k == 0 {
-                            wj[0] * uk[s]
-                        } else {
-                            up[s] + wj[k] * uk[s]
-                        };
+                        up[s] += wj[k] * uc[k * LANES + s];
                     }
                 }
+                let (mut na_, mut nb_) = ([0.0f64; LANES], [0.0f64; LANES]);
                 for s in 0..LANES {
-                    da_a[i0 + s] += up[s] * xb[s];
-                    db_b[i0 + s] += up[s] * xa[s];
+                    na_[s] = sa[s] + up[s] * xb[s];
+                    nb_[s] = sb[s] + up[s] * xa[s];
                 }
-                if want {
+                if GRAD {
                     let mut x = [0.0f64; LANES];
                     for s in 0..LANES {
                         x[s] = xa[s] * xb[s];
                     }
-                    for (k, acc) in gacc.iter_mut().enumerate() {
-                        let q = &r.uq[k * len + i0..k * len + i0 + LANES];
+                    for k in 0..CH {
                         for s in 0..LANES {
-                            acc[s] += q[s] * x[s];
+                            gacc[k][s] += qc[k * LANES + s] * x[s];
                         }
                     }
                 }
+                sa.copy_from_slice(&na_);
+                sb.copy_from_slice(&nb_);
             }
             let mut tail = [0.0f64; CH];
             for i in full..len {
@@ -1385,19 +1559,16 @@ fn fused_rows<const CH: usize>(
                 }
                 da_a[i] += up * rb[i];
                 db_b[i] += up * ra[i];
-                if want {
+                if GRAD {
                     let x = ra[i] * rb[i];
                     for k in 0..CH {
                         tail[k] += r.uq[k * len + i] * x;
                     }
                 }
             }
-            if let Some(g) = grad.as_deref_mut() {
+            if GRAD {
                 for k in 0..CH {
-                    let acc = &gacc[k];
-                    g[k * j_all + j] += ((acc[0] + acc[4]) + (acc[1] + acc[5]))
-                        + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
-                        + tail[k];
+                    grad[k * j_all + j] += lane_sum(&gacc[k]) + tail[k];
                 }
             }
         }
@@ -1405,19 +1576,31 @@ fn fused_rows<const CH: usize>(
 }
 
 /// Runs the downward pass for seeds `seed(o, i)` = dF/d log R_o of sample `i`
-/// of the chunk (0 where the output does not enter `F`).
+/// of the chunk (0 where the output does not enter `F`). With `grad`
+/// (`net.params.len()` long), `dF/dparam` over the chunk is written to it.
 pub(crate) fn backward(
     net: &Network,
     ev: &Evidence,
     pass: &Pass<'_>,
     seed: &dyn Fn(usize, usize) -> f64,
-    want_grad: bool,
+    grad: Option<&mut [f64]>,
     want_leaf: bool,
 ) -> Backward {
     simd(
         #[inline(always)]
-        || backward_impl(net, ev, pass, seed, want_grad, want_leaf),
+        || backward_impl(net, ev, pass, seed, grad, want_leaf),
     )
+}
+
+/// The two disjoint rows `[a, a + na)` and `[b, b + nb)` of `buf`.
+fn two_mut(buf: &mut [f64], (a, na): (usize, usize), (b, nb): (usize, usize)) -> [&mut [f64]; 2] {
+    if a < b {
+        let (lo, hi) = buf.split_at_mut(b);
+        [&mut lo[a..a + na], &mut hi[..nb]]
+    } else {
+        let (lo, hi) = buf.split_at_mut(a);
+        [&mut hi[..na], &mut lo[b..b + nb]]
+    }
 }
 
 #[inline(always)]
@@ -1426,7 +1609,7 @@ fn backward_impl(
     ev: &Evidence,
     pass: &Pass<'_>,
     seed: &dyn Fn(usize, usize) -> f64,
-    want_grad: bool,
+    grad: Option<&mut [f64]>,
     want_leaf: bool,
 ) -> Backward {
     let len = pass.len;
@@ -1435,13 +1618,14 @@ fn backward_impl(
     let lay = pass.layout;
     let (voff, soff) = (&lay.voff, &lay.soff);
     // Adjoints `2^t u` of every stored block, placed like the activations.
-    let mut t = pool::take_filled(lay.rows * len, f64::NEG_INFINITY);
-    let mut u = pool::take_filled(lay.channels * len, 0.0);
-    let mut grad = if want_grad {
-        vec![0.0; net.params.len()]
-    } else {
-        Vec::new()
-    };
+    // A block's slot is written by its first contribution (see `deposit`)
+    // and read only once `touched`, so the buffers are not filled first.
+    let mut t = pool::take(lay.rows * len);
+    let mut u = pool::take(lay.channels * len);
+    let mut touched = vec![false; nb];
+    let want_grad = grad.is_some();
+    let grad = grad.unwrap_or_default();
+    grad.fill(0.0);
     let mut fa = Vec::new();
     let mut fb = Vec::new();
     let mut tn = vec![0.0f64; len];
@@ -1469,11 +1653,12 @@ fn backward_impl(
             }
         }
         let off = voff[bi] * len;
-        accumulate(
+        deposit(
             (
                 &mut t[soff[bi] * len..(soff[bi] + 1) * len],
                 &mut u[off..off + ch * len],
             ),
+            &mut touched[bi],
             (&tn, &un),
             ch,
             (&mut fa, &mut fb),
@@ -1492,9 +1677,11 @@ fn backward_impl(
     let mut partial = vec![0.0f64; len];
     let mut tb = vec![0.0f64; len];
     let mut fused_bufs = FusedScratch::default();
+    // Adjoints of fused products' children that already hold one.
+    let (mut da, mut db, mut ta, mut tbb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for bi in (0..nb).rev() {
-        if lay.fused[bi] {
-            // Its parent sum took care of it.
+        if lay.fused[bi] || !touched[bi] {
+            // Its parent sum took care of it, or nothing reaches it.
             continue;
         }
         let b = &net.blocks[bi];
@@ -1515,6 +1702,18 @@ fn backward_impl(
                 (
                     &mut t_lo[soff[$c] * len..(soff[$c] + 1) * len],
                     &mut u_lo[voff[$c] * len..(voff[$c] + $n) * len],
+                )
+            };
+        }
+        // Deposits `(t_new, u_new)` (of `n` channels) into stored child `c`.
+        macro_rules! deposit_child {
+            ($c:expr, $n:expr, $new:expr) => {
+                deposit(
+                    child_adjoint!($c, $n),
+                    &mut touched[$c],
+                    $new,
+                    $n,
+                    (&mut fa, &mut fb),
                 )
             };
         }
@@ -1646,6 +1845,29 @@ fn backward_impl(
                     } else {
                         None
                     };
+                    // A child's first contribution is computed straight into
+                    // its slot, a later one into `da`/`db` and added in.
+                    let (first_a, first_b) = (!touched[ca], !touched[cb]);
+                    let [ua, ubc] = two_mut(
+                        u_lo,
+                        (voff[ca] * len, na * len),
+                        (voff[cb] * len, nbc * len),
+                    );
+                    let [sa, sb] = two_mut(t_lo, (soff[ca] * len, len), (soff[cb] * len, len));
+                    let out_a = if first_a {
+                        (sa, ua)
+                    } else {
+                        ta.resize(len, 0.0);
+                        da.resize(na * len, 0.0);
+                        (&mut ta[..], &mut da[..])
+                    };
+                    let out_b = if first_b {
+                        (sb, ubc)
+                    } else {
+                        tbb.resize(len, 0.0);
+                        db.resize(nbc * len, 0.0);
+                        (&mut tbb[..], &mut db[..])
+                    };
                     fused_sum_product_backward(
                         w,
                         (ub, &tb),
@@ -1653,13 +1875,19 @@ fn backward_impl(
                         (val_of(cb, nbc), scale_of(cb)),
                         len,
                         g,
+                        (out_a, out_b),
                         &mut fused_bufs,
                     );
-                    let FusedScratch {
-                        da, db, ta, tbb, ..
-                    } = &fused_bufs;
-                    accumulate(child_adjoint!(ca, na), (ta, da), na, (&mut fa, &mut fb));
-                    accumulate(child_adjoint!(cb, nbc), (tbb, db), nbc, (&mut fa, &mut fb));
+                    if first_a {
+                        touched[ca] = true;
+                    } else {
+                        deposit_child!(ca, na, (&ta[..len], &da[..na * len]));
+                    }
+                    if first_b {
+                        touched[cb] = true;
+                    } else {
+                        deposit_child!(cb, nbc, (&tbb[..len], &db[..nbc * len]));
+                    }
                     continue;
                 }
                 let mut jo = 0usize;
@@ -1670,8 +1898,17 @@ fn backward_impl(
                     // derivatives.
                     let need_child =
                         want_leaf || !matches!(net.blocks[ci].kind, BlockKind::Indicator(_));
-                    // Adjoint of the child: W^T u.
-                    if need_child {
+                    // Adjoint of the child: W^T u, straight into its slot
+                    // if it is the first.
+                    let direct = need_child && !touched[ci];
+                    if direct {
+                        let (tc, uc) = child_adjoint!(ci, cn);
+                        dense_transposed(w, j_all, jo, ub, ch, len, uc);
+                        for (o, &x) in tc.iter_mut().zip(&tb) {
+                            *o = live_exponent(x);
+                        }
+                        touched[ci] = true;
+                    } else if need_child {
                         un.clear();
                         un.resize(cn * len, 0.0);
                         dense_transposed(w, j_all, jo, ub, ch, len, &mut un);
@@ -1693,8 +1930,8 @@ fn backward_impl(
                             }
                         }
                     }
-                    if need_child {
-                        accumulate(child_adjoint!(ci, cn), (&tb, &un), cn, (&mut fa, &mut fb));
+                    if need_child && !direct {
+                        deposit_child!(ci, cn, (&tb, &un));
                     }
                     jo += cn;
                 }
@@ -1737,12 +1974,7 @@ fn backward_impl(
                             }
                         }
                     }
-                    accumulate(
-                        child_adjoint!(ci, cn),
-                        (&tn, &un[at * len..(at + cn) * len]),
-                        cn,
-                        (&mut fa, &mut fb),
-                    );
+                    deposit_child!(ci, cn, (&tn, &un[at * len..(at + cn) * len]));
                     at += cn;
                 }
             }
@@ -1762,7 +1994,7 @@ fn backward_impl(
                             }
                         }
                     }
-                    accumulate(child_adjoint!(ci, ch), (&tn, &un), ch, (&mut fa, &mut fb));
+                    deposit_child!(ci, ch, (&tn, &un));
                 }
             }
         }
@@ -1788,7 +2020,7 @@ fn backward_impl(
             leaf.push(out);
         }
     }
-    Backward { grad, leaf }
+    Backward { leaf }
 }
 
 /// MPE back-tracking for output `o` over a max-mode pass: fills `assign`
@@ -1909,4 +2141,29 @@ fn argmax(row: &[f64]) -> usize {
         }
     }
     best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The branch-free [`pow2`] against its definition, over every integer
+    /// exponent around the normal range and the non-finite inputs.
+    #[test]
+    fn pow2_is_exact() {
+        for k in -1100..=1100 {
+            let want = if k < -1022 {
+                0.0
+            } else if k > 1023 {
+                f64::INFINITY
+            } else {
+                2f64.powi(k)
+            };
+            assert_eq!(pow2(k as f64).to_bits(), want.to_bits(), "2^{k}");
+        }
+        assert_eq!(pow2(f64::NEG_INFINITY).to_bits(), 0.0f64.to_bits());
+        assert_eq!(pow2(f64::NAN).to_bits(), 0.0f64.to_bits());
+        assert_eq!(pow2(f64::INFINITY), f64::INFINITY);
+        assert_eq!(pow2(-0.0), 1.0);
+    }
 }

@@ -186,7 +186,7 @@ impl Network {
                         v.push(pass.log_value(out.block.index(), out.channel as usize, i));
                     }
                 }
-                let bw = eval::backward(self, ev, &pass, &|oo, i| seed(oo, start + i), false, true);
+                let bw = eval::backward(self, ev, &pass, &|oo, i| seed(oo, start + i), None, true);
                 (start, n, v, bw.leaf)
             })
             .collect();

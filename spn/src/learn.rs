@@ -16,6 +16,7 @@ use crate::eval::{self, Mode};
 use crate::evidence::{Evidence, MISSING};
 use crate::infer::DEFAULT_CHUNK;
 use crate::network::Network;
+use crate::pool;
 
 /// What the learner maximises.
 #[derive(Clone, Debug, PartialEq)]
@@ -89,9 +90,18 @@ fn gradient_fused(
         })
         .collect();
     let layout = eval::LiveLayout::stored(net, fuse);
-    let parts: Vec<(f64, Vec<f64>)> = chunk_list
+    // Each chunk's gradient goes to its own row of one buffer kept by this
+    // thread's pool (a fresh one per call would fault in every page), and
+    // the rows are added in chunk order, so the result does not depend on
+    // which thread ran which chunk.
+    let np = net.params.len();
+    let stride = np.max(1);
+    let mut rows = pool::take(chunk_list.len() * stride);
+    let fs: Vec<f64> = chunk_list
         .into_par_iter()
-        .map(|(start, n)| {
+        .zip(rows.par_chunks_mut(stride))
+        .map(|((start, n), g)| {
+            let g = &mut g[..np];
             let pass = eval::forward(net, ev, &layout, start, n, Mode::Sum);
             let lv = |o: usize, i: usize| {
                 let out = net.outputs[o];
@@ -101,15 +111,15 @@ fn gradient_fused(
                 Objective::Generative { output } => {
                     let f: f64 = (0..n).map(|i| lv(*output, i)).sum();
                     let o = *output;
-                    let bw = eval::backward(
+                    eval::backward(
                         net,
                         ev,
                         &pass,
                         &|oo, _| if oo == o { 1.0 } else { 0.0 },
-                        true,
+                        Some(g),
                         false,
                     );
-                    (f, bw.grad)
+                    f
                 }
                 Objective::Discriminative { classes, labels } => {
                     // seeds[i][c] = [c == y] - P(c | x)
@@ -135,21 +145,25 @@ fn gradient_fused(
                         }
                     }
                     let no = net.outputs.len();
-                    let bw =
-                        eval::backward(net, ev, &pass, &|oo, i| seeds[i * no + oo], true, false);
-                    (f, bw.grad)
+                    eval::backward(net, ev, &pass, &|oo, i| seeds[i * no + oo], Some(g), false);
+                    f
                 }
             }
         })
         .collect();
-    let mut total = 0.0;
-    let mut grad = vec![0.0; net.params.len()];
-    for (f, g) in parts {
-        total += f;
-        for (a, b) in grad.iter_mut().zip(&g) {
-            *a += b;
+    let total = fs.iter().fold(0.0, |a, &f| a + f);
+    // grad = ((0 + g_0) + g_1) + ..., in slices on the pool.
+    const SLICE: usize = 1 << 14;
+    let mut grad = vec![0.0; np];
+    grad.par_chunks_mut(SLICE).enumerate().for_each(|(s, out)| {
+        for c in 0..fs.len() {
+            let g = &rows[c * stride + s * SLICE..][..out.len()];
+            for (a, &b) in out.iter_mut().zip(g) {
+                *a += b;
+            }
         }
-    }
+    });
+    pool::give(rows);
     Ok((total, grad))
 }
 

@@ -36,13 +36,6 @@ pub(crate) fn take(len: usize) -> Vec<f64> {
     v
 }
 
-/// A buffer of `len` elements all equal to `x`.
-pub(crate) fn take_filled(len: usize, x: f64) -> Vec<f64> {
-    let mut v = take(len);
-    v.fill(x);
-    v
-}
-
 /// Returns a buffer to this thread's free list.
 pub(crate) fn give(v: Vec<f64>) {
     if v.capacity() == 0 {
