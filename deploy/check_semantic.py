@@ -81,9 +81,9 @@ def check_node(key, msg, kind, problems):
 
 
 def check_novelty(key, msg, problems):
-    if not exact_keys(msg, ["stamp", "log_likelihood", "places", "per_place", "threshold", "novel"], problems, key):
+    if not exact_keys(msg, ["stamp", "log_likelihood", "places", "per_place", "structure_per_place", "threshold", "novel"], problems, key):
         return
-    for f in ("stamp", "log_likelihood", "per_place"):
+    for f in ("stamp", "log_likelihood", "per_place", "structure_per_place"):
         if not number(msg[f]):
             problems.append(f"{key}: {f} = {msg[f]!r} is not a finite number")
     if not integer(msg["places"]):

@@ -102,6 +102,7 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
     let _ = std::fs::remove_dir_all(&dir);
     let mut pipeline = Pipeline::start(PipelineConfig {
         graph_log: Some(dir.join("graph.log")),
+        calibration: Default::default(),
         ..test_pipeline(
             models.place.clone(),
             models.topo.clone(),

@@ -212,5 +212,6 @@ pub fn test_pipeline(
         decompositions,
         separate_sessions: true,
         graph_log: None,
+        calibration: Default::default(),
     }
 }

@@ -174,7 +174,7 @@ async fn published_posteriors_equal_the_offline_model() {
     let (map, rooms) = (data.floor_map(4).unwrap(), data.rooms(4).unwrap());
     let online = score_online(&run.graph, &run.collected, ClassSetup::Six, &rooms);
     let g = offline_graph(&run.graph, &models.place, &map, &rooms).unwrap();
-    let offline = score_offline(&g, &models.topo, DECOMPOSITIONS, 0).unwrap();
+    let offline = score_offline(&g, &models.topo, DECOMPOSITIONS, 0, Default::default()).unwrap();
     eprintln!("online {online:?}\noffline {offline:?}");
     assert!(online.scored_places > 34, "{online:?}");
     for (what, on, off) in [

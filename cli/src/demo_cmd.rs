@@ -16,7 +16,9 @@ use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
-use toponet_embedded::score::{Scores, offline_graph, score_offline, score_online, truth_at};
+use toponet_embedded::score::{
+    Calibration, Scores, offline_graph, score_offline, score_online, truth_at,
+};
 use toponet_embedded::{
     Collected, Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile,
     settle, wait_for_services,
@@ -140,13 +142,15 @@ pub(crate) struct Prepared {
     pub(crate) cfg: TopoNetConfig,
 }
 
-pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
-    if a.toponet.place_value_scale != 1.0 {
-        bail!(
-            "--place-value-scale is an offline calibration; the place-worker publishes \
-             the model's likelihoods as trained, so the demo runs with 1"
-        );
+/// The aggregator's test-time knobs from the command line.
+pub(crate) fn calibration(t: &crate::eval_cmd::TopoNetArgs) -> Calibration {
+    Calibration {
+        place_value_scale: t.place_value_scale,
+        decomposition_temperature: t.decomposition_temperature,
     }
+}
+
+pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let data: Dataset = a.data.open()?;
     let Protocol {
@@ -254,7 +258,8 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     // The offline reference: the same models on the sequence's COLD map.
     let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
     let g = semantic_graph(seq, sp, &place.model, setup)?;
-    let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed)?;
+    let knobs = calibration(&a.models.toponet);
+    let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed, knobs)?;
 
     let map = data.floor_map(seq.floor)?;
     let rooms = data.rooms(seq.floor)?;
@@ -308,6 +313,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                     decompositions: cfg.decompositions,
                     separate_sessions: a.separate_sessions,
                     graph_log: None,
+                    calibration: knobs,
                 })
                 .await
                 .with_context(|| {
@@ -447,6 +453,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         &toponet.model,
         cfg.decompositions,
         seed,
+        knobs,
     )?;
 
     println!();
@@ -475,8 +482,9 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     }
     if let Some(n) = &collected.novelty {
         println!(
-            "novelty: log P(map) = {:.1} over {} places ({:.2} per place)",
-            n.log_likelihood, n.places, n.per_place
+            "novelty: log P(map) = {:.1} over {} places ({:.2} per place; {:+.3} per place \
+             against independent places, the novelty score)",
+            n.log_likelihood, n.places, n.per_place, n.structure_per_place
         );
     }
     println!(
@@ -530,6 +538,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                     "log_likelihood": n.log_likelihood,
                     "places": n.places,
                     "per_place": n.per_place,
+                    "structure_per_place": n.structure_per_place,
                 })),
                 "scans_published": trajectory.samples.len(),
                 "seconds": t0.elapsed().as_secs_f64(),

@@ -141,6 +141,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
             decompositions: cfg.decompositions,
             separate_sessions: false,
             graph_log: None,
+            calibration: Default::default(),
         })
         .await
         .with_context(|| format!("starting the services on {}", a.listen))?;

@@ -188,8 +188,8 @@ fn main() {
         "novelty",
         Some("novelty.json"),
         &[
-            Novelty::new(1.0, 0.0, 0, None),
-            Novelty::new(2.0, -120.0, 3, Some(-10.0)),
+            Novelty::new(1.0, 0.0, 0.0, 0, None),
+            Novelty::new(2.0, -120.0, -100.0, 3, Some(-10.0)),
         ],
     );
     public(

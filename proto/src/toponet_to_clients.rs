@@ -131,27 +131,41 @@ pub struct Novelty {
     pub places: u64,
     /// `log_likelihood / places` (0 with no places).
     pub per_place: f64,
-    /// The configured threshold on `per_place`, if any.
+    /// `(log P(x_explored) - log P_ref(x_explored)) / places` (0 with no
+    /// places): the log-likelihood ratio per place of the TopoNet against a
+    /// reference that takes every place alone with a uniform class prior. It
+    /// leaves out how sharp each place's own evidence is, which dominates
+    /// `per_place` from map to map, and keeps what the semantic layout adds:
+    /// the novelty score (absent in messages from before it existed: 0).
+    #[serde(default)]
+    pub structure_per_place: f64,
+    /// The configured threshold on `structure_per_place`, if any.
     pub threshold: Option<f64>,
-    /// `per_place < threshold`, if a threshold is set.
+    /// `structure_per_place < threshold`, if a threshold is set.
     pub novel: Option<bool>,
 }
 
 impl Novelty {
-    /// A novelty message.
-    pub fn new(stamp: f64, log_likelihood: f64, places: u64, threshold: Option<f64>) -> Self {
-        let per_place = if places == 0 {
-            0.0
-        } else {
-            log_likelihood / places as f64
-        };
+    /// A novelty message from the map's `log_likelihood`, the reference
+    /// model's `log_reference` over the same `places`, and the threshold.
+    pub fn new(
+        stamp: f64,
+        log_likelihood: f64,
+        log_reference: f64,
+        places: u64,
+        threshold: Option<f64>,
+    ) -> Self {
+        let per = |x: f64| if places == 0 { 0.0 } else { x / places as f64 };
+        let per_place = per(log_likelihood);
+        let structure_per_place = per(log_likelihood - log_reference);
         Novelty {
             stamp,
             log_likelihood,
             places,
             per_place,
+            structure_per_place,
             threshold,
-            novel: threshold.map(|t| per_place < t),
+            novel: threshold.map(|t| structure_per_place < t),
         }
     }
 }

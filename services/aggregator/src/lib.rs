@@ -57,8 +57,14 @@ pub struct Config {
     pub batch_timeout_ms: u64,
     /// Most parts per shard sent to one worker.
     pub max_parts_per_shard: usize,
-    /// Novelty threshold on the per-place log-likelihood, if any.
+    /// Novelty threshold on the per-place log-likelihood ratio
+    /// (`structure_per_place` of the novelty message), if any.
     pub novelty_threshold: Option<f64>,
+    /// Multiplies every place's likelihoods before inference (the place-value
+    /// scale `toponet eval` calibrates on held-out floors; 1 = as trained).
+    pub place_value_scale: f64,
+    /// Mixes the marginals over decompositions by `P(x | d)^T` (1 = exact).
+    pub decomposition_temperature: f64,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -76,6 +82,8 @@ impl Default for Config {
             batch_timeout_ms: 10_000,
             max_parts_per_shard: 4096,
             novelty_threshold: None,
+            place_value_scale: 1.0,
+            decomposition_temperature: 1.0,
             health_interval_ms: 1000,
         }
     }
@@ -115,7 +123,9 @@ pub async fn run(
     })?;
     let setup = ClassSetup::from_count(model.num_classes())
         .map_err(|e| RuntimeError::Config(e.to_string()))?;
-    let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed);
+    let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed)
+        .with_calibration(config.place_value_scale, config.decomposition_temperature)
+        .map_err(RuntimeError::Config)?;
     drop(model);
     let (health, health_task) =
         toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;

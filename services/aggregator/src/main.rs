@@ -17,6 +17,12 @@ struct Args {
     /// Number of decompositions.
     #[arg(long)]
     decompositions: Option<usize>,
+    /// Place-value scale (what `toponet eval` calibrated; 1 = as trained).
+    #[arg(long)]
+    place_value_scale: Option<f64>,
+    /// Decomposition temperature of the marginals (1 = exact posterior).
+    #[arg(long)]
+    decomposition_temperature: Option<f64>,
 }
 
 #[tokio::main]
@@ -30,6 +36,12 @@ async fn main() -> anyhow::Result<()> {
             }
             if let Some(n) = args.decompositions {
                 config.decompositions = n;
+            }
+            if let Some(s) = args.place_value_scale {
+                config.place_value_scale = s;
+            }
+            if let Some(t) = args.decomposition_temperature {
+                config.decomposition_temperature = t;
             }
         },
         run,

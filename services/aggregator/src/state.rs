@@ -97,6 +97,11 @@ pub struct MapState {
     seq: u64,
     stamp: f64,
     stats: CacheStats,
+    /// Place-value scale applied to incoming likelihoods (see
+    /// [`MapState::with_calibration`]).
+    scale: f64,
+    /// Decomposition temperature of the marginals.
+    temperature: f64,
 }
 
 impl MapState {
@@ -119,7 +124,30 @@ impl MapState {
             seq: 0,
             stamp: 0.0,
             stats: CacheStats::default(),
+            scale: 1.0,
+            temperature: 1.0,
         }
+    }
+
+    /// The same state with the test-time knobs `toponet eval` calibrates:
+    /// every place's likelihoods are multiplied by `scale` before the model
+    /// sees them (published `local` distributions stay as the place model
+    /// gave them), and marginals mix the decompositions at `temperature`
+    /// (1 and 1: the model exactly as trained).
+    pub fn with_calibration(mut self, scale: f64, temperature: f64) -> Result<Self, String> {
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(format!(
+                "place-value scale {scale} is not a finite number > 0"
+            ));
+        }
+        if !(temperature.is_finite() && temperature >= 0.0) {
+            return Err(format!(
+                "decomposition temperature {temperature} is not a finite number >= 0"
+            ));
+        }
+        self.scale = scale;
+        self.temperature = temperature;
+        Ok(self)
     }
 
     /// Last graph delta applied.
@@ -180,7 +208,10 @@ impl MapState {
         );
         let cache = std::mem::take(&mut self.cache);
         let stats = self.stats;
+        let (scale, temperature) = (self.scale, self.temperature);
         *self = fresh;
+        self.scale = scale;
+        self.temperature = temperature;
         self.cache = cache;
         self.stats = stats;
         self.pending = known;
@@ -301,8 +332,9 @@ impl MapState {
             self.pending.insert(id, (lv, stamp));
             return Ok(false);
         };
+        let scaled = lv.iter().map(|v| v * self.scale).collect();
         self.graph
-            .set_log_values(i, Some(lv.clone()))
+            .set_log_values(i, Some(scaled))
             .map_err(|e| e.to_string())?;
         let n = &mut self.nodes[i];
         n.likelihoods = Some(lv);
@@ -429,8 +461,12 @@ impl MapState {
         let used: HashSet<&PartKey> = plan.keys.iter().flatten().collect();
         self.cache.retain(|k, _| used.contains(k));
         let pairs: Vec<(&PartJob, &PartResults)> = plan.jobs.iter().zip(&full).collect();
-        plan.inst
-            .aggregate(self.setup.num_classes(), &pairs, InferenceRequest::ALL)
+        plan.inst.aggregate_tempered(
+            self.setup.num_classes(),
+            &pairs,
+            InferenceRequest::ALL,
+            self.temperature,
+        )
     }
 
     /// The public semantics of every node under `inference`.
@@ -461,7 +497,8 @@ impl MapState {
             .collect()
     }
 
-    /// Novelty: `log P(x_explored)` of the map.
+    /// Novelty: `log P(x_explored)` of the map, and its ratio per place to
+    /// independent places (`toponet_model::novelty`).
     pub fn novelty(&self, inference: &MapInference, threshold: Option<f64>) -> Novelty {
         let places = self
             .nodes
@@ -471,6 +508,7 @@ impl MapState {
         Novelty::new(
             self.stamp_of_newest(),
             inference.log_likelihood,
+            self.graph.log_reference_likelihood(),
             places as u64,
             threshold,
         )
@@ -518,6 +556,7 @@ pub fn softmax(lv: &[f64]) -> Vec<f64> {
 mod tests {
     use super::*;
     use rand::Rng;
+    use toponet_model::graph::Adjacency;
     use toponet_model::template_spn::{TemplateTrainConfig, evaluate_parts};
     use toponet_model::topo::{TopoNet, TopoNetConfig};
     use toponet_spn::learn::EmConfig;
@@ -655,6 +694,103 @@ mod tests {
             containing.len()
         );
         assert!(asked > 0);
+    }
+
+    #[test]
+    fn a_calibrated_state_answers_like_the_offline_calibrated_model() {
+        let setup = ClassSetup::Six;
+        // Classes in runs along a path: parts learn that neighbours agree,
+        // so decompositions differ in likelihood and the temperature matters.
+        let mut train = SemanticGraph::new(6);
+        for i in 0..60 {
+            let class = (i / 5 % 6) as u32;
+            let lv = (0..6)
+                .map(|k| if k == class { -1.0 } else { -2.0 })
+                .collect();
+            train
+                .add_node(i as i64, GraphKind::Place, Some(class), Some(lv))
+                .unwrap();
+            if i > 0 {
+                train.add_edge(i - 1, i).unwrap();
+            }
+        }
+        let cfg = TopoNetConfig {
+            train_decompositions: 4,
+            ..TopoNetConfig::default()
+        };
+        let model = TopoNet::train(&[train], &cfg).unwrap();
+        let (scale, temp) = (0.5, 0.0);
+        let mut state = MapState::new(setup, model.templates(), 8, 11)
+            .with_calibration(scale, temp)
+            .unwrap();
+        // One delta with a path of 12 places, so the decompositions differ.
+        let nodes: Vec<NodeRecord> = (1..=12u64)
+            .map(|id| {
+                NodeRecord::new(
+                    id,
+                    NodeKind::Place,
+                    id as f64,
+                    0.0,
+                    1.0,
+                    Some(vec![2; 1176]),
+                )
+            })
+            .collect();
+        let edges: Vec<(u64, u64)> = (1..12u64).map(|id| (id, id + 1)).collect();
+        state
+            .apply_delta(&GraphDelta::new(1, 1.0, nodes, Vec::new(), edges))
+            .unwrap();
+        let mut raw = SemanticGraph::new(6);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for id in 1..=12u64 {
+            let lv: Vec<f64> = (0..6).map(|_| rng.random_range(-9.0..-0.5)).collect();
+            state.set_likelihoods(id, lv.clone(), 1.0).unwrap();
+            raw.add_node(id as i64, GraphKind::Place, None, Some(lv))
+                .unwrap();
+        }
+        // The published local distributions stay the place model's own.
+        let lv0 = state.nodes()[0].likelihoods.clone().unwrap();
+        assert_eq!(Some(lv0.as_slice()), raw.node(0).log_values.as_deref());
+        let plan = state.plan().unwrap().unwrap();
+        let results = evaluate_locally(&model, &plan);
+        let online = state.complete(plan, &results).unwrap();
+        // The model sees the scaled values and mixes at the temperature.
+        let scaled = raw.scaled(scale).unwrap();
+        for i in 0..scaled.len() {
+            assert_eq!(state.graph().log_values(i), scaled.log_values(i));
+        }
+        let inst = Instantiation::new(state.decompositions()).unwrap();
+        let offline = model
+            .infer_tempered(state.graph(), &inst, InferenceRequest::ALL, temp)
+            .unwrap();
+        for (a, b) in online.marginals.iter().zip(&offline.marginals) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        let exact = model
+            .infer(state.graph(), &inst, InferenceRequest::ALL)
+            .unwrap();
+        let moved = online
+            .marginals
+            .iter()
+            .zip(&exact.marginals)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(moved > 1e-6, "the temperature changes the marginals");
+        // Novelty: the ratio to independent places of the scaled evidence.
+        let n = state.novelty(&online, Some(0.0));
+        let want = (online.log_likelihood - scaled.log_reference_likelihood()) / 12.0;
+        assert!((n.structure_per_place - want).abs() < 1e-9);
+        assert_eq!(n.novel, Some(want < 0.0));
+        assert!(
+            MapState::new(setup, model.templates(), 8, 11)
+                .with_calibration(0.0, 1.0)
+                .is_err()
+        );
+        assert!(
+            MapState::new(setup, model.templates(), 8, 11)
+                .with_calibration(1.0, f64::NAN)
+                .is_err()
+        );
     }
 
     #[test]

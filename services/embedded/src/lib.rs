@@ -53,6 +53,8 @@ pub struct PipelineConfig {
     pub separate_sessions: bool,
     /// The topo-mapper's graph log (none: in memory only).
     pub graph_log: Option<PathBuf>,
+    /// The aggregator's place-value scale and decomposition temperature.
+    pub calibration: score::Calibration,
 }
 
 struct Service {
@@ -183,6 +185,8 @@ impl Pipeline {
                     robot: r,
                     model: self.config.topo_model.clone(),
                     decompositions: self.config.decompositions,
+                    place_value_scale: self.config.calibration.place_value_scale,
+                    decomposition_temperature: self.config.calibration.decomposition_temperature,
                     ..Default::default()
                 };
                 self.spawn(name, s.clone(), |stop| {

@@ -150,6 +150,26 @@ pub fn offline_graph(
     Ok(g)
 }
 
+/// The test-time knobs `toponet eval` calibrates, as the aggregator applies
+/// them (`toponet_aggregator::Config`); the default (1, 1) is the model
+/// exactly as trained.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Calibration {
+    /// Multiplies every place's likelihoods before inference.
+    pub place_value_scale: f64,
+    /// Mixes the marginals over decompositions by `P(x | d)^T`.
+    pub decomposition_temperature: f64,
+}
+
+impl Default for Calibration {
+    fn default() -> Self {
+        Calibration {
+            place_value_scale: 1.0,
+            decomposition_temperature: 1.0,
+        }
+    }
+}
+
 /// Scores the offline model on a semantic graph whose classes are the
 /// ground truth: local argmax, and TopoNet marginals over `decompositions`
 /// decompositions drawn from `seed`.
@@ -158,9 +178,18 @@ pub fn score_offline(
     topo: &TopoNet,
     decompositions: usize,
     seed: u64,
+    calibration: Calibration,
 ) -> anyhow::Result<Scores> {
-    let inst = topo.instantiate(g, decompositions, seed)?;
-    let pred = topo.infer(g, &inst, InferenceRequest::MARGINALS)?.argmax();
+    let scaled = g.scaled(calibration.place_value_scale)?;
+    let inst = topo.instantiate(&scaled, decompositions, seed)?;
+    let pred = topo
+        .infer_tempered(
+            &scaled,
+            &inst,
+            InferenceRequest::MARGINALS,
+            calibration.decomposition_temperature,
+        )?
+        .argmax();
     let (mut local, mut places, mut holders) =
         (Tally::default(), Tally::default(), Tally::default());
     let mut s = Scores::default();
