@@ -96,7 +96,9 @@ for t in $TOPONET_TEMPLATES; do
     done
 done
 start aggregator "$bin/toponet-aggregator" --model "$TOPONET_MODEL" \
-    --decompositions "$TOPONET_DECOMPOSITIONS"
+    --decompositions "$TOPONET_DECOMPOSITIONS" \
+    --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
+    --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}"
 
 sleep 1
 for i in "${!pids[@]}"; do

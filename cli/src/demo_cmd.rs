@@ -29,12 +29,13 @@ use toponet_mapping::{
 };
 use toponet_model::PlaceModel;
 use toponet_model::graph::SemanticGraph;
+use toponet_model::mrf::BpConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_proto::Name;
 use toponet_proto::{GraphSnapshot, NodeKind};
 use toponet_runtime::{SessionConfig, open_session};
 
-use crate::eval_cmd::{TopoNetArgs, cached_toponet, semantic_graph};
+use crate::eval_cmd::{self, CalibrationArgs, TopoNetArgs, cached_toponet, semantic_graph};
 use crate::place_cmd::{
     CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set, write_json,
 };
@@ -58,6 +59,15 @@ pub struct DemoModelArgs {
     /// Train on these floors, replay a sequence of the last one (TRAIN-TEST).
     #[arg(long, default_value = "456-7")]
     pub split: String,
+    /// Calibrate the aggregator's place-value scale and decomposition
+    /// temperature on a held-out training floor, as `toponet eval` does.
+    /// Off by default: the knobs are chosen on the COLD topological maps with
+    /// floor-map grids, and on the online graph the topo-mapper builds from
+    /// laser scans they lowered the demo's TopoNet place accuracy from 91.4%
+    /// to 82.8% (floor7_cloudy_a1); without it the model runs exactly as
+    /// trained, or with --place-value-scale and --decomposition-temperature.
+    #[arg(long)]
+    pub calibrate: bool,
 }
 
 /// `toponet models`: train or load the demo's models and print their files.
@@ -140,14 +150,9 @@ pub(crate) struct Prepared {
     pub(crate) place: Cached<PlaceModel>,
     pub(crate) toponet: Cached<TopoNet>,
     pub(crate) cfg: TopoNetConfig,
-}
-
-/// The aggregator's test-time knobs from the command line.
-pub(crate) fn calibration(t: &crate::eval_cmd::TopoNetArgs) -> Calibration {
-    Calibration {
-        place_value_scale: t.place_value_scale,
-        decomposition_temperature: t.decomposition_temperature,
-    }
+    /// The aggregator's test-time knobs, calibrated on the training floors
+    /// as `toponet eval` does (or as given with --calibration-folds 0).
+    pub(crate) knobs: Calibration,
 }
 
 pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
@@ -188,6 +193,36 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);
+    drop(train_graphs);
+    let cal = if !a.calibrate {
+        eval_cmd::Calibration::fixed(&a.toponet)
+    } else {
+        let grids = CalibrationArgs::with_folds(1);
+        let t = Instant::now();
+        let inputs = eval_cmd::CalibrationInputs {
+            model: &a.model,
+            cache: &a.cache,
+            calibration: &grids,
+            seed: a.toponet.seed,
+        };
+        let bp = BpConfig {
+            seed: a.toponet.seed,
+            ..BpConfig::default()
+        };
+        let cal = eval_cmd::calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?;
+        eprintln!(
+            "calibrated on held-out training floors in {:.1} s: place-value scale {}, \
+             decomposition temperature {}",
+            t.elapsed().as_secs_f64(),
+            cal.toponet_scale,
+            cal.temperature
+        );
+        cal
+    };
+    let knobs = Calibration {
+        place_value_scale: cal.toponet_scale,
+        decomposition_temperature: cal.temperature,
+    };
     Ok(Prepared {
         data,
         setup,
@@ -196,6 +231,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         place,
         toponet,
         cfg,
+        knobs,
     })
 }
 
@@ -211,6 +247,11 @@ pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
     println!("TOPONET_MODEL={}", shell_quote(&p.toponet.path));
     println!("TOPONET_TEMPLATES='{}'", templates.join(" "));
     println!("TOPONET_DECOMPOSITIONS={}", p.cfg.decompositions);
+    println!("TOPONET_PLACE_VALUE_SCALE={}", p.knobs.place_value_scale);
+    println!(
+        "TOPONET_DECOMPOSITION_TEMPERATURE={}",
+        p.knobs.decomposition_temperature
+    );
     Ok(())
 }
 
@@ -230,6 +271,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         place,
         toponet,
         cfg,
+        knobs,
     } = prepare(&a.models)?;
     let nc = setup.num_classes();
     let seq_name = match &a.sequence {
@@ -258,7 +300,6 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     // The offline reference: the same models on the sequence's COLD map.
     let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
     let g = semantic_graph(seq, sp, &place.model, setup)?;
-    let knobs = calibration(&a.models.toponet);
     let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed, knobs)?;
 
     let map = data.floor_map(seq.floor)?;

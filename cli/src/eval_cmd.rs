@@ -162,11 +162,26 @@ pub struct CalibrationArgs {
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own).
-    #[arg(long, value_delimiter = ',', default_values_t = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID)]
     pub scale_grid: Vec<f64>,
     /// Decomposition temperatures tried by the calibration (TopoNet only).
-    #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.1, 0.3, 1.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID)]
     pub temperature_grid: Vec<f64>,
+}
+
+/// The calibration's default grids.
+pub const SCALE_GRID: [f64; 8] = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0];
+pub const TEMPERATURE_GRID: [f64; 4] = [0.0, 0.1, 0.3, 1.0];
+
+impl CalibrationArgs {
+    /// `folds` inner folds over the default grids.
+    pub fn with_folds(folds: usize) -> Self {
+        CalibrationArgs {
+            calibration_folds: folds,
+            scale_grid: SCALE_GRID.to_vec(),
+            temperature_grid: TEMPERATURE_GRID.to_vec(),
+        }
+    }
 }
 
 /// Stable 64-bit hash of a name (FNV-1a), for per-sequence seeds.
@@ -335,10 +350,10 @@ type SplitResult = (String, Vec<u8>, u8, Calibration, Vec<SeqResult>);
 
 /// The test-time knobs of one split.
 #[derive(Clone, Copy, Debug)]
-struct Calibration {
-    toponet_scale: f64,
-    temperature: f64,
-    mrf_scale: f64,
+pub(crate) struct Calibration {
+    pub toponet_scale: f64,
+    pub temperature: f64,
+    pub mrf_scale: f64,
     /// Held-out objective reached (mean of place and placeholder accuracy),
     /// `NaN` when not calibrated.
     toponet_objective: f64,
@@ -346,7 +361,7 @@ struct Calibration {
 }
 
 impl Calibration {
-    fn fixed(t: &TopoNetArgs) -> Self {
+    pub fn fixed(t: &TopoNetArgs) -> Self {
         Calibration {
             toponet_scale: t.place_value_scale,
             temperature: t.decomposition_temperature,
@@ -376,22 +391,31 @@ fn objective(g: &SemanticGraph, pred: &[usize]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
+/// What [`calibrate`] trains its inner-fold models with.
+pub(crate) struct CalibrationInputs<'a> {
+    pub model: &'a PlaceModelArgs,
+    pub cache: &'a CacheArgs,
+    pub calibration: &'a CalibrationArgs,
+    /// The TopoNet seed (decompositions of the held-out maps).
+    pub seed: u64,
+}
+
 /// Chooses the place-value scale of each method and the decomposition
 /// temperature on held-out training floors: for each inner fold, trains a
 /// place model, TopoNet and MRF on the other training floors (cached like
 /// the outer models) and scores every grid point on the held-out floor's
 /// maps by [`objective`], averaged over maps and folds. Ties go to the
 /// larger scale and temperature (closer to the models as trained).
-fn calibrate(
+pub(crate) fn calibrate(
     data: &Dataset,
     all: &std::collections::BTreeMap<String, SequencePlaces>,
     setup: ClassSetup,
     train: &[u8],
-    a: &EvalArgs,
+    a: &CalibrationInputs<'_>,
     cfg: &TopoNetConfig,
     bp: &BpConfig,
 ) -> anyhow::Result<Calibration> {
-    let c = &a.calibration;
+    let c = a.calibration;
     let nc = setup.num_classes();
     if train.len() < 2 {
         bail!("calibration needs at least two training floors (or --calibration-folds 0)");
@@ -422,7 +446,7 @@ fn calibrate(
             bail!("calibration fold {name}: no labelled training places");
         }
         let what = format!("{nc}cls calibration {name} place");
-        let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
+        let place = cached_place_model(setup, a.model, a.cache, &grids, &labels, &what)?.model;
         let graph_of = |sp: &SequencePlaces| -> anyhow::Result<SemanticGraph> {
             let seq = data
                 .sequence(&sp.name)
@@ -434,7 +458,7 @@ fn calibrate(
             .filter(|s| inner.contains(&s.floor))
             .map(graph_of)
             .collect::<anyhow::Result<_>>()?;
-        let toponet = cached_toponet(&train_graphs, cfg, &a.cache)?.model;
+        let toponet = cached_toponet(&train_graphs, cfg, a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         drop(train_graphs);
         let held_out: Vec<&SequencePlaces> = all.values().filter(|s| s.floor == held).collect();
@@ -442,7 +466,7 @@ fn calibrate(
             .par_iter()
             .map(|sp| -> anyhow::Result<_> {
                 let g = graph_of(sp)?;
-                let seed = a.toponet.seed ^ name_seed(&sp.name);
+                let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
                 let mut t_scores = Vec::with_capacity(ns * nt);
                 let mut m_scores = Vec::with_capacity(ns);
@@ -589,7 +613,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             let cal = if a.calibration.calibration_folds == 0 {
                 Calibration::fixed(&a.toponet)
             } else {
-                calibrate(&data, &all, setup, train, a, &cfg, &bp)?
+                let inputs = CalibrationInputs {
+                    model: &a.model,
+                    cache: &a.cache,
+                    calibration: &a.calibration,
+                    seed: a.toponet.seed,
+                };
+                calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?
             };
             eprintln!(
                 "{nc}cls {name}: calibration: TopoNet scale {} temperature {}, MRF scale {}",

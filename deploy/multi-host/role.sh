@@ -12,7 +12,8 @@
 #   TOPONET_BIN          directory of the binaries [/usr/local/bin if toponet is there, else target/release]
 #   TOPONET_ROBOT        robot name [r1]
 #   TOPONET_WORKER_ID    worker id suffix of this host's template workers [hostname]
-#   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS
+#   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS,
+#   TOPONET_PLACE_VALUE_SCALE, TOPONET_DECOMPOSITION_TEMPERATURE
 #                        the model files and settings; default: what `toponet models` prints
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
@@ -137,7 +138,9 @@ case "$role" in
     aggregator)
         models
         service aggregator toponet-aggregator --model "$TOPONET_MODEL" \
-            --decompositions "$TOPONET_DECOMPOSITIONS"
+            --decompositions "$TOPONET_DECOMPOSITIONS" \
+            --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
+            --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}"
         ;;
 esac
 
