@@ -72,8 +72,12 @@ pub struct TopoNetArgs {
     /// Decompositions of each test map.
     #[arg(long, default_value_t = 40)]
     pub decompositions: usize,
-    /// Decompositions of each training map.
-    #[arg(long, default_value_t = 10)]
+    /// Decompositions of each training map. The paper used 10; every one
+    /// adds parts to learn from, and on COLD 10 -> 40 raised the calibrated
+    /// TopoNet from 93.53% to 94.99% (6 classes) and its placeholders from
+    /// 91.27% to 94.71%, while 40 -> 80 added 0.1-0.3 points for twice the
+    /// training time.
+    #[arg(long, default_value_t = 40)]
     pub train_decompositions: usize,
     /// EM rounds of the template SPNs.
     #[arg(long, default_value_t = 40)]
