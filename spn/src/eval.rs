@@ -176,12 +176,44 @@ fn normalise(rows: &mut [f64], channels: usize, len: usize, scale: &mut [f64], t
             *m = if v > *m { v } else { *m };
         }
     }
-    for (s, m) in scale.iter_mut().zip(tmp.iter_mut()) {
-        *m = renorm_factor(*m, s);
-    }
+    renorm_factors(tmp, scale);
     for k in 0..channels {
         for (v, &f) in rows[k * len..(k + 1) * len].iter_mut().zip(tmp.iter()) {
             *v *= f;
+        }
+    }
+}
+
+/// [`renorm_factor`] of every maximum `m[i]` with scale `s[i]`, in place.
+///
+/// A normal maximum below `2^1023` (the usual case) is handled by selects
+/// and integer bit operations, so the loop vectorises; its exponent is
+/// made exact as `(2^52 + biased) - (2^52 + 1023)`. The rest (zero,
+/// subnormal, huge, infinite or NaN) is left in place, where it still
+/// fails the same test (a factor always passes it), for a second, scalar
+/// pass.
+#[inline(always)]
+fn renorm_factors(m: &mut [f64], s: &mut [f64]) {
+    const TWO52: i64 = 0x4330_0000_0000_0000;
+    #[inline(always)]
+    fn usual(m: f64) -> (bool, i64) {
+        let biased = (m.to_bits() >> 52) as i64 & 0x7ff;
+        (m > 0.0 && (1..=2045).contains(&biased), biased)
+    }
+    let mut rare = 0usize;
+    for (m, s) in m.iter_mut().zip(s.iter_mut()) {
+        let (ok, biased) = usual(*m);
+        rare += usize::from(!ok);
+        let e = f64::from_bits((TWO52 | biased) as u64) - f64::from_bits((TWO52 | 1023) as u64);
+        let f = f64::from_bits(((2046 - biased) << 52) as u64);
+        *s = if ok { *s + e } else { *s };
+        *m = if ok { f } else { *m };
+    }
+    if rare > 0 {
+        for (m, s) in m.iter_mut().zip(s.iter_mut()) {
+            if !usual(*m).0 {
+                *m = renorm_factor(*m, s);
+            }
         }
     }
 }
@@ -760,14 +792,35 @@ fn lookup_forward(
         }
     }
     // MISSING is u32::MAX, so `min` maps it to the last column.
-    for (s, &x) in s_out.iter_mut().zip(xs) {
-        *s = exps[(x as usize).min(a)];
-    }
-    for m in 0..ch {
-        let row = &col[m * cols..(m + 1) * cols];
-        for (o, &x) in out[m * len..(m + 1) * len].iter_mut().zip(xs) {
-            *o = row[(x as usize).min(a)];
+    let rows = std::iter::once(&*exps)
+        .chain(col.chunks_exact(cols))
+        .zip(std::iter::once(s_out).chain(out.chunks_exact_mut(len)));
+    for (row, o) in rows {
+        match a {
+            1 => pick::<1>(row, xs, o),
+            2 => pick::<2>(row, xs, o),
+            3 => pick::<3>(row, xs, o),
+            4 => pick::<4>(row, xs, o),
+            _ => {
+                for (o, &x) in o.iter_mut().zip(xs) {
+                    *o = row[(x as usize).min(a)];
+                }
+            }
         }
+    }
+}
+
+/// `o[i] = row[min(xs[i], A)]` for a row of `A + 1` columns, as a chain of
+/// selects instead of a gather, so the loop vectorises.
+#[inline(always)]
+fn pick<const A: usize>(row: &[f64], xs: &[u32], o: &mut [f64]) {
+    let row: &[f64] = &row[..=A];
+    for (o, &x) in o.iter_mut().zip(xs) {
+        let mut v = row[A];
+        for (c, &r) in row[..A].iter().enumerate() {
+            v = if x == c as u32 { r } else { v };
+        }
+        *o = v;
     }
 }
 
@@ -952,12 +1005,25 @@ fn dense_product_ch<const CH: usize, const SUM: bool>(
         }
     }
     let full = len / LANES * LANES;
+    // B's strips, copied once per strip when B is narrow, else read in place.
+    const NARROW: usize = 8;
+    let mut xbs = [[0.0f64; LANES]; NARROW];
     for i0 in (0..full).step_by(LANES) {
         let mut acc = [[0.0f64; LANES]; CH];
+        let narrow = nb <= NARROW;
+        if narrow {
+            for (x, r) in xbs.iter_mut().zip(vb.chunks_exact(len)) {
+                *x = *strip_of(r, 0, len, i0);
+            }
+        }
         for (a, wa) in wt.chunks_exact(nb * CH).enumerate() {
             let xa = strip_of(va, a, len, i0);
             for (b, wj) in wa.chunks_exact(CH).enumerate() {
-                let xb = strip_of(vb, b, len, i0);
+                let xb = if narrow {
+                    &xbs[b]
+                } else {
+                    strip_of(vb, b, len, i0)
+                };
                 let mut x = [0.0f64; LANES];
                 for s in 0..LANES {
                     x[s] = xa[s] * xb[s];
@@ -1072,8 +1138,82 @@ fn dot(x: &[f64], y: &[f64]) -> f64 {
     lane_sum(&acc) + tail
 }
 
+/// The full strips of one product row `(a, b)` of [`fused_rows`]: A's
+/// and B's adjoint strips get `up * xb` and `up * xa` added (`FA`, `FB`:
+/// added to 0 instead, the row's first term), and with `GRAD` the lanes
+/// of the weight gradients accumulate in `gacc`.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lanes and channels index several arrays at once
+fn fused_strips<'a, const CH: usize, const GRAD: bool, const FA: bool, const FB: bool>(
+    wj: &[f64; CH],
+    strips: impl Iterator<
+        Item = (
+            (
+                (((&'a [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]),
+                &'a [f64],
+            ),
+            &'a [f64],
+        ),
+    >,
+    gacc: &mut [[f64; LANES]; CH],
+) {
+    for (((((xa, xb), sa), sb), uc), qc) in strips {
+        // Every load of the strip before its two stores, so the compiler
+        // need not prove the rows apart to vectorise.
+        let mut up = [0.0f64; LANES];
+        for s in 0..LANES {
+            up[s] = wj[0] * uc[s];
+        }
+        for k in 1..CH {
+            for s in 0..LANES {
+                up[s] += wj[k] * uc[k * LANES + s];
+            }
+        }
+        let (mut na, mut nb) = ([0.0f64; LANES], [0.0f64; LANES]);
+        for s in 0..LANES {
+            let pa = if FA { 0.0 } else { sa[s] };
+            let pb = if FB { 0.0 } else { sb[s] };
+            na[s] = pa + up[s] * xb[s];
+            nb[s] = pb + up[s] * xa[s];
+        }
+        if GRAD {
+            let mut x = [0.0f64; LANES];
+            for s in 0..LANES {
+                x[s] = xa[s] * xb[s];
+            }
+            for k in 0..CH {
+                for s in 0..LANES {
+                    gacc[k][s] += qc[k * LANES + s] * x[s];
+                }
+            }
+        }
+        sa.copy_from_slice(&na);
+        sb.copy_from_slice(&nb);
+    }
+}
+
+/// `g[k * stride] += lane_sum(acc[k]) + tail[k]` for every channel `k`
+/// of [`fused_rows`]. Its caller passes `acc` through `black_box`, for
+/// the reason [`lane_sum`] is not inlined: whole-width loads of the stored
+/// accumulators, where the out-of-line copy stalled on loads straddling
+/// them.
+#[inline(always)]
+fn add_lane_sums<const CH: usize>(
+    acc: &[[f64; LANES]; CH],
+    tail: &[f64; CH],
+    g: &mut [f64],
+    stride: usize,
+) {
+    for k in 0..CH {
+        let a = &acc[k];
+        g[k * stride] +=
+            ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7])) + tail[k];
+    }
+}
+
 /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: the lanes of
-/// [`dot`] and [`fused_rows`], added in one fixed order.
+/// [`dot`] added in one fixed order (the order [`add_lane_sums`] adds
+/// [`fused_rows`]' lanes in, so the two agree to the bit).
 ///
 /// Not inlined on purpose: the accumulators must be stored for the call,
 /// and from those stores the compiler vectorises the loops that fill them
@@ -1352,8 +1492,9 @@ struct FusedScratch {
 /// - the product's adjoint rows `p_ab = sum_k w[k, ab] u_k`, at scale `t`,
 ///   made one row at a time and dropped;
 /// - A's adjoint `2^(t + s_B) sum_b p_ab vB_b` into `(ta, da)` and B's
-///   `2^(t + s_A) sum_a p_ab vA_a` into `(tb, db)` (written over, with
-///   `-inf` where an exponent is NaN, as [`deposit`] would);
+///   `2^(t + s_A) sum_a p_ab vA_a` into `(tb, db)` (written over, whatever
+///   they held, with `-inf` where an exponent is NaN, as [`deposit`]
+///   would);
 /// - with `grad`, `dF/dW[k, ab] += sum_i 2^(t + s_A + s_B) u_k vA_a vB_b`.
 ///
 /// Every sum is taken in the same order as the stored sum-then-product
@@ -1373,8 +1514,6 @@ fn fused_sum_product_backward(
     let (na, nb, ch) = (va.len() / len, vb.len() / len, u.len() / len);
     let j_all = na * nb;
     let FusedScratch { up, x, uq, uz, qz } = sc;
-    da.fill(0.0);
-    db.fill(0.0);
     for ((o, &x), &y) in ta.iter_mut().zip(t).zip(sb) {
         *o = live_exponent(x + y);
     }
@@ -1435,6 +1574,8 @@ fn fused_sum_product_backward(
         (4, None) => fused_rows::<4, false>(&rows, da, db, &mut []),
         (5, None) => fused_rows::<5, false>(&rows, da, db, &mut []),
         (_, grad) => {
+            da.fill(0.0);
+            db.fill(0.0);
             let mut grad = grad;
             for a in 0..na {
                 let ra = row(va, a, len);
@@ -1507,6 +1648,10 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
     {
         for (b, rb) in r.vb.chunks_exact(len).enumerate() {
             let db_b = &mut db[b * len..(b + 1) * len];
+            // The first term of A's and B's adjoint rows is added to 0
+            // rather than to the rows' old contents, so they need no
+            // zero-filling.
+            let (fresh_a, fresh_b) = (b == 0, a == 0);
             let j = a * nb + b;
             let mut wj = [0.0f64; CH];
             for k in 0..CH {
@@ -1520,36 +1665,11 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
                 .zip(db_b.chunks_exact_mut(LANES))
                 .zip(r.uz.chunks_exact(CH * LANES))
                 .zip(r.qz.chunks_exact(CH * LANES));
-            for (((((xa, xb), sa), sb), uc), qc) in strips {
-                // Every load of the strip before its two stores, so the
-                // compiler need not prove the rows apart to vectorise.
-                let mut up = [0.0f64; LANES];
-                for s in 0..LANES {
-                    up[s] = wj[0] * uc[s];
-                }
-                for k in 1..CH {
-                    for s in 0..LANES {
-                        up[s] += wj[k] * uc[k * LANES + s];
-                    }
-                }
-                let (mut na_, mut nb_) = ([0.0f64; LANES], [0.0f64; LANES]);
-                for s in 0..LANES {
-                    na_[s] = sa[s] + up[s] * xb[s];
-                    nb_[s] = sb[s] + up[s] * xa[s];
-                }
-                if GRAD {
-                    let mut x = [0.0f64; LANES];
-                    for s in 0..LANES {
-                        x[s] = xa[s] * xb[s];
-                    }
-                    for k in 0..CH {
-                        for s in 0..LANES {
-                            gacc[k][s] += qc[k * LANES + s] * x[s];
-                        }
-                    }
-                }
-                sa.copy_from_slice(&na_);
-                sb.copy_from_slice(&nb_);
+            match (fresh_a, fresh_b) {
+                (false, false) => fused_strips::<CH, GRAD, false, false>(&wj, strips, &mut gacc),
+                (true, false) => fused_strips::<CH, GRAD, true, false>(&wj, strips, &mut gacc),
+                (false, true) => fused_strips::<CH, GRAD, false, true>(&wj, strips, &mut gacc),
+                (true, true) => fused_strips::<CH, GRAD, true, true>(&wj, strips, &mut gacc),
             }
             let mut tail = [0.0f64; CH];
             for i in full..len {
@@ -1557,8 +1677,12 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
                 for k in 1..CH {
                     up += wj[k] * r.u[k * len + i];
                 }
-                da_a[i] += up * rb[i];
-                db_b[i] += up * ra[i];
+                let (pa, pb) = (
+                    if fresh_a { 0.0 } else { da_a[i] },
+                    if fresh_b { 0.0 } else { db_b[i] },
+                );
+                da_a[i] = pa + up * rb[i];
+                db_b[i] = pb + up * ra[i];
                 if GRAD {
                     let x = ra[i] * rb[i];
                     for k in 0..CH {
@@ -1567,9 +1691,9 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
                 }
             }
             if GRAD {
-                for k in 0..CH {
-                    grad[k * j_all + j] += lane_sum(&gacc[k]) + tail[k];
-                }
+                // Through memory (see `add_lane_sums`).
+                let gacc = std::hint::black_box(gacc);
+                add_lane_sums(&gacc, &tail, &mut grad[j..], j_all);
             }
         }
     }
