@@ -49,6 +49,11 @@ pub struct BenchArgs {
     /// Write the figures as JSON.
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
+    /// Keep the saved maps (with their place values) in DIR, e.g. to profile
+    /// `toponet bench --inference-map DIR/SEQ.json --inference-model M`;
+    /// by default they go to a temporary directory removed afterwards.
+    #[arg(long, value_name = "DIR")]
+    pub maps_dir: Option<PathBuf>,
     /// Internal: time inference on this saved map (written by `toponet
     /// bench` itself) in a fresh process, so its peak memory is that of
     /// inference with cached place values alone, and print the figures.
@@ -211,7 +216,9 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     }
     let cfg = a.toponet.config()?;
     let exe = std::env::current_exe().context("locating the toponet executable")?;
-    let tmp = std::env::temp_dir().join(format!("toponet-bench-{}", std::process::id()));
+    let tmp = a.maps_dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("toponet-bench-{}", std::process::id()))
+    });
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut maps = Vec::new();
     for (nodes, name, floor) in chosen {
@@ -293,6 +300,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let mrf_t = time(a.repeats.clamp(1, 10), || Ok(mrf.infer(&g, &bp)?))?;
         if let Some(o) = m.as_object_mut() {
             o.insert("sequence".into(), json!(name));
+            o.insert("model".into(), json!(cached.path));
             o.insert("classes".into(), json!(a.classes));
             o.insert("mrf_s".into(), stats(mrf_t));
             o.insert("mrf_iterations".into(), json!(bp_r.iterations));
@@ -302,7 +310,11 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&m)?);
         maps.push(m);
     }
-    let _ = std::fs::remove_dir_all(&tmp);
+    if a.maps_dir.is_none() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    } else {
+        eprintln!("kept the maps in {}", tmp.display());
+    }
     if let Some(p) = &a.json {
         write_json(p, &json!({"maps": maps}))?;
         eprintln!("wrote {}", p.display());
