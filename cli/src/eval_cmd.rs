@@ -839,15 +839,32 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 format!("{:.2}%", 100.0 * p.ph_toponet)
             );
         }
+        // A ROC is a threshold on one model's scores: each split has its own
+        // models (and calibrated scales), so the figure is the mean of the
+        // per-split AUCs; the ROC pooled over the splits' models is reported
+        // beside it.
+        let per_split = |f: &dyn Fn(&SeqResult) -> &(f64, Vec<f64>)| -> Option<f64> {
+            let v: Vec<f64> = split_results
+                .iter()
+                .filter_map(|s| {
+                    let refs: Vec<&SeqResult> = s.4.iter().collect();
+                    auc_of(&refs, f).map(|r| r.auc)
+                })
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let at = per_split(&|r| &r.nov.toponet.structure);
+        let am = per_split(&|r| &r.nov.mrf.structure);
+        let raw_t = per_split(&|r| &r.nov.toponet.raw);
+        let raw_m = per_split(&|r| &r.nov.mrf.raw);
         let roc_t = auc_of(&every, |r| &r.nov.toponet.structure);
         let roc_m = auc_of(&every, |r| &r.nov.mrf.structure);
-        let raw_t = auc_of(&every, |r| &r.nov.toponet.raw).map(|r| r.auc);
-        let raw_m = auc_of(&every, |r| &r.nov.mrf.raw).map(|r| r.auc);
-        let (at, am) = (roc_t.as_ref().map(|r| r.auc), roc_m.as_ref().map(|r| r.auc));
+        let (pooled_t, pooled_m) = (roc_t.as_ref().map(|r| r.auc), roc_m.as_ref().map(|r| r.auc));
         let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.3}"));
         println!();
         println!(
-            "Novelty AUC, {nc} classes ({} swapped class pairs per map): SPNs + MRF {}  TopoNet {}   (paper: {} / {})",
+            "Novelty AUC, {nc} classes ({} swapped class pairs per map), mean over the splits' models: \
+             SPNs + MRF {}  TopoNet {}   (paper: {} / {})",
             pairs.len(),
             fmt(am),
             fmt(at),
@@ -855,8 +872,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             fmt(p.as_ref().and_then(|p| p.auc_toponet))
         );
         println!(
-            "  (structure score: log-likelihood ratio per place against independent places; \
-             the raw per-place log-likelihood gives MRF {}  TopoNet {})",
+            "  one ROC pooled over the four splits' models: MRF {}  TopoNet {}; \
+             raw per-place log-likelihood instead of the ratio: MRF {}  TopoNet {}",
+            fmt(pooled_m),
+            fmt(pooled_t),
             fmt(raw_m),
             fmt(raw_t)
         );
@@ -869,16 +888,27 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             iters.iter().max().copied().unwrap_or(0),
             bp.max_iterations
         );
-        if let (Some(rt), Some(rm)) = (&roc_t, &roc_m) {
+        // One curve per split and method (each a single model's ROC).
+        let mut rocs = Vec::new();
+        type Scores = fn(&SeqResult) -> &(f64, Vec<f64>);
+        for (method, f) in [
+            ("TOPONET", (|r| &r.nov.toponet.structure) as Scores),
+            ("SPNS + MRF", |r| &r.nov.mrf.structure),
+        ] {
+            for s in &split_results {
+                let refs: Vec<&SeqResult> = s.4.iter().collect();
+                if let Some(r) = auc_of(&refs, f) {
+                    rocs.push((format!("{method} {}", s.0), r));
+                }
+            }
+        }
+        if !rocs.is_empty() {
             let png = a.out.join(format!("roc-{nc}cls.png"));
-            render_map::roc_png(
-                &png,
-                &format!("NOVELTY {nc} CLASSES"),
-                &[
-                    ("TOPONET", &rt.points, rt.auc),
-                    ("SPNS + MRF", &rm.points, rm.auc),
-                ],
-            )?;
+            let curves: Vec<_> = rocs
+                .iter()
+                .map(|(n, r)| (n.as_str(), r.points.as_slice(), r.auc))
+                .collect();
+            render_map::roc_png(&png, &format!("NOVELTY {nc} CLASSES"), &curves)?;
             eprintln!("wrote {}", png.display());
         }
         summary.push((nc, wins_a, wins_b, split_results.len()));
@@ -888,6 +918,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
                 "novelty_auc": {"mrf": am, "toponet": at},
+                "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
             },
             "paper": p.as_ref().map(|p| json!({
