@@ -79,6 +79,9 @@ pub struct TopoNetArgs {
     /// training time.
     #[arg(long, default_value_t = 40)]
     pub train_decompositions: usize,
+    /// Sums per region of the star templates' SPNs.
+    #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES)]
+    pub star_mixtures: usize,
     /// EM rounds of the template SPNs.
     #[arg(long, default_value_t = 40)]
     pub em_iterations: usize,
@@ -117,6 +120,7 @@ impl TopoNetArgs {
             templates,
             train_decompositions: self.train_decompositions,
             decompositions: self.decompositions,
+            star_mixtures: self.star_mixtures,
             train: TemplateTrainConfig {
                 em: EmConfig {
                     iterations: self.em_iterations,

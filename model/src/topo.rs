@@ -17,6 +17,9 @@ use crate::template_spn::{
     PartResults, PartSample, TemplateSpn, TemplateTrainConfig, default_structure, evaluate_parts,
 };
 
+/// The default sums per region of the star templates' SPNs.
+pub const STAR_MIXTURES: usize = 12;
+
 /// Settings of a TopoNet: templates, structures, training.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TopoNetConfig {
@@ -28,6 +31,9 @@ pub struct TopoNetConfig {
     pub decompositions: usize,
     /// EM settings and seed of the template SPNs.
     pub train: TemplateTrainConfig,
+    /// Sums per region of the star templates' SPNs (see
+    /// [`default_structure`], which uses 12).
+    pub star_mixtures: usize,
 }
 
 impl Default for TopoNetConfig {
@@ -37,6 +43,7 @@ impl Default for TopoNetConfig {
             train_decompositions: 10,
             decompositions: DEFAULT_DECOMPOSITIONS,
             train: TemplateTrainConfig::default(),
+            star_mixtures: STAR_MIXTURES,
         }
     }
 }
@@ -53,7 +60,11 @@ impl TopoNetConfig {
 
     /// The structure of each template's SPN.
     pub fn structure(&self, t: Template) -> Dense {
-        default_structure(t)
+        let mut d = default_structure(t);
+        if matches!(t, Template::Star3 | Template::Star4) {
+            d.mixtures = self.star_mixtures.max(1);
+        }
+        d
     }
 }
 
