@@ -20,7 +20,7 @@ use toponet_model::instantiate::InferenceRequest;
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::topo::TopoNet;
 
-use crate::eval_cmd::{TopoNetArgs, cached_toponet, name_seed, semantic_graph};
+use crate::eval_cmd::{TopoNetArgs, cached_toponet, floor_graphs, name_seed, sequence_graph};
 use crate::place_cmd::{
     CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set, write_json,
 };
@@ -238,20 +238,13 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
         let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
-        let graph_of = |n: &str| -> anyhow::Result<_> {
-            let seq = data
-                .sequence(n)
-                .with_context(|| format!("no sequence {n}"))?;
-            semantic_graph(seq, &all[n], &place, setup)
-        };
-        let train_graphs = all
-            .values()
-            .filter(|s| train.contains(&s.floor))
-            .map(|s| graph_of(&s.name))
-            .collect::<anyhow::Result<Vec<_>>>()?;
+        let train_graphs = floor_graphs(&data, &all, &train, &place, setup)?;
         let cached = cached_toponet(&train_graphs, &cfg, &a.cache)?;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
-        let g = graph_of(&name)?;
+        let sp = all
+            .get(&name)
+            .with_context(|| format!("no places of {name}"))?;
+        let g = sequence_graph(&data, sp, &place, setup)?;
         drop(train_graphs);
         drop(all);
         drop(place);

@@ -28,7 +28,6 @@ use toponet_mapping::{
     plan_trajectory,
 };
 use toponet_model::PlaceModel;
-use toponet_model::graph::SemanticGraph;
 use toponet_model::mrf::BpConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_proto::Name;
@@ -151,7 +150,7 @@ pub(crate) struct Prepared {
     pub(crate) toponet: Cached<TopoNet>,
     pub(crate) cfg: TopoNetConfig,
     /// The aggregator's test-time knobs, calibrated on the training floors
-    /// as `toponet eval` does (or as given with --calibration-folds 0).
+    /// as `toponet eval` does with --calibrate, else as given on the command line.
     pub(crate) knobs: Calibration,
 }
 
@@ -179,16 +178,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let t = Instant::now();
     let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
     report_model("place model", &place, t);
-    let train_graphs: Vec<SemanticGraph> = all
-        .values()
-        .filter(|s| train.contains(&s.floor))
-        .map(|s| {
-            let q = data
-                .sequence(&s.name)
-                .with_context(|| format!("no sequence {}", s.name))?;
-            semantic_graph(q, s, &place.model, setup)
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.model, setup)?;
     let cfg = a.toponet.config()?;
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;

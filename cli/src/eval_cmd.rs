@@ -3,6 +3,7 @@
 //! placeholder classification (Table B) and novelty detection (AUC), with
 //! pictures like the paper's Fig. 6 and Fig. 7.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -18,7 +19,9 @@ use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
 use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
-use toponet_model::novelty::{paper_swap_count, per_node_score, roc, structure_score, swap_pairs};
+use toponet_model::novelty::{
+    Roc, paper_swap_count, per_node_score, roc, structure_score, swap_pairs,
+};
 use toponet_model::template::Template;
 use toponet_model::template_spn::TemplateTrainConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
@@ -215,6 +218,34 @@ pub fn semantic_graph(
         lv[idx] = Some(v);
     }
     Ok(SemanticGraph::from_topo(&seq.topo, setup, &lv)?)
+}
+
+/// [`semantic_graph`] of the sequence whose places `sp` holds.
+pub fn sequence_graph(
+    data: &Dataset,
+    sp: &SequencePlaces,
+    model: &PlaceModel,
+    setup: ClassSetup,
+) -> anyhow::Result<SemanticGraph> {
+    let seq = data
+        .sequence(&sp.name)
+        .with_context(|| format!("no sequence {}", sp.name))?;
+    semantic_graph(seq, sp, model, setup)
+}
+
+/// The semantic graphs of every sequence of `all` on `floors` (the training
+/// maps of a split), in the order of `all`.
+pub fn floor_graphs(
+    data: &Dataset,
+    all: &BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    model: &PlaceModel,
+    setup: ClassSetup,
+) -> anyhow::Result<Vec<SemanticGraph>> {
+    all.values()
+        .filter(|s| floors.contains(&s.floor))
+        .map(|sp| sequence_graph(data, sp, model, setup))
+        .collect()
 }
 
 fn graph_hash(h: &mut Sha256, g: &SemanticGraph) {
@@ -416,7 +447,7 @@ pub(crate) struct CalibrationInputs<'a> {
 /// larger scale and temperature (closer to the models as trained).
 pub(crate) fn calibrate(
     data: &Dataset,
-    all: &std::collections::BTreeMap<String, SequencePlaces>,
+    all: &BTreeMap<String, SequencePlaces>,
     setup: ClassSetup,
     train: &[u8],
     a: &CalibrationInputs<'_>,
@@ -455,17 +486,7 @@ pub(crate) fn calibrate(
         }
         let what = format!("{nc}cls calibration {name} place");
         let place = cached_place_model(setup, a.model, a.cache, &grids, &labels, &what)?.model;
-        let graph_of = |sp: &SequencePlaces| -> anyhow::Result<SemanticGraph> {
-            let seq = data
-                .sequence(&sp.name)
-                .with_context(|| format!("no sequence {}", sp.name))?;
-            semantic_graph(seq, sp, &place, setup)
-        };
-        let train_graphs: Vec<SemanticGraph> = all
-            .values()
-            .filter(|s| inner.contains(&s.floor))
-            .map(graph_of)
-            .collect::<anyhow::Result<_>>()?;
+        let train_graphs = floor_graphs(data, all, &inner, &place, setup)?;
         let toponet = cached_toponet(&train_graphs, cfg, a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         drop(train_graphs);
@@ -473,7 +494,7 @@ pub(crate) fn calibrate(
         let scores: Vec<(Vec<f64>, Vec<f64>)> = held_out
             .par_iter()
             .map(|sp| -> anyhow::Result<_> {
-                let g = graph_of(sp)?;
+                let g = sequence_graph(data, sp, &place, setup)?;
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
                 let mut t_scores = Vec::with_capacity(ns * nt);
@@ -508,14 +529,12 @@ pub(crate) fn calibrate(
         (c.scale_grid[i / nt], c.temperature_grid[i % nt])
     });
     let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0));
-    let best_t = (bt, sum_t[bt]);
-    let best_m = (bm, sum_m[bm]);
     Ok(Calibration {
-        toponet_scale: c.scale_grid[best_t.0 / nt],
-        temperature: c.temperature_grid[best_t.0 % nt],
-        mrf_scale: c.scale_grid[best_m.0],
-        toponet_objective: best_t.1 / maps as f64,
-        mrf_objective: best_m.1 / maps as f64,
+        toponet_scale: c.scale_grid[bt / nt],
+        temperature: c.temperature_grid[bt % nt],
+        mrf_scale: c.scale_grid[bm],
+        toponet_objective: sum_t[bt] / maps as f64,
+        mrf_objective: sum_m[bm] / maps as f64,
     })
 }
 
@@ -594,17 +613,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             if cached {
                 eprintln!("{what}: using the cached place model");
             }
-            let graph_of = |sp: &SequencePlaces| -> anyhow::Result<SemanticGraph> {
-                let seq = data
-                    .sequence(&sp.name)
-                    .with_context(|| format!("no sequence {}", sp.name))?;
-                semantic_graph(seq, sp, &place, setup)
-            };
-            let train_graphs: Vec<SemanticGraph> = all
-                .values()
-                .filter(|s| train.contains(&s.floor))
-                .map(graph_of)
-                .collect::<anyhow::Result<_>>()?;
+            let train_graphs = floor_graphs(&data, &all, train, &place, setup)?;
             let t_train = Instant::now();
             let Cached {
                 model: toponet,
@@ -638,7 +647,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             let results: Vec<SeqResult> = test_seqs
                 .par_iter()
                 .map(|sp| -> anyhow::Result<SeqResult> {
-                    let g = graph_of(sp)?;
+                    let g = sequence_graph(&data, sp, &place, setup)?;
                     let seed = a.toponet.seed ^ name_seed(&sp.name);
                     let local = local_argmax(&g);
                     let gm = g.scaled(cal.mrf_scale)?;
@@ -730,6 +739,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let mut wins_a = 0;
         let mut wins_b = 0;
         let mut json_splits = Vec::new();
+        // Per split: the novelty ROCs of TopoNet and MRF (structure scores)
+        // and the AUCs of the raw scores.
+        type SplitRocs = (String, Option<Roc>, Option<Roc>, (Option<f64>, Option<f64>));
+        let mut split_rocs: Vec<SplitRocs> = Vec::new();
         for (name, train, test, cal, rs) in &split_results {
             let (l, m, t) = (
                 ms(rs.iter().map(|r| r.local)),
@@ -752,10 +765,14 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             );
             wins_b += (pt.mean > pm.mean) as usize;
             let refs: Vec<&SeqResult> = rs.iter().collect();
-            let (at, am) = (
-                auc_of(&refs, |r| &r.nov.toponet.structure).map(|r| r.auc),
-                auc_of(&refs, |r| &r.nov.mrf.structure).map(|r| r.auc),
+            let rt = auc_of(&refs, |r| &r.nov.toponet.structure);
+            let rm = auc_of(&refs, |r| &r.nov.mrf.structure);
+            let (at, am) = (rt.as_ref().map(|r| r.auc), rm.as_ref().map(|r| r.auc));
+            let raw = (
+                auc_of(&refs, |r| &r.nov.toponet.raw).map(|r| r.auc),
+                auc_of(&refs, |r| &r.nov.mrf.raw).map(|r| r.auc),
             );
+            split_rocs.push((name.clone(), rt, rm, raw));
             let seqs: serde_json::Map<String, serde_json::Value> = rs
                 .iter()
                 .map(|r| {
@@ -847,20 +864,22 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         // models (and calibrated scales), so the figure is the mean of the
         // per-split AUCs; the ROC pooled over the splits' models is reported
         // beside it.
-        let per_split = |f: &dyn Fn(&SeqResult) -> &(f64, Vec<f64>)| -> Option<f64> {
-            let v: Vec<f64> = split_results
+        let mean =
+            |xs: Vec<f64>| (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64);
+        let at = mean(
+            split_rocs
                 .iter()
-                .filter_map(|s| {
-                    let refs: Vec<&SeqResult> = s.4.iter().collect();
-                    auc_of(&refs, f).map(|r| r.auc)
-                })
-                .collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-        };
-        let at = per_split(&|r| &r.nov.toponet.structure);
-        let am = per_split(&|r| &r.nov.mrf.structure);
-        let raw_t = per_split(&|r| &r.nov.toponet.raw);
-        let raw_m = per_split(&|r| &r.nov.mrf.raw);
+                .filter_map(|s| s.1.as_ref().map(|r| r.auc))
+                .collect(),
+        );
+        let am = mean(
+            split_rocs
+                .iter()
+                .filter_map(|s| s.2.as_ref().map(|r| r.auc))
+                .collect(),
+        );
+        let raw_t = mean(split_rocs.iter().filter_map(|s| s.3.0).collect());
+        let raw_m = mean(split_rocs.iter().filter_map(|s| s.3.1).collect());
         let roc_t = auc_of(&every, |r| &r.nov.toponet.structure);
         let roc_m = auc_of(&every, |r| &r.nov.mrf.structure);
         let (pooled_t, pooled_m) = (roc_t.as_ref().map(|r| r.auc), roc_m.as_ref().map(|r| r.auc));
@@ -893,16 +912,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             bp.max_iterations
         );
         // One curve per split and method (each a single model's ROC).
-        let mut rocs = Vec::new();
-        type Scores = fn(&SeqResult) -> &(f64, Vec<f64>);
-        for (method, f) in [
-            ("TOPONET", (|r| &r.nov.toponet.structure) as Scores),
-            ("SPNS + MRF", |r| &r.nov.mrf.structure),
-        ] {
-            for s in &split_results {
-                let refs: Vec<&SeqResult> = s.4.iter().collect();
-                if let Some(r) = auc_of(&refs, f) {
-                    rocs.push((format!("{method} {}", s.0), r));
+        let mut rocs: Vec<(String, &Roc)> = Vec::new();
+        for (method, pick) in [("TOPONET", 0), ("SPNS + MRF", 1)] {
+            for (name, rt, rm, _) in &split_rocs {
+                if let Some(r) = [rt, rm][pick] {
+                    rocs.push((format!("{method} {name}"), r));
                 }
             }
         }

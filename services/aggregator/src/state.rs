@@ -200,21 +200,20 @@ impl MapState {
                 known.insert(n.id, (l.clone(), n.stamp));
             }
         }
-        let fresh = MapState::new(
-            self.setup,
-            &self.templates,
-            self.num_decompositions,
-            self.seed,
-        );
-        let cache = std::mem::take(&mut self.cache);
-        let stats = self.stats;
-        let (scale, temperature) = (self.scale, self.temperature);
-        *self = fresh;
-        self.scale = scale;
-        self.temperature = temperature;
-        self.cache = cache;
-        self.stats = stats;
-        self.pending = known;
+        // Fresh graph and decompositions; settings, part cache and counters kept.
+        *self = MapState {
+            cache: std::mem::take(&mut self.cache),
+            stats: self.stats,
+            pending: known,
+            scale: self.scale,
+            temperature: self.temperature,
+            ..MapState::new(
+                self.setup,
+                &self.templates,
+                self.num_decompositions,
+                self.seed,
+            )
+        };
         self.apply(&snapshot.nodes, &snapshot.edges)?;
         self.seq = snapshot.seq;
         self.stamp = snapshot.stamp;
