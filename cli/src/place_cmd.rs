@@ -86,6 +86,12 @@ pub struct PlaceModelArgs {
     /// Seed of structure, initial weights and mini-batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Ensemble members, each trained on its own (seeds SEED, SEED+1, ...);
+    /// the place values are the mean of their log-likelihoods. Measured over
+    /// the four splits with 6 classes: 1 gives 89.67%, 3 gives 92.66%
+    /// (5 members of 8 epochs: 91.40%).
+    #[arg(long, default_value_t = 3, value_name = "K")]
+    pub members: usize,
     /// Extra training views per place: grids seen from random free points
     /// near it in the same room; each epoch trains on one view per place
     /// (0: only the place's own grid). Measured over the four splits with
@@ -118,6 +124,7 @@ impl PlaceModelArgs {
         let model = PlaceModelConfig {
             unknown,
             seed: self.seed,
+            members: self.members,
             ..PlaceModelConfig::default()
         };
         let train = TrainConfig {
@@ -294,8 +301,9 @@ pub fn train_place_model(
     let (mcfg, tcfg) = args.configs();
     let mut model = PlaceModel::new(setup, mcfg)?;
     let rot = if tcfg.augment_rotations { 4 } else { 1 };
-    let steps = (views.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs
-        + tcfg.generative_iterations * setup.num_classes();
+    let steps = ((views.len() * rot).div_ceil(tcfg.adam.batch_size.max(1)) * tcfg.adam.epochs
+        + tcfg.generative_iterations * setup.num_classes())
+        * mcfg.members.max(1);
     let pb = progress_bar(steps, what);
     model.train_views(views, labels, &tcfg, &mut |p| {
         pb.set_position(p.step as u64);
@@ -396,7 +404,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     println!(
         "wrote {} ({} weights); training accuracy {:.2}% in {:.1} s",
         a.output.display(),
-        model.network().num_weights(),
+        model.num_weights(),
         100.0 * accuracy(&pred, &truth).unwrap_or(f64::NAN),
         t0.elapsed().as_secs_f64()
     );

@@ -11,6 +11,8 @@
 //! place is created, so its heading does not enter the observation.
 
 use std::path::Path;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -69,8 +71,13 @@ pub struct PlaceModelConfig {
     pub top: Dense,
     /// Unknown cells: marginalised or a third value.
     pub unknown: UnknownCells,
-    /// Seed of the random structure and initial weights.
+    /// Seed of the random structure and initial weights (member `k` of
+    /// an ensemble uses `seed + k`).
     pub seed: u64,
+    /// Independently trained members (each its own structure, weights and
+    /// mini-batch order); `log P(x | y = c)` is the mean of theirs, a
+    /// product of experts. 1 is a single model.
+    pub members: usize,
 }
 
 impl Default for PlaceModelConfig {
@@ -92,6 +99,7 @@ impl Default for PlaceModelConfig {
             },
             unknown: UnknownCells::Marginalise,
             seed: 0,
+            members: 1,
         }
     }
 }
@@ -176,18 +184,30 @@ pub enum PlaceModelError {
 pub struct PlaceModel {
     setup: ClassSetup,
     config: PlaceModelConfig,
-    net: Network,
+    /// One network per ensemble member, each with one output per class.
+    nets: Vec<Network>,
     vars: Vec<VarId>,
 }
 
 impl PlaceModel {
     /// A new model with random weights drawn from `config.seed`.
     pub fn new(setup: ClassSetup, config: PlaceModelConfig) -> Result<Self, PlaceModelError> {
-        let (net, vars) = build(setup, &config)?;
+        if config.members == 0 {
+            return Err(PlaceModelError::Input(
+                "a place model needs at least one member".into(),
+            ));
+        }
+        let mut nets = Vec::with_capacity(config.members);
+        let mut vars = Vec::new();
+        for k in 0..config.members {
+            let (net, v) = build(setup, config.seed.wrapping_add(k as u64), &config)?;
+            nets.push(net);
+            vars = v;
+        }
         Ok(PlaceModel {
             setup,
             config,
-            net,
+            nets,
             vars,
         })
     }
@@ -202,9 +222,14 @@ impl PlaceModel {
         &self.config
     }
 
-    /// The underlying network (one output per class).
-    pub fn network(&self) -> &Network {
-        &self.net
+    /// The networks of the ensemble's members (one output per class each).
+    pub fn networks(&self) -> &[Network] {
+        &self.nets
+    }
+
+    /// Weights over all members.
+    pub fn num_weights(&self) -> usize {
+        self.nets.iter().map(Network::num_weights).sum()
     }
 
     /// Refuses use with another class setup.
@@ -234,7 +259,19 @@ impl PlaceModel {
         grids: &[&PolarGrid],
         rotation: &[usize],
     ) -> Result<Evidence, PlaceModelError> {
-        let mut ev = Evidence::new(&self.net, grids.len());
+        // All members share the variables, so evidence built on one serves all.
+        self.evidence_on(&self.nets[0], grids, rotation)
+    }
+
+    /// [`PlaceModel::evidence`] laid out for `net` (a member's network,
+    /// possibly taken out of `self` while it trains).
+    fn evidence_on(
+        &self,
+        net: &Network,
+        grids: &[&PolarGrid],
+        rotation: &[usize],
+    ) -> Result<Evidence, PlaceModelError> {
+        let mut ev = Evidence::new(net, grids.len());
         for (s, g) in grids.iter().enumerate() {
             let rot = rotation.get(s).copied().unwrap_or(0) % NUM_ANGLES;
             let cells = g.cells();
@@ -250,13 +287,27 @@ impl PlaceModel {
     }
 
     /// `log P(x | y = c)` for every grid (rows) and class (columns).
+    /// For an ensemble, the mean over members (in a fixed order, so the
+    /// result is deterministic).
     pub fn log_likelihoods(&self, grids: &[&PolarGrid]) -> Result<Vec<Vec<f64>>, PlaceModelError> {
         let ev = self.evidence(grids, &[])?;
-        let lv = self.net.log_values(&ev)?;
         let c = self.setup.num_classes();
-        Ok((0..grids.len())
-            .map(|s| (0..c).map(|k| lv.get(k, s)).collect())
-            .collect())
+        let mut out = vec![vec![0.0; c]; grids.len()];
+        for net in &self.nets {
+            let lv = net.log_values(&ev)?;
+            for (s, row) in out.iter_mut().enumerate() {
+                for (k, x) in row.iter_mut().enumerate() {
+                    *x += lv.get(k, s);
+                }
+            }
+        }
+        let m = self.nets.len() as f64;
+        if m > 1.0 {
+            for x in out.iter_mut().flatten() {
+                *x /= m;
+            }
+        }
+        Ok(out)
     }
 
     /// Like [`PlaceModel::log_likelihoods`] for raw cells (0 occupied,
@@ -384,9 +435,92 @@ impl PlaceModel {
         } else {
             &[0]
         };
-        let mut samples: Vec<(usize, usize)> = (0..grids.len())
+        let samples: Vec<(usize, usize)> = (0..grids.len())
             .flat_map(|i| rotations.iter().map(move |&r| (i, r)))
             .collect();
+        let gen_steps = cfg.generative_iterations * c;
+        let member_steps =
+            samples.len().div_ceil(cfg.adam.batch_size.max(1)) * cfg.adam.epochs + gen_steps;
+        let total_steps = member_steps * self.nets.len();
+        // Members train concurrently, each on its own thread (the engine's
+        // passes inside still use the rayon pool): one member alone keeps
+        // about 1.3 of the 2 cores busy, since evidence building, dropout
+        // and the optimiser step run on one thread. Members share nothing,
+        // so the result does not depend on the interleaving.
+        let mut nets = std::mem::take(&mut self.nets);
+        let done = AtomicUsize::new(0);
+        let latest = Mutex::new(None::<TrainProgress>);
+        let this = &*self;
+        let results: Vec<Result<Vec<f64>, PlaceModelError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = nets
+                .iter_mut()
+                .enumerate()
+                .map(|(k, net)| {
+                    let mut member_cfg = *cfg;
+                    member_cfg.adam.seed = cfg.adam.seed.wrapping_add(k as u64);
+                    let (done, latest, samples) = (&done, &latest, &samples);
+                    scope.spawn(move || {
+                        let mut report = |p: TrainProgress| {
+                            done.fetch_add(1, Ordering::Relaxed);
+                            if let Ok(mut l) = latest.lock() {
+                                *l = Some(p);
+                            }
+                        };
+                        this.train_member(net, views, labels, samples, &member_cfg, &mut report)
+                    })
+                })
+                .collect();
+            let mut report = |step: usize| {
+                let last = latest.lock().ok().and_then(|l| *l);
+                if let Some(p) = last {
+                    progress(TrainProgress {
+                        step,
+                        total_steps,
+                        ..p
+                    });
+                }
+            };
+            while !handles.iter().all(|h| h.is_finished()) {
+                report(done.load(Ordering::Relaxed));
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            let out = handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(PlaceModelError::Input(
+                            "a member's training panicked".into(),
+                        ))
+                    })
+                })
+                .collect();
+            report(done.load(Ordering::Relaxed));
+            out
+        });
+        self.nets = nets;
+        let m = results.len() as f64;
+        let mut history = vec![0.0; cfg.adam.epochs];
+        for r in results {
+            for (acc, x) in history.iter_mut().zip(r?) {
+                *acc += x / m;
+            }
+        }
+        Ok(history)
+    }
+
+    /// Trains one member's network (see [`PlaceModel::train_views`]).
+    fn train_member(
+        &self,
+        net: &mut Network,
+        views: &[&[PolarGrid]],
+        labels: &[usize],
+        samples: &[(usize, usize)],
+        cfg: &TrainConfig,
+        progress: &mut dyn FnMut(TrainProgress),
+    ) -> Result<Vec<f64>, PlaceModelError> {
+        let c = self.setup.num_classes();
+        let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
+        let mut samples = samples.to_vec();
         let gen_steps = cfg.generative_iterations * c;
         let total_steps =
             samples.len().div_ceil(cfg.adam.batch_size.max(1)) * cfg.adam.epochs + gen_steps;
@@ -411,8 +545,8 @@ impl PlaceModel {
                 if g.is_empty() {
                     continue;
                 }
-                let ev = self.evidence(&g, &[])?;
-                let ll = soft_em(&mut self.net, &ev, class, &em)?;
+                let ev = self.evidence_on(net, &g, &[])?;
+                let ll = soft_em(net, &ev, class, &em)?;
                 progress(TrainProgress {
                     epoch: 0,
                     step,
@@ -422,7 +556,7 @@ impl PlaceModel {
             }
         }
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.adam.seed);
-        let mut adam = Adam::new(&self.net, cfg.adam);
+        let mut adam = Adam::new(net, cfg.adam);
         let bs = cfg.adam.batch_size.max(1);
         let classes: Vec<usize> = (0..c).collect();
         let mut history = Vec::new();
@@ -438,7 +572,7 @@ impl PlaceModel {
                     })
                     .collect();
                 let rot: Vec<usize> = batch.iter().map(|&(_, r)| r).collect();
-                let mut ev = self.evidence(&g, &rot)?;
+                let mut ev = self.evidence_on(net, &g, &rot)?;
                 if cfg.cell_dropout > 0.0 {
                     // Occlusion augmentation: hide random cells (marginalise them).
                     for i in 0..g.len() {
@@ -453,7 +587,7 @@ impl PlaceModel {
                     classes: classes.clone(),
                     labels: batch.iter().map(|&(i, _)| labels[i] as u32).collect(),
                 };
-                let f = adam.step(&mut self.net, &ev, &obj)?;
+                let f = adam.step(net, &ev, &obj)?;
                 total += f * batch.len() as f64;
                 count += batch.len();
                 step += 1;
@@ -497,9 +631,12 @@ impl PlaceModel {
             }
         }
         out.extend_from_slice(&(self.config.view_outputs as u32).to_le_bytes());
-        let net = toponet_spn::io::to_bytes(&self.net);
-        out.extend_from_slice(&(net.len() as u64).to_le_bytes());
-        out.extend_from_slice(&net);
+        out.extend_from_slice(&(self.nets.len() as u32).to_le_bytes());
+        for net in &self.nets {
+            let net = toponet_spn::io::to_bytes(net);
+            out.extend_from_slice(&(net.len() as u64).to_le_bytes());
+            out.extend_from_slice(&net);
+        }
         out
     }
 
@@ -521,7 +658,8 @@ impl PlaceModel {
         }
         let u32_of = |s: &[u8]| u32::from_le_bytes(s.try_into().expect("4 bytes"));
         let version = u32_of(take(4)?);
-        if version != FORMAT_VERSION {
+        // Version 1 is version 2 without the member count (one member).
+        if version != FORMAT_VERSION && version != 1 {
             return Err(PlaceModelError::Corrupt(format!(
                 "format version {version}, expected {FORMAT_VERSION}"
             )));
@@ -541,8 +679,22 @@ impl PlaceModel {
         for x in d.iter_mut() {
             *x = u32_of(take(4)?) as usize;
         }
-        let n = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes")) as usize;
-        let net_bytes = take(n)?;
+        let members = if version == 1 {
+            1
+        } else {
+            u32_of(take(4)?) as usize
+        };
+        if members == 0 || members > MAX_MEMBERS {
+            return Err(PlaceModelError::Corrupt(format!(
+                "{members} ensemble members (1 to {MAX_MEMBERS} allowed)"
+            )));
+        }
+        let mut net_bytes = Vec::with_capacity(members);
+        for _ in 0..members {
+            let n = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes"));
+            let n = usize::try_from(n).map_err(|_| corrupt("truncated"))?;
+            net_bytes.push(take(n)?);
+        }
         if pos != b.len() {
             return Err(corrupt("trailing bytes"));
         }
@@ -562,34 +714,43 @@ impl PlaceModel {
             view_outputs: d[8],
             unknown,
             seed,
+            members,
         };
-        let net = toponet_spn::io::from_bytes(net_bytes)?;
         let arity = if unknown == UnknownCells::ThirdValue {
             3
         } else {
             2
         };
-        if net.variables().len() != NUM_CELLS
-            || net.variables().iter().any(|v| v.arity != arity)
-            || net.outputs().len() != setup.num_classes()
-        {
-            return Err(corrupt("network does not match the header"));
+        let mut nets = Vec::with_capacity(members);
+        for bytes in net_bytes {
+            let net = toponet_spn::io::from_bytes(bytes)?;
+            if net.variables().len() != NUM_CELLS
+                || net.variables().iter().any(|v| v.arity != arity)
+                || net.outputs().len() != setup.num_classes()
+            {
+                return Err(corrupt("network does not match the header"));
+            }
+            nets.push(net);
         }
         let vars = (0..NUM_CELLS as u32).map(VarId).collect();
         Ok(PlaceModel {
             setup,
             config,
-            net,
+            nets,
             vars,
         })
     }
 }
 
 const MAGIC: &[u8; 8] = b"TOPOPLC\0";
-const FORMAT_VERSION: u32 = 1;
+const FORMAT_VERSION: u32 = 2;
+/// Most ensemble members a model file may declare.
+const MAX_MEMBERS: usize = 64;
 
+/// One member's network, its structure and initial weights drawn from `seed`.
 fn build(
     setup: ClassSetup,
+    seed: u64,
     cfg: &PlaceModelConfig,
 ) -> Result<(Network, Vec<VarId>), PlaceModelError> {
     let arity = match cfg.unknown {
@@ -604,9 +765,8 @@ fn build(
         .collect::<Result<_, _>>()?;
     let mut roots = Vec::new();
     for c in 0..setup.num_classes() {
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            cfg.seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(c as u64 + 1)),
-        );
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(c as u64 + 1)));
         let mut views = Vec::with_capacity(NUM_VIEWS);
         for v in 0..NUM_VIEWS {
             let cells = &leaves[v * CELLS_PER_VIEW..(v + 1) * CELLS_PER_VIEW];
@@ -624,7 +784,7 @@ fn build(
         b.output(r, 0)?;
     }
     let mut net = b.build()?;
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(1));
     net.randomize(&mut rng);
     Ok((net, vars))
 }
@@ -739,6 +899,109 @@ mod tests {
             .train_views(&views, &[0, 1], &TrainConfig::default(), &mut |_| {})
             .unwrap_err();
         assert!(err.to_string().contains("sample 1 has no grid"), "{err}");
+    }
+
+    /// An ensemble is its members: each trains exactly as a single model
+    /// with its seed would, and the place values are their mean.
+    #[test]
+    fn an_ensemble_is_the_mean_of_its_members() {
+        let grids: Vec<PolarGrid> = (0..12)
+            .map(|s| {
+                grid(move |a, r| {
+                    if (a * (s + 1) + r) % 7 == 0 {
+                        CellState::Occupied
+                    } else if r < 10 + s % 5 {
+                        CellState::Free
+                    } else {
+                        CellState::Unknown
+                    }
+                })
+            })
+            .collect();
+        let labels: Vec<usize> = (0..12).map(|i| i % 3).collect();
+        let refs: Vec<&PolarGrid> = grids.iter().collect();
+        let cfg = TrainConfig {
+            adam: AdamConfig {
+                epochs: 2,
+                batch_size: 4,
+                seed: 5,
+                ..AdamConfig::default()
+            },
+            ..TrainConfig::default()
+        };
+        let single = |seed: u64| {
+            let mut m =
+                PlaceModel::new(ClassSetup::Six, PlaceModelConfig { seed, ..small() }).unwrap();
+            let mut c = cfg;
+            c.adam.seed = cfg.adam.seed + (seed - 3);
+            m.train(&refs, &labels, &c, &mut |_| {}).unwrap();
+            m.log_likelihoods(&refs).unwrap()
+        };
+        let (a, b) = (single(3), single(4));
+        let mut ens = PlaceModel::new(
+            ClassSetup::Six,
+            PlaceModelConfig {
+                seed: 3,
+                members: 2,
+                ..small()
+            },
+        )
+        .unwrap();
+        let mut last = 0;
+        ens.train(&refs, &labels, &cfg, &mut |p| {
+            assert!(p.step >= last && p.step <= p.total_steps);
+            last = p.step;
+        })
+        .unwrap();
+        assert_eq!(last, 2 * 2 * 3, "two members, two epochs of three batches");
+        let e = ens.log_likelihoods(&refs).unwrap();
+        for s in 0..refs.len() {
+            for c in 0..6 {
+                assert_eq!(e[s][c], (a[s][c] + b[s][c]) / 2.0);
+            }
+        }
+        assert_ne!(a, b);
+        let back = PlaceModel::from_bytes(&ens.to_bytes()).unwrap();
+        assert_eq!(back.log_likelihoods(&refs).unwrap(), e);
+        assert_eq!(back.config().members, 2);
+        assert!(
+            PlaceModel::new(
+                ClassSetup::Six,
+                PlaceModelConfig {
+                    members: 0,
+                    ..small()
+                }
+            )
+            .is_err()
+        );
+    }
+
+    /// Files of format 1 (one network, no member count) still load.
+    #[test]
+    fn a_format_1_file_loads_as_one_member() {
+        let m = PlaceModel::new(ClassSetup::Ten, small()).unwrap();
+        let b = m.to_bytes();
+        // Header: magic 8, version 4, classes 1, unknown 1, cells 4, seed 8,
+        // nine u32 shape fields; then the member count.
+        let at = 8 + 4 + 1 + 1 + 4 + 8 + 9 * 4;
+        let mut v1 = b[..at].to_vec();
+        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        v1.extend_from_slice(&b[at + 4..]);
+        let back = PlaceModel::from_bytes(&v1).unwrap();
+        let g = grid(|a, r| {
+            if a == r {
+                CellState::Occupied
+            } else {
+                CellState::Free
+            }
+        });
+        assert_eq!(
+            back.log_likelihoods(&[&g]).unwrap(),
+            m.log_likelihoods(&[&g]).unwrap()
+        );
+        let mut bad = b.clone();
+        bad[at..at + 4].copy_from_slice(&0u32.to_le_bytes());
+        assert!(PlaceModel::from_bytes(&bad).is_err());
     }
 
     /// A strong prior overrides weak likelihoods; a uniform one changes
