@@ -89,7 +89,7 @@ pub struct PlaceModelArgs {
     /// Ensemble members, each trained on its own (seeds SEED, SEED+1, ...);
     /// the place values are the mean of their log-likelihoods. Measured over
     /// the four splits with 6 classes: 1 gives 89.67%, 3 gives 92.66%
-    /// (5 members of 8 epochs: 91.40%).
+    /// 4 gives 92.98%, within the seed noise (5 members of 8 epochs: 91.40%).
     #[arg(long, default_value_t = 3, value_name = "K")]
     pub members: usize,
     /// Extra training views per place: grids seen from random free points
