@@ -1,0 +1,110 @@
+//! One warm `TopoNet::infer` call on a saved bench map, for deterministic
+//! instruction counts (the map format is `toponet bench`'s, see
+//! `cli/src/bench_cmd.rs`):
+//!
+//! ```text
+//! cargo build --release -p toponet-model --example infer_once
+//! RAYON_NUM_THREADS=1 valgrind --tool=callgrind --zero-before='*last_call*' \
+//!     target/release/examples/infer_once marginals MAP.json MODEL.tpnt
+//! ```
+//!
+//! The query is `marginals`, `mpe`, `ll` (log P(x) only) or `all`; the
+//! map is decomposed 40 times with seed 0 (the bench child's defaults), the
+//! query runs `reps` times (default 2: one warm-up), `last_call` wrapping
+//! the last one. Prints a checksum of every bit of the answers.
+
+use std::hint::black_box;
+
+use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
+use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference};
+use toponet_model::topo::TopoNet;
+
+fn graph_from_json(text: &str) -> SemanticGraph {
+    #[derive(serde::Deserialize)]
+    struct Node {
+        id: i64,
+        placeholder: bool,
+        class: Option<u32>,
+        log_value_bits: Option<Vec<u64>>,
+    }
+    #[derive(serde::Deserialize)]
+    struct File {
+        classes: usize,
+        nodes: Vec<Node>,
+        edges: Vec<(usize, usize)>,
+    }
+    let f: File = serde_json::from_str(text).expect("a saved bench map");
+    let mut g = SemanticGraph::new(f.classes);
+    for n in f.nodes {
+        let kind = if n.placeholder {
+            NodeKind::Placeholder
+        } else {
+            NodeKind::Place
+        };
+        let lv = n
+            .log_value_bits
+            .map(|b| b.into_iter().map(f64::from_bits).collect());
+        g.add_node(n.id, kind, n.class, lv).unwrap();
+    }
+    for (a, b) in f.edges {
+        g.add_edge(a, b).unwrap();
+    }
+    g
+}
+
+#[inline(never)]
+fn last_call(
+    model: &TopoNet,
+    g: &SemanticGraph,
+    inst: &Instantiation,
+    req: InferenceRequest,
+) -> MapInference {
+    model.infer(g, inst, req).unwrap()
+}
+
+/// FNV-1a over 64-bit words.
+fn fnv(words: impl IntoIterator<Item = u64>) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for w in words {
+        for b in w.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let query = args.first().map_or("marginals", String::as_str);
+    let map = args.get(1).expect("MAP.json");
+    let model = args.get(2).expect("MODEL.tpnt");
+    let reps: usize = args.get(3).map_or(2, |a| a.parse().expect("a count"));
+    let req = match query {
+        "marginals" => InferenceRequest::MARGINALS,
+        "mpe" => InferenceRequest::MPE,
+        "ll" => InferenceRequest::LOG_LIKELIHOOD,
+        "all" => InferenceRequest::ALL,
+        q => panic!("unknown query {q}"),
+    };
+    let g = graph_from_json(&std::fs::read_to_string(map).unwrap());
+    let model = TopoNet::load(std::path::Path::new(model)).unwrap();
+    let inst = model.instantiate(&g, 40, 0).unwrap();
+    for _ in 1..reps {
+        black_box(model.infer(&g, &inst, req).unwrap());
+    }
+    let r = last_call(&model, &g, &inst, req);
+    let mpe = r.mpe.as_ref();
+    println!(
+        "{query} nodes={} parts={} logP={:016x} ({}) marg={:016x} dw={:016x} mpe={:016x} assign={:016x} dec={}",
+        g.len(),
+        inst.parts().len(),
+        r.log_likelihood.to_bits(),
+        r.log_likelihood,
+        fnv(r.marginals.iter().map(|x| x.to_bits())),
+        fnv(r.log_decomposition_weights.iter().map(|x| x.to_bits())),
+        mpe.map_or(0, |m| m.log_value.to_bits()),
+        mpe.map_or(0, |m| fnv(m.assignment.iter().map(|&a| a as u64))),
+        mpe.map_or(usize::MAX, |m| m.decomposition),
+    );
+}
