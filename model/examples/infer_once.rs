@@ -80,6 +80,11 @@ fn main() {
     let map = args.get(1).expect("MAP.json");
     let model = args.get(2).expect("MODEL.tpnt");
     let reps: usize = args.get(3).map_or(2, |a| a.parse().expect("a count"));
+    // `job-TEMPLATE-QUERY`: only that template's part evaluation.
+    let (job, query) = match query.strip_prefix("job-").and_then(|q| q.split_once('-')) {
+        Some((t, q)) => (Some(t.to_string()), q),
+        None => (None, query),
+    };
     let req = match query {
         "marginals" => InferenceRequest::MARGINALS,
         "mpe" => InferenceRequest::MPE,
@@ -90,10 +95,29 @@ fn main() {
     let g = graph_from_json(&std::fs::read_to_string(map).unwrap());
     let model = TopoNet::load(std::path::Path::new(model)).unwrap();
     let inst = model.instantiate(&g, 40, 0).unwrap();
+    if let Some(t) = job {
+        let jobs = inst.jobs(&g, false, req.part_outputs()).unwrap();
+        let j = jobs
+            .iter()
+            .find(|j| j.batch.template.name() == t)
+            .expect("no such job");
+        let spn = model.spn(j.batch.template).unwrap();
+        for _ in 0..reps {
+            black_box(toponet_model::template_spn::evaluate_parts(spn, &j.batch).unwrap());
+        }
+        return;
+    }
     for _ in 1..reps {
         black_box(model.infer(&g, &inst, req).unwrap());
     }
     let r = last_call(&model, &g, &inst, req);
+    if std::env::var_os("INFER_ONCE_PARTS").is_some() {
+        let mut count = std::collections::BTreeMap::new();
+        for p in inst.parts() {
+            *count.entry(p.template.name()).or_insert(0usize) += 1;
+        }
+        eprintln!("distinct parts per template: {count:?}");
+    }
     let mpe = r.mpe.as_ref();
     println!(
         "{query} nodes={} parts={} logP={:016x} ({}) marg={:016x} dw={:016x} mpe={:016x} assign={:016x} dec={}",

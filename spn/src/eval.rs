@@ -700,7 +700,7 @@ fn block_forward(
                 let c = b.children[0].index();
                 s_out.copy_from_slice(child_scale(c));
                 let child = val.get(voff[c] * len, j_all * len);
-                dense_rows(w, j_all, 0, child, j_all, len, mode, out);
+                dense_rows(w, j_all, 0, child, j_all, len, mode, out, wt);
             } else {
                 out.fill(0.0);
                 // Common scale: the largest child scale per sample; each
@@ -727,7 +727,7 @@ fn block_forward(
                     // This child's part, then added in with its factor.
                     tmp2.clear();
                     tmp2.resize(ch * len, 0.0);
-                    dense_rows(w, j_all, jo, child, cn, len, mode, tmp2);
+                    dense_rows(w, j_all, jo, child, cn, len, mode, tmp2, wt);
                     for k in 0..ch {
                         let o = &mut out[k * len..(k + 1) * len];
                         let p = &tmp2[k * len..(k + 1) * len];
@@ -838,6 +838,9 @@ const ROWS: usize = 4;
 /// once per row block and each output written once, instead of one load and
 /// store of `out` per multiply-add. Every sample's terms are still added in
 /// `j` order from 0, so results do not depend on where a sample falls.
+/// The block's weights are gathered once into `wt` (`[j][row]`), and the
+/// block height is a constant ([`dense_block`]), so the accumulators stay
+/// in registers.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn dense_forward(
@@ -848,6 +851,7 @@ fn dense_forward(
     input: impl Fn(usize, usize) -> [f64; STRIP] + Copy,
     input_one: impl Fn(usize, usize) -> f64 + Copy,
     out: &mut [f64],
+    wt: &mut Vec<f64>,
 ) {
     let ch = out.len() / len.max(1);
     let full = len / STRIP * STRIP;
@@ -855,13 +859,25 @@ fn dense_forward(
     while k0 < ch {
         let kb = ROWS.min(ch - k0);
         let wr = |kk: usize, j: usize| weight(k0 + kk, j);
-        for i0 in (0..full).step_by(STRIP) {
-            let mut acc = [[0.0f64; STRIP]; ROWS];
-            for j in 0..cn {
-                strip_step(&mut acc, kb, |kk| wr(kk, j), &input(j, i0), mode);
+        if full > 0 {
+            // Every element is written, so the old contents may stay.
+            wt.resize(cn * kb, 0.0);
+            for (j, c) in wt.chunks_exact_mut(kb).enumerate() {
+                for (kk, x) in c.iter_mut().enumerate() {
+                    *x = wr(kk, j);
+                }
             }
-            for (kk, a) in acc.iter().enumerate().take(kb) {
-                out[(k0 + kk) * len + i0..][..STRIP].copy_from_slice(a);
+            let rows = &mut out[k0 * len..(k0 + kb) * len];
+            match (kb, mode) {
+                (4, Mode::Sum) => dense_block::<4, true>(wt, cn, len, full, input, rows),
+                (3, Mode::Sum) => dense_block::<3, true>(wt, cn, len, full, input, rows),
+                (2, Mode::Sum) => dense_block::<2, true>(wt, cn, len, full, input, rows),
+                (1, Mode::Sum) => dense_block::<1, true>(wt, cn, len, full, input, rows),
+                (4, Mode::Max) => dense_block::<4, false>(wt, cn, len, full, input, rows),
+                (3, Mode::Max) => dense_block::<3, false>(wt, cn, len, full, input, rows),
+                (2, Mode::Max) => dense_block::<2, false>(wt, cn, len, full, input, rows),
+                (_, Mode::Max) => dense_block::<1, false>(wt, cn, len, full, input, rows),
+                (_, Mode::Sum) => dense_block::<1, true>(wt, cn, len, full, input, rows),
             }
         }
         for i in full..len {
@@ -884,6 +900,44 @@ fn dense_forward(
             }
         }
         k0 += kb;
+    }
+}
+
+/// The full strips of [`dense_forward`] for one block of `KB` output rows
+/// (`SUM`: sum mode, else max mode), with the block's weights side by side
+/// in `wt` (`[j][row]`): `out` holds just the block's rows.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lanes and rows index several arrays at once
+fn dense_block<const KB: usize, const SUM: bool>(
+    wt: &[f64],
+    cn: usize,
+    len: usize,
+    full: usize,
+    input: impl Fn(usize, usize) -> [f64; STRIP],
+    out: &mut [f64],
+) {
+    let wt = &wt[..cn * KB];
+    for i0 in (0..full).step_by(STRIP) {
+        let mut acc = [[0.0f64; STRIP]; KB];
+        for (j, wj) in wt.chunks_exact(KB).enumerate() {
+            let x = input(j, i0);
+            for kk in 0..KB {
+                let wv = wj[kk];
+                for s in 0..STRIP {
+                    let t = wv * x[s];
+                    acc[kk][s] = if SUM {
+                        acc[kk][s] + t
+                    } else if t > acc[kk][s] {
+                        t
+                    } else {
+                        acc[kk][s]
+                    };
+                }
+            }
+        }
+        for (kk, a) in acc.iter().enumerate() {
+            out[kk * len + i0..][..STRIP].copy_from_slice(a);
+        }
     }
 }
 
@@ -946,6 +1000,8 @@ fn dense_product(
         (3, Mode::Max) => dense_product_ch::<3, false>(w, (va, vb), nb, len, out, wt),
         (4, Mode::Max) => dense_product_ch::<4, false>(w, (va, vb), nb, len, out, wt),
         (5, Mode::Max) => dense_product_ch::<5, false>(w, (va, vb), nb, len, out, wt),
+        // More channels (the template SPNs' mixtures): blocks of four rows.
+        _ if ch > 5 => dense_product_blocks(w, j_all, (va, vb), nb, len, mode, out, wt),
         _ => dense_product_strips(w, j_all, (va, vb), nb, len, mode, out),
     };
     // The tail samples (fewer than a strip) one at a time, same order.
@@ -1050,6 +1106,43 @@ fn dense_product_ch<const CH: usize, const SUM: bool>(
     full
 }
 
+/// [`dense_product`]'s full strips for more than five outputs: blocks of
+/// four output rows, each by [`dense_product_ch`] over its rows of `w`,
+/// the last block of one to three. Returns where the full strips end.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dense_product_blocks(
+    w: &[f64],
+    j_all: usize,
+    (va, vb): (&[f64], &[f64]),
+    nb: usize,
+    len: usize,
+    mode: Mode,
+    out: &mut [f64],
+    wt: &mut Vec<f64>,
+) -> usize {
+    let ch = out.len() / len.max(1);
+    let mut full = 0;
+    let mut k0 = 0;
+    while k0 < ch {
+        let kb = 4.min(ch - k0);
+        let wk = &w[k0 * j_all..(k0 + kb) * j_all];
+        let o = &mut out[k0 * len..(k0 + kb) * len];
+        full = match (kb, mode) {
+            (4, Mode::Sum) => dense_product_ch::<4, true>(wk, (va, vb), nb, len, o, wt),
+            (3, Mode::Sum) => dense_product_ch::<3, true>(wk, (va, vb), nb, len, o, wt),
+            (2, Mode::Sum) => dense_product_ch::<2, true>(wk, (va, vb), nb, len, o, wt),
+            (_, Mode::Sum) => dense_product_ch::<1, true>(wk, (va, vb), nb, len, o, wt),
+            (4, Mode::Max) => dense_product_ch::<4, false>(wk, (va, vb), nb, len, o, wt),
+            (3, Mode::Max) => dense_product_ch::<3, false>(wk, (va, vb), nb, len, o, wt),
+            (2, Mode::Max) => dense_product_ch::<2, false>(wk, (va, vb), nb, len, o, wt),
+            (_, Mode::Max) => dense_product_ch::<1, false>(wk, (va, vb), nb, len, o, wt),
+        };
+        k0 += kb;
+    }
+    full
+}
+
 /// [`dense_product`]'s full strips for any number of outputs, in blocks of
 /// [`ROWS`]; returns where they end.
 #[allow(clippy::too_many_arguments)]
@@ -1095,6 +1188,7 @@ fn dense_product_strips(
 /// The adjoint of a sum's child: `out[j] = sum_k w[k, jo + j] u[k]` over the
 /// block's `ch` adjoint rows `u`, register-blocked like the upward product.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn dense_transposed(
     w: &[f64],
     j_all: usize,
@@ -1103,6 +1197,7 @@ fn dense_transposed(
     ch: usize,
     len: usize,
     out: &mut [f64],
+    wt: &mut Vec<f64>,
 ) {
     dense_forward(
         |j, k| w[k * j_all + jo + j],
@@ -1116,6 +1211,7 @@ fn dense_transposed(
         },
         |k, i| u[k * len + i],
         out,
+        wt,
     );
 }
 
@@ -1236,6 +1332,7 @@ fn dense_rows(
     len: usize,
     mode: Mode,
     out: &mut [f64],
+    wt: &mut Vec<f64>,
 ) {
     dense_forward(
         |k, j| w[k * j_all + jo + j],
@@ -1249,6 +1346,7 @@ fn dense_rows(
         },
         |j, i| child[j * len + i],
         out,
+        wt,
     );
 }
 
@@ -1755,6 +1853,7 @@ fn backward_impl(
     let mut tn = vec![0.0f64; len];
     let mut un: Vec<f64> = Vec::new();
     let mut tmp: Vec<f64> = Vec::new();
+    let mut wt: Vec<f64> = Vec::new();
 
     // Seeds: D_root[ch] = g / V = 2^-(s + e) * g / (v 2^-e), with e the
     // exponent of v so the divisor lies in [1, 2) and cannot overflow.
@@ -2027,7 +2126,7 @@ fn backward_impl(
                     let direct = need_child && !touched[ci];
                     if direct {
                         let (tc, uc) = child_adjoint!(ci, cn);
-                        dense_transposed(w, j_all, jo, ub, ch, len, uc);
+                        dense_transposed(w, j_all, jo, ub, ch, len, uc, &mut wt);
                         for (o, &x) in tc.iter_mut().zip(&tb) {
                             *o = live_exponent(x);
                         }
@@ -2035,7 +2134,7 @@ fn backward_impl(
                     } else if need_child {
                         un.clear();
                         un.resize(cn * len, 0.0);
-                        dense_transposed(w, j_all, jo, ub, ch, len, &mut un);
+                        dense_transposed(w, j_all, jo, ub, ch, len, &mut un, &mut wt);
                     }
                     if want_grad {
                         // dF/dW[k,j] = sum_i 2^(t + s_c) u[k] v_c[j].
