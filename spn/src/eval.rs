@@ -1583,6 +1583,8 @@ struct FusedScratch {
     /// `u` and `uq` strip by strip (see [`fused_rows`]).
     uz: Vec<f64>,
     qz: Vec<f64>,
+    /// For more than five channels without a gradient.
+    wide: WideScratch,
 }
 
 /// The downward pass of a sum `S = W (A (x) B)` over a product that was
@@ -1611,7 +1613,14 @@ fn fused_sum_product_backward(
 ) {
     let (na, nb, ch) = (va.len() / len, vb.len() / len, u.len() / len);
     let j_all = na * nb;
-    let FusedScratch { up, x, uq, uz, qz } = sc;
+    let FusedScratch {
+        up,
+        x,
+        uq,
+        uz,
+        qz,
+        wide,
+    } = sc;
     for ((o, &x), &y) in ta.iter_mut().zip(t).zip(sb) {
         *o = live_exponent(x + y);
     }
@@ -1634,15 +1643,6 @@ fn fused_sum_product_backward(
     if (1..=5).contains(&ch) {
         // Strip-major copies: the `ch` rows' samples `i0..i0 + LANES` side
         // by side, for every full strip.
-        #[inline(always)]
-        fn strip_major(z: &mut Vec<f64>, rows: &[f64], ch: usize, len: usize) {
-            z.resize(len / LANES * ch * LANES, 0.0);
-            for (c, zc) in z.chunks_exact_mut(ch * LANES).enumerate() {
-                for (k, zk) in zc.chunks_exact_mut(LANES).enumerate() {
-                    zk.copy_from_slice(&rows[k * len + c * LANES..][..LANES]);
-                }
-            }
-        }
         strip_major(uz, u, ch, len);
         if grad.is_some() {
             strip_major(qz, uq, ch, len);
@@ -1671,6 +1671,10 @@ fn fused_sum_product_backward(
         (3, None) => fused_rows::<3, false>(&rows, da, db, &mut []),
         (4, None) => fused_rows::<4, false>(&rows, da, db, &mut []),
         (5, None) => fused_rows::<5, false>(&rows, da, db, &mut []),
+        // More channels (the template SPNs' mixtures), no gradient.
+        (_, None) if ch > 5 => {
+            fused_backward_wide(w, u, (va, vb), len, (da, db), wide);
+        }
         (_, grad) => {
             da.fill(0.0);
             db.fill(0.0);
@@ -1697,6 +1701,187 @@ fn fused_sum_product_backward(
                     }
                 }
             }
+        }
+    }
+}
+
+/// Strip-major copy of the first `len / LANES` full strips of `n` rows of
+/// `len` samples: `z[(strip * n + r) * LANES + lane]`.
+#[inline(always)]
+fn strip_major(z: &mut Vec<f64>, rows: &[f64], n: usize, len: usize) {
+    // Every element is written, so the old contents may stay.
+    z.resize(len / LANES * n * LANES, 0.0);
+    for (c, zc) in z.chunks_exact_mut(n * LANES).enumerate() {
+        for (k, zk) in zc.chunks_exact_mut(LANES).enumerate() {
+            zk.copy_from_slice(&rows[k * len + c * LANES..][..LANES]);
+        }
+    }
+}
+
+/// The inverse of [`strip_major`]: the full strips of `rows` from `z`.
+#[inline(always)]
+fn rows_of_strips(z: &[f64], rows: &mut [f64], n: usize, len: usize) {
+    for (c, zc) in z.chunks_exact(n * LANES).enumerate() {
+        for (k, zk) in zc.chunks_exact(LANES).enumerate() {
+            rows[k * len + c * LANES..][..LANES].copy_from_slice(zk);
+        }
+    }
+}
+
+/// Work buffers of [`fused_backward_wide`].
+#[derive(Default)]
+struct WideScratch {
+    /// The weights, `[a][block of b][k][b]`.
+    wt: Vec<f64>,
+    /// `u`, A's and B's rows and A's and B's adjoints, strip-major.
+    uz: Vec<f64>,
+    az: Vec<f64>,
+    bz: Vec<f64>,
+    daz: Vec<f64>,
+    dbz: Vec<f64>,
+}
+
+/// [`fused_sum_product_backward`] without a gradient for any number of
+/// channels (the template SPNs' mixtures). Everything is read and written
+/// strip-major ([`strip_major`]); per strip of [`LANES`] samples and row
+/// `a` of A, the product's adjoint rows `p_ab` of a block of up to four `b`
+/// are formed in registers over every channel, A's adjoint accumulates in
+/// registers over `b` and B's rows get their term added. Each sample's sums
+/// are taken in the order of [`fused_rows`]' (`p` from channel 0, A's over
+/// `b` and B's over `a`, each from 0), so the bits are the same.
+#[inline(always)]
+fn fused_backward_wide(
+    w: &[f64],
+    u: &[f64],
+    (va, vb): (&[f64], &[f64]),
+    len: usize,
+    (da, db): (&mut [f64], &mut [f64]),
+    sc: &mut WideScratch,
+) {
+    let ch = u.len() / len;
+    let (na, nb) = (va.len() / len, vb.len() / len);
+    let j_all = na * nb;
+    let WideScratch {
+        wt,
+        uz,
+        az,
+        bz,
+        daz,
+        dbz,
+    } = sc;
+    wt.clear();
+    for a in 0..na {
+        for b0 in (0..nb).step_by(4) {
+            let bb = 4.min(nb - b0);
+            for k in 0..ch {
+                wt.extend_from_slice(&w[k * j_all + a * nb + b0..][..bb]);
+            }
+        }
+    }
+    let full = len / LANES * LANES;
+    strip_major(uz, u, ch, len);
+    strip_major(az, va, na, len);
+    strip_major(bz, vb, nb, len);
+    daz.resize(az.len(), 0.0);
+    dbz.resize(bz.len(), 0.0);
+    let strips = uz
+        .chunks_exact(ch * LANES)
+        .zip(az.chunks_exact(na * LANES))
+        .zip(bz.chunks_exact(nb * LANES))
+        .zip(daz.chunks_exact_mut(na * LANES))
+        .zip(dbz.chunks_exact_mut(nb * LANES));
+    for ((((uc, xas), xbs), das), dbs) in strips {
+        let per_a = wt.chunks_exact(nb * ch);
+        for (a, ((xa, da_a), wa)) in xas
+            .chunks_exact(LANES)
+            .zip(das.chunks_exact_mut(LANES))
+            .zip(per_a)
+            .enumerate()
+        {
+            let xa: &[f64; LANES] = xa.try_into().unwrap();
+            let mut acc = [0.0f64; LANES];
+            let mut wrest = wa;
+            for b0 in (0..nb).step_by(4) {
+                let bb = 4.min(nb - b0);
+                let (wblk, r) = wrest.split_at(bb * ch);
+                wrest = r;
+                let xb = &xbs[b0 * LANES..(b0 + bb) * LANES];
+                let d = &mut dbs[b0 * LANES..(b0 + bb) * LANES];
+                let args = (wblk, uc, xa, xb);
+                match (bb, a == 0) {
+                    (4, false) => fused_back_block::<4, false>(args, d, &mut acc),
+                    (3, false) => fused_back_block::<3, false>(args, d, &mut acc),
+                    (2, false) => fused_back_block::<2, false>(args, d, &mut acc),
+                    (_, false) => fused_back_block::<1, false>(args, d, &mut acc),
+                    (4, true) => fused_back_block::<4, true>(args, d, &mut acc),
+                    (3, true) => fused_back_block::<3, true>(args, d, &mut acc),
+                    (2, true) => fused_back_block::<2, true>(args, d, &mut acc),
+                    (_, true) => fused_back_block::<1, true>(args, d, &mut acc),
+                }
+            }
+            da_a.copy_from_slice(&acc);
+        }
+    }
+    rows_of_strips(daz, da, na, len);
+    rows_of_strips(dbz, db, nb, len);
+    for i in full..len {
+        for a in 0..na {
+            let mut acc = 0.0f64;
+            for b in 0..nb {
+                let j = a * nb + b;
+                let mut up = w[j] * u[i];
+                for k in 1..ch {
+                    up += w[k * j_all + j] * u[k * len + i];
+                }
+                acc += up * vb[b * len + i];
+                let pb = if a == 0 { 0.0 } else { db[b * len + i] };
+                db[b * len + i] = pb + up * va[a * len + i];
+            }
+            da[a * len + i] = acc;
+        }
+    }
+}
+
+/// One block of `BB` product rows `(a, b)` of [`fused_backward_wide`] for
+/// one strip: `wblk` holds their weights `[k][b]`, `uc` the strip of `u`,
+/// `xb` and `d` B's rows and adjoints of the block. `FRESH`: B's adjoints
+/// get their first term (`a` is 0), added to 0 rather than to what they
+/// held.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lanes and rows index several arrays at once
+fn fused_back_block<const BB: usize, const FRESH: bool>(
+    (wblk, uc, xa, xb): (&[f64], &[f64], &[f64; LANES], &[f64]),
+    d: &mut [f64],
+    acc: &mut [f64; LANES],
+) {
+    // `p` starts from 0 where `fused_rows` starts from the first term
+    // (peeling that term off, or starting from -0, stops the vectoriser).
+    // The two differ at most in the sign of a zero `p`, and no adjoint bit
+    // depends on it: A's and B's adjoints are sums that start from +0, so
+    // they are never -0, and adding a +0 or -0 term to such a sum leaves it
+    // unchanged.
+    let mut p = [[0.0f64; LANES]; BB];
+    let (wc, uz) = (wblk.as_chunks::<BB>().0, uc.as_chunks::<LANES>().0);
+    for (wk, uk) in wc.iter().zip(uz) {
+        for bb in 0..BB {
+            let wv = wk[bb];
+            for s in 0..LANES {
+                let t = wv * uk[s];
+                p[bb][s] = p[bb][s] + t;
+            }
+        }
+    }
+    for ((pb, xr), dr) in p
+        .iter()
+        .zip(xb.chunks_exact(LANES))
+        .zip(d.chunks_exact_mut(LANES))
+    {
+        let xr: &[f64; LANES] = xr.try_into().unwrap();
+        let dr: &mut [f64; LANES] = dr.try_into().unwrap();
+        for s in 0..LANES {
+            acc[s] += pb[s] * xr[s];
+            let o = if FRESH { 0.0 } else { dr[s] };
+            dr[s] = o + pb[s] * xa[s];
         }
     }
 }
