@@ -2442,10 +2442,6 @@ pub(crate) fn traceback(
     assign: &mut [u32],
     on_param: &mut dyn FnMut(usize),
 ) {
-    debug_assert!(
-        !pass.layout.fused.iter().any(|&f| f),
-        "a traceback needs every block stored"
-    );
     let len = pass.len;
     let start = pass.start;
     let nb = net.blocks.len();
@@ -2501,6 +2497,39 @@ pub(crate) fn traceback(
                     let j_all = b.inputs as usize;
                     let w =
                         &net.params[b.param_offset + k * j_all..b.param_offset + (k + 1) * j_all];
+                    if let [p] = b.children[..]
+                        && pass.layout.fused[p.index()]
+                    {
+                        // A sum over a product that was never stored (see
+                        // `LiveLayout::stored`): its channels, scale and
+                        // selection are made from its two children exactly
+                        // as the product block would have made them.
+                        let pb = &net.blocks[p.index()];
+                        let (ca, cb) = (pb.children[0].index(), pb.children[1].index());
+                        let nbc = net.blocks[cb].channels as usize;
+                        let at = |c: usize| pass.scale[pass.layout.soff[c] * len + i];
+                        let sp = (0.0 + at(ca)) + at(cb);
+                        let ms = f64::NEG_INFINITY.max(sp);
+                        let f = if ms == f64::NEG_INFINITY {
+                            0.0
+                        } else {
+                            pow2(sp - ms)
+                        };
+                        let (va, vb) = (pass.layout.voff[ca] * len, pass.layout.voff[cb] * len);
+                        let mut best = (f64::NEG_INFINITY, 0usize);
+                        for (j, &wj) in w.iter().enumerate() {
+                            let x = pass.val[va + (j / nbc) * len + i]
+                                * pass.val[vb + (j % nbc) * len + i];
+                            let s = f * wj * x;
+                            if s > best.0 {
+                                best = (s, j);
+                            }
+                        }
+                        sel[ca * len + i] = (best.1 / nbc) as u32;
+                        sel[cb * len + i] = (best.1 % nbc) as u32;
+                        on_param(b.param_offset + k * j_all + best.1);
+                        continue;
+                    }
                     let ms = b
                         .children
                         .iter()

@@ -256,7 +256,7 @@ impl Network {
         let len = ev.len();
         let nv = self.vars.len();
         let out = self.outputs[o];
-        let layout = eval::LiveLayout::stored(self, false);
+        let layout = eval::LiveLayout::stored(self, true);
         let parts: Vec<(usize, usize, Vec<f64>, Vec<u32>)> = chunks(len, DEFAULT_CHUNK)
             .into_par_iter()
             .map(|(start, n)| {
