@@ -2447,6 +2447,8 @@ pub(crate) fn traceback(
     let nb = net.blocks.len();
     const NONE: u32 = u32::MAX;
     let mut sel = vec![NONE; nb * len];
+    // A sum's candidates for one sample, and a column of a block.
+    let (mut cand, mut col) = (Vec::new(), Vec::new());
     let out = net.outputs[o];
     for i in 0..len {
         sel[out.block.index() * len + i] = out.channel;
@@ -2516,18 +2518,27 @@ pub(crate) fn traceback(
                             pow2(sp - ms)
                         };
                         let (va, vb) = (pass.layout.voff[ca] * len, pass.layout.voff[cb] * len);
-                        let mut best = (f64::NEG_INFINITY, 0usize);
-                        for (j, &wj) in w.iter().enumerate() {
-                            let x = pass.val[va + (j / nbc) * len + i]
-                                * pass.val[vb + (j % nbc) * len + i];
-                            let s = f * wj * x;
-                            if s > best.0 {
-                                best = (s, j);
+                        col.clear();
+                        col.extend((0..nbc).map(|x| pass.val[vb + x * len + i]));
+                        cand.resize(j_all, 0.0);
+                        for ((cr, wr), xa) in cand
+                            .chunks_exact_mut(nbc)
+                            .zip(w.chunks_exact(nbc))
+                            .zip((0..j_all / nbc).map(|x| pass.val[va + x * len + i]))
+                        {
+                            for ((c, &wj), &xb) in cr.iter_mut().zip(wr).zip(col.iter()) {
+                                *c = f * wj * (xa * xb);
                             }
                         }
-                        sel[ca * len + i] = (best.1 / nbc) as u32;
-                        sel[cb * len + i] = (best.1 % nbc) as u32;
-                        on_param(b.param_offset + k * j_all + best.1);
+                        if let Some(j) = first_max(&cand) {
+                            sel[ca * len + i] = (j / nbc) as u32;
+                            sel[cb * len + i] = (j % nbc) as u32;
+                            on_param(b.param_offset + k * j_all + j);
+                        } else {
+                            // As the stored product's sum does (below).
+                            sel[i] = 0;
+                            on_param(b.param_offset + k * j_all + j_all);
+                        }
                         continue;
                     }
                     let ms = b
@@ -2535,7 +2546,9 @@ pub(crate) fn traceback(
                         .iter()
                         .map(|c| pass.scale[pass.layout.soff[c.index()] * len + i])
                         .fold(f64::NEG_INFINITY, f64::max);
-                    let mut best = (f64::NEG_INFINITY, 0usize, 0usize);
+                    // Every candidate `f w v`, then the first of the largest:
+                    // the one a running strict maximum from -inf picks.
+                    cand.resize(j_all, 0.0);
                     let mut jo = 0;
                     for c in &b.children {
                         let ci = c.index();
@@ -2546,27 +2559,69 @@ pub(crate) fn traceback(
                             pow2(pass.scale[pass.layout.soff[ci] * len + i] - ms)
                         };
                         let vo = pass.layout.voff[ci] * len;
-                        for j in 0..cn {
-                            let s = f * w[jo + j] * pass.val[vo + j * len + i];
-                            if s > best.0 {
-                                best = (s, ci, j);
-                            }
+                        for (j, (c, &wj)) in cand[jo..jo + cn]
+                            .iter_mut()
+                            .zip(&w[jo..jo + cn])
+                            .enumerate()
+                        {
+                            *c = f * wj * pass.val[vo + j * len + i];
                         }
                         jo += cn;
                     }
-                    sel[best.1 * len + i] = best.2 as u32;
+                    // (block, channel) of the winner; (0, 0) if none is above
+                    // -inf.
+                    let mut best = (0usize, 0usize);
+                    if let Some(jj) = first_max(&cand) {
+                        let mut jo = 0;
+                        for c in &b.children {
+                            let cn = net.blocks[c.index()].channels as usize;
+                            if jj < jo + cn {
+                                best = (c.index(), jj - jo);
+                                break;
+                            }
+                            jo += cn;
+                        }
+                    }
+                    sel[best.0 * len + i] = best.1 as u32;
                     // Parameter index of the chosen edge.
                     let mut jo = 0;
                     for c in &b.children {
-                        if c.index() == best.1 {
+                        if c.index() == best.0 {
                             break;
                         }
                         jo += net.blocks[c.index()].channels as usize;
                     }
-                    on_param(b.param_offset + k * j_all + jo + best.2);
+                    on_param(b.param_offset + k * j_all + jo + best.1);
                 }
             }
         }
+    }
+}
+
+/// The index of the first largest element of `s` (NaNs never win), or
+/// `None` if none is above -inf: the element a running strict maximum
+/// started at -inf ends on. The maximum is taken in four lanes, so the
+/// loop vectorises; it is the same value in any order, as no element is
+/// NaN in it.
+fn first_max(s: &[f64]) -> Option<usize> {
+    let mut m = [f64::NEG_INFINITY; 4];
+    let chunks = s.chunks_exact(4);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..4 {
+            m[l] = if c[l] > m[l] { c[l] } else { m[l] };
+        }
+    }
+    let mut mx = f64::NEG_INFINITY;
+    for &x in m.iter().chain(rest) {
+        if x > mx {
+            mx = x;
+        }
+    }
+    if mx > f64::NEG_INFINITY {
+        s.iter().position(|&x| x == mx)
+    } else {
+        None
     }
 }
 
