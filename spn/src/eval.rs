@@ -2638,6 +2638,142 @@ fn argmax(row: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::generate::Dense;
+    use crate::{NetworkBuilder, VarId};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A star-template-like network: `n` soft variables over 10 classes,
+    /// binary splits with `mixtures` sums per region (so sums of that many
+    /// channels over fused products, and sums of several children), random
+    /// weights and evidence for `len` samples (some classes clamped).
+    fn wide_network(n: usize, mixtures: usize, len: usize, seed: u64) -> (Network, Evidence) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut b = NetworkBuilder::new();
+        let mut leaves = Vec::new();
+        for _ in 0..n {
+            let v = b.soft_variable(10);
+            leaves.push(b.soft_evidence(v).unwrap());
+        }
+        let g = Dense {
+            decompositions: 2,
+            subsets: 2,
+            mixtures,
+            input_mixtures: 0,
+        };
+        let root = g.generate(&mut b, &leaves, 1, &mut rng).unwrap();
+        b.output(root, 0).unwrap();
+        let mut net = b.build().unwrap();
+        net.randomize(&mut rng);
+        let mut ev = Evidence::new(&net, len);
+        for i in 0..len {
+            for v in 0..n {
+                let lv: Vec<f64> = (0..10).map(|_| -8.0 * rng.random::<f64>()).collect();
+                ev.set_soft(i, VarId(v as u32), &lv).unwrap();
+                if rng.random::<f64>() < 0.15 {
+                    ev.set(i, VarId(v as u32), rng.random_range(0..10)).unwrap();
+                }
+            }
+        }
+        (net, ev)
+    }
+
+    /// The kernels for sums of more than five channels (the template SPNs'
+    /// mixtures: dense blocks of four rows, the register-blocked fused
+    /// downward pass, back-tracking through fused products) give the bits
+    /// of the stored layout, where every product is a block of its own, for
+    /// channel counts with and without a partial block and lengths with
+    /// and without partial strips.
+    #[test]
+    fn fused_wide_sums_match_the_stored_layout_to_the_bit() {
+        for (mixtures, len, seed) in [(12, 67, 1), (7, 13, 2), (6, 64, 3), (13, 5, 4), (12, 1, 5)] {
+            let (net, ev) = wide_network(5, mixtures, len, seed);
+            let fused = LiveLayout::stored(&net, true);
+            let stored = LiveLayout::stored(&net, false);
+            assert!(fused.fused_count() > 0 && stored.fused_count() == 0);
+            let seed_fn = |_: usize, _: usize| 1.0;
+            let (pf, ps) = (
+                forward(&net, &ev, &fused, 0, len, Mode::Sum),
+                forward(&net, &ev, &stored, 0, len, Mode::Sum),
+            );
+            let out = net.outputs[0];
+            for i in 0..len {
+                let (a, b) = (
+                    pf.log_value(out.block.index(), 0, i),
+                    ps.log_value(out.block.index(), 0, i),
+                );
+                assert_eq!(a.to_bits(), b.to_bits(), "log value {i}: {a} vs {b}");
+            }
+            let (bf, bs) = (
+                backward(&net, &ev, &pf, &seed_fn, None, true),
+                backward(&net, &ev, &ps, &seed_fn, None, true),
+            );
+            for (v, (x, y)) in bf.leaf.iter().zip(&bs.leaf).enumerate() {
+                for (k, (a, b)) in x.iter().zip(y).enumerate() {
+                    assert_eq!(
+                        a.to_bits(),
+                        b.to_bits(),
+                        "{mixtures}: var {v} [{k}]: {a} vs {b}"
+                    );
+                }
+            }
+            let (mf, ms) = (
+                forward(&net, &ev, &fused, 0, len, Mode::Max),
+                forward(&net, &ev, &stored, 0, len, Mode::Max),
+            );
+            let nv = net.vars.len();
+            let mut picks = [Vec::new(), Vec::new()];
+            let mut assign = [vec![MISSING; nv * len], vec![MISSING; nv * len]];
+            for (q, pass) in [&mf, &ms].into_iter().enumerate() {
+                for i in 0..len {
+                    for v in 0..nv {
+                        assign[q][v * len + i] = ev.values_of(v as u32, i, i + 1)[0];
+                    }
+                    let (a, b) = (
+                        pass.log_value(out.block.index(), 0, i),
+                        ms.log_value(out.block.index(), 0, i),
+                    );
+                    assert_eq!(a.to_bits(), b.to_bits(), "MPE value {i}");
+                }
+                traceback(&net, &ev, pass, 0, &mut assign[q], &mut |p| {
+                    picks[q].push(p)
+                });
+            }
+            assert_eq!(assign[0], assign[1], "{mixtures}: MPE assignments");
+            assert_eq!(picks[0], picks[1], "{mixtures}: MPE edges");
+        }
+    }
+
+    /// [`first_max`] picks what a running strict maximum from -inf picks,
+    /// NaNs, infinities, ties and zeros of either sign included.
+    #[test]
+    fn first_max_is_the_running_strict_maximum() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let pool = [
+            f64::NAN,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            0.0,
+            -0.0,
+            1.0,
+            2.0,
+            0.5,
+        ];
+        for n in 0..40 {
+            for _ in 0..200 {
+                let s: Vec<f64> = (0..n)
+                    .map(|_| pool[rng.random_range(0..pool.len())])
+                    .collect();
+                let mut best = (f64::NEG_INFINITY, None);
+                for (j, &x) in s.iter().enumerate() {
+                    if x > best.0 {
+                        best = (x, Some(j));
+                    }
+                }
+                assert_eq!(first_max(&s), best.1, "{s:?}");
+            }
+        }
+    }
 
     /// The branch-free [`pow2`] against its definition, over every integer
     /// exponent around the normal range and the non-finite inputs.
