@@ -1731,10 +1731,12 @@ fn rows_of_strips(z: &[f64], rows: &mut [f64], n: usize, len: usize) {
 /// Work buffers of [`fused_backward_wide`].
 #[derive(Default)]
 struct WideScratch {
-    /// The weights, `[a][block of b][k][b]`.
-    wt: Vec<f64>,
-    /// `u`, A's and B's rows and A's and B's adjoints, strip-major.
-    uz: Vec<f64>,
+    /// The weights, `[a][block of b][k][b]`, each block's `b` side by side
+    /// (blocks of fewer than four padded with 0).
+    wt: Vec<[f64; 4]>,
+    /// `u` strip-major, `[strip][k]`.
+    uz: Vec<[f64; LANES]>,
+    /// A's and B's rows and A's and B's adjoints, strip-major.
     az: Vec<f64>,
     bz: Vec<f64>,
     daz: Vec<f64>,
@@ -1770,28 +1772,37 @@ fn fused_backward_wide(
         dbz,
     } = sc;
     wt.clear();
+    let blocks = nb.div_ceil(4);
     for a in 0..na {
         for b0 in (0..nb).step_by(4) {
             let bb = 4.min(nb - b0);
             for k in 0..ch {
-                wt.extend_from_slice(&w[k * j_all + a * nb + b0..][..bb]);
+                let mut x = [0.0; 4];
+                x[..bb].copy_from_slice(&w[k * j_all + a * nb + b0..][..bb]);
+                wt.push(x);
             }
         }
     }
     let full = len / LANES * LANES;
-    strip_major(uz, u, ch, len);
+    // Every element is written, so the old contents may stay.
+    uz.resize(len / LANES * ch, [0.0; LANES]);
+    for (c, zc) in uz.chunks_exact_mut(ch.max(1)).enumerate() {
+        for (k, zk) in zc.iter_mut().enumerate() {
+            zk.copy_from_slice(&u[k * len + c * LANES..][..LANES]);
+        }
+    }
     strip_major(az, va, na, len);
     strip_major(bz, vb, nb, len);
     daz.resize(az.len(), 0.0);
     dbz.resize(bz.len(), 0.0);
     let strips = uz
-        .chunks_exact(ch * LANES)
+        .chunks_exact(ch.max(1))
         .zip(az.chunks_exact(na * LANES))
         .zip(bz.chunks_exact(nb * LANES))
         .zip(daz.chunks_exact_mut(na * LANES))
         .zip(dbz.chunks_exact_mut(nb * LANES));
     for ((((uc, xas), xbs), das), dbs) in strips {
-        let per_a = wt.chunks_exact(nb * ch);
+        let per_a = wt.chunks_exact((blocks * ch).max(1));
         for (a, ((xa, da_a), wa)) in xas
             .chunks_exact(LANES)
             .zip(das.chunks_exact_mut(LANES))
@@ -1803,7 +1814,7 @@ fn fused_backward_wide(
             let mut wrest = wa;
             for b0 in (0..nb).step_by(4) {
                 let bb = 4.min(nb - b0);
-                let (wblk, r) = wrest.split_at(bb * ch);
+                let (wblk, r) = wrest.split_at(ch);
                 wrest = r;
                 let xb = &xbs[b0 * LANES..(b0 + bb) * LANES];
                 let d = &mut dbs[b0 * LANES..(b0 + bb) * LANES];
@@ -1842,6 +1853,15 @@ fn fused_backward_wide(
     }
 }
 
+/// The weights, `u` strip, A's strip and B's rows of a block of
+/// [`fused_back_block`].
+type BlockInputs<'a> = (
+    &'a [[f64; 4]],
+    &'a [[f64; LANES]],
+    &'a [f64; LANES],
+    &'a [f64],
+);
+
 /// One block of `BB` product rows `(a, b)` of [`fused_backward_wide`] for
 /// one strip: `wblk` holds their weights `[k][b]`, `uc` the strip of `u`,
 /// `xb` and `d` B's rows and adjoints of the block. `FRESH`: B's adjoints
@@ -1850,7 +1870,7 @@ fn fused_backward_wide(
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // lanes and rows index several arrays at once
 fn fused_back_block<const BB: usize, const FRESH: bool>(
-    (wblk, uc, xa, xb): (&[f64], &[f64], &[f64; LANES], &[f64]),
+    (wblk, uc, xa, xb): BlockInputs<'_>,
     d: &mut [f64],
     acc: &mut [f64; LANES],
 ) {
@@ -1861,13 +1881,11 @@ fn fused_back_block<const BB: usize, const FRESH: bool>(
     // they are never -0, and adding a +0 or -0 term to such a sum leaves it
     // unchanged.
     let mut p = [[0.0f64; LANES]; BB];
-    let (wc, uz) = (wblk.as_chunks::<BB>().0, uc.as_chunks::<LANES>().0);
-    for (wk, uk) in wc.iter().zip(uz) {
+    for (wk, uk) in wblk.iter().zip(uc) {
         for bb in 0..BB {
             let wv = wk[bb];
             for s in 0..LANES {
-                let t = wv * uk[s];
-                p[bb][s] = p[bb][s] + t;
+                p[bb][s] += wv * uk[s];
             }
         }
     }
