@@ -107,6 +107,24 @@ fn main() {
         }
         return;
     }
+    if let Some(n) = std::env::var("INFER_ONCE_TIME")
+        .ok()
+        .and_then(|n| n.parse::<usize>().ok())
+    {
+        // Wall-clock median and p90 of `n` warm calls (noisy; for a feel).
+        black_box(model.infer(&g, &inst, req).unwrap());
+        let mut t: Vec<f64> = (0..n)
+            .map(|_| {
+                let s = std::time::Instant::now();
+                black_box(model.infer(&g, &inst, req).unwrap());
+                s.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
+        println!("{query} median {:.3} ms p90 {:.3} ms", q(0.5), q(0.9));
+        return;
+    }
     for _ in 1..reps {
         black_box(model.infer(&g, &inst, req).unwrap());
     }
