@@ -941,34 +941,6 @@ fn dense_block<const KB: usize, const SUM: bool>(
     }
 }
 
-/// Adds (or maxes) one input strip `x` times the weights `w[k0 + kk, j]`
-/// into the register block `acc`.
-#[inline(always)]
-fn strip_step(
-    acc: &mut [[f64; STRIP]; ROWS],
-    kb: usize,
-    wr: impl Fn(usize) -> f64,
-    x: &[f64; STRIP],
-    mode: Mode,
-) {
-    for (kk, a) in acc.iter_mut().enumerate().take(kb) {
-        let wv = wr(kk);
-        for s in 0..STRIP {
-            let t = wv * x[s];
-            a[s] = match mode {
-                Mode::Sum => a[s] + t,
-                Mode::Max => {
-                    if t > a[s] {
-                        t
-                    } else {
-                        a[s]
-                    }
-                }
-            };
-        }
-    }
-}
-
 /// Like [`dense_forward`] over the rows of a two-child outer product
 /// computed on the fly, `x_(a nb + b) = vA[a] vB[b]`, exactly as the product
 /// block would have stored them: the product's rows never touch memory.
@@ -1002,7 +974,8 @@ fn dense_product(
         (5, Mode::Max) => dense_product_ch::<5, false>(w, (va, vb), nb, len, out, wt),
         // More channels (the template SPNs' mixtures): blocks of four rows.
         _ if ch > 5 => dense_product_blocks(w, j_all, (va, vb), nb, len, mode, out, wt),
-        _ => dense_product_strips(w, j_all, (va, vb), nb, len, mode, out),
+        // No outputs: nothing to compute.
+        _ => 0,
     };
     // The tail samples (fewer than a strip) one at a time, same order.
     for i in full..len {
@@ -1138,48 +1111,6 @@ fn dense_product_blocks(
             (2, Mode::Max) => dense_product_ch::<2, false>(wk, (va, vb), nb, len, o, wt),
             (_, Mode::Max) => dense_product_ch::<1, false>(wk, (va, vb), nb, len, o, wt),
         };
-        k0 += kb;
-    }
-    full
-}
-
-/// [`dense_product`]'s full strips for any number of outputs, in blocks of
-/// [`ROWS`]; returns where they end.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn dense_product_strips(
-    w: &[f64],
-    j_all: usize,
-    (va, vb): (&[f64], &[f64]),
-    nb: usize,
-    len: usize,
-    mode: Mode,
-    out: &mut [f64],
-) -> usize {
-    let ch = out.len() / len.max(1);
-    let na = j_all / nb.max(1);
-    let full = len / STRIP * STRIP;
-    let mut k0 = 0;
-    while k0 < ch {
-        let kb = ROWS.min(ch - k0);
-        for i0 in (0..full).step_by(STRIP) {
-            let mut acc = [[0.0f64; STRIP]; ROWS];
-            for a in 0..na {
-                let xa = &va[a * len + i0..a * len + i0 + STRIP];
-                for b in 0..nb {
-                    let xb = &vb[b * len + i0..b * len + i0 + STRIP];
-                    let mut x = [0.0; STRIP];
-                    for s in 0..STRIP {
-                        x[s] = xa[s] * xb[s];
-                    }
-                    let j = a * nb + b;
-                    strip_step(&mut acc, kb, |kk| w[(k0 + kk) * j_all + j], &x, mode);
-                }
-            }
-            for (kk, a) in acc.iter().enumerate().take(kb) {
-                out[(k0 + kk) * len + i0..][..STRIP].copy_from_slice(a);
-            }
-        }
         k0 += kb;
     }
     full
