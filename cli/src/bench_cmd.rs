@@ -15,7 +15,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use serde_json::json;
 use toponet_mapping::ClassSetup;
-use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
+use toponet_model::graph::{Adjacency, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::topo::TopoNet;
@@ -92,65 +92,13 @@ fn time<T>(reps: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow::Res
     Ok(out)
 }
 
-/// A semantic graph as a file, for the inference process: classes, nodes
-/// (kind, known class, place values as `f64` bit patterns, so the child
-/// sees exactly the parent's values, `-inf` included) and edges.
-fn graph_to_json(g: &SemanticGraph) -> serde_json::Value {
-    let nodes: Vec<_> = g
-        .nodes()
-        .iter()
-        .map(|n| {
-            json!({
-                "id": n.id,
-                "placeholder": n.kind == NodeKind::Placeholder,
-                "class": n.class,
-                "log_value_bits": n.log_values.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()),
-            })
-        })
-        .collect();
-    json!({"classes": g.num_classes(), "nodes": nodes, "edges": g.edges()})
-}
-
-fn graph_from_json(v: &serde_json::Value) -> anyhow::Result<SemanticGraph> {
-    #[derive(serde::Deserialize)]
-    struct Node {
-        id: i64,
-        placeholder: bool,
-        class: Option<u32>,
-        log_value_bits: Option<Vec<u64>>,
-    }
-    #[derive(serde::Deserialize)]
-    struct File {
-        classes: usize,
-        nodes: Vec<Node>,
-        edges: Vec<(usize, usize)>,
-    }
-    let f: File = serde::Deserialize::deserialize(v).context("not a saved bench map")?;
-    let mut g = SemanticGraph::new(f.classes);
-    for n in f.nodes {
-        let kind = if n.placeholder {
-            NodeKind::Placeholder
-        } else {
-            NodeKind::Place
-        };
-        let lv = n
-            .log_value_bits
-            .map(|b| b.into_iter().map(f64::from_bits).collect());
-        g.add_node(n.id, kind, n.class, lv)?;
-    }
-    for (a, b) in f.edges {
-        g.add_edge(a, b)?;
-    }
-    Ok(g)
-}
-
 /// The timed part, run in a process of its own (`--inference-map`): loads
 /// the TopoNet and the map with its cached place values, decomposes, and
 /// times every query; prints the figures as one JSON object.
 fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()> {
     let text =
         std::fs::read_to_string(map).with_context(|| format!("reading {}", map.display()))?;
-    let g = graph_from_json(
+    let g = SemanticGraph::from_json(
         &serde_json::from_str(&text).with_context(|| format!("parsing {}", map.display()))?,
     )?;
     drop(text);
@@ -253,7 +201,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         // TopoNet inference in a fresh process that holds only the model and
         // this map's place values: its peak RSS is inference's footprint.
         let map_file = tmp.join(format!("{name}.json"));
-        write_json(&map_file, &graph_to_json(&g))?;
+        write_json(&map_file, &g.to_json())?;
         let out = std::process::Command::new(&exe)
             .arg("bench")
             .arg("--inference-map")
@@ -313,33 +261,4 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         eprintln!("wrote {}", p.display());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_saved_bench_map_reads_back_bit_for_bit() {
-        let mut g = SemanticGraph::new(3);
-        g.add_node(
-            7,
-            NodeKind::Place,
-            Some(2),
-            Some(vec![-0.1, f64::NEG_INFINITY, -1e-300]),
-        )
-        .unwrap();
-        g.add_node(9, NodeKind::Placeholder, None, None).unwrap();
-        g.add_node(4, NodeKind::Place, None, Some(vec![-1.0 / 3.0, -2.5, 0.0]))
-            .unwrap();
-        g.add_edge(0, 1).unwrap();
-        g.add_edge(1, 2).unwrap();
-        let text = serde_json::to_string(&graph_to_json(&g)).unwrap();
-        let back = graph_from_json(&serde_json::from_str(&text).unwrap()).unwrap();
-        assert_eq!(back.nodes(), g.nodes());
-        assert_eq!(back.edges(), g.edges());
-        assert!(graph_from_json(&json!({"classes": 3})).is_err());
-        let bad_edge = json!({"classes": 2, "nodes": [], "edges": [[0, 1]]});
-        assert!(graph_from_json(&bad_edge).is_err());
-    }
 }

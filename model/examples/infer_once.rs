@@ -15,42 +15,9 @@
 
 use std::hint::black_box;
 
-use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
+use toponet_model::graph::{Adjacency, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference};
 use toponet_model::topo::TopoNet;
-
-fn graph_from_json(text: &str) -> SemanticGraph {
-    #[derive(serde::Deserialize)]
-    struct Node {
-        id: i64,
-        placeholder: bool,
-        class: Option<u32>,
-        log_value_bits: Option<Vec<u64>>,
-    }
-    #[derive(serde::Deserialize)]
-    struct File {
-        classes: usize,
-        nodes: Vec<Node>,
-        edges: Vec<(usize, usize)>,
-    }
-    let f: File = serde_json::from_str(text).expect("a saved bench map");
-    let mut g = SemanticGraph::new(f.classes);
-    for n in f.nodes {
-        let kind = if n.placeholder {
-            NodeKind::Placeholder
-        } else {
-            NodeKind::Place
-        };
-        let lv = n
-            .log_value_bits
-            .map(|b| b.into_iter().map(f64::from_bits).collect());
-        g.add_node(n.id, kind, n.class, lv).unwrap();
-    }
-    for (a, b) in f.edges {
-        g.add_edge(a, b).unwrap();
-    }
-    g
-}
 
 #[inline(never)]
 fn last_call(
@@ -92,7 +59,8 @@ fn main() {
         "all" => InferenceRequest::ALL,
         q => panic!("unknown query {q}"),
     };
-    let g = graph_from_json(&std::fs::read_to_string(map).unwrap());
+    let text = std::fs::read_to_string(map).unwrap();
+    let g = SemanticGraph::from_json(&serde_json::from_str(&text).unwrap()).unwrap();
     let model = TopoNet::load(std::path::Path::new(model)).unwrap();
     let inst = model.instantiate(&g, 40, 0).unwrap();
     if let Some(t) = job {

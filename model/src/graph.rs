@@ -285,6 +285,65 @@ fn check_values(lv: &[f64], c: usize, id: i64) -> Result<(), ModelError> {
 /// `extra_edges` random chords, per-class log values uniform in
 /// `[offset - spread, offset]`, every node with a random known class, and
 /// placeholders (no observation) where `placeholder(i)`.
+/// A semantic graph as a self-contained JSON file (the map `toponet bench`
+/// hands its inference process): classes, nodes (id, kind, known class,
+/// place values as `f64` bit patterns, so a reader sees exactly the
+/// writer's values, `-inf` included) and edges.
+impl SemanticGraph {
+    /// The graph as JSON.
+    pub fn to_json(&self) -> serde_json::Value {
+        let nodes: Vec<_> = self
+            .nodes()
+            .iter()
+            .map(|n| {
+                serde_json::json!({
+                    "id": n.id,
+                    "placeholder": n.kind == NodeKind::Placeholder,
+                    "class": n.class,
+                    "log_value_bits": n.log_values.as_ref().map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()),
+                })
+            })
+            .collect();
+        serde_json::json!({"classes": self.num_classes(), "nodes": nodes, "edges": self.edges()})
+    }
+
+    /// Reads a graph written by [`SemanticGraph::to_json`], checking it as
+    /// [`SemanticGraph::add_node`] and [`SemanticGraph::add_edge`] do.
+    pub fn from_json(v: &serde_json::Value) -> Result<Self, ModelError> {
+        #[derive(serde::Deserialize)]
+        struct Node {
+            id: i64,
+            placeholder: bool,
+            class: Option<u32>,
+            log_value_bits: Option<Vec<u64>>,
+        }
+        #[derive(serde::Deserialize)]
+        struct File {
+            classes: usize,
+            nodes: Vec<Node>,
+            edges: Vec<(usize, usize)>,
+        }
+        let f: File = serde::Deserialize::deserialize(v)
+            .map_err(|e| ModelError::Mismatch(format!("not a saved semantic graph: {e}")))?;
+        let mut g = SemanticGraph::new(f.classes);
+        for n in f.nodes {
+            let kind = if n.placeholder {
+                NodeKind::Placeholder
+            } else {
+                NodeKind::Place
+            };
+            let lv = n
+                .log_value_bits
+                .map(|b| b.into_iter().map(f64::from_bits).collect());
+            g.add_node(n.id, kind, n.class, lv)?;
+        }
+        for (a, b) in f.edges {
+            g.add_edge(a, b)?;
+        }
+        Ok(g)
+    }
+}
+
 #[cfg(test)]
 pub(crate) fn random_graph(
     n: usize,
@@ -330,6 +389,30 @@ pub(crate) fn random_graph(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_graph_reads_back_bit_for_bit() {
+        let mut g = SemanticGraph::new(3);
+        g.add_node(
+            7,
+            NodeKind::Place,
+            Some(2),
+            Some(vec![-0.1, f64::NEG_INFINITY, -1e-300]),
+        )
+        .unwrap();
+        g.add_node(9, NodeKind::Placeholder, None, None).unwrap();
+        g.add_node(4, NodeKind::Place, None, Some(vec![-1.0 / 3.0, -2.5, 0.0]))
+            .unwrap();
+        g.add_edge(0, 1).unwrap();
+        g.add_edge(1, 2).unwrap();
+        let text = serde_json::to_string(&g.to_json()).unwrap();
+        let back = SemanticGraph::from_json(&serde_json::from_str(&text).unwrap()).unwrap();
+        assert_eq!(back.nodes(), g.nodes());
+        assert_eq!(back.edges(), g.edges());
+        assert!(SemanticGraph::from_json(&serde_json::json!({"classes": 3})).is_err());
+        let bad_edge = serde_json::json!({"classes": 2, "nodes": [], "edges": [[0, 1]]});
+        assert!(SemanticGraph::from_json(&bad_edge).is_err());
+    }
 
     #[test]
     fn swapping_classes_swaps_the_evidence_of_every_observed_node() {
