@@ -80,6 +80,12 @@ pub struct PlaceModelArgs {
     /// Share of cells hidden at random in each training sample (occlusion augmentation).
     #[arg(long, default_value_t = 0.3)]
     pub cell_dropout: f64,
+    /// Label smoothing of the training cross-entropy: this share of each
+    /// target goes evenly to all classes (0: plain cross-entropy).
+    /// Measured with 6 classes on split 456-7: 0.1 gave 90.00% against
+    /// 95.64% without.
+    #[arg(long, default_value_t = 0.0, value_name = "EPS")]
+    pub label_smoothing: f64,
     /// Rounds of generative EM per class before the discriminative epochs.
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
@@ -138,6 +144,7 @@ impl PlaceModelArgs {
             augment_rotations: self.augment_rotations,
             generative_iterations: self.generative,
             cell_dropout: self.cell_dropout,
+            label_smoothing: self.label_smoothing,
             ..TrainConfig::default()
         };
         (model, train)
@@ -202,10 +209,13 @@ pub struct PlaceEvalArgs {
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
-    /// Classify with the training floors' class frequencies as the prior
-    /// (default: a uniform prior, argmax of the likelihoods).
-    #[arg(long)]
-    pub train_prior: bool,
+    /// Classify with the training floors' class frequencies raised to this
+    /// power as the prior: 0 (default) is a uniform prior, the argmax of
+    /// the place values; 1 adds the training prior; -1 divides it out.
+    /// Measured over the four splits (6 / 10 classes): 0 gives 92.66% /
+    /// 69.91%, -0.5 gives 92.62% / 69.80%, -1 gives 92.48% / 69.62%.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub prior_weight: f64,
     /// Directory for pictures (example grids, confusion matrices).
     #[arg(long, value_name = "DIR", default_value = "out/place")]
     pub out: PathBuf,
@@ -336,13 +346,21 @@ pub fn cached_place_model(
     what: &str,
 ) -> anyhow::Result<Cached<PlaceModel>> {
     let (mcfg, tcfg) = args.configs();
-    let key = cache_key(
-        "place-v1",
-        setup,
-        &format!("{mcfg:?}{tcfg:?}"),
-        views,
-        labels,
-    );
+    // Settings added after the key was first defined enter it only when
+    // they are not their neutral value, so models trained before they
+    // existed stay valid.
+    let TrainConfig {
+        label_smoothing, ..
+    } = tcfg;
+    let untouched = TrainConfig {
+        label_smoothing: 0.0,
+        ..tcfg
+    };
+    let mut settings = format!("{mcfg:?}{untouched:?}");
+    if label_smoothing != 0.0 {
+        settings.push_str(&format!("label_smoothing={label_smoothing}"));
+    }
+    let key = cache_key("place-v1", setup, &settings, views, labels);
     let dir = cache.dir();
     let path = dir.join(format!("place-{key}.tplc"));
     if !cache.no_cache && path.exists() {
@@ -455,8 +473,12 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
                 let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
-                let pred = if a.train_prior {
-                    model.classify_with_prior(&refs, &PlaceModel::log_prior_of(setup, &labels))?
+                let pred = if a.prior_weight != 0.0 {
+                    let prior: Vec<f64> = PlaceModel::log_prior_of(setup, &labels)
+                        .iter()
+                        .map(|p| a.prior_weight * p)
+                        .collect();
+                    model.classify_with_prior(&refs, &prior)?
                 } else {
                     model.classify(&refs)?
                 };

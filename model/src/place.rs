@@ -121,6 +121,9 @@ pub struct TrainConfig {
     /// Share of cells hidden (marginalised) at random in every training
     /// sample: occlusion augmentation, a regulariser natural to SPNs.
     pub cell_dropout: f64,
+    /// Label smoothing of the cross-entropy: the target puts this share of
+    /// its mass evenly on all classes (0: plain cross-entropy).
+    pub label_smoothing: f64,
 }
 
 impl Default for TrainConfig {
@@ -136,6 +139,7 @@ impl Default for TrainConfig {
             generative_iterations: 0,
             generative_prior: 0.1,
             cell_dropout: 0.3,
+            label_smoothing: 0.0,
         }
     }
 }
@@ -423,6 +427,12 @@ impl PlaceModel {
                 labels.len()
             )));
         }
+        if !(0.0..1.0).contains(&cfg.label_smoothing) {
+            return Err(PlaceModelError::Input(format!(
+                "label smoothing {} is outside [0, 1)",
+                cfg.label_smoothing
+            )));
+        }
         let c = self.setup.num_classes();
         if let Some(l) = labels.iter().find(|&&l| l >= c) {
             return Err(PlaceModelError::Input(format!(
@@ -586,6 +596,7 @@ impl PlaceModel {
                 let obj = Objective::Discriminative {
                     classes: classes.clone(),
                     labels: batch.iter().map(|&(i, _)| labels[i] as u32).collect(),
+                    smoothing: cfg.label_smoothing,
                 };
                 let f = adam.step(net, &ev, &obj)?;
                 total += f * batch.len() as f64;
@@ -899,6 +910,15 @@ mod tests {
             .train_views(&views, &[0, 1], &TrainConfig::default(), &mut |_| {})
             .unwrap_err();
         assert!(err.to_string().contains("sample 1 has no grid"), "{err}");
+        let one: Vec<&[PolarGrid]> = vec![std::slice::from_ref(&g)];
+        for eps in [-0.1, 1.0, f64::NAN] {
+            let cfg = TrainConfig {
+                label_smoothing: eps,
+                ..TrainConfig::default()
+            };
+            let err = m.train_views(&one, &[0], &cfg, &mut |_| {}).unwrap_err();
+            assert!(err.to_string().contains("label smoothing"), "{err}");
+        }
     }
 
     /// An ensemble is its members: each trains exactly as a single model

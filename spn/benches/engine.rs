@@ -16,6 +16,7 @@ fn place(c: &mut Criterion) {
     let obj = Objective::Discriminative {
         classes: (0..common::CLASSES).collect(),
         labels: common::place_labels(common::PLACE_BATCH, 3),
+        smoothing: 0.0,
     };
     let mut g = c.benchmark_group("place");
     g.throughput(Throughput::Elements(common::PLACE_BATCH as u64));

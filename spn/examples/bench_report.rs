@@ -32,6 +32,7 @@ fn main() {
     let obj = Objective::Discriminative {
         classes: (0..common::CLASSES).collect(),
         labels: common::place_labels(common::PLACE_BATCH, 3),
+        smoothing: 0.0,
     };
     let flops = net.forward_flops() as f64;
     println!(

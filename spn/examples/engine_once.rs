@@ -33,6 +33,7 @@ fn main() {
             let obj = Objective::Discriminative {
                 classes: (0..common::CLASSES).collect(),
                 labels: common::place_labels(common::PLACE_BATCH, 3),
+                smoothing: 0.0,
             };
             if pass == "gradient" {
                 Box::new(move || {

@@ -26,14 +26,19 @@ pub enum Objective {
         /// The output (root) modelled.
         output: usize,
     },
-    /// `sum_b log P(y_b | x_b)` with `P(c | x)` proportional to `R_c(x)`
-    /// (uniform class prior), the classes being the outputs `classes`.
-    /// Samples labelled `MISSING` are ignored.
+    /// `sum_b sum_c q_b(c) log P(c | x_b)` with `P(c | x)` proportional to
+    /// `R_c(x)` (uniform class prior), the classes being the outputs
+    /// `classes`, and the target `q_b` the label `y_b` smoothed:
+    /// `(1 - smoothing) [c = y_b] + smoothing / C`. With `smoothing` 0 it is
+    /// the log-likelihood `sum_b log P(y_b | x_b)`. Samples labelled
+    /// `MISSING` are ignored.
     Discriminative {
         /// The class roots, one output index per class.
         classes: Vec<usize>,
         /// The class of each sample (an index into `classes`) or `MISSING`.
         labels: Vec<u32>,
+        /// Label smoothing, in `[0, 1)`.
+        smoothing: f64,
     },
 }
 
@@ -60,7 +65,16 @@ fn gradient_fused(
         Objective::Generative { output } if *output >= net.outputs.len() => {
             return Err(Error::Mismatch(format!("no output {output}")));
         }
-        Objective::Discriminative { classes, labels } => {
+        Objective::Discriminative {
+            classes,
+            labels,
+            smoothing,
+        } => {
+            if !(0.0..1.0).contains(smoothing) {
+                return Err(Error::Mismatch(format!(
+                    "label smoothing {smoothing} is outside [0, 1)"
+                )));
+            }
             if labels.len() != ev.len() {
                 return Err(Error::Mismatch(format!(
                     "{} labels for {} samples",
@@ -121,9 +135,14 @@ fn gradient_fused(
                     );
                     f
                 }
-                Objective::Discriminative { classes, labels } => {
-                    // seeds[i][c] = [c == y] - P(c | x)
+                Objective::Discriminative {
+                    classes,
+                    labels,
+                    smoothing,
+                } => {
+                    // seeds[i][c] = q(c) - P(c | x), q the smoothed target.
                     let nc = classes.len();
+                    let (keep, spread) = (1.0 - smoothing, smoothing / nc as f64);
                     let mut seeds = vec![0.0; n * net.outputs.len()];
                     let mut f = 0.0;
                     for i in 0..n {
@@ -137,11 +156,23 @@ fn gradient_fused(
                             continue;
                         }
                         let z: f64 = l.iter().map(|x| (x - m).exp()).sum::<f64>().ln() + m;
-                        f += l[y as usize] - z;
+                        if *smoothing > 0.0 {
+                            // A class far below the others has log P = -inf
+                            // and takes the objective with it: the smoothed
+                            // target asks for every class to stay possible.
+                            f += keep * (l[y as usize] - z)
+                                + spread * l.iter().map(|x| x - z).sum::<f64>();
+                        } else {
+                            f += l[y as usize] - z;
+                        }
                         for c in 0..nc {
                             let p = (l[c] - z).exp();
-                            let ind = if c == y as usize { 1.0 } else { 0.0 };
-                            seeds[i * net.outputs.len() + classes[c]] += ind - p;
+                            let q = if c == y as usize {
+                                keep + spread
+                            } else {
+                                spread
+                            };
+                            seeds[i * net.outputs.len() + classes[c]] += q - p;
                         }
                     }
                     let no = net.outputs.len();
@@ -410,9 +441,14 @@ impl Adam {
                 let sub = subset(net, ev, batch)?;
                 let sub_obj = match obj {
                     Objective::Generative { output } => Objective::Generative { output: *output },
-                    Objective::Discriminative { classes, labels } => Objective::Discriminative {
+                    Objective::Discriminative {
+                        classes,
+                        labels,
+                        smoothing,
+                    } => Objective::Discriminative {
                         classes: classes.clone(),
                         labels: batch.iter().map(|&i| labels[i]).collect(),
+                        smoothing: *smoothing,
                     },
                 };
                 let f = self.step(net, &sub, &sub_obj)?;
@@ -488,6 +524,7 @@ mod tests {
             Objective::Discriminative {
                 classes: vec![0, 1, 2],
                 labels: (0..n).map(|i| (i % 3) as u32).collect(),
+                smoothing: 0.0,
             },
         ];
         for obj in &objs {

@@ -39,7 +39,13 @@ fn check_gradient(case: &Case, seed: u64) {
         Objective::Generative { output: no - 1 },
         Objective::Discriminative {
             classes: (0..no).collect(),
+            labels: labels.clone(),
+            smoothing: 0.0,
+        },
+        Objective::Discriminative {
+            classes: (0..no).collect(),
             labels,
+            smoothing: 0.2,
         },
     ];
     let h = 1e-6;

@@ -224,6 +224,7 @@ fn adam_discriminative_learns_a_separable_problem() {
     let obj = Objective::Discriminative {
         classes: vec![0, 1],
         labels: labels.clone(),
+        smoothing: 0.0,
     };
     let cfg = AdamConfig {
         learning_rate: 0.1,

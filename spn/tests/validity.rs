@@ -225,13 +225,23 @@ fn bad_evidence_is_an_error() {
     ));
     assert!(gradient(&net, &other, &Objective::Generative { output: 0 }).is_err());
     assert!(gradient(&net, &ev, &Objective::Generative { output: 2 }).is_err());
-    let disc = |labels: Vec<u32>, classes: Vec<usize>| {
-        gradient(&net, &ev, &Objective::Discriminative { classes, labels })
+    let disc_smoothed = |labels: Vec<u32>, classes: Vec<usize>, smoothing: f64| {
+        let obj = Objective::Discriminative {
+            classes,
+            labels,
+            smoothing,
+        };
+        gradient(&net, &ev, &obj)
     };
+    let disc = |labels, classes| disc_smoothed(labels, classes, 0.0);
     assert!(disc(vec![0], vec![0, 1]).is_err());
     assert!(disc(vec![0, 2], vec![0, 1]).is_err());
     assert!(disc(vec![0, 1], vec![0, 4]).is_err());
     assert!(disc(vec![0, MISSING], vec![0, 1]).is_ok());
+    assert!(disc_smoothed(vec![0, 1], vec![0, 1], 0.1).is_ok());
+    for bad in [-0.1, 1.0, f64::NAN] {
+        assert!(disc_smoothed(vec![0, 1], vec![0, 1], bad).is_err(), "{bad}");
+    }
 }
 
 /// An outer product of 70 two-channel blocks has 2^70 channels: computing
