@@ -82,7 +82,8 @@ pub struct TopoNetArgs {
     /// training time.
     #[arg(long, default_value_t = 40)]
     pub train_decompositions: usize,
-    /// Sums per region of the star templates' SPNs.
+    /// Sums per region of the SPNs of the stars and of the long paths (four,
+    /// five).
     #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES)]
     pub star_mixtures: usize,
     /// EM rounds of the template SPNs.
@@ -91,8 +92,9 @@ pub struct TopoNetArgs {
     /// Dirichlet smoothing of the EM counts.
     #[arg(long, default_value_t = 0.5)]
     pub em_prior: f64,
-    /// Templates, comma-separated, matched largest first (singletons always added):
-    /// singleton, pair, three, star3, star4.
+    /// Templates, comma-separated, matched largest first and stars before paths
+    /// of one size (singletons always added): singleton, pair, three, four
+    /// (a path of four), five (a path of five), star3, star4.
     #[arg(long, value_delimiter = ',', default_values_t = ["star4".to_string(), "star3".to_string(), "three".to_string(), "pair".to_string()])]
     pub templates: Vec<String>,
     /// Multiplies every place value log P(x | y) of a test map (a tempering of

@@ -1,10 +1,16 @@
 //! Decompositions of a graph into disjoint template-shaped parts, by the
 //! randomised greedy algorithm of GraphSPN (DESIGN.md section 5).
 //!
-//! Templates are matched largest first. For each template, the unused edges
+//! Templates are matched largest first, and of two templates of one size
+//! the star first ([`Template::matching_order`]; the order in which the
+//! caller lists them does not matter). For each template, the unused edges
 //! are visited in random order; for an edge with both ends unused, a random
 //! endpoint is the pivot and the template is matched around it through unused
-//! neighbours in random order (if that fails, around the other endpoint).
+//! neighbours in random order (if that fails, around the other endpoint). The
+//! paths of four and five nodes are instead grown from the edge, one unused
+//! node at either end at a time, by a depth-first search over the extensions
+//! in random order, which finds a path through the edge if there is one (up
+//! to a cap on the work that graphs of degree at most 8 never reach).
 //! Matched nodes are marked used. When no edge is left for a template, the
 //! next smaller one is tried; singletons cover whatever remains. Visiting
 //! every edge once per template is enough: an edge that fails to match a
@@ -14,7 +20,7 @@
 //! [`Decomposition::extend`] covers the new nodes and re-matches only the
 //! singletons next to them, leaving every other part as it was.
 
-use std::collections::HashSet;
+use std::collections::{HashSet, VecDeque};
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -79,7 +85,7 @@ impl Decomposition {
         (k as usize, s as usize)
     }
 
-    /// Number of parts of each template, in [`Template::ALL`] order.
+    /// Number of parts of each template, indexed by [`Template::code`].
     pub fn template_counts(&self) -> [usize; Template::ALL.len()] {
         let mut c = [0; Template::ALL.len()];
         for p in &self.parts {
@@ -131,8 +137,9 @@ impl Decomposition {
     }
 }
 
-/// One random decomposition of `g` with `templates` (any order; matched
-/// largest first, singletons always added last).
+/// One random decomposition of `g` with `templates` (any order, repeats
+/// ignored; matched in [`Template::matching_order`], singletons always added
+/// last).
 pub fn decompose(g: &impl Adjacency, templates: &[Template], rng: &mut impl Rng) -> Decomposition {
     let mut free = vec![true; g.len()];
     let mut parts = Vec::new();
@@ -180,9 +187,11 @@ fn greedy(
     rng: &mut impl Rng,
     parts: &mut Vec<Part>,
 ) {
-    let mut order: Vec<Template> = templates.iter().copied().filter(|t| t.size() > 1).collect();
-    order.sort_by_key(|t| std::cmp::Reverse(t.size()));
-    order.dedup();
+    // A fixed order, not the caller's: the same set always decomposes alike.
+    let order: Vec<Template> = Template::matching_order(templates)
+        .into_iter()
+        .filter(|t| t.size() > 1)
+        .collect();
     let mut edges: Vec<(usize, usize)> = (0..g.len())
         .filter(|&a| free[a])
         .flat_map(|a| {
@@ -203,8 +212,14 @@ fn greedy(
                 continue;
             }
             let (p, q) = if rng.random_bool(0.5) { (a, b) } else { (b, a) };
-            let found = match_at(g, t, p, q, free, rng, &mut scratch)
-                .or_else(|| match_at(g, t, q, p, free, rng, &mut scratch));
+            let found = match_at(g, t, p, q, free, rng, &mut scratch).or_else(|| {
+                // A long path's search already grew the edge at both ends.
+                if is_long_path(t) {
+                    None
+                } else {
+                    match_at(g, t, q, p, free, rng, &mut scratch)
+                }
+            });
             if let Some(nodes) = found {
                 for &n in &nodes {
                     free[n] = false;
@@ -224,8 +239,15 @@ fn greedy(
     }
 }
 
+/// Whether `t` is matched by growing a path ([`grow_path`]) rather than
+/// around a pivot.
+fn is_long_path(t: Template) -> bool {
+    matches!(t, Template::Four | Template::Five)
+}
+
 /// Matches `t` around `pivot` through the edge `pivot - q` and further unused
-/// neighbours of the pivot in random order.
+/// neighbours of the pivot in random order; a long path is grown from the
+/// edge at both ends instead.
 fn match_at(
     g: &impl Adjacency,
     t: Template,
@@ -241,6 +263,13 @@ fn match_at(
         Template::Three => 1,
         Template::Star3 => 2,
         Template::Star4 => 3,
+        Template::Four | Template::Five => {
+            let mut path = VecDeque::with_capacity(t.size());
+            path.extend([pivot, q]);
+            let mut budget = PATH_SEARCH_BUDGET;
+            return grow_path(g, t.size(), free, rng, &mut path, &mut budget)
+                .then(|| path.into_iter().collect());
+        }
     };
     scratch.clear();
     scratch.extend(
@@ -262,6 +291,65 @@ fn match_at(
             Some(nodes)
         }
     }
+}
+
+/// Extensions a path search may try before it gives up on an edge. With at
+/// most 8 neighbours per node (the place lattice's) a five-node search tries
+/// at most 14 + 14^2 + 14^3 = 2954, so there it is exhaustive; the cap only
+/// bounds the work on graphs of much higher degree, where a path may then be
+/// missed (the edge is left to smaller templates).
+const PATH_SEARCH_BUDGET: usize = 4096;
+
+/// Grows the simple path `path` (consecutive nodes adjacent) to `n` nodes by
+/// free nodes not yet on it, one at either end at a time, depth first over
+/// the extensions in random order. Returns whether it reached `n` nodes
+/// (`path` then holds them in path order; otherwise it is left as given).
+/// `budget` counts down the extensions tried.
+fn grow_path(
+    g: &impl Adjacency,
+    n: usize,
+    free: &[bool],
+    rng: &mut impl Rng,
+    path: &mut VecDeque<usize>,
+    budget: &mut usize,
+) -> bool {
+    if path.len() >= n {
+        return true;
+    }
+    let (Some(&front), Some(&back)) = (path.front(), path.back()) else {
+        return false;
+    };
+    // (at the front?, node): every way to lengthen the path by one node.
+    let mut next: Vec<(bool, usize)> = Vec::new();
+    for (at_front, end) in [(true, front), (false, back)] {
+        next.extend(
+            g.neighbours(end)
+                .iter()
+                .filter(|&&m| free[m] && !path.contains(&m))
+                .map(|&m| (at_front, m)),
+        );
+    }
+    next.shuffle(rng);
+    for (at_front, m) in next {
+        if *budget == 0 {
+            return false;
+        }
+        *budget -= 1;
+        if at_front {
+            path.push_front(m);
+        } else {
+            path.push_back(m);
+        }
+        if grow_path(g, n, free, rng, path, budget) {
+            return true;
+        }
+        if at_front {
+            path.pop_front();
+        } else {
+            path.pop_back();
+        }
+    }
+    false
 }
 
 #[cfg(test)]
@@ -287,7 +375,7 @@ mod tests {
         })
     }
 
-    const TEMPLATE_SETS: [&[Template]; 3] = [
+    const TEMPLATE_SETS: [&[Template]; 5] = [
         &Template::PAPER,
         &[Template::Pair],
         &[
@@ -296,13 +384,42 @@ mod tests {
             Template::Three,
             Template::Pair,
         ],
+        &[
+            Template::Five,
+            Template::Four,
+            Template::Three,
+            Template::Pair,
+        ],
+        &Template::ALL,
     ];
+
+    /// Whether the nodes marked in `allowed` hold a simple path of `n` nodes
+    /// of `g` (brute force over every path from every node).
+    fn has_path(g: &[Vec<usize>], allowed: &[bool], n: usize) -> bool {
+        fn grow(g: &[Vec<usize>], allowed: &[bool], n: usize, path: &mut Vec<usize>) -> bool {
+            if path.len() == n {
+                return true;
+            }
+            let last = path[path.len() - 1];
+            for &m in &g[last] {
+                if allowed[m] && !path.contains(&m) {
+                    path.push(m);
+                    if grow(g, allowed, n, path) {
+                        return true;
+                    }
+                    path.pop();
+                }
+            }
+            false
+        }
+        (0..g.len()).any(|a| allowed[a] && grow(g, allowed, n, &mut vec![a]))
+    }
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
 
         #[test]
-        fn every_node_is_covered_once_by_parts_that_fit(g in graph_strategy(), seed in any::<u64>(), set in 0usize..3) {
+        fn every_node_is_covered_once_by_parts_that_fit(g in graph_strategy(), seed in any::<u64>(), set in 0..TEMPLATE_SETS.len()) {
             let ds = decompositions(&g, TEMPLATE_SETS[set], 5, seed);
             prop_assert!(!ds.is_empty());
             for d in &ds {
@@ -321,8 +438,40 @@ mod tests {
         }
 
         #[test]
-        fn decompositions_are_reproducible_from_the_seed(g in graph_strategy(), seed in any::<u64>()) {
-            prop_assert_eq!(decompositions(&g, &Template::PAPER, 4, seed), decompositions(&g, &Template::PAPER, 4, seed));
+        fn decompositions_are_reproducible_from_the_seed(g in graph_strategy(), seed in any::<u64>(), set in 0..TEMPLATE_SETS.len()) {
+            let templates = TEMPLATE_SETS[set];
+            let ds = decompositions(&g, templates, 4, seed);
+            prop_assert_eq!(&ds, &decompositions(&g, templates, 4, seed));
+            // The set decides, not the order it is listed in.
+            let reversed: Vec<Template> = templates.iter().rev().copied().collect();
+            prop_assert_eq!(&ds, &decompositions(&g, &reversed, 4, seed));
+        }
+
+        #[test]
+        fn no_long_path_remains_among_the_singletons(g in graph_strategy(), seed in any::<u64>(), five in any::<bool>()) {
+            // Greedy maximality for the path search: every edge between
+            // nodes left over was tried, so a path there means one was missed.
+            // Degree at most 8, where the search is exhaustive.
+            let g: Vec<Vec<usize>> = {
+                let mut h = vec![Vec::new(); g.len()];
+                for (a, ns) in g.iter().enumerate() {
+                    for &b in ns {
+                        if a < b && h[a].len() < 8 && h[b].len() < 8 {
+                            h[a].push(b);
+                            h[b].push(a);
+                        }
+                    }
+                }
+                h
+            };
+            let t = if five { Template::Five } else { Template::Four };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d = decompose(&g, &[t], &mut rng);
+            let mut left = vec![false; g.len()];
+            for p in d.parts().iter().filter(|p| p.template == Template::Singleton) {
+                left[p.nodes[0]] = true;
+            }
+            prop_assert!(!has_path(&g, &left, t.size()));
         }
 
         #[test]
@@ -340,10 +489,11 @@ mod tests {
         }
 
         #[test]
-        fn extending_keeps_parts_away_from_new_nodes(g in graph_strategy(), extra in prop::collection::vec((0usize..60, 0usize..60), 1..30), seed in any::<u64>()) {
+        fn extending_keeps_parts_away_from_new_nodes(g in graph_strategy(), extra in prop::collection::vec((0usize..60, 0usize..60), 1..30), seed in any::<u64>(), set in 0..TEMPLATE_SETS.len()) {
+            let templates = TEMPLATE_SETS[set];
             let n0 = g.len();
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let d0 = decompose(&g, &Template::PAPER, &mut rng);
+            let d0 = decompose(&g, templates, &mut rng);
             // Grow: up to 10 new nodes, edges among old and new nodes.
             let n1 = n0 + 1 + (seed % 10) as usize;
             let mut big = g.clone();
@@ -355,7 +505,7 @@ mod tests {
                     big[b].push(a);
                 }
             }
-            let d1 = d0.extend(&big, &Template::PAPER, &mut rng).unwrap();
+            let d1 = d0.extend(&big, templates, &mut rng).unwrap();
             prop_assert!(Decomposition::from_parts(d1.parts().to_vec(), &big).is_ok());
             for p in d0.parts() {
                 let near = p.template == Template::Singleton && big[p.nodes[0]].iter().any(|&m| m >= n0);
@@ -378,6 +528,114 @@ mod tests {
         }
         // Only two distinct decompositions exist (two orientations).
         assert_eq!(decompositions(&g, &Template::PAPER, 40, 1).len(), 2);
+    }
+
+    /// The path graph `0 - 1 - ... - (n - 1)`.
+    fn path_graph(n: usize) -> Vec<Vec<usize>> {
+        (0..n)
+            .map(|i| {
+                (i.saturating_sub(1)..(i + 2).min(n))
+                    .filter(|&j| j != i)
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn long_paths_along_a_path_graph_are_runs_of_consecutive_nodes() {
+        let g = path_graph(10);
+        for seed in 0..50 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d = decompose(&g, &[Template::Five], &mut rng);
+            let long: Vec<&Part> = d
+                .parts()
+                .iter()
+                .filter(|p| p.template != Template::Singleton)
+                .collect();
+            assert!(!long.is_empty(), "seed {seed}: 10 nodes hold a five");
+            for p in long {
+                assert_eq!(p.template, Template::Five);
+                let step = p.nodes[1] as isize - p.nodes[0] as isize;
+                assert!(step == 1 || step == -1, "seed {seed}: {:?}", p.nodes);
+                for w in p.nodes.windows(2) {
+                    assert_eq!(
+                        w[1] as isize - w[0] as isize,
+                        step,
+                        "seed {seed}: {:?}",
+                        p.nodes
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_path_of_five_is_one_part_in_either_orientation() {
+        let g = path_graph(5);
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d = decompose(&g, &[Template::Five], &mut rng);
+            assert_eq!(d.parts().len(), 1);
+            let nodes = &d.parts()[0].nodes;
+            assert!(
+                nodes == &[0, 1, 2, 3, 4] || nodes == &[4, 3, 2, 1, 0],
+                "{nodes:?}"
+            );
+        }
+        assert_eq!(decompositions(&g, &[Template::Five], 40, 1).len(), 2);
+        // A 5-cycle: five paths (one edge left out each), two orientations.
+        let mut cycle = path_graph(5);
+        cycle[0].push(4);
+        cycle[4].push(0);
+        let ds = decompositions(&cycle, &[Template::Five], 40, 1);
+        assert_eq!(ds.len(), 10);
+        assert!(ds.iter().all(|d| d.parts().len() == 1));
+    }
+
+    #[test]
+    fn a_star_holds_no_path_of_four() {
+        // K_{1,4}: the longest path is leaf - centre - leaf.
+        let g: Vec<Vec<usize>> = vec![vec![1, 2, 3, 4], vec![0], vec![0], vec![0], vec![0]];
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d = decompose(&g, &[Template::Four], &mut rng);
+            assert!(d.parts().iter().all(|p| p.template == Template::Singleton));
+            let d = decompose(&g, &[Template::Four, Template::Pair], &mut rng);
+            assert_eq!(d.template_counts()[Template::Pair.code() as usize], 1);
+            assert_eq!(d.template_counts()[Template::Singleton.code() as usize], 3);
+        }
+    }
+
+    #[test]
+    fn stars_are_matched_before_paths_of_their_size() {
+        // K_{1,4} with a tail 4 - 5 - 6: a five (1 - 0 - 4 - 5 - 6) fits, but
+        // the star goes first and takes the centre, whatever the listed order.
+        let g: Vec<Vec<usize>> = vec![
+            vec![1, 2, 3, 4],
+            vec![0],
+            vec![0],
+            vec![0],
+            vec![0, 5],
+            vec![4, 6],
+            vec![5],
+        ];
+        for seed in 0..20 {
+            for set in [
+                [Template::Five, Template::Star4],
+                [Template::Star4, Template::Five],
+            ] {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let d = decompose(&g, &set, &mut rng);
+                let c = d.template_counts();
+                assert_eq!(c[Template::Star4.code() as usize], 1, "{set:?}");
+                assert_eq!(c[Template::Five.code() as usize], 0, "{set:?}");
+                assert_eq!(d.part_of(0).1, 0, "the centre is in slot 0");
+            }
+        }
+        // Paths alone take the tail.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let d = decompose(&g, &[Template::Five], &mut rng);
+        assert_eq!(d.template_counts()[Template::Five.code() as usize], 1);
     }
 
     #[test]

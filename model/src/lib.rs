@@ -10,7 +10,8 @@
 //!   place's polar grid, trained discriminatively.
 //! - [`graph`]: the semantic graph: places, placeholders, known classes,
 //!   place values, adjacency.
-//! - [`template`]: sub-map templates (singleton, pair, three, stars) and parts.
+//! - [`template`]: sub-map templates (singleton, pair, paths of three to
+//!   five, stars) and parts.
 //! - [`decompose`]: randomised greedy decompositions into template-shaped
 //!   parts, and their incremental extension as the graph grows.
 //! - [`template_spn`]: template SPNs and the part evaluation contract the

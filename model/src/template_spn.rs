@@ -49,9 +49,10 @@ pub fn default_structure(t: Template) -> Dense {
             mixtures: 1,
             input_mixtures: 0,
         },
-        // Stars (C^5 would be too large): binary splits mixed over two random
+        // Stars and the long paths (C^4 and C^5 would be too large: 10^5
+        // products for ten classes): binary splits mixed over two random
         // decompositions, 12 sums per region (at least the classes).
-        Template::Star3 | Template::Star4 => Dense {
+        Template::Star3 | Template::Star4 | Template::Four | Template::Five => Dense {
             decompositions: 2,
             subsets: 2,
             mixtures: 12,
@@ -480,6 +481,7 @@ mod tests {
             Template::Pair,
             Template::Three,
             Template::Star3,
+            Template::Four,
         ] {
             let spn = trained(t, c);
             let n = t.size();

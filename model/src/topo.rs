@@ -17,13 +17,14 @@ use crate::template_spn::{
     PartResults, PartSample, TemplateSpn, TemplateTrainConfig, default_structure, evaluate_parts,
 };
 
-/// The default sums per region of the star templates' SPNs.
+/// The default sums per region of the SPNs of the stars and the long paths.
 pub const STAR_MIXTURES: usize = 12;
 
 /// Settings of a TopoNet: templates, structures, training.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TopoNetConfig {
-    /// Templates, matched largest first (singletons are always added).
+    /// Templates, matched in [`Template::matching_order`] (singletons are
+    /// always added).
     pub templates: Vec<Template>,
     /// Decompositions of each training map (the paper: 10).
     pub train_decompositions: usize,
@@ -31,8 +32,8 @@ pub struct TopoNetConfig {
     pub decompositions: usize,
     /// EM settings and seed of the template SPNs.
     pub train: TemplateTrainConfig,
-    /// Sums per region of the star templates' SPNs (see
-    /// [`default_structure`], which uses 12).
+    /// Sums per region of the SPNs of the stars and of the long paths (four
+    /// and five; see [`default_structure`], which uses 12).
     pub star_mixtures: usize,
 }
 
@@ -49,19 +50,21 @@ impl Default for TopoNetConfig {
 }
 
 impl TopoNetConfig {
-    /// The templates with singletons, largest first, without repeats.
+    /// The templates with singletons, in [`Template::matching_order`]
+    /// (largest first), without repeats.
     pub fn template_set(&self) -> Vec<Template> {
         let mut t = self.templates.clone();
         t.push(Template::Singleton);
-        t.sort_by_key(|t| std::cmp::Reverse(t.size()));
-        t.dedup();
-        t
+        Template::matching_order(&t)
     }
 
     /// The structure of each template's SPN.
     pub fn structure(&self, t: Template) -> Dense {
         let mut d = default_structure(t);
-        if matches!(t, Template::Star3 | Template::Star4) {
+        if matches!(
+            t,
+            Template::Star3 | Template::Star4 | Template::Four | Template::Five
+        ) {
             d.mixtures = self.star_mixtures.max(1);
         }
         d
@@ -153,7 +156,7 @@ impl TopoNet {
             .first()
             .map(TemplateSpn::num_classes)
             .ok_or_else(|| ModelError::Mismatch("no template SPNs".into()))?;
-        let mut templates: Vec<Template> = spns.iter().map(TemplateSpn::template).collect();
+        let templates: Vec<Template> = spns.iter().map(TemplateSpn::template).collect();
         if spns.iter().any(|s| s.num_classes() != num_classes) {
             return Err(ModelError::Mismatch(
                 "template SPNs over different class counts".into(),
@@ -170,9 +173,10 @@ impl TopoNet {
         if sorted.len() != templates.len() {
             return Err(ModelError::Mismatch("a template appears twice".into()));
         }
-        templates.sort_by_key(|t| std::cmp::Reverse(t.size()));
+        // The order training gives (`template_set`), whatever the file's.
+        let templates = Template::matching_order(&templates);
         let mut spns = spns;
-        spns.sort_by_key(|s| std::cmp::Reverse(s.template().size()));
+        spns.sort_by_key(|s| templates.iter().position(|&t| t == s.template()));
         Ok(TopoNet {
             num_classes,
             templates,
@@ -185,12 +189,14 @@ impl TopoNet {
         self.num_classes
     }
 
-    /// The templates it has SPNs for, largest first (decompose with these).
+    /// The templates it has SPNs for, in [`Template::matching_order`]
+    /// (largest first; decompose with these).
     pub fn templates(&self) -> &[Template] {
         &self.templates
     }
 
-    /// The templates' names (the template-worker families), largest first.
+    /// The templates' names (the template-worker families), in
+    /// [`Template::matching_order`].
     pub fn template_names(&self) -> Vec<String> {
         self.templates
             .iter()
@@ -322,8 +328,13 @@ mod tests {
     }
 
     fn trained_model(c: usize, seed: u64) -> TopoNet {
+        trained_model_with(c, seed, &Template::PAPER)
+    }
+
+    fn trained_model_with(c: usize, seed: u64, templates: &[Template]) -> TopoNet {
         let maps: Vec<SemanticGraph> = (0..4).map(|i| random_map(12, c, seed + i, true)).collect();
         let cfg = TopoNetConfig {
+            templates: templates.to_vec(),
             train_decompositions: 3,
             train: TemplateTrainConfig {
                 em: toponet_spn::learn::EmConfig {
@@ -388,11 +399,16 @@ mod tests {
 
         /// Marginals, log P(x) and MPE of the instantiated SPN against brute
         /// force enumeration of every class assignment (up to 8 nodes, 3
-        /// classes).
+        /// classes), with the paper's templates or with a path of four too.
         #[test]
-        fn map_inference_equals_brute_force_enumeration(n in 1usize..=8, seed in 0u64..1000, ndec in 1usize..6) {
+        fn map_inference_equals_brute_force_enumeration(n in 1usize..=8, seed in 0u64..1000, ndec in 1usize..6, four in any::<bool>()) {
             let c = 3;
-            let model = trained_model(c, seed % 7);
+            let model = if four {
+                trained_model_with(c, seed % 7, &[Template::Four, Template::Three, Template::Pair])
+            } else {
+                trained_model(c, seed % 7)
+            };
+            prop_assert_eq!(model.spn(Template::Four).is_some(), four);
             let g = random_map(n, c, seed, seed % 2 == 0);
             let decs = decompositions(&g, model.templates(), ndec, seed);
             let inst = Instantiation::new(&decs).unwrap();

@@ -40,7 +40,8 @@ pub struct Config {
     pub robot: String,
     /// Zenoh session (used by the binary).
     pub session: SessionConfig,
-    /// The template family (`singleton`, `pair`, `three`, `star3`, `star4`).
+    /// The template family (`singleton`, `pair`, `three`, `four`, `five`,
+    /// `star3`, `star4`).
     pub template: String,
     /// Worker id; default: the session id and a counter.
     pub worker_id: Option<String>,

@@ -11,7 +11,7 @@ use toponet_template_worker::{Config, run};
 struct Args {
     #[command(flatten)]
     common: CommonArgs,
-    /// The template family: singleton, pair, three, star3 or star4.
+    /// The template family: singleton, pair, three, four, five, star3 or star4.
     #[arg(long)]
     template: Option<String>,
     /// Worker id (default: the session id and a counter).
