@@ -15,6 +15,7 @@ use sha2::{Digest, Sha256};
 use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
+use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::InferenceRequest;
 use toponet_model::metrics::{MeanStd, argmax};
@@ -275,6 +276,11 @@ pub fn cached_toponet(
 ) -> anyhow::Result<Cached<TopoNet>> {
     let mut h = Sha256::new();
     h.update(b"toponet-v1");
+    // Version 1 of the decompositions predates this line: leaving it out
+    // keeps the models trained then.
+    if decompose::ALGORITHM_VERSION != 1 {
+        h.update(format!("decompositions-v{}", decompose::ALGORITHM_VERSION).as_bytes());
+    }
     h.update(format!("{cfg:?}").as_bytes());
     let structures: Vec<_> = cfg
         .template_set()

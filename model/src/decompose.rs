@@ -33,6 +33,12 @@ use crate::template::{Part, Template};
 /// Default number of decompositions of a test map (the paper's 40).
 pub const DEFAULT_DECOMPOSITIONS: usize = 40;
 
+/// Version of the decomposition algorithm, raised whenever one seed starts
+/// to decompose a graph differently (a trained TopoNet depends on the
+/// decompositions of its training maps, so caches of models key on it).
+/// 1: the GraphSPN greedy as described above.
+pub const ALGORITHM_VERSION: u32 = 1;
+
 /// A partition of a graph's nodes into template-shaped parts.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Decomposition {
