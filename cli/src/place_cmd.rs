@@ -469,15 +469,15 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             if cached {
                 eprintln!("{what}: using the cached model");
             }
+            let prior: Vec<f64> = PlaceModel::log_prior_of(setup, &labels)
+                .iter()
+                .map(|p| a.prior_weight * p)
+                .collect();
             let mut per_sequence = BTreeMap::new();
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
                 let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
                 let pred = if a.prior_weight != 0.0 {
-                    let prior: Vec<f64> = PlaceModel::log_prior_of(setup, &labels)
-                        .iter()
-                        .map(|p| a.prior_weight * p)
-                        .collect();
                     model.classify_with_prior(&refs, &prior)?
                 } else {
                     model.classify(&refs)?

@@ -218,15 +218,7 @@ fn greedy(
                 continue;
             }
             let (p, q) = if rng.random_bool(0.5) { (a, b) } else { (b, a) };
-            let found = match_at(g, t, p, q, free, rng, &mut scratch).or_else(|| {
-                // A long path's search already grew the edge at both ends.
-                if is_long_path(t) {
-                    None
-                } else {
-                    match_at(g, t, q, p, free, rng, &mut scratch)
-                }
-            });
-            if let Some(nodes) = found {
+            if let Some(nodes) = match_edge(g, t, p, q, free, rng, &mut scratch) {
                 for &n in &nodes {
                     free[n] = false;
                 }
@@ -245,16 +237,39 @@ fn greedy(
     }
 }
 
-/// Whether `t` is matched by growing a path ([`grow_path`]) rather than
-/// around a pivot.
-fn is_long_path(t: Template) -> bool {
-    matches!(t, Template::Four | Template::Five)
+/// Matches `t` through the edge `p - q`: a pair is the edge; a long path
+/// is grown from it at both ends; the others are matched around `p` as the
+/// pivot, or if that fails around `q`.
+fn match_edge(
+    g: &impl Adjacency,
+    t: Template,
+    p: usize,
+    q: usize,
+    free: &[bool],
+    rng: &mut impl Rng,
+    scratch: &mut Vec<usize>,
+) -> Option<Vec<usize>> {
+    match t {
+        Template::Singleton => None,
+        Template::Pair => Some(vec![p, q]),
+        Template::Four | Template::Five => {
+            let mut path = VecDeque::with_capacity(t.size());
+            path.extend([p, q]);
+            let mut budget = PATH_SEARCH_BUDGET;
+            grow_path(g, t.size(), free, rng, &mut path, &mut budget)
+                .then(|| path.into_iter().collect())
+        }
+        Template::Three | Template::Star3 | Template::Star4 => {
+            around_pivot(g, t, p, q, free, rng, scratch)
+                .or_else(|| around_pivot(g, t, q, p, free, rng, scratch))
+        }
+    }
 }
 
-/// Matches `t` around `pivot` through the edge `pivot - q` and further unused
-/// neighbours of the pivot in random order; a long path is grown from the
-/// edge at both ends instead.
-fn match_at(
+/// Matches `t` (three or a star) around `pivot` through the edge `pivot - q`
+/// and the `size - 2` further unused neighbours of the pivot it needs, in
+/// random order.
+fn around_pivot(
     g: &impl Adjacency,
     t: Template,
     pivot: usize,
@@ -263,20 +278,7 @@ fn match_at(
     rng: &mut impl Rng,
     scratch: &mut Vec<usize>,
 ) -> Option<Vec<usize>> {
-    let extra = match t {
-        Template::Singleton => return None,
-        Template::Pair => return Some(vec![pivot, q]),
-        Template::Three => 1,
-        Template::Star3 => 2,
-        Template::Star4 => 3,
-        Template::Four | Template::Five => {
-            let mut path = VecDeque::with_capacity(t.size());
-            path.extend([pivot, q]);
-            let mut budget = PATH_SEARCH_BUDGET;
-            return grow_path(g, t.size(), free, rng, &mut path, &mut budget)
-                .then(|| path.into_iter().collect());
-        }
-    };
+    let extra = t.size() - 2;
     scratch.clear();
     scratch.extend(
         g.neighbours(pivot)

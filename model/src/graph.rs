@@ -281,10 +281,6 @@ fn check_values(lv: &[f64], c: usize, id: i64) -> Result<(), ModelError> {
     Ok(())
 }
 
-/// A random connected graph for tests: a random tree over `n` nodes plus
-/// `extra_edges` random chords, per-class log values uniform in
-/// `[offset - spread, offset]`, every node with a random known class, and
-/// placeholders (no observation) where `placeholder(i)`.
 /// A semantic graph as a self-contained JSON file (the map `toponet bench`
 /// hands its inference process): classes, nodes (id, kind, known class,
 /// place values as `f64` bit patterns, so a reader sees exactly the
@@ -344,6 +340,10 @@ impl SemanticGraph {
     }
 }
 
+/// A random connected graph for tests: a random tree over `n` nodes plus
+/// `extra_edges` random chords, per-class log values uniform in
+/// `[offset - spread, offset]`, every node with a random known class, and
+/// placeholders (no observation) where `placeholder(i)`.
 #[cfg(test)]
 pub(crate) fn random_graph(
     n: usize,

@@ -22,6 +22,13 @@ use crate::template::Template;
 /// The structure of a template SPN per template, chosen for what each must
 /// express (the reasons sit beside each template below).
 pub fn default_structure(t: Template) -> Dense {
+    structure(t, crate::topo::STAR_MIXTURES)
+}
+
+/// [`default_structure`] with `mixtures` sums per region (at least 1) for
+/// the templates too large for a full joint table: the stars and the long
+/// paths. The others ignore it.
+pub fn structure(t: Template, mixtures: usize) -> Dense {
     match t {
         // A single categorical class prior: the root sum over the C leaves.
         Template::Singleton => Dense {
@@ -51,11 +58,12 @@ pub fn default_structure(t: Template) -> Dense {
         },
         // Stars and the long paths (C^4 and C^5 would be too large: 10^5
         // products for ten classes): binary splits mixed over two random
-        // decompositions, 12 sums per region (at least the classes).
+        // decompositions, by default 12 sums per region (at least the
+        // classes).
         Template::Star3 | Template::Star4 | Template::Four | Template::Five => Dense {
             decompositions: 2,
             subsets: 2,
-            mixtures: 12,
+            mixtures: mixtures.max(1),
             input_mixtures: 0,
         },
     }

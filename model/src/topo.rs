@@ -14,7 +14,7 @@ use crate::graph::SemanticGraph;
 use crate::instantiate::{InferenceRequest, Instantiation, MapInference};
 use crate::template::Template;
 use crate::template_spn::{
-    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, default_structure, evaluate_parts,
+    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts, structure,
 };
 
 /// The default sums per region of the SPNs of the stars and the long paths.
@@ -33,7 +33,7 @@ pub struct TopoNetConfig {
     /// EM settings and seed of the template SPNs.
     pub train: TemplateTrainConfig,
     /// Sums per region of the SPNs of the stars and of the long paths (four
-    /// and five; see [`default_structure`], which uses 12).
+    /// and five; see [`crate::template_spn::structure`]).
     pub star_mixtures: usize,
 }
 
@@ -60,14 +60,7 @@ impl TopoNetConfig {
 
     /// The structure of each template's SPN.
     pub fn structure(&self, t: Template) -> Dense {
-        let mut d = default_structure(t);
-        if matches!(
-            t,
-            Template::Star3 | Template::Star4 | Template::Four | Template::Five
-        ) {
-            d.mixtures = self.star_mixtures.max(1);
-        }
-        d
+        structure(t, self.star_mixtures)
     }
 }
 

@@ -903,6 +903,31 @@ fn dense_forward(
     }
 }
 
+/// `acc[k] = acc[k] + w[k] x` (`SUM`), else `max(acc[k], w[k] x)`, lane by
+/// lane, for the `K` rows of a register block: the inner step of the dense
+/// kernels, in one place so both keep the same order of operations.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // rows index `acc` and `w` at once
+fn mac_rows<const K: usize, const L: usize, const SUM: bool>(
+    acc: &mut [[f64; L]; K],
+    w: &[f64],
+    x: &[f64; L],
+) {
+    for k in 0..K {
+        let wk = w[k];
+        for s in 0..L {
+            let t = wk * x[s];
+            acc[k][s] = if SUM {
+                acc[k][s] + t
+            } else if t > acc[k][s] {
+                t
+            } else {
+                acc[k][s]
+            };
+        }
+    }
+}
+
 /// The full strips of [`dense_forward`] for one block of `KB` output rows
 /// (`SUM`: sum mode, else max mode), with the block's weights side by side
 /// in `wt` (`[j][row]`): `out` holds just the block's rows.
@@ -920,20 +945,7 @@ fn dense_block<const KB: usize, const SUM: bool>(
     for i0 in (0..full).step_by(STRIP) {
         let mut acc = [[0.0f64; STRIP]; KB];
         for (j, wj) in wt.chunks_exact(KB).enumerate() {
-            let x = input(j, i0);
-            for kk in 0..KB {
-                let wv = wj[kk];
-                for s in 0..STRIP {
-                    let t = wv * x[s];
-                    acc[kk][s] = if SUM {
-                        acc[kk][s] + t
-                    } else if t > acc[kk][s] {
-                        t
-                    } else {
-                        acc[kk][s]
-                    };
-                }
-            }
+            mac_rows::<KB, STRIP, SUM>(&mut acc, wj, &input(j, i0));
         }
         for (kk, a) in acc.iter().enumerate() {
             out[kk * len + i0..][..STRIP].copy_from_slice(a);
@@ -1057,19 +1069,7 @@ fn dense_product_ch<const CH: usize, const SUM: bool>(
                 for s in 0..LANES {
                     x[s] = xa[s] * xb[s];
                 }
-                for k in 0..CH {
-                    let wk = wj[k];
-                    for s in 0..LANES {
-                        let t = wk * x[s];
-                        acc[k][s] = if SUM {
-                            acc[k][s] + t
-                        } else if t > acc[k][s] {
-                            t
-                        } else {
-                            acc[k][s]
-                        };
-                    }
-                }
+                mac_rows::<CH, LANES, SUM>(&mut acc, wj, &x);
             }
         }
         for (k, a) in acc.iter().enumerate() {
