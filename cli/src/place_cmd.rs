@@ -14,6 +14,7 @@ use toponet_mapping::polar::{NUM_RINGS, PolarGrid};
 use toponet_mapping::{ClassSetup, Dataset};
 use toponet_model::metrics::{Confusion, MeanStd, accuracy};
 use toponet_model::{PlaceModel, PlaceModelConfig, TrainConfig, UnknownCells};
+use toponet_spn::generate::Dense;
 use toponet_spn::learn::AdamConfig;
 
 use crate::places::{self, Nearby, Protocol, SequencePlaces, Split};
@@ -89,6 +90,19 @@ pub struct PlaceModelArgs {
     /// Rounds of generative EM per class before the discriminative epochs.
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
+    /// Sums at the root of each 45-degree view's sub-SPN: the channels the
+    /// top sub-SPN mixes over the eight views. Measured over the four
+    /// splits (6 / 10 classes): 4 gives 92.66% / 69.91%, 14 (the default,
+    /// as in the original DGSM code) 92.87% / 70.55%.
+    #[arg(long, default_value_t = PlaceModelConfig::default().view_outputs as u16, value_name = "N",
+          value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub view_outputs: u16,
+    /// Sums per internal region of each view's sub-SPN. Measured over the
+    /// four splits with 6 classes: 4 gives 92.66%, 8 gives 91.89% for 1.5
+    /// times the training time.
+    #[arg(long, default_value_t = PlaceModelConfig::default().view.mixtures as u16, value_name = "M",
+          value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub view_mixtures: u16,
     /// Seed of structure, initial weights and mini-batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -127,11 +141,17 @@ impl PlaceModelArgs {
             UnknownArg::Marginalise => UnknownCells::Marginalise,
             UnknownArg::ThirdValue => UnknownCells::ThirdValue,
         };
+        let defaults = PlaceModelConfig::default();
         let model = PlaceModelConfig {
             unknown,
             seed: self.seed,
             members: self.members,
-            ..PlaceModelConfig::default()
+            view: Dense {
+                mixtures: usize::from(self.view_mixtures),
+                ..defaults.view
+            },
+            view_outputs: usize::from(self.view_outputs),
+            ..defaults
         };
         let train = TrainConfig {
             adam: AdamConfig {

@@ -65,7 +65,11 @@ impl UnknownCells {
 pub struct PlaceModelConfig {
     /// Dense SPN over the 147 cells of one view.
     pub view: Dense,
-    /// Channels a view SPN hands to the SPN on top.
+    /// Channels a view SPN hands to the SPN on top. 14 by default, the
+    /// original DGSM code's value: over the four leave-one-floor-out
+    /// splits it gave 92.87% / 70.55% (6 / 10 classes) against 92.66% /
+    /// 69.91% with 4, and lifted TopoNet's places from 95.95% / 74.58% to
+    /// 96.62% / 76.05%.
     pub view_outputs: usize,
     /// Dense SPN over the eight views.
     pub top: Dense,
@@ -90,7 +94,7 @@ impl Default for PlaceModelConfig {
                 mixtures: 4,
                 input_mixtures: 3,
             },
-            view_outputs: 4,
+            view_outputs: 14,
             top: Dense {
                 decompositions: 4,
                 subsets: 4,
