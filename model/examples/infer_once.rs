@@ -12,6 +12,9 @@
 //! map is decomposed 40 times with seed 0 (the bench child's defaults), the
 //! query runs `reps` times (default 2: one warm-up), `last_call` wrapping
 //! the last one. Prints a checksum of every bit of the answers.
+//! `job-TEMPLATE-QUERY` (e.g. `job-star4-marginals`) evaluates only that
+//! template's part batch, `last_job` wrapping the last evaluation (use
+//! `--zero-before='*last_job*'`).
 
 use std::hint::black_box;
 
@@ -27,6 +30,15 @@ fn last_call(
     req: InferenceRequest,
 ) -> MapInference {
     model.infer(g, inst, req).unwrap()
+}
+
+/// One part evaluation of a `job-TEMPLATE-QUERY` run (the last one).
+#[inline(never)]
+fn last_job(
+    spn: &toponet_model::template_spn::TemplateSpn,
+    batch: &toponet_model::template_spn::PartBatch,
+) -> toponet_model::template_spn::PartResults {
+    toponet_model::template_spn::evaluate_parts(spn, batch).unwrap()
 }
 
 /// FNV-1a over 64-bit words.
@@ -70,9 +82,10 @@ fn main() {
             .find(|j| j.batch.template.name() == t)
             .expect("no such job");
         let spn = model.spn(j.batch.template).unwrap();
-        for _ in 0..reps {
+        for _ in 1..reps {
             black_box(toponet_model::template_spn::evaluate_parts(spn, &j.batch).unwrap());
         }
+        black_box(last_job(spn, &j.batch));
         return;
     }
     if let Some(n) = std::env::var("INFER_ONCE_TIME")

@@ -325,7 +325,7 @@ pub(crate) struct LiveLayout {
     voff: Vec<usize>,
     /// Index of each block's scale row.
     soff: Vec<usize>,
-    /// Products computed inside their only parent, a single-child sum, so
+    /// Two-child products computed inside their only parent, a sum, so
     /// their rows are never stored (see [`dense_product`]).
     fused: Vec<bool>,
     channels: usize,
@@ -341,11 +341,13 @@ impl LiveLayout {
     }
 
     /// Every block in its own slot, in block order (so a block's children
-    /// lie below it in both buffers). With `fuse`, a product read only by
-    /// a single-child sum gets no slot: its parent computes it on the fly,
+    /// lie below it in both buffers). With `fuse`, a two-child product read
+    /// only by one sum gets no slot: its parent computes it on the fly,
     /// upward and downward, which for the place network keeps four fifths
-    /// of the activations out of memory. A traceback reads the products'
-    /// children through their parent, so it needs `fuse` off.
+    /// of the activations out of memory; a sum of several children does so
+    /// for each such child (the template SPNs' sums over two random
+    /// decompositions). A traceback reads the products' children through
+    /// their parent.
     pub(crate) fn stored(net: &Network, fuse: bool) -> Self {
         Self::plan(net, false, fuse)
     }
@@ -354,6 +356,17 @@ impl LiveLayout {
     #[cfg(test)]
     pub(crate) fn fused_count(&self) -> usize {
         self.fused.iter().filter(|&&f| f).count()
+    }
+
+    /// How many products are computed inside a parent of several children.
+    #[cfg(test)]
+    pub(crate) fn fused_in_wide_sums(&self, net: &Network) -> usize {
+        net.blocks
+            .iter()
+            .filter(|b| b.kind == BlockKind::Sum && b.children.len() > 1)
+            .flat_map(|b| &b.children)
+            .filter(|c| self.fused[c.index()])
+            .count()
     }
 
     fn plan(net: &Network, reuse: bool, fuse: bool) -> Self {
@@ -375,17 +388,20 @@ impl LiveLayout {
             if !fuse {
                 break;
             }
-            if let [c] = b.children[..]
-                && b.kind == BlockKind::Sum
-                && net.blocks[c.index()].kind == BlockKind::Product
-                && net.blocks[c.index()].children.len() == 2
-                && parents[c.index()] == 1
-                && !net.outputs.iter().any(|o| o.block == c)
-            {
-                fused[c.index()] = true;
-                // The product's children are read by the sum instead.
-                for g in &net.blocks[c.index()].children {
-                    last[g.index()] = last[g.index()].max(bi);
+            if b.kind != BlockKind::Sum {
+                continue;
+            }
+            for &c in &b.children {
+                if net.blocks[c.index()].kind == BlockKind::Product
+                    && net.blocks[c.index()].children.len() == 2
+                    && parents[c.index()] == 1
+                    && !net.outputs.iter().any(|o| o.block == c)
+                {
+                    fused[c.index()] = true;
+                    // The product's children are read by the sum instead.
+                    for g in &net.blocks[c.index()].children {
+                        last[g.index()] = last[g.index()].max(bi);
+                    }
                 }
             }
         }
@@ -695,7 +711,7 @@ fn block_forward(
                 );
                 let va = val.get(voff[ca] * len, na * len);
                 let vb = val.get(voff[cb] * len, nb * len);
-                dense_product(w, j_all, (va, vb), nb, len, mode, out, wt);
+                dense_product(w, j_all, (va, vb), (na, nb), len, mode, out, wt);
             } else if single {
                 let c = b.children[0].index();
                 s_out.copy_from_slice(child_scale(c));
@@ -703,11 +719,34 @@ fn block_forward(
                 dense_rows(w, j_all, 0, child, j_all, len, mode, out, wt);
             } else {
                 out.fill(0.0);
+                // The children of a product computed on the fly (see
+                // `LiveLayout::plan`), if `c` is one.
+                let fused_pair = |c: usize| {
+                    (fused.get(c) == Some(&true)).then(|| {
+                        let p = &net.blocks[c];
+                        (p.children[0].index(), p.children[1].index())
+                    })
+                };
+                // The scale row of child `c` into `row`: a fused product's
+                // as the stored block makes it, `(0 + s_A) + s_B`.
+                let scale_into = |c: usize, row: &mut Vec<f64>| {
+                    row.clear();
+                    match fused_pair(c) {
+                        Some((ca, cb)) => row.extend(
+                            child_scale(ca)
+                                .iter()
+                                .zip(child_scale(cb))
+                                .map(|(&x, &y)| (0.0 + x) + y),
+                        ),
+                        None => row.extend_from_slice(child_scale(c)),
+                    }
+                };
                 // Common scale: the largest child scale per sample; each
                 // child enters with the exact factor 2^(s_c - s_max).
                 s_out.fill(f64::NEG_INFINITY);
                 for c in &b.children {
-                    for (s, &x) in s_out.iter_mut().zip(child_scale(c.index())) {
+                    scale_into(c.index(), fac);
+                    for (s, &x) in s_out.iter_mut().zip(fac.iter()) {
                         if x > *s {
                             *s = x;
                         }
@@ -715,19 +754,28 @@ fn block_forward(
                 }
                 let mut jo = 0usize;
                 for c in &b.children {
-                    let cn = net.blocks[c.index()].channels as usize;
-                    let child = val.get(voff[c.index()] * len, cn * len);
-                    fac.clear();
-                    fac.extend(
-                        child_scale(c.index())
-                            .iter()
-                            .zip(s_out.iter())
-                            .map(|(&x, &m)| pow2(x - m)),
-                    );
+                    let ci = c.index();
+                    let cn = net.blocks[ci].channels as usize;
+                    scale_into(ci, fac);
+                    for (f, &m) in fac.iter_mut().zip(s_out.iter()) {
+                        *f = pow2(*f - m);
+                    }
                     // This child's part, then added in with its factor.
-                    tmp2.clear();
-                    tmp2.resize(ch * len, 0.0);
-                    dense_rows(w, j_all, jo, child, cn, len, mode, tmp2, wt);
+                    // Every element is written, so the old contents may stay.
+                    tmp2.resize(tmp2.len().max(ch * len), 0.0);
+                    let part = &mut tmp2[..ch * len];
+                    if let Some((ca, cb)) = fused_pair(ci) {
+                        let (na, nb) = (
+                            net.blocks[ca].channels as usize,
+                            net.blocks[cb].channels as usize,
+                        );
+                        let va = val.get(voff[ca] * len, na * len);
+                        let vb = val.get(voff[cb] * len, nb * len);
+                        dense_product(&w[jo..], j_all, (va, vb), (na, nb), len, mode, part, wt);
+                    } else {
+                        let child = val.get(voff[ci] * len, cn * len);
+                        dense_rows(w, j_all, jo, child, cn, len, mode, part, wt);
+                    }
                     for k in 0..ch {
                         let o = &mut out[k * len..(k + 1) * len];
                         let p = &tmp2[k * len..(k + 1) * len];
@@ -956,6 +1004,9 @@ fn dense_block<const KB: usize, const SUM: bool>(
 /// Like [`dense_forward`] over the rows of a two-child outer product
 /// computed on the fly, `x_(a nb + b) = vA[a] vB[b]`, exactly as the product
 /// block would have stored them: the product's rows never touch memory.
+/// Output row `k`'s weight of product row `j` is `w[k * stride + j]` (a
+/// product that is one of several children of its sum reads its columns
+/// of the sum's weights: `w` starts at its first column).
 ///
 /// The common channel counts get a copy with the channel loop unrolled:
 /// see [`dense_product_ch`]; `wt` is its scratch.
@@ -963,29 +1014,29 @@ fn dense_block<const KB: usize, const SUM: bool>(
 #[inline(always)]
 fn dense_product(
     w: &[f64],
-    j_all: usize,
+    stride: usize,
     (va, vb): (&[f64], &[f64]),
-    nb: usize,
+    (na, nb): (usize, usize),
     len: usize,
     mode: Mode,
     out: &mut [f64],
     wt: &mut Vec<f64>,
 ) {
     let ch = out.len() / len.max(1);
-    let na = j_all / nb.max(1);
+    let args = (w, stride);
     let full = match (ch, mode) {
-        (1, Mode::Sum) => dense_product_ch::<1, true>(w, (va, vb), nb, len, out, wt),
-        (2, Mode::Sum) => dense_product_ch::<2, true>(w, (va, vb), nb, len, out, wt),
-        (3, Mode::Sum) => dense_product_ch::<3, true>(w, (va, vb), nb, len, out, wt),
-        (4, Mode::Sum) => dense_product_ch::<4, true>(w, (va, vb), nb, len, out, wt),
-        (5, Mode::Sum) => dense_product_ch::<5, true>(w, (va, vb), nb, len, out, wt),
-        (1, Mode::Max) => dense_product_ch::<1, false>(w, (va, vb), nb, len, out, wt),
-        (2, Mode::Max) => dense_product_ch::<2, false>(w, (va, vb), nb, len, out, wt),
-        (3, Mode::Max) => dense_product_ch::<3, false>(w, (va, vb), nb, len, out, wt),
-        (4, Mode::Max) => dense_product_ch::<4, false>(w, (va, vb), nb, len, out, wt),
-        (5, Mode::Max) => dense_product_ch::<5, false>(w, (va, vb), nb, len, out, wt),
+        (1, Mode::Sum) => dense_product_ch::<1, true>(args, (va, vb), nb, len, out, wt),
+        (2, Mode::Sum) => dense_product_ch::<2, true>(args, (va, vb), nb, len, out, wt),
+        (3, Mode::Sum) => dense_product_ch::<3, true>(args, (va, vb), nb, len, out, wt),
+        (4, Mode::Sum) => dense_product_ch::<4, true>(args, (va, vb), nb, len, out, wt),
+        (5, Mode::Sum) => dense_product_ch::<5, true>(args, (va, vb), nb, len, out, wt),
+        (1, Mode::Max) => dense_product_ch::<1, false>(args, (va, vb), nb, len, out, wt),
+        (2, Mode::Max) => dense_product_ch::<2, false>(args, (va, vb), nb, len, out, wt),
+        (3, Mode::Max) => dense_product_ch::<3, false>(args, (va, vb), nb, len, out, wt),
+        (4, Mode::Max) => dense_product_ch::<4, false>(args, (va, vb), nb, len, out, wt),
+        (5, Mode::Max) => dense_product_ch::<5, false>(args, (va, vb), nb, len, out, wt),
         // More channels (the template SPNs' mixtures): blocks of four rows.
-        _ if ch > 5 => dense_product_blocks(w, j_all, (va, vb), nb, len, mode, out, wt),
+        _ if ch > 5 => dense_product_blocks(args, (va, vb), nb, len, mode, out, wt),
         // No outputs: nothing to compute.
         _ => 0,
     };
@@ -995,7 +1046,7 @@ fn dense_product(
             let mut acc = 0.0f64;
             for a in 0..na {
                 for b in 0..nb {
-                    let t = w[k * j_all + a * nb + b] * (va[a * len + i] * vb[b * len + i]);
+                    let t = w[k * stride + a * nb + b] * (va[a * len + i] * vb[b * len + i]);
                     acc = match mode {
                         Mode::Sum => acc + t,
                         Mode::Max => {
@@ -1026,7 +1077,7 @@ fn strip_of(v: &[f64], r: usize, len: usize, i0: usize) -> &[f64; LANES] {
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // lanes and channels index several arrays at once
 fn dense_product_ch<const CH: usize, const SUM: bool>(
-    w: &[f64],
+    (w, stride): (&[f64], usize),
     (va, vb): (&[f64], &[f64]),
     nb: usize,
     len: usize,
@@ -1042,12 +1093,12 @@ fn dense_product_ch<const CH: usize, const SUM: bool>(
     wt.resize(j_all * CH, 0.0);
     for (j, c) in wt.chunks_exact_mut(CH).enumerate() {
         for k in 0..CH {
-            c[k] = w[k * j_all + j];
+            c[k] = w[k * stride + j];
         }
     }
     let full = len / LANES * LANES;
     // B's strips, copied once per strip when B is narrow, else read in place.
-    const NARROW: usize = 8;
+    const NARROW: usize = 12;
     let mut xbs = [[0.0f64; LANES]; NARROW];
     for i0 in (0..full).step_by(LANES) {
         let mut acc = [[0.0f64; LANES]; CH];
@@ -1085,8 +1136,7 @@ fn dense_product_ch<const CH: usize, const SUM: bool>(
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn dense_product_blocks(
-    w: &[f64],
-    j_all: usize,
+    (w, stride): (&[f64], usize),
     (va, vb): (&[f64], &[f64]),
     nb: usize,
     len: usize,
@@ -1099,7 +1149,7 @@ fn dense_product_blocks(
     let mut k0 = 0;
     while k0 < ch {
         let kb = 4.min(ch - k0);
-        let wk = &w[k0 * j_all..(k0 + kb) * j_all];
+        let wk = (&w[k0 * stride..], stride);
         let o = &mut out[k0 * len..(k0 + kb) * len];
         full = match (kb, mode) {
             (4, Mode::Sum) => dense_product_ch::<4, true>(wk, (va, vb), nb, len, o, wt),
@@ -1519,7 +1569,8 @@ struct FusedScratch {
 }
 
 /// The downward pass of a sum `S = W (A (x) B)` over a product that was
-/// never stored, from the sum's adjoint `2^t u`:
+/// never stored, from the sum's adjoint `2^t u` (for one of several
+/// children of a sum, `W` is its columns: `w[k * stride + ab]`):
 /// - the product's adjoint rows `p_ab = sum_k w[k, ab] u_k`, at scale `t`,
 ///   made one row at a time and dropped;
 /// - A's adjoint `2^(t + s_B) sum_b p_ab vB_b` into `(ta, da)` and B's
@@ -1533,7 +1584,7 @@ struct FusedScratch {
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn fused_sum_product_backward(
-    w: &[f64],
+    (w, stride): (&[f64], usize),
     (u, t): (&[f64], &[f64]),
     (va, sa): (&[f64], &[f64]),
     (vb, sb): (&[f64], &[f64]),
@@ -1543,7 +1594,6 @@ fn fused_sum_product_backward(
     sc: &mut FusedScratch,
 ) {
     let (na, nb, ch) = (va.len() / len, vb.len() / len, u.len() / len);
-    let j_all = na * nb;
     let FusedScratch {
         up,
         x,
@@ -1581,6 +1631,7 @@ fn fused_sum_product_backward(
     }
     let rows = FusedRows {
         w,
+        stride,
         u,
         uq: if grad.is_some() { uq } else { &[] },
         uz,
@@ -1604,7 +1655,7 @@ fn fused_sum_product_backward(
         (5, None) => fused_rows::<5, false>(&rows, da, db, &mut []),
         // More channels (the template SPNs' mixtures), no gradient.
         (_, None) if ch > 5 => {
-            fused_backward_wide(w, u, (va, vb), len, (da, db), wide);
+            fused_backward_wide((w, stride), u, (va, vb), len, (da, db), wide);
         }
         (_, grad) => {
             da.fill(0.0);
@@ -1620,14 +1671,14 @@ fn fused_sum_product_backward(
                         *p = w0 * x0;
                     }
                     for k in 1..ch {
-                        axpy(up, w[k * j_all + j], row(u, k, len));
+                        axpy(up, w[k * stride + j], row(u, k, len));
                     }
                     mul_add(&mut da[a * len..(a + 1) * len], up, rb);
                     mul_add(&mut db[b * len..(b + 1) * len], up, ra);
                     if let Some(g) = grad.as_deref_mut() {
                         mul_into(x, ra, rb);
                         for k in 0..ch {
-                            g[k * j_all + j] += dot(row(uq, k, len), x);
+                            g[k * stride + j] += dot(row(uq, k, len), x);
                         }
                     }
                 }
@@ -1684,7 +1735,7 @@ struct WideScratch {
 /// `b` and B's over `a`, each from 0), so the bits are the same.
 #[inline(always)]
 fn fused_backward_wide(
-    w: &[f64],
+    (w, stride): (&[f64], usize),
     u: &[f64],
     (va, vb): (&[f64], &[f64]),
     len: usize,
@@ -1693,7 +1744,6 @@ fn fused_backward_wide(
 ) {
     let ch = u.len() / len;
     let (na, nb) = (va.len() / len, vb.len() / len);
-    let j_all = na * nb;
     let WideScratch {
         wt,
         uz,
@@ -1709,7 +1759,7 @@ fn fused_backward_wide(
             let bb = 4.min(nb - b0);
             for k in 0..ch {
                 let mut x = [0.0; 4];
-                x[..bb].copy_from_slice(&w[k * j_all + a * nb + b0..][..bb]);
+                x[..bb].copy_from_slice(&w[k * stride + a * nb + b0..][..bb]);
                 wt.push(x);
             }
         }
@@ -1773,7 +1823,7 @@ fn fused_backward_wide(
                 let j = a * nb + b;
                 let mut up = w[j] * u[i];
                 for k in 1..ch {
-                    up += w[k * j_all + j] * u[k * len + i];
+                    up += w[k * stride + j] * u[k * len + i];
                 }
                 acc += up * vb[b * len + i];
                 let pb = if a == 0 { 0.0 } else { db[b * len + i] };
@@ -1837,7 +1887,9 @@ fn fused_back_block<const BB: usize, const FRESH: bool>(
 
 /// The inputs of [`fused_rows`].
 struct FusedRows<'a> {
+    /// Weight of product row `j` for channel `k`: `w[k * stride + j]`.
     w: &'a [f64],
+    stride: usize,
     u: &'a [f64],
     /// `u` times `2^(t + s_A + s_B)` (empty without a gradient).
     uq: &'a [f64],
@@ -1870,8 +1922,8 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
     grad: &mut [f64],
 ) {
     let len = r.len;
-    let (na, nb) = (r.va.len() / len, r.vb.len() / len);
-    let j_all = na * nb;
+    let nb = r.vb.len() / len;
+    let stride = r.stride;
     let full = len / LANES * LANES;
     for (a, (ra, da_a)) in
         r.va.chunks_exact(len)
@@ -1887,7 +1939,7 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
             let j = a * nb + b;
             let mut wj = [0.0f64; CH];
             for k in 0..CH {
-                wj[k] = r.w[k * j_all + j];
+                wj[k] = r.w[k * stride + j];
             }
             let mut gacc = [[0.0f64; LANES]; CH];
             let strips = ra
@@ -1925,7 +1977,7 @@ fn fused_rows<const CH: usize, const GRAD: bool>(
             if GRAD {
                 // Through memory (see `add_lane_sums`).
                 let gacc = std::hint::black_box(gacc);
-                add_lane_sums(&gacc, &tail, &mut grad[j..], j_all);
+                add_lane_sums(&gacc, &tail, &mut grad[j..], stride);
             }
         }
     }
@@ -2036,7 +2088,42 @@ fn backward_impl(
     let mut fused_bufs = FusedScratch::default();
     // Adjoints of fused products' children that already hold one.
     let (mut da, mut db, mut ta, mut tbb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // The contributions of a product fused into a sum of several children
+    // to its children's adjoints, `[t_A | t_B | d_A | d_B]`, made by the sum
+    // and deposited when the loop reaches the product, where the stored
+    // product would deposit them: every adjoint then gets its contributions
+    // in the stored layout's order, so the same bits. The flag: whether
+    // any exponent is live (the stored product skips itself if none is).
+    let mut pending: Vec<Option<(bool, Vec<f64>)>> = (0..nb).map(|_| None).collect();
     for bi in (0..nb).rev() {
+        if let Some((live, buf)) = pending[bi].take() {
+            let b = &net.blocks[bi];
+            let (ca, cb) = (b.children[0].index(), b.children[1].index());
+            let (na, nbc) = (
+                net.blocks[ca].channels as usize,
+                net.blocks[cb].channels as usize,
+            );
+            if live {
+                let (ts, ds) = buf.split_at(2 * len);
+                for (c, n, tc, dc) in [
+                    (ca, na, &ts[..len], &ds[..na * len]),
+                    (cb, nbc, &ts[len..], &ds[na * len..]),
+                ] {
+                    deposit(
+                        (
+                            &mut t[soff[c] * len..(soff[c] + 1) * len],
+                            &mut u[voff[c] * len..(voff[c] + n) * len],
+                        ),
+                        &mut touched[c],
+                        (tc, dc),
+                        n,
+                        (&mut fa, &mut fb),
+                    );
+                }
+            }
+            pool::give(buf);
+            continue;
+        }
         if lay.fused[bi] || !touched[bi] {
             // Its parent sum took care of it, or nothing reaches it.
             continue;
@@ -2226,7 +2313,7 @@ fn backward_impl(
                         (&mut tbb[..], &mut db[..])
                     };
                     fused_sum_product_backward(
-                        w,
+                        (w, j_all),
                         (ub, &tb),
                         (val_of(ca, na), scale_of(ca)),
                         (val_of(cb, nbc), scale_of(cb)),
@@ -2251,6 +2338,40 @@ fn backward_impl(
                 for c in &b.children {
                     let ci = c.index();
                     let cn = net.blocks[ci].channels as usize;
+                    if lay.fused[ci] {
+                        // A product computed on the fly: its children's
+                        // contributions, kept until the loop reaches it.
+                        let pb = &net.blocks[ci];
+                        let (ca, cb) = (pb.children[0].index(), pb.children[1].index());
+                        let (na, nbc) = (
+                            net.blocks[ca].channels as usize,
+                            net.blocks[cb].channels as usize,
+                        );
+                        // Every element is written, so stale contents are fine.
+                        let mut buf = pool::take((2 + na + nbc) * len);
+                        let (ts, ds) = buf.split_at_mut(2 * len);
+                        let (ta, tbc) = ts.split_at_mut(len);
+                        let (da, dbc) = ds.split_at_mut(na * len);
+                        let g = if want_grad {
+                            Some(&mut grad[b.param_offset + jo..b.param_offset + ch * j_all])
+                        } else {
+                            None
+                        };
+                        fused_sum_product_backward(
+                            (&w[jo..], j_all),
+                            (ub, &tb),
+                            (val_of(ca, na), scale_of(ca)),
+                            (val_of(cb, nbc), scale_of(cb)),
+                            len,
+                            g,
+                            ((ta, da), (tbc, dbc)),
+                            &mut fused_bufs,
+                        );
+                        let live = tb.iter().any(|&x| x > f64::NEG_INFINITY);
+                        pending[ci] = Some((live, buf));
+                        jo += cn;
+                        continue;
+                    }
                     // An indicator's adjoint is only ever read for leaf
                     // derivatives.
                     let need_child =
@@ -2490,10 +2611,23 @@ pub(crate) fn traceback(
                         }
                         continue;
                     }
+                    // Children that are products computed on the fly: their
+                    // scale and channels as the stored block would hold them.
+                    let at = |c: usize| pass.scale[pass.layout.soff[c] * len + i];
+                    let pair = |c: usize| {
+                        pass.layout.fused[c].then(|| {
+                            let pb = &net.blocks[c];
+                            (pb.children[0].index(), pb.children[1].index())
+                        })
+                    };
+                    let scale_of = |c: usize| match pair(c) {
+                        Some((ca, cb)) => (0.0 + at(ca)) + at(cb),
+                        None => at(c),
+                    };
                     let ms = b
                         .children
                         .iter()
-                        .map(|c| pass.scale[pass.layout.soff[c.index()] * len + i])
+                        .map(|c| scale_of(c.index()))
                         .fold(f64::NEG_INFINITY, f64::max);
                     // Every candidate `f w v`, then the first of the largest:
                     // the one a running strict maximum from -inf picks.
@@ -2505,15 +2639,28 @@ pub(crate) fn traceback(
                         let f = if ms == f64::NEG_INFINITY {
                             0.0
                         } else {
-                            pow2(pass.scale[pass.layout.soff[ci] * len + i] - ms)
+                            pow2(scale_of(ci) - ms)
                         };
-                        let vo = pass.layout.voff[ci] * len;
-                        for (j, (c, &wj)) in cand[jo..jo + cn]
-                            .iter_mut()
-                            .zip(&w[jo..jo + cn])
-                            .enumerate()
-                        {
-                            *c = f * wj * pass.val[vo + j * len + i];
+                        let (cands, ws) = (&mut cand[jo..jo + cn], &w[jo..jo + cn]);
+                        if let Some((ca, cb)) = pair(ci) {
+                            let nbc = net.blocks[cb].channels as usize;
+                            let (va, vb) = (pass.layout.voff[ca] * len, pass.layout.voff[cb] * len);
+                            col.clear();
+                            col.extend((0..nbc).map(|x| pass.val[vb + x * len + i]));
+                            for ((cr, wr), xa) in cands
+                                .chunks_exact_mut(nbc)
+                                .zip(ws.chunks_exact(nbc))
+                                .zip((0..cn / nbc).map(|x| pass.val[va + x * len + i]))
+                            {
+                                for ((c, &wj), &xb) in cr.iter_mut().zip(wr).zip(col.iter()) {
+                                    *c = f * wj * (xa * xb);
+                                }
+                            }
+                        } else {
+                            let vo = pass.layout.voff[ci] * len;
+                            for (j, (c, &wj)) in cands.iter_mut().zip(ws).enumerate() {
+                                *c = f * wj * pass.val[vo + j * len + i];
+                            }
                         }
                         jo += cn;
                     }
@@ -2531,7 +2678,15 @@ pub(crate) fn traceback(
                             jo += cn;
                         }
                     }
-                    sel[best.0 * len + i] = best.1 as u32;
+                    match pair(best.0) {
+                        // As the product's own traceback would split it.
+                        Some((ca, cb)) => {
+                            let nbc = net.blocks[cb].channels as usize;
+                            sel[ca * len + i] = (best.1 / nbc) as u32;
+                            sel[cb * len + i] = (best.1 % nbc) as u32;
+                        }
+                        None => sel[best.0 * len + i] = best.1 as u32,
+                    }
                     // Parameter index of the chosen edge.
                     let mut jo = 0;
                     for c in &b.children {
@@ -2640,6 +2795,7 @@ mod tests {
             let fused = LiveLayout::stored(&net, true);
             let stored = LiveLayout::stored(&net, false);
             assert!(fused.fused_count() > 0 && stored.fused_count() == 0);
+            assert!(fused.fused_in_wide_sums(&net) > 0);
             let seed_fn = |_: usize, _: usize| 1.0;
             let (pf, ps) = (
                 forward(&net, &ev, &fused, 0, len, Mode::Sum),

@@ -516,8 +516,8 @@ mod tests {
         }
         let layout = eval::LiveLayout::stored(&net, true);
         assert!(
-            layout.fused_count() > 0,
-            "the test network must have fusable products"
+            layout.fused_count() > 0 && layout.fused_in_wide_sums(&net) > 0,
+            "the test network must have fusable products, some under sums of several children"
         );
         let objs = [
             Objective::Generative { output: 1 },
