@@ -1870,19 +1870,29 @@ fn fused_back_block<const BB: usize, const FRESH: bool>(
             }
         }
     }
+    // Local copies, every load before the store, so the compiler need not
+    // prove the rows apart to vectorise the lanes.
+    let xa = *xa;
+    let mut a = *acc;
     for ((pb, xr), dr) in p
         .iter()
         .zip(xb.chunks_exact(LANES))
         .zip(d.chunks_exact_mut(LANES))
     {
-        let xr: &[f64; LANES] = xr.try_into().unwrap();
-        let dr: &mut [f64; LANES] = dr.try_into().unwrap();
+        let xr: [f64; LANES] = xr.try_into().unwrap();
+        let old: [f64; LANES] = if FRESH {
+            [0.0; LANES]
+        } else {
+            (&*dr).try_into().unwrap()
+        };
+        let mut nd = [0.0f64; LANES];
         for s in 0..LANES {
-            acc[s] += pb[s] * xr[s];
-            let o = if FRESH { 0.0 } else { dr[s] };
-            dr[s] = o + pb[s] * xa[s];
+            a[s] += pb[s] * xr[s];
+            nd[s] = old[s] + pb[s] * xa[s];
         }
+        dr.copy_from_slice(&nd);
     }
+    *acc = a;
 }
 
 /// The inputs of [`fused_rows`].
