@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use toponet_spn::generate::Dense;
 use toponet_spn::learn::{EmConfig, soft_em};
-use toponet_spn::{Evidence, MISSING, Network, NetworkBuilder, VarId};
+use toponet_spn::{Evidence, MISSING, Network, NetworkBuilder, SoftLeaf, VarId};
 
 use crate::error::ModelError;
 use crate::template::Template;
@@ -344,6 +344,27 @@ pub struct PartResults {
 /// of every part of `batch` under `spn`. Pure: the same inputs give the same
 /// outputs on any host.
 pub fn evaluate_parts(spn: &TemplateSpn, batch: &PartBatch) -> Result<PartResults, ModelError> {
+    evaluate_parts_impl(spn, batch, None::<fn(usize, usize) -> &'static SoftLeaf>)
+}
+
+/// [`evaluate_parts`] with the soft-evidence leaf of every slot made ahead:
+/// `leaf(part, slot)` must be `SoftLeaf::new` of the slot's place values in
+/// `batch` and its clamp (or [`MISSING`]). The same results, without the
+/// `exp`s of every slot: a map node is in many parts, and its leaf is made
+/// once (as [`crate::topo::TopoNet::infer`] does).
+pub fn evaluate_parts_with_leaves<'a>(
+    spn: &TemplateSpn,
+    batch: &PartBatch,
+    leaf: impl Fn(usize, usize) -> &'a SoftLeaf,
+) -> Result<PartResults, ModelError> {
+    evaluate_parts_impl(spn, batch, Some(leaf))
+}
+
+fn evaluate_parts_impl<'a>(
+    spn: &TemplateSpn,
+    batch: &PartBatch,
+    leaf: Option<impl Fn(usize, usize) -> &'a SoftLeaf>,
+) -> Result<PartResults, ModelError> {
     let n = spn.template.size();
     let c = spn.num_classes;
     if batch.template != spn.template || batch.num_classes as usize != c {
@@ -374,7 +395,22 @@ pub fn evaluate_parts(spn: &TemplateSpn, batch: &PartBatch) -> Result<PartResult
         } else {
             &batch.clamps[p * n..(p + 1) * n]
         };
-        spn.fill(&mut ev, p, lv, cl)?;
+        match &leaf {
+            Some(leaf) => {
+                for s in 0..n {
+                    let l = leaf(p, s);
+                    debug_assert_eq!(
+                        (l.log_weights(), l.hard()),
+                        (
+                            &lv[s * c..(s + 1) * c],
+                            cl.get(s).copied().unwrap_or(MISSING)
+                        )
+                    );
+                    ev.set_soft_leaf(p, VarId(s as u32), l)?;
+                }
+            }
+            None => spn.fill(&mut ev, p, lv, cl)?,
+        }
     }
     let mut out = PartResults {
         log_value: Vec::new(),

@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use rayon::prelude::*;
-use toponet_spn::MISSING;
 use toponet_spn::generate::Dense;
+use toponet_spn::{MISSING, SoftLeaf};
 
 use crate::decompose::{DEFAULT_DECOMPOSITIONS, decompositions};
 use crate::error::ModelError;
@@ -14,7 +14,8 @@ use crate::graph::SemanticGraph;
 use crate::instantiate::{InferenceRequest, Instantiation, MapInference};
 use crate::template::Template;
 use crate::template_spn::{
-    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts, structure,
+    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts_with_leaves,
+    structure,
 };
 
 /// The default sums per region of the SPNs of the stars and the long paths.
@@ -241,14 +242,28 @@ impl TopoNet {
             )));
         }
         let jobs = inst.jobs(g, request.clamp_known, request.part_outputs())?;
+        // Each node's soft-evidence leaf once, for every part slot it is in
+        // (the `exp`s of its place values; the same bits as per slot).
+        let leaves: Vec<SoftLeaf> = (0..inst.num_nodes())
+            .map(|n| {
+                let clamp = match g.node(n).class {
+                    Some(k) if request.clamp_known => k,
+                    _ => MISSING,
+                };
+                SoftLeaf::new(g.log_values(n), clamp)
+            })
+            .collect::<Result<_, _>>()?;
         // Templates in parallel; the engine splits each batch further.
+        let parts = inst.parts();
         let results: Vec<PartResults> = jobs
             .par_iter()
             .map(|j| {
                 let spn = self.spn(j.batch.template).ok_or_else(|| {
                     ModelError::Mismatch(format!("no SPN for the {} template", j.batch.template))
                 })?;
-                evaluate_parts(spn, &j.batch)
+                evaluate_parts_with_leaves(spn, &j.batch, |p, s| {
+                    &leaves[parts[j.part_ids[p] as usize].nodes[s]]
+                })
             })
             .collect::<Result<_, _>>()?;
         let pairs: Vec<_> = jobs.iter().zip(&results).collect();

@@ -632,6 +632,14 @@ fn block_forward(
             }
         }
         BlockKind::SoftEvidence(v) => {
+            if let Some((vals, scales)) = ev.soft_leaf_of(v.0, start, start + len) {
+                // Made ahead by `SoftLeaf`, with these very operations.
+                s_out.copy_from_slice(scales);
+                for k in 0..ch {
+                    out[k * len..(k + 1) * len].copy_from_slice(vals(k));
+                }
+                return;
+            }
             let xs = ev.values_of(v.0, start, start + len);
             let soft = |k: usize| ev.soft_of(v.0, k, start, start + len);
             soft_leaf_forward(xs, &soft, ch, out, s_out);

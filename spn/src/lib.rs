@@ -47,7 +47,7 @@ pub mod logspace;
 pub mod network;
 mod pool;
 
-pub use evidence::{Evidence, MISSING};
+pub use evidence::{Evidence, MISSING, SoftLeaf};
 pub use infer::{LeafDerivatives, LogValues, Mpe};
 pub use network::{Block, BlockId, BlockKind, Network, NetworkBuilder, Output, VarId, Variable};
 
