@@ -583,6 +583,44 @@ mod tests {
         }
     }
 
+    /// Leaves made ahead per slot give the bits of the plain contract, with
+    /// and without clamps.
+    #[test]
+    fn leaves_made_ahead_give_the_plain_bits() {
+        let c = 3;
+        for t in [
+            Template::Singleton,
+            Template::Pair,
+            Template::Three,
+            Template::Star4,
+        ] {
+            let spn = trained(t, c);
+            let n = t.size();
+            for with_clamps in [false, true] {
+                let b = batch(t, c, 70, with_clamps);
+                let leaves: Vec<SoftLeaf> = (0..70 * n)
+                    .map(|ps| {
+                        let clamp = b.clamps.get(ps).copied().unwrap_or(MISSING);
+                        SoftLeaf::new(&b.log_values[ps * c..(ps + 1) * c], clamp).unwrap()
+                    })
+                    .collect();
+                let plain = evaluate_parts(&spn, &b).unwrap();
+                let ahead =
+                    evaluate_parts_with_leaves(&spn, &b, |p, s| &leaves[p * n + s]).unwrap();
+                let bits = |r: &PartResults| -> Vec<u64> {
+                    r.log_value
+                        .iter()
+                        .chain(&r.log_clamped)
+                        .chain(&r.mpe_log_value)
+                        .map(|x| x.to_bits())
+                        .chain(r.mpe_assignment.iter().map(|&a| a as u64))
+                        .collect()
+                };
+                assert_eq!(bits(&plain), bits(&ahead), "{t} clamps {with_clamps}");
+            }
+        }
+    }
+
     #[test]
     fn malformed_batches_are_errors() {
         let spn = trained(Template::Pair, 3);

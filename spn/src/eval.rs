@@ -484,8 +484,8 @@ fn upward_impl(
     mode: Mode,
 ) -> (Vec<f64>, Vec<f64>) {
     // Every block writes all of its rows, so stale pool contents are fine.
-    let mut scale = pool::take(layout.rows * len);
-    let mut val = pool::take(layout.channels * len);
+    let mut scale = pool::take_at_least(layout.rows * len);
+    let mut val = pool::take_at_least(layout.channels * len);
     let mut sc = Scratch::new(len);
     for (bi, b) in net.blocks.iter().enumerate() {
         if layout.fused[bi] {
@@ -1385,6 +1385,32 @@ fn accumulate(
     }
 }
 
+/// [`accumulate`] into a zero adjoint (`t = -inf`, `u = 0`), with the same
+/// operations, written over whatever `(t, u)` held.
+#[inline(always)]
+fn accumulate_first(
+    (t, u): (&mut [f64], &mut [f64]),
+    (t_new, u_new): (&[f64], &[f64]),
+    channels: usize,
+) {
+    let len = t.len();
+    for (a, &b) in t.iter_mut().zip(t_new) {
+        *a = live_exponent(b);
+    }
+    for k in 0..channels {
+        let uk = &mut u[k * len..(k + 1) * len];
+        let nk = &u_new[k * len..(k + 1) * len];
+        for ((o, &n), &b) in uk.iter_mut().zip(nk).zip(t_new) {
+            // Live: 0 * 2^-inf + n * 1; else 0 * 1 + n * 2^NaN (0).
+            *o = if b > f64::NEG_INFINITY {
+                0.0 + n
+            } else {
+                0.0 + n * 0.0
+            };
+        }
+    }
+}
+
 /// `2^t_new * u_new` into a block's adjoint slot `(t, u)`: added in with
 /// [`accumulate`] if the slot already holds a contribution (`*touched`),
 /// else written over whatever the slot held, exactly as [`accumulate`]
@@ -2046,8 +2072,8 @@ fn backward_impl(
     // Adjoints `2^t u` of every stored block, placed like the activations.
     // A block's slot is written by its first contribution (see `deposit`)
     // and read only once `touched`, so the buffers are not filled first.
-    let mut t = pool::take(lay.rows * len);
-    let mut u = pool::take(lay.channels * len);
+    let mut t = pool::take_at_least(lay.rows * len);
+    let mut u = pool::take_at_least(lay.channels * len);
     let mut touched = vec![false; nb];
     let want_grad = grad.is_some();
     let grad = grad.unwrap_or_default();
@@ -2092,13 +2118,40 @@ fn backward_impl(
         );
     }
 
-    let mut leaf_t: Vec<Vec<f64>> = Vec::new();
-    let mut leaf_u: Vec<Vec<f64>> = Vec::new();
-    if want_leaf {
-        for v in &net.vars {
-            leaf_t.push(vec![f64::NEG_INFINITY; len]);
-            leaf_u.push(vec![0.0; v.arity as usize * len]);
-        }
+    // Leaf adjoints `2^t u` per variable, in one pooled buffer: the
+    // exponent rows, then `[value][sample]` rows from `leaf_at[var]`. A
+    // variable's rows are written by its first contribution
+    // (`accumulate_first`), so the buffer is not filled first.
+    let nv = net.vars.len();
+    let mut leaf_at = Vec::with_capacity(nv + 1);
+    let mut at = 0usize;
+    for v in &net.vars {
+        leaf_at.push(at);
+        at += v.arity as usize * len;
+    }
+    leaf_at.push(at);
+    let mut leaf_buf = if want_leaf {
+        pool::take_at_least(nv * len + at)
+    } else {
+        Vec::new()
+    };
+    let mut leaf_touched = vec![false; nv];
+    let (leaf_ts, leaf_us) = leaf_buf.split_at_mut(if want_leaf { nv * len } else { 0 });
+    // `2^t_new u_new` added to variable `vi`'s leaf adjoint.
+    macro_rules! add_leaf {
+        ($vi:expr, $new:expr, $n:expr) => {{
+            let vi = $vi;
+            let slot = (
+                &mut leaf_ts[vi * len..(vi + 1) * len],
+                &mut leaf_us[leaf_at[vi]..leaf_at[vi + 1]],
+            );
+            if leaf_touched[vi] {
+                accumulate(slot, $new, $n, (&mut fa, &mut fb));
+            } else {
+                leaf_touched[vi] = true;
+                accumulate_first(slot, $new, $n);
+            }
+        }};
     }
 
     let mut partial = vec![0.0f64; len];
@@ -2125,7 +2178,7 @@ fn backward_impl(
                 let (ts, ds) = buf.split_at(2 * len);
                 for (c, n, tc, dc) in [
                     (ca, na, &ts[..len], &ds[..na * len]),
-                    (cb, nbc, &ts[len..], &ds[na * len..]),
+                    (cb, nbc, &ts[len..], &ds[na * len..(na + nbc) * len]),
                 ] {
                     deposit(
                         (
@@ -2182,13 +2235,7 @@ fn backward_impl(
         match b.kind {
             BlockKind::Indicator(v) => {
                 if want_leaf {
-                    let vi = v.0 as usize;
-                    accumulate(
-                        (&mut leaf_t[vi], &mut leaf_u[vi]),
-                        (&tb, ub),
-                        ch,
-                        (&mut fa, &mut fb),
-                    );
+                    add_leaf!(v.0 as usize, (&tb, ub), ch);
                 }
             }
             BlockKind::SoftEvidence(v) => {
@@ -2200,8 +2247,10 @@ fn backward_impl(
                     let xs = ev.values_of(v.0, start, start + len);
                     let fwd_s = scale_of(bi);
                     let fwd_v = val_of(bi, ch);
-                    un.clear();
-                    un.resize(ch * len, 0.0);
+                    // Every element of the first `ch` rows is written.
+                    if un.len() < ch * len {
+                        un.resize(ch * len, 0.0);
+                    }
                     if xs.iter().all(|&x| x == MISSING) {
                         tn.copy_from_slice(fwd_s);
                         mul_into(&mut un, ub, fwd_v);
@@ -2232,13 +2281,7 @@ fn backward_impl(
                     for (x, &y) in tn.iter_mut().zip(&tb) {
                         *x += y;
                     }
-                    let vi = v.0 as usize;
-                    accumulate(
-                        (&mut leaf_t[vi], &mut leaf_u[vi]),
-                        (&tn, &un),
-                        ch,
-                        (&mut fa, &mut fb),
-                    );
+                    add_leaf!(v.0 as usize, (&tn, &un[..ch * len]), ch);
                 }
             }
             BlockKind::Categorical(v) => {
@@ -2279,13 +2322,7 @@ fn backward_impl(
                             );
                         }
                     }
-                    let vi = v.0 as usize;
-                    accumulate(
-                        (&mut leaf_t[vi], &mut leaf_u[vi]),
-                        (&tb, &un),
-                        a,
-                        (&mut fa, &mut fb),
-                    );
+                    add_leaf!(v.0 as usize, (&tb, &un), a);
                 }
             }
             BlockKind::Sum => {
@@ -2366,7 +2403,7 @@ fn backward_impl(
                             net.blocks[cb].channels as usize,
                         );
                         // Every element is written, so stale contents are fine.
-                        let mut buf = pool::take((2 + na + nbc) * len);
+                        let mut buf = pool::take_at_least((2 + na + nbc) * len);
                         let (ts, ds) = buf.split_at_mut(2 * len);
                         let (ta, tbc) = ts.split_at_mut(len);
                         let (da, dbc) = ds.split_at_mut(na * len);
@@ -2503,19 +2540,25 @@ fn backward_impl(
         for (vi, v) in net.vars.iter().enumerate() {
             let a = v.arity as usize;
             let mut out = vec![f64::NEG_INFINITY; a * len];
-            for k in 0..a {
-                for i in 0..len {
-                    let x = leaf_u[vi][k * len + i];
-                    if x > 0.0 && leaf_t[vi][i] > f64::NEG_INFINITY {
-                        out[k * len + i] = leaf_t[vi][i] * LN_2 + f64::ln(x);
-                    } else if x < 0.0 {
-                        out[k * len + i] = f64::NAN;
+            // Untouched: `t = -inf, u = 0`, all `-inf`.
+            if leaf_touched[vi] {
+                let lt = &leaf_ts[vi * len..(vi + 1) * len];
+                let lu = &leaf_us[leaf_at[vi]..leaf_at[vi + 1]];
+                for k in 0..a {
+                    for i in 0..len {
+                        let x = lu[k * len + i];
+                        if x > 0.0 && lt[i] > f64::NEG_INFINITY {
+                            out[k * len + i] = lt[i] * LN_2 + f64::ln(x);
+                        } else if x < 0.0 {
+                            out[k * len + i] = f64::NAN;
+                        }
                     }
                 }
             }
             leaf.push(out);
         }
     }
+    pool::give(leaf_buf);
     Backward { leaf }
 }
 
@@ -2865,6 +2908,108 @@ mod tests {
             assert_eq!(assign[0], assign[1], "{mixtures}: MPE assignments");
             assert_eq!(picks[0], picks[1], "{mixtures}: MPE edges");
         }
+    }
+
+    /// Every pass over one chunk, as bits: output values, leaf derivatives,
+    /// MPE values and assignment.
+    fn chunk_bits(net: &Network, ev: &Evidence, start: usize, len: usize) -> Vec<u64> {
+        let layout = LiveLayout::stored(net, true);
+        let out = net.outputs[0];
+        let mut bits = Vec::new();
+        let pass = forward(net, ev, &layout, start, len, Mode::Sum);
+        bits.extend((0..len).map(|i| pass.log_value(out.block.index(), 0, i).to_bits()));
+        let bw = backward(net, ev, &pass, &|_, _| 1.0, None, true);
+        bits.extend(bw.leaf.iter().flatten().map(|x| x.to_bits()));
+        drop(pass);
+        let pass = forward(net, ev, &layout, start, len, Mode::Max);
+        bits.extend((0..len).map(|i| pass.log_value(out.block.index(), 0, i).to_bits()));
+        let nv = net.vars.len();
+        let mut assign = vec![MISSING; nv * len];
+        for v in 0..nv {
+            assign[v * len..(v + 1) * len].copy_from_slice(ev.values_of(
+                v as u32,
+                start,
+                start + len,
+            ));
+        }
+        traceback(net, ev, &pass, 0, &mut assign, &mut |_| {});
+        bits.extend(assign.iter().map(|&a| a as u64));
+        let live = LiveLayout::new(net);
+        let mut v = vec![0.0; len];
+        forward_outputs(net, ev, &live, start, len, Mode::Sum, &mut v);
+        bits.extend(v.iter().map(|x| x.to_bits()));
+        bits
+    }
+
+    /// Buffers reused from the thread's pool (stale contents of a larger
+    /// chunk, of another network) change no bit: a small chunk after large
+    /// ones gives what it gives on a fresh thread with an empty pool.
+    #[test]
+    fn reused_buffers_do_not_leak_into_later_passes() {
+        let (big, ev_big) = wide_network(5, 12, 200, 7);
+        let (small, ev_small) = wide_network(4, 7, 21, 8);
+        let fresh = std::thread::scope(|s| {
+            s.spawn(|| chunk_bits(&small, &ev_small, 3, 13))
+                .join()
+                .unwrap()
+        });
+        let warm = std::thread::scope(|s| {
+            s.spawn(|| {
+                chunk_bits(&big, &ev_big, 0, 200);
+                chunk_bits(&small, &ev_small, 0, 21);
+                chunk_bits(&big, &ev_big, 17, 150);
+                chunk_bits(&small, &ev_small, 3, 13)
+            })
+            .join()
+            .unwrap()
+        });
+        assert_eq!(fresh, warm);
+    }
+
+    /// Leaves made ahead by [`crate::SoftLeaf`] give the upward pass's
+    /// own bits, and a later plain `set_soft` or `set` drops them.
+    #[test]
+    fn soft_leaves_made_ahead_give_the_same_bits() {
+        let (net, ev) = wide_network(5, 6, 40, 9);
+        let mut ahead = Evidence::new(&net, 40);
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        for i in 0..40 {
+            for v in 0..5u32 {
+                let mut lv: Vec<f64> = (0..10).map(|k| ev.soft_of(v, k, i, i + 1)[0]).collect();
+                if rng.random::<f64>() < 0.1 {
+                    lv[rng.random_range(0..10)] = f64::NEG_INFINITY;
+                }
+                if i == 7 {
+                    lv = vec![f64::NEG_INFINITY; 10];
+                }
+                let hard = ev.values_of(v, i, i + 1)[0];
+                let leaf = crate::SoftLeaf::new(&lv, hard).unwrap();
+                ahead.set_soft_leaf(i, VarId(v), &leaf).unwrap();
+            }
+        }
+        // The same evidence without the leaves (a copy drops them).
+        let mut plain = Evidence::new(&net, 40);
+        for i in 0..40 {
+            plain.copy_sample(i, &ahead, i).unwrap();
+        }
+        assert!(ahead.soft_leaf_of(0, 0, 40).is_some() && plain.soft_leaf_of(0, 0, 40).is_none());
+        assert_eq!(
+            chunk_bits(&net, &ahead, 0, 40),
+            chunk_bits(&net, &plain, 0, 40)
+        );
+        // Overwritten evidence is read, not the stale leaf.
+        let lv: Vec<f64> = (0..10).map(|k| -(k as f64)).collect();
+        ahead.set_soft(3, VarId(2), &lv).unwrap();
+        plain.set_soft(3, VarId(2), &lv).unwrap();
+        ahead.set(5, VarId(1), 4).unwrap();
+        plain.set(5, VarId(1), 4).unwrap();
+        assert!(ahead.soft_leaf_of(2, 0, 40).is_none());
+        assert_eq!(
+            chunk_bits(&net, &ahead, 0, 40),
+            chunk_bits(&net, &plain, 0, 40)
+        );
+        assert!(crate::SoftLeaf::new(&[0.0, f64::NAN], MISSING).is_err());
+        assert!(crate::SoftLeaf::new(&[0.0, 1.0], 2).is_err());
     }
 
     /// [`first_max`] picks what a running strict maximum from -inf picks,

@@ -36,6 +36,24 @@ pub(crate) fn take(len: usize) -> Vec<f64> {
     v
 }
 
+/// Like [`take`], but the buffer may be longer than `len` (it keeps the
+/// length it had): only what was never written before is zero-filled, not
+/// whatever a shorter use cut off. For callers that index it by offsets.
+pub(crate) fn take_at_least(len: usize) -> Vec<f64> {
+    let mut v = FREE.with(|f| {
+        let mut f = f.borrow_mut();
+        let fit = (0..f.len())
+            .filter(|&i| f[i].len() >= len)
+            .min_by_key(|&i| f[i].len())
+            .or_else(|| (0..f.len()).max_by_key(|&i| f[i].capacity()));
+        fit.map(|i| f.swap_remove(i)).unwrap_or_default()
+    });
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    v
+}
+
 /// Returns a buffer to this thread's free list.
 pub(crate) fn give(v: Vec<f64>) {
     if v.capacity() == 0 {
