@@ -1426,19 +1426,9 @@ fn deposit(
 ) {
     if *touched {
         accumulate((t, u), (t_new, u_new), channels, bufs);
-        return;
-    }
-    *touched = true;
-    let len = t.len();
-    for (a, &b) in t.iter_mut().zip(t_new) {
-        *a = live_exponent(b);
-    }
-    for k in 0..channels {
-        let uk = &mut u[k * len..(k + 1) * len];
-        let nk = &u_new[k * len..(k + 1) * len];
-        for ((o, &n), &b) in uk.iter_mut().zip(nk).zip(t_new) {
-            *o = if b > f64::NEG_INFINITY { n } else { 0.0 };
-        }
+    } else {
+        *touched = true;
+        accumulate_first((t, u), (t_new, u_new), channels);
     }
 }
 

@@ -19,15 +19,7 @@ thread_local! {
 /// A buffer of `len` elements whose contents are unspecified (stale data
 /// from an earlier use); the caller must write before reading.
 pub(crate) fn take(len: usize) -> Vec<f64> {
-    let mut v = FREE.with(|f| {
-        let mut f = f.borrow_mut();
-        // Best fit: the smallest buffer that is large enough, else the largest.
-        let fit = (0..f.len())
-            .filter(|&i| f[i].capacity() >= len)
-            .min_by_key(|&i| f[i].capacity())
-            .or_else(|| (0..f.len()).max_by_key(|&i| f[i].capacity()));
-        fit.map(|i| f.swap_remove(i)).unwrap_or_default()
-    });
+    let mut v = best_fit(len, Vec::capacity);
     if v.len() > len {
         v.truncate(len);
     } else {
@@ -40,18 +32,24 @@ pub(crate) fn take(len: usize) -> Vec<f64> {
 /// length it had): only what was never written before is zero-filled, not
 /// whatever a shorter use cut off. For callers that index it by offsets.
 pub(crate) fn take_at_least(len: usize) -> Vec<f64> {
-    let mut v = FREE.with(|f| {
-        let mut f = f.borrow_mut();
-        let fit = (0..f.len())
-            .filter(|&i| f[i].len() >= len)
-            .min_by_key(|&i| f[i].len())
-            .or_else(|| (0..f.len()).max_by_key(|&i| f[i].capacity()));
-        fit.map(|i| f.swap_remove(i)).unwrap_or_default()
-    });
+    let mut v = best_fit(len, Vec::len);
     if v.len() < len {
         v.resize(len, 0.0);
     }
     v
+}
+
+/// Takes from this thread's free list the buffer of least `size` at least
+/// `len`, else the one of largest capacity, else a new empty one.
+fn best_fit(len: usize, size: fn(&Vec<f64>) -> usize) -> Vec<f64> {
+    FREE.with(|f| {
+        let mut f = f.borrow_mut();
+        let fit = (0..f.len())
+            .filter(|&i| size(&f[i]) >= len)
+            .min_by_key(|&i| size(&f[i]))
+            .or_else(|| (0..f.len()).max_by_key(|&i| f[i].capacity()));
+        fit.map(|i| f.swap_remove(i)).unwrap_or_default()
+    })
 }
 
 /// Returns a buffer to this thread's free list.
