@@ -98,7 +98,8 @@ done
 start aggregator "$bin/toponet-aggregator" --model "$TOPONET_MODEL" \
     --decompositions "$TOPONET_DECOMPOSITIONS" \
     --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
-    --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}"
+    --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}" \
+    --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}"
 
 sleep 1
 for i in "${!pids[@]}"; do

@@ -202,16 +202,18 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         let cal = eval_cmd::calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?;
         eprintln!(
             "calibrated on held-out training floors in {:.1} s: place-value scale {}, \
-             decomposition temperature {}",
+             decomposition temperature {}, pooling {}",
             t.elapsed().as_secs_f64(),
             cal.toponet_scale,
-            cal.temperature
+            cal.temperature,
+            cal.pooling
         );
         cal
     };
     let knobs = Calibration {
         place_value_scale: cal.toponet_scale,
         decomposition_temperature: cal.temperature,
+        decomposition_pooling: cal.pooling,
     };
     Ok(Prepared {
         data,
@@ -241,6 +243,10 @@ pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
     println!(
         "TOPONET_DECOMPOSITION_TEMPERATURE={}",
         p.knobs.decomposition_temperature
+    );
+    println!(
+        "TOPONET_DECOMPOSITION_POOLING={}",
+        p.knobs.decomposition_pooling
     );
     Ok(())
 }

@@ -17,7 +17,7 @@ use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
-use toponet_model::instantiate::InferenceRequest;
+use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{
@@ -110,6 +110,14 @@ pub struct TopoNetArgs {
     /// (calibrated by `toponet eval` unless --calibration-folds is 0).
     #[arg(long, default_value_t = 1.0, value_name = "T")]
     pub decomposition_temperature: f64,
+    /// How a node's marginals in the decompositions are combined, under the
+    /// weights P(x | d)^T: linear (their mixture, the exact marginal when T
+    /// is 1) or log-linear (their weighted geometric mean, so the contexts of
+    /// all the node's parts bear on it). Calibrated by `toponet eval` unless
+    /// --calibration-folds is 0.
+    #[arg(long, default_value_t = Pooling::Linear, value_name = "POOLING",
+          value_parser = parse_pooling)]
+    pub decomposition_pooling: Pooling,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
     pub seed: u64,
@@ -181,6 +189,16 @@ pub struct CalibrationArgs {
     /// Decomposition temperatures tried by the calibration (TopoNet only).
     #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID)]
     pub temperature_grid: Vec<f64>,
+    /// Poolings of the decompositions' marginals tried by the calibration
+    /// (TopoNet only; see --decomposition-pooling).
+    #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL,
+          value_parser = parse_pooling)]
+    pub pooling_grid: Vec<Pooling>,
+}
+
+/// `linear` or `log-linear`.
+pub fn parse_pooling(s: &str) -> Result<Pooling, String> {
+    s.parse()
 }
 
 /// The calibration's default grids.
@@ -194,6 +212,7 @@ impl CalibrationArgs {
             calibration_folds: folds,
             scale_grid: SCALE_GRID.to_vec(),
             temperature_grid: TEMPERATURE_GRID.to_vec(),
+            pooling_grid: Pooling::ALL.to_vec(),
         }
     }
 }
@@ -400,6 +419,7 @@ type SplitResult = (String, Vec<u8>, u8, Calibration, Vec<SeqResult>);
 pub(crate) struct Calibration {
     pub toponet_scale: f64,
     pub temperature: f64,
+    pub pooling: Pooling,
     pub mrf_scale: f64,
     /// Held-out objective reached (mean of place and placeholder accuracy),
     /// `NaN` when not calibrated.
@@ -412,6 +432,7 @@ impl Calibration {
         Calibration {
             toponet_scale: t.place_value_scale,
             temperature: t.decomposition_temperature,
+            pooling: t.decomposition_pooling,
             mrf_scale: t.place_value_scale,
             toponet_objective: f64::NAN,
             mrf_objective: f64::NAN,
@@ -422,6 +443,7 @@ impl Calibration {
         let f = |x: f64| x.is_finite().then_some(x);
         json!({"toponet": {"place_value_scale": self.toponet_scale,
                            "decomposition_temperature": self.temperature,
+                           "decomposition_pooling": self.pooling.name(),
                            "held_out_objective": f(self.toponet_objective)},
                "mrf": {"place_value_scale": self.mrf_scale,
                        "held_out_objective": f(self.mrf_objective)}})
@@ -478,8 +500,24 @@ pub(crate) fn calibrate(
     {
         bail!("--temperature-grid needs finite temperatures >= 0");
     }
-    let (ns, nt) = (c.scale_grid.len(), c.temperature_grid.len());
-    let mut sum_t = vec![0.0; ns * nt];
+    if c.pooling_grid.is_empty() {
+        bail!("--pooling-grid needs at least one pooling");
+    }
+    let (ns, nt, npool) = (
+        c.scale_grid.len(),
+        c.temperature_grid.len(),
+        c.pooling_grid.len(),
+    );
+    // TopoNet grid point i: scale i / (nt npool), temperature
+    // (i / npool) % nt, pooling i % npool.
+    let point = |i: usize| {
+        (
+            c.scale_grid[i / (nt * npool)],
+            c.temperature_grid[(i / npool) % nt],
+            c.pooling_grid[i % npool],
+        )
+    };
+    let mut sum_t = vec![0.0; ns * nt * npool];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
     for &held in train.iter().rev().take(c.calibration_folds) {
@@ -505,18 +543,21 @@ pub(crate) fn calibrate(
                 let g = sequence_graph(data, sp, &place, setup)?;
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
-                let mut t_scores = Vec::with_capacity(ns * nt);
+                let mut t_scores = Vec::with_capacity(ns * nt * npool);
                 let mut m_scores = Vec::with_capacity(ns);
                 for &scale in &c.scale_grid {
                     let gs = g.scaled(scale)?;
                     for &temp in &c.temperature_grid {
-                        let r = toponet.infer_tempered(
-                            &gs,
-                            &inst,
-                            InferenceRequest::MARGINALS,
-                            temp,
-                        )?;
-                        t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
+                        for &pooling in &c.pooling_grid {
+                            let r = toponet.infer_pooled(
+                                &gs,
+                                &inst,
+                                InferenceRequest::MARGINALS,
+                                temp,
+                                pooling,
+                            )?;
+                            t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
+                        }
                     }
                     let b = mrf.infer(&gs, &BpConfig { seed, ..*bp })?;
                     m_scores.push(objective(&gs, &b.argmax(nc)).unwrap_or(0.0));
@@ -533,13 +574,17 @@ pub(crate) fn calibrate(
     if maps == 0 {
         bail!("calibration: no held-out maps");
     }
+    // Ties go to linear pooling, the exact mixture.
     let bt = best_point(&sum_t, |i| {
-        (c.scale_grid[i / nt], c.temperature_grid[i % nt])
+        let (s, t, p) = point(i);
+        (s, t, u8::from(p == Pooling::Linear))
     });
-    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0));
+    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0, 0));
+    let (toponet_scale, temperature, pooling) = point(bt);
     Ok(Calibration {
-        toponet_scale: c.scale_grid[bt / nt],
-        temperature: c.temperature_grid[bt % nt],
+        toponet_scale,
+        temperature,
+        pooling,
         mrf_scale: c.scale_grid[bm],
         toponet_objective: sum_t[bt] / maps as f64,
         mrf_objective: sum_m[bm] / maps as f64,
@@ -547,9 +592,9 @@ pub(crate) fn calibrate(
 }
 
 /// The index of the best of `scores` (not empty): the highest, and among
-/// scores equal to within 1e-12 the one whose `key` (scale, temperature) is
-/// largest, lexicographically.
-fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64)) -> usize {
+/// scores equal to within 1e-12 the one whose `key` (scale, temperature,
+/// preference) is largest, lexicographically.
+fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8)) -> usize {
     let mut best = 0;
     for i in 1..scores.len() {
         let (x, y) = (scores[i], scores[best]);
@@ -647,8 +692,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?
             };
             eprintln!(
-                "{nc}cls {name}: calibration: TopoNet scale {} temperature {}, MRF scale {}",
-                cal.toponet_scale, cal.temperature, cal.mrf_scale
+                "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {}, MRF scale {}",
+                cal.toponet_scale, cal.temperature, cal.pooling, cal.mrf_scale
             );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
@@ -663,11 +708,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let bp_r = mrf.infer(&gm, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
                     let inst = toponet.instantiate(&gt, cfg.decompositions, seed)?;
-                    let r = toponet.infer_tempered(
+                    let r = toponet.infer_pooled(
                         &gt,
                         &inst,
                         InferenceRequest::MARGINALS,
                         cal.temperature,
+                        cal.pooling,
                     )?;
                     let pred = r.argmax();
                     if std::env::var_os("TOPONET_DIAG").is_some() {
@@ -1039,12 +1085,20 @@ mod tests {
 
     #[test]
     fn the_best_point_wins_and_ties_go_to_the_larger_knobs() {
-        let keys = [(0.1, 0.0), (0.1, 1.0), (0.5, 0.0), (1.0, 0.0)];
+        let keys = [
+            (0.1, 0.0, 0),
+            (0.1, 1.0, 0),
+            (0.5, 0.0, 0),
+            (1.0, 0.0, 0),
+            (1.0, 0.0, 1),
+        ];
         let key = |i: usize| keys[i];
-        assert_eq!(best_point(&[0.2, 0.9, 0.3, 0.1], key), 1);
-        assert_eq!(best_point(&[0.5, 0.5, 0.5, 0.1], key), 2);
-        assert_eq!(best_point(&[0.7, 0.7, 0.1, 0.1], key), 1);
+        assert_eq!(best_point(&[0.2, 0.9, 0.3, 0.1, 0.1], key), 1);
+        assert_eq!(best_point(&[0.5, 0.5, 0.5, 0.1, 0.1], key), 2);
+        assert_eq!(best_point(&[0.7, 0.7, 0.1, 0.1, 0.1], key), 1);
         assert_eq!(best_point(&[0.1], key), 0);
+        // Equal scores at equal knobs: the preferred pooling (linear).
+        assert_eq!(best_point(&[0.1, 0.1, 0.1, 0.9, 0.9], key), 4);
     }
 
     #[test]

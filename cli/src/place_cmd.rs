@@ -121,19 +121,29 @@ pub struct PlaceModelArgs {
     /// Radius of the disc the nearby views are drawn from, metres.
     #[arg(long, default_value_t = 0.4, value_name = "M")]
     pub nearby_radius: f64,
+    /// Also train on a grid every this many metres along each training
+    /// sequence's simulated trajectory (clearance-aware shortest paths
+    /// between its places in timestamp order), labelled by the room outline
+    /// containing the pose; 0: none. Measured over the four splits with
+    /// 1 m (about 3,500 extra views per split, 1.7 times the training time):
+    /// 92.62% against 92.87% (6 classes), 71.97% against 70.55% (10
+    /// classes), both within the seed noise.
+    #[arg(long, default_value_t = 0.0, value_name = "M")]
+    pub path_views: f64,
 }
 
 impl PlaceModelArgs {
     /// The nearby-view settings of the training grids.
     pub fn nearby(&self) -> Nearby {
-        if self.nearby == 0 {
-            Nearby::NONE
-        } else {
-            Nearby {
-                count: self.nearby,
-                radius: self.nearby_radius,
-            }
+        let mut n = Nearby::NONE;
+        if self.nearby > 0 {
+            n.count = self.nearby;
+            n.radius = self.nearby_radius;
         }
+        if self.path_views > 0.0 {
+            n.path_spacing = self.path_views;
+        }
+        n
     }
 
     pub fn configs(&self) -> (PlaceModelConfig, TrainConfig) {
@@ -273,6 +283,12 @@ pub fn training_set<'a>(
                     Some(v) if !v.is_empty() => v.as_slice(),
                     _ => std::slice::from_ref(g),
                 });
+                labels.push(l);
+            }
+        }
+        for (g, code) in &sp.path_views {
+            if let Some(l) = setup.class_of_code(code) {
+                views.push(std::slice::from_ref(g));
                 labels.push(l);
             }
         }

@@ -8,6 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use toponet_mapping::polar::PolarGrid;
+use toponet_mapping::trajectory::{TrajectoryConfig, plan_trajectory};
 use toponet_mapping::{ClassSetup, Dataset};
 
 /// The places (not placeholders) of one sequence.
@@ -21,6 +22,11 @@ pub struct SequencePlaces {
     /// then the grids seen from points near it in the same room. Empty
     /// otherwise (and for places on floors no split trains on).
     pub views: Vec<Vec<PolarGrid>>,
+    /// Training views along the sequence's simulated trajectory, when asked
+    /// for: a grid every `path_spacing` metres of travel, with the class
+    /// code of the room outline containing its pose (poses in no room are
+    /// skipped). Empty otherwise.
+    pub path_views: Vec<(PolarGrid, String)>,
 }
 
 /// Extra training views of each place: grids raytraced from points drawn
@@ -35,6 +41,9 @@ pub struct Nearby {
     pub count: usize,
     /// Radius of the disc, metres.
     pub radius: f64,
+    /// Also a view every this many metres along the sequence's simulated
+    /// trajectory (0: none); see [`SequencePlaces::path_views`].
+    pub path_spacing: f64,
 }
 
 impl Nearby {
@@ -42,7 +51,42 @@ impl Nearby {
     pub const NONE: Nearby = Nearby {
         count: 0,
         radius: 0.0,
+        path_spacing: 0.0,
     };
+}
+
+/// Grids every `spacing` metres along the trajectory that visits the
+/// sequence's places in timestamp order (default [`TrajectoryConfig`]:
+/// clearance-aware shortest paths), each with the class code of the room
+/// containing its pose; poses in no room outline are skipped.
+fn path_views(
+    map: &toponet_mapping::cold::FloorMap,
+    rooms: &toponet_mapping::cold::RoomOutlines,
+    topo: &toponet_mapping::cold::TopoMap,
+    spacing: f64,
+) -> anyhow::Result<Vec<(PolarGrid, String)>> {
+    let traj = plan_trajectory(map, topo, &TrajectoryConfig::default())?;
+    let mut out = Vec::new();
+    let mut travelled = 0.0;
+    let mut last: Option<(f64, f64)> = None;
+    for s in &traj.samples {
+        let p = (s.pose_true.x, s.pose_true.y);
+        if let Some(q) = last {
+            travelled += (p.0 - q.0).hypot(p.1 - q.1);
+        }
+        last = Some(p);
+        if travelled < spacing {
+            continue;
+        }
+        travelled = 0.0;
+        if let Some(room) = rooms.room_at(p.0, p.1) {
+            out.push((
+                PolarGrid::from_floor_map(map, p.0, p.1),
+                room.class_code.clone(),
+            ));
+        }
+    }
+    Ok(out)
 }
 
 /// Points near (x, y) in `room` and free on `map`, up to `n`, drawn from
@@ -123,7 +167,7 @@ pub fn load(
         let map = data
             .floor_map(f)
             .with_context(|| format!("loading the map of floor {f}"))?;
-        let rooms = if nearby.count > 0 && view_floors.contains(&f) {
+        let rooms = if (nearby.count > 0 || nearby.path_spacing > 0.0) && view_floors.contains(&f) {
             Some(
                 data.rooms(f)
                     .with_context(|| format!("loading the room outlines of floor {f}"))?,
@@ -134,7 +178,7 @@ pub fn load(
         let seqs: Vec<_> = data.sequences_of_floor(f).collect();
         let done: Vec<SequencePlaces> = seqs
             .par_iter()
-            .map(|s| {
+            .map(|s| -> anyhow::Result<SequencePlaces> {
                 let mut sp = SequencePlaces {
                     name: s.name.clone(),
                     floor: f,
@@ -142,12 +186,17 @@ pub fn load(
                     codes: Vec::new(),
                     grids: Vec::new(),
                     views: Vec::new(),
+                    path_views: Vec::new(),
                 };
+                if let Some(rooms) = rooms.as_ref().filter(|_| nearby.path_spacing > 0.0) {
+                    sp.path_views = path_views(&map, rooms, &s.topo, nearby.path_spacing)
+                        .with_context(|| format!("the trajectory of {}", s.name))?;
+                }
                 for (_, n) in s.topo.places() {
                     sp.node_ids.push(n.id);
                     sp.codes.push(n.class_code.clone());
                     let own = PolarGrid::from_floor_map(&map, n.x, n.y);
-                    if let Some(rooms) = &rooms {
+                    if let Some(rooms) = rooms.as_ref().filter(|_| nearby.count > 0) {
                         let mut v = vec![own.clone()];
                         let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
                         if let Some(room) = room {
@@ -161,9 +210,9 @@ pub fn load(
                     }
                     sp.grids.push(own);
                 }
-                sp
+                Ok(sp)
             })
-            .collect();
+            .collect::<anyhow::Result<_>>()?;
         for sp in done {
             out.insert(sp.name.clone(), sp);
         }
@@ -232,12 +281,18 @@ impl Protocol {
         eprintln!("extracting polar grids of the places of floors {floors:?} ...");
         let places = load(data, &floors, nearby, &train)?;
         let views: usize = places.values().flat_map(|s| &s.views).map(Vec::len).sum();
+        let path: usize = places.values().map(|s| s.path_views.len()).sum();
         eprintln!(
-            "{} sequences, {} places{}, in {:.1} s",
+            "{} sequences, {} places{}{}, in {:.1} s",
             places.len(),
             places.values().map(|s| s.grids.len()).sum::<usize>(),
             if views > 0 {
                 format!(" ({views} training views)")
+            } else {
+                String::new()
+            },
+            if path > 0 {
+                format!(" ({path} views along the trajectories)")
             } else {
                 String::new()
             },
@@ -279,10 +334,45 @@ mod tests {
         (map, room)
     }
 
+    /// On a real sequence: one view per `spacing` metres of the planned
+    /// path (fewer only where the pose is in no room), every one labelled
+    /// with a room's class code, the same on a second call.
+    #[test]
+    fn path_views_follow_the_trajectory_and_its_rooms() {
+        let data = Dataset::open_default().unwrap();
+        let seq = data.sequences_of_floor(4).next().unwrap();
+        let map = data.floor_map(4).unwrap();
+        let rooms = data.rooms(4).unwrap();
+        let spacing = 2.0;
+        let views = path_views(&map, &rooms, &seq.topo, spacing).unwrap();
+        let length = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())
+            .unwrap()
+            .length();
+        let most = (length / spacing).floor() as usize;
+        assert!(
+            views.len() <= most && views.len() * 10 >= most * 8,
+            "{} views on a {length:.1} m path",
+            views.len()
+        );
+        let codes: Vec<&str> = rooms
+            .rooms()
+            .iter()
+            .map(|r| r.class_code.as_str())
+            .collect();
+        assert!(views.iter().all(|(_, c)| codes.contains(&c.as_str())));
+        assert!(
+            views
+                .iter()
+                .all(|(g, _)| g.count(CellState::Unknown) < g.cells().len())
+        );
+        assert_eq!(views, path_views(&map, &rooms, &seq.topo, spacing).unwrap());
+    }
+
     #[test]
     fn nearby_points_stay_in_the_disc_the_room_and_free_space() {
         let (map, room) = map_and_room();
         let nearby = Nearby {
+            path_spacing: 0.0,
             count: 50,
             radius: 0.5,
         };

@@ -87,7 +87,7 @@ rm -rf "$TOPONET_STATE"
 # Train (or read from the cache) the models once, before any namespace.
 eval "$("$bin/toponet" models)"
 export TOPONET_PLACE_MODEL TOPONET_MODEL TOPONET_TEMPLATES TOPONET_DECOMPOSITIONS \
-    TOPONET_PLACE_VALUE_SCALE TOPONET_DECOMPOSITION_TEMPERATURE
+    TOPONET_PLACE_VALUE_SCALE TOPONET_DECOMPOSITION_TEMPERATURE TOPONET_DECOMPOSITION_POOLING
 
 hosts=(router robot compute1 compute2 aggregator client)
 sw=tn-switch

@@ -13,7 +13,8 @@
 #   TOPONET_ROBOT        robot name [r1]
 #   TOPONET_WORKER_ID    worker id suffix of this host's template workers [hostname]
 #   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS,
-#   TOPONET_PLACE_VALUE_SCALE, TOPONET_DECOMPOSITION_TEMPERATURE
+#   TOPONET_PLACE_VALUE_SCALE, TOPONET_DECOMPOSITION_TEMPERATURE,
+#   TOPONET_DECOMPOSITION_POOLING
 #                        the model files and settings; default: what `toponet models` prints
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
@@ -140,7 +141,8 @@ case "$role" in
         service aggregator toponet-aggregator --model "$TOPONET_MODEL" \
             --decompositions "$TOPONET_DECOMPOSITIONS" \
             --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
-            --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}"
+            --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}" \
+            --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}"
         ;;
 esac
 

@@ -84,6 +84,55 @@ pub struct MapMpe {
     pub decomposition: usize,
 }
 
+/// How the marginals of the decompositions are combined into a node's
+/// marginal, under weights `w_d` (summing to 1) proportional to
+/// `P(x | d)^temperature`.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pooling {
+    /// The mixture `sum_d w_d P_d(y_i | x)`: at temperature 1 the exact
+    /// marginal of the instantiated SPN.
+    #[default]
+    Linear,
+    /// The log-linear opinion pool `prod_d P_d(y_i | x)^w_d`, normalised:
+    /// a class must be likely in every decomposition, so the contexts of the
+    /// node's different parts (its neighbours on one side in one
+    /// decomposition, on the other side in the next) all bear on it. Not
+    /// the instantiated SPN's marginal at any temperature.
+    LogLinear,
+}
+
+impl Pooling {
+    /// Every pooling, in the order calibration grids list them.
+    pub const ALL: [Pooling; 2] = [Pooling::Linear, Pooling::LogLinear];
+
+    /// The name used on the command line and in JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Pooling::Linear => "linear",
+            Pooling::LogLinear => "log-linear",
+        }
+    }
+}
+
+impl std::fmt::Display for Pooling {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Pooling {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Pooling::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown pooling '{s}' (expected linear or log-linear)"))
+    }
+}
+
 /// Which map-level answers to compute (`log P(x)` always comes along).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct InferenceRequest {
@@ -285,6 +334,22 @@ impl Instantiation {
         request: InferenceRequest,
         temperature: f64,
     ) -> Result<MapInference, ModelError> {
+        self.aggregate_pooled(num_classes, jobs, request, temperature, Pooling::Linear)
+    }
+
+    /// [`Instantiation::aggregate_tempered`] with the decompositions'
+    /// marginals combined by `pooling` under the same weights `w_d`:
+    /// [`Pooling::Linear`] is `aggregate_tempered` itself (bit for bit),
+    /// [`Pooling::LogLinear`] their weighted geometric mean. `log P(x)` and
+    /// the MPE do not depend on the pooling.
+    pub fn aggregate_pooled(
+        &self,
+        num_classes: usize,
+        jobs: &[(&PartJob, &PartResults)],
+        request: InferenceRequest,
+        temperature: f64,
+        pooling: Pooling,
+    ) -> Result<MapInference, ModelError> {
         if !(temperature.is_finite() && temperature >= 0.0) {
             return Err(ModelError::Mismatch(format!(
                 "decomposition temperature {temperature} is not a finite number >= 0"
@@ -387,7 +452,13 @@ impl Instantiation {
                 t.iter().map(|x| (x - z).exp()).collect()
             };
             marginals = vec![0.0; self.num_nodes * c];
+            if pooling == Pooling::LogLinear {
+                self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals);
+            }
             for (d, &wd) in w.iter().enumerate() {
+                if pooling != Pooling::Linear {
+                    break;
+                }
                 if wd == 0.0 {
                     continue;
                 }
@@ -439,6 +510,47 @@ impl Instantiation {
             mpe,
             log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
         })
+    }
+}
+
+impl Instantiation {
+    /// Writes into `marginals` (zeroed, `nodes * c`) the weighted geometric
+    /// mean of every decomposition's within-part posterior of each node,
+    /// normalised; `clamped` and `log_value` as in `aggregate_pooled`.
+    /// Decompositions of weight 0 take no part; nodes stay zero if all do.
+    fn pool_log_linear(
+        &self,
+        c: usize,
+        w: &[f64],
+        clamped: &[f64],
+        log_value: &[f64],
+        marginals: &mut [f64],
+    ) {
+        let mut any = false;
+        for (d, &wd) in w.iter().enumerate() {
+            if wd == 0.0 {
+                continue;
+            }
+            any = true;
+            let slots = &self.slots[d * self.num_nodes..(d + 1) * self.num_nodes];
+            for (node, &(k, s)) in slots.iter().enumerate() {
+                let ls = log_value[k as usize];
+                let i = (self.slot_offset[k as usize] + s as usize) * c;
+                let m = &mut marginals[node * c..(node + 1) * c];
+                for (mk, lk) in m.iter_mut().zip(&clamped[i..i + c]) {
+                    // A class impossible in one decomposition of weight > 0
+                    // is impossible in the pool (-inf stays -inf).
+                    *mk += wd * (lk - ls);
+                }
+            }
+        }
+        if !any {
+            return;
+        }
+        for m in marginals.chunks_mut(c) {
+            let z = log_sum_exp(m);
+            m.iter_mut().for_each(|x| *x = (*x - z).exp());
+        }
     }
 }
 

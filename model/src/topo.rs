@@ -11,7 +11,7 @@ use toponet_spn::{MISSING, SoftLeaf};
 use crate::decompose::{DEFAULT_DECOMPOSITIONS, decompositions};
 use crate::error::ModelError;
 use crate::graph::SemanticGraph;
-use crate::instantiate::{InferenceRequest, Instantiation, MapInference};
+use crate::instantiate::{InferenceRequest, Instantiation, MapInference, Pooling};
 use crate::template::Template;
 use crate::template_spn::{
     PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts_with_leaves,
@@ -234,6 +234,19 @@ impl TopoNet {
         request: InferenceRequest,
         temperature: f64,
     ) -> Result<MapInference, ModelError> {
+        self.infer_pooled(g, inst, request, temperature, Pooling::Linear)
+    }
+
+    /// [`TopoNet::infer_tempered`] with the decompositions' marginals
+    /// combined by `pooling` (see [`Instantiation::aggregate_pooled`]).
+    pub fn infer_pooled(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+        temperature: f64,
+        pooling: Pooling,
+    ) -> Result<MapInference, ModelError> {
         if g.num_classes() != self.num_classes {
             return Err(ModelError::Mismatch(format!(
                 "a map over {} classes for a model over {}",
@@ -267,7 +280,7 @@ impl TopoNet {
             })
             .collect::<Result<_, _>>()?;
         let pairs: Vec<_> = jobs.iter().zip(&results).collect();
-        inst.aggregate_tempered(self.num_classes, &pairs, request, temperature)
+        inst.aggregate_pooled(self.num_classes, &pairs, request, temperature, pooling)
     }
 
     /// Serialises every template SPN.
@@ -508,6 +521,69 @@ mod tests {
                     .is_err()
             );
         }
+    }
+
+    /// Log-linear pooling is the normalised weighted geometric mean of each
+    /// decomposition's own marginals (equal weights at temperature 0, the
+    /// exact posterior's weights at 1); linear pooling is `infer_tempered`
+    /// bit for bit; log P(x) and the MPE never change.
+    #[test]
+    fn log_linear_pooling_is_the_geometric_mean_of_the_decompositions() {
+        let model = trained_model(3, 1);
+        let g = random_map(8, 3, 5, false);
+        let ds = decompositions(&g, &model.templates, 4, 7);
+        let inst = Instantiation::new(&ds).unwrap();
+        let own: Vec<Vec<f64>> = (0..ds.len())
+            .map(|d| {
+                let one = Instantiation::new(&ds[d..d + 1]).unwrap();
+                let r = model.infer(&g, &one, InferenceRequest::MARGINALS).unwrap();
+                r.marginals
+            })
+            .collect();
+        let exact = model.infer(&g, &inst, InferenceRequest::ALL).unwrap();
+        for t in [0.0, 0.3, 1.0] {
+            let lin = model
+                .infer_pooled(&g, &inst, InferenceRequest::ALL, t, Pooling::Linear)
+                .unwrap();
+            let tempered = model
+                .infer_tempered(&g, &inst, InferenceRequest::ALL, t)
+                .unwrap();
+            assert_eq!(lin, tempered);
+            let r = model
+                .infer_pooled(&g, &inst, InferenceRequest::ALL, t, Pooling::LogLinear)
+                .unwrap();
+            assert_eq!(r.log_likelihood, exact.log_likelihood);
+            assert_eq!(r.mpe, exact.mpe);
+            let w: Vec<f64> = {
+                let l: Vec<f64> = r.log_decomposition_weights.iter().map(|x| t * x).collect();
+                let m = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = l.iter().map(|x| (x - m).exp()).sum();
+                l.iter().map(|x| (x - m).exp() / z).collect()
+            };
+            for i in 0..g.len() {
+                let log: Vec<f64> = (0..3)
+                    .map(|k| (0..ds.len()).map(|d| w[d] * own[d][i * 3 + k].ln()).sum())
+                    .collect();
+                let z: f64 = log.iter().map(|x| x.exp()).sum();
+                for (k, lk) in log.iter().enumerate() {
+                    let want = lk.exp() / z;
+                    assert!(
+                        (r.marginal(i)[k] - want).abs() < 1e-9,
+                        "t {t} node {i} class {k}: {} vs {want}",
+                        r.marginal(i)[k]
+                    );
+                }
+            }
+            if t == 0.0 {
+                // A geometric mean is not the arithmetic one.
+                let lin_moved = (0..g.len() * 3)
+                    .map(|j| (lin.marginals[j] - r.marginals[j]).abs())
+                    .fold(0.0, f64::max);
+                assert!(lin_moved > 1e-6);
+            }
+        }
+        assert_eq!("log-linear".parse::<Pooling>(), Ok(Pooling::LogLinear));
+        assert!("geometric".parse::<Pooling>().is_err());
     }
 
     #[test]

@@ -25,6 +25,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use toponet_mapping::ClassSetup;
 use toponet_model::decompose::DEFAULT_DECOMPOSITIONS;
+use toponet_model::instantiate::Pooling;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, Name, NodeKind, PlaceLikelihoods, keys};
 use toponet_runtime::wire::read_binary;
@@ -65,6 +66,10 @@ pub struct Config {
     pub place_value_scale: f64,
     /// Mixes the marginals over decompositions by `P(x | d)^T` (1 = exact).
     pub decomposition_temperature: f64,
+    /// How the decompositions' marginals are combined under those weights
+    /// (`"linear"`: their mixture, exact at temperature 1; `"log-linear"`:
+    /// their weighted geometric mean).
+    pub decomposition_pooling: Pooling,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -84,6 +89,7 @@ impl Default for Config {
             novelty_threshold: None,
             place_value_scale: 1.0,
             decomposition_temperature: 1.0,
+            decomposition_pooling: Pooling::Linear,
             health_interval_ms: 1000,
         }
     }
@@ -124,7 +130,11 @@ pub async fn run(
     let setup = ClassSetup::from_count(model.num_classes())
         .map_err(|e| RuntimeError::Config(e.to_string()))?;
     let mut state = MapState::new(setup, model.templates(), config.decompositions, config.seed)
-        .with_calibration(config.place_value_scale, config.decomposition_temperature)
+        .with_calibration(
+            config.place_value_scale,
+            config.decomposition_temperature,
+            config.decomposition_pooling,
+        )
         .map_err(RuntimeError::Config)?;
     drop(model);
     let (health, health_task) =

@@ -2,6 +2,7 @@
 
 use clap::Parser;
 use toponet_aggregator::{Config, run};
+use toponet_model::instantiate::Pooling;
 use toponet_runtime::cli::{CommonArgs, serve};
 
 /// Decomposes the robot's graph, fans parts out to template workers and
@@ -23,6 +24,11 @@ struct Args {
     /// Decomposition temperature of the marginals (1 = exact posterior).
     #[arg(long)]
     decomposition_temperature: Option<f64>,
+    /// How the decompositions' marginals are combined: linear (their
+    /// mixture, exact at temperature 1) or log-linear (their weighted
+    /// geometric mean).
+    #[arg(long, value_parser = |s: &str| s.parse::<Pooling>())]
+    decomposition_pooling: Option<Pooling>,
 }
 
 #[tokio::main]
@@ -42,6 +48,9 @@ async fn main() -> anyhow::Result<()> {
             }
             if let Some(t) = args.decomposition_temperature {
                 config.decomposition_temperature = t;
+            }
+            if let Some(p) = args.decomposition_pooling {
+                config.decomposition_pooling = p;
             }
         },
         run,

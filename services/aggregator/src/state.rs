@@ -18,7 +18,7 @@ use toponet_mapping::ClassSetup;
 use toponet_model::decompose::{Decomposition, decompose};
 use toponet_model::error::ModelError;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
-use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob};
+use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob, Pooling};
 use toponet_model::template::Template;
 use toponet_model::template_spn::{PartBatch, PartOutputs, PartResults};
 use toponet_proto::{
@@ -102,6 +102,8 @@ pub struct MapState {
     scale: f64,
     /// Decomposition temperature of the marginals.
     temperature: f64,
+    /// How the decompositions' marginals are combined.
+    pooling: Pooling,
 }
 
 impl MapState {
@@ -126,15 +128,21 @@ impl MapState {
             stats: CacheStats::default(),
             scale: 1.0,
             temperature: 1.0,
+            pooling: Pooling::Linear,
         }
     }
 
     /// The same state with the test-time knobs `toponet eval` calibrates:
     /// every place's likelihoods are multiplied by `scale` before the model
     /// sees them (published `local` distributions stay as the place model
-    /// gave them), and marginals mix the decompositions at `temperature`
-    /// (1 and 1: the model exactly as trained).
-    pub fn with_calibration(mut self, scale: f64, temperature: f64) -> Result<Self, String> {
+    /// gave them), and marginals mix the decompositions at `temperature`,
+    /// combined by `pooling` (1, 1 and linear: the model exactly as trained).
+    pub fn with_calibration(
+        mut self,
+        scale: f64,
+        temperature: f64,
+        pooling: Pooling,
+    ) -> Result<Self, String> {
         if !(scale.is_finite() && scale > 0.0) {
             return Err(format!(
                 "place-value scale {scale} is not a finite number > 0"
@@ -147,6 +155,7 @@ impl MapState {
         }
         self.scale = scale;
         self.temperature = temperature;
+        self.pooling = pooling;
         Ok(self)
     }
 
@@ -207,6 +216,7 @@ impl MapState {
             pending: known,
             scale: self.scale,
             temperature: self.temperature,
+            pooling: self.pooling,
             ..MapState::new(
                 self.setup,
                 &self.templates,
@@ -460,11 +470,12 @@ impl MapState {
         let used: HashSet<&PartKey> = plan.keys.iter().flatten().collect();
         self.cache.retain(|k, _| used.contains(k));
         let pairs: Vec<(&PartJob, &PartResults)> = plan.jobs.iter().zip(&full).collect();
-        plan.inst.aggregate_tempered(
+        plan.inst.aggregate_pooled(
             self.setup.num_classes(),
             &pairs,
             InferenceRequest::ALL,
             self.temperature,
+            self.pooling,
         )
     }
 
@@ -718,9 +729,9 @@ mod tests {
             ..TopoNetConfig::default()
         };
         let model = TopoNet::train(&[train], &cfg).unwrap();
-        let (scale, temp) = (0.5, 0.0);
+        let (scale, temp, pooling) = (0.5, 0.0, Pooling::LogLinear);
         let mut state = MapState::new(setup, model.templates(), 8, 11)
-            .with_calibration(scale, temp)
+            .with_calibration(scale, temp, pooling)
             .unwrap();
         // One delta with a path of 12 places, so the decompositions differ.
         let nodes: Vec<NodeRecord> = (1..=12u64)
@@ -753,14 +764,14 @@ mod tests {
         let plan = state.plan().unwrap().unwrap();
         let results = evaluate_locally(&model, &plan);
         let online = state.complete(plan, &results).unwrap();
-        // The model sees the scaled values and mixes at the temperature.
+        // The model sees the scaled values and pools at the temperature.
         let scaled = raw.scaled(scale).unwrap();
         for i in 0..scaled.len() {
             assert_eq!(state.graph().log_values(i), scaled.log_values(i));
         }
         let inst = Instantiation::new(state.decompositions()).unwrap();
         let offline = model
-            .infer_tempered(state.graph(), &inst, InferenceRequest::ALL, temp)
+            .infer_pooled(state.graph(), &inst, InferenceRequest::ALL, temp, pooling)
             .unwrap();
         for (a, b) in online.marginals.iter().zip(&offline.marginals) {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
@@ -774,7 +785,7 @@ mod tests {
             .zip(&exact.marginals)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
-        assert!(moved > 1e-6, "the temperature changes the marginals");
+        assert!(moved > 1e-6, "the knobs change the marginals");
         // Novelty: the ratio to independent places of the scaled evidence.
         let n = state.novelty(&online, Some(0.0));
         let want = (online.log_likelihood - scaled.log_reference_likelihood()) / 12.0;
@@ -782,12 +793,12 @@ mod tests {
         assert_eq!(n.novel, Some(want < 0.0));
         assert!(
             MapState::new(setup, model.templates(), 8, 11)
-                .with_calibration(0.0, 1.0)
+                .with_calibration(0.0, 1.0, Pooling::Linear)
                 .is_err()
         );
         assert!(
             MapState::new(setup, model.templates(), 8, 11)
-                .with_calibration(1.0, f64::NAN)
+                .with_calibration(1.0, f64::NAN, Pooling::Linear)
                 .is_err()
         );
     }

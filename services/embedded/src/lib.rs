@@ -187,6 +187,7 @@ impl Pipeline {
                     decompositions: self.config.decompositions,
                     place_value_scale: self.config.calibration.place_value_scale,
                     decomposition_temperature: self.config.calibration.decomposition_temperature,
+                    decomposition_pooling: self.config.calibration.decomposition_pooling,
                     ..Default::default()
                 };
                 self.spawn(name, s.clone(), |stop| {

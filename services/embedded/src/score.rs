@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 use toponet_mapping::{ClassSetup, FloorMap, PolarGrid, RoomOutlines};
 use toponet_model::PlaceModel;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
-use toponet_model::instantiate::InferenceRequest;
+use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphSnapshot, NodeKind};
 
@@ -159,6 +159,8 @@ pub struct Calibration {
     pub place_value_scale: f64,
     /// Mixes the marginals over decompositions by `P(x | d)^T`.
     pub decomposition_temperature: f64,
+    /// How the decompositions' marginals are combined under those weights.
+    pub decomposition_pooling: Pooling,
 }
 
 impl Default for Calibration {
@@ -166,6 +168,7 @@ impl Default for Calibration {
         Calibration {
             place_value_scale: 1.0,
             decomposition_temperature: 1.0,
+            decomposition_pooling: Pooling::Linear,
         }
     }
 }
@@ -183,11 +186,12 @@ pub fn score_offline(
     let scaled = g.scaled(calibration.place_value_scale)?;
     let inst = topo.instantiate(&scaled, decompositions, seed)?;
     let pred = topo
-        .infer_tempered(
+        .infer_pooled(
             &scaled,
             &inst,
             InferenceRequest::MARGINALS,
             calibration.decomposition_temperature,
+            calibration.decomposition_pooling,
         )?
         .argmax();
     let (mut local, mut places, mut holders) =
