@@ -419,9 +419,11 @@ impl Instantiation {
 
         let mut marginals = Vec::new();
         if request.marginals {
-            // Within-part posteriors S|_{Y_i=c} / S, once per distinct part slot.
-            let mut post = vec![0.0; clamped.len()];
-            for (id, p) in self.parts.iter().enumerate() {
+            // Within-part posteriors S|_{Y_i=c} / S, once per distinct part
+            // slot (the log-linear pool reads their logs from `clamped`).
+            let linear = pooling == Pooling::Linear;
+            let mut post = vec![0.0; if linear { clamped.len() } else { 0 }];
+            for (id, p) in self.parts.iter().enumerate().filter(|_| linear) {
                 let ls = log_value[id];
                 if ls == f64::NEG_INFINITY {
                     continue;
@@ -452,13 +454,10 @@ impl Instantiation {
                 t.iter().map(|x| (x - z).exp()).collect()
             };
             marginals = vec![0.0; self.num_nodes * c];
-            if pooling == Pooling::LogLinear {
+            if !linear {
                 self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals);
             }
-            for (d, &wd) in w.iter().enumerate() {
-                if pooling != Pooling::Linear {
-                    break;
-                }
+            for (d, &wd) in w.iter().enumerate().filter(|_| linear) {
                 if wd == 0.0 {
                     continue;
                 }
