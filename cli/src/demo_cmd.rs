@@ -58,13 +58,15 @@ pub struct DemoModelArgs {
     /// Train on these floors, replay a sequence of the last one (TRAIN-TEST).
     #[arg(long, default_value = "456-7")]
     pub split: String,
-    /// Calibrate the aggregator's place-value scale and decomposition
-    /// temperature on a held-out training floor, as `toponet eval` does.
-    /// Off by default: the knobs are chosen on the COLD topological maps with
-    /// floor-map grids, and on the online graph the topo-mapper builds from
-    /// laser scans they lowered the demo's TopoNet place accuracy from 91.4%
-    /// to 82.8% (floor7_cloudy_a1); without it the model runs exactly as
-    /// trained, or with --place-value-scale and --decomposition-temperature.
+    /// Calibrate the aggregator's place-value scale, decomposition
+    /// temperature and pooling on a held-out training floor, as `toponet
+    /// eval` does. Off by default: the knobs are chosen on the COLD
+    /// topological maps with floor-map grids, not on the online graph the
+    /// topo-mapper builds from laser scans; there (floor7_cloudy_a1) they
+    /// move TopoNet's place accuracy from 88.8% to 87.9% and its placeholder
+    /// accuracy from 79.3% to 82.8%. Without it the model runs exactly as
+    /// trained, or with --place-value-scale, --decomposition-temperature and
+    /// --decomposition-pooling.
     #[arg(long)]
     pub calibrate: bool,
 }
