@@ -98,8 +98,8 @@ pub struct PlaceModelArgs {
           value_parser = clap::value_parser!(u16).range(1..=64))]
     pub view_outputs: u16,
     /// Sums per internal region of each view's sub-SPN. Measured over the
-    /// four splits with 6 classes: 4 gives 92.66%, 8 gives 91.89% for 1.5
-    /// times the training time.
+    /// four splits with 6 classes and 4 view outputs: 4 gives 92.66%, 8
+    /// gives 91.89% for 1.5 times the training time.
     #[arg(long, default_value_t = PlaceModelConfig::default().view.mixtures as u16, value_name = "M",
           value_parser = clap::value_parser!(u16).range(1..=64))]
     pub view_mixtures: u16,
@@ -108,14 +108,16 @@ pub struct PlaceModelArgs {
     pub seed: u64,
     /// Ensemble members, each trained on its own (seeds SEED, SEED+1, ...);
     /// the place values are the mean of their log-likelihoods. Measured over
-    /// the four splits with 6 classes: 1 gives 89.67%, 3 gives 92.66%
-    /// 4 gives 92.98%, within the seed noise (5 members of 8 epochs: 91.40%).
+    /// the four splits with 6 classes and 4 view outputs: 1 gives 89.67%,
+    /// 3 gives 92.66%, 4 gives 92.98%, within the seed noise (5 members of
+    /// 8 epochs: 91.40%).
     #[arg(long, default_value_t = 3, value_name = "K")]
     pub members: usize,
     /// Extra training views per place: grids seen from random free points
     /// near it in the same room; each epoch trains on one view per place
     /// (0: only the place's own grid). Measured over the four splits with
-    /// 6 classes: 0 gives 88.33%, 2 gives 88.32%, 4 gives 89.67%.
+    /// 6 classes, one member and 4 view outputs: 0 gives 88.33%, 2 gives
+    /// 88.32%, 4 gives 89.67%.
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub nearby: usize,
     /// Radius of the disc the nearby views are drawn from, metres.
@@ -242,8 +244,9 @@ pub struct PlaceEvalArgs {
     /// Classify with the training floors' class frequencies raised to this
     /// power as the prior: 0 (default) is a uniform prior, the argmax of
     /// the place values; 1 adds the training prior; -1 divides it out.
-    /// Measured over the four splits (6 / 10 classes): 0 gives 92.66% /
-    /// 69.91%, -0.5 gives 92.62% / 69.80%, -1 gives 92.48% / 69.62%.
+    /// Measured over the four splits with 4 view outputs (6 / 10 classes):
+    /// 0 gives 92.66% / 69.91%, -0.5 gives 92.62% / 69.80%, -1 gives
+    /// 92.48% / 69.62%.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub prior_weight: f64,
     /// Directory for pictures (example grids, confusion matrices).
