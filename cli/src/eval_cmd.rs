@@ -115,8 +115,7 @@ pub struct TopoNetArgs {
     /// is 1) or log-linear (their weighted geometric mean, so the contexts of
     /// all the node's parts bear on it). Calibrated by `toponet eval` unless
     /// --calibration-folds is 0.
-    #[arg(long, default_value_t = Pooling::Linear, value_name = "POOLING",
-          value_parser = parse_pooling)]
+    #[arg(long, default_value_t = Pooling::Linear, value_name = "POOLING")]
     pub decomposition_pooling: Pooling,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
@@ -191,14 +190,8 @@ pub struct CalibrationArgs {
     pub temperature_grid: Vec<f64>,
     /// Poolings of the decompositions' marginals tried by the calibration
     /// (TopoNet only; see --decomposition-pooling).
-    #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL,
-          value_parser = parse_pooling)]
+    #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL)]
     pub pooling_grid: Vec<Pooling>,
-}
-
-/// `linear` or `log-linear`.
-pub fn parse_pooling(s: &str) -> Result<Pooling, String> {
-    s.parse()
 }
 
 /// The calibration's default grids.

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use toponet_mapping::polar::PolarGrid;
-use toponet_mapping::trajectory::{TrajectoryConfig, plan_trajectory};
+use toponet_mapping::trajectory::{PathPlanner, TrajectoryConfig, plan_trajectory_on};
 use toponet_mapping::{ClassSetup, Dataset};
 
 /// The places (not placeholders) of one sequence.
@@ -57,15 +57,17 @@ impl Nearby {
 
 /// Grids every `spacing` metres along the trajectory that visits the
 /// sequence's places in timestamp order (default [`TrajectoryConfig`]:
-/// clearance-aware shortest paths), each with the class code of the room
-/// containing its pose; poses in no room outline are skipped.
+/// clearance-aware shortest paths, on `planner` built for `map` with that
+/// config), each with the class code of the room containing its pose;
+/// poses in no room outline are skipped.
 fn path_views(
     map: &toponet_mapping::cold::FloorMap,
+    planner: &PathPlanner,
     rooms: &toponet_mapping::cold::RoomOutlines,
     topo: &toponet_mapping::cold::TopoMap,
     spacing: f64,
 ) -> anyhow::Result<Vec<(PolarGrid, String)>> {
-    let traj = plan_trajectory(map, topo, &TrajectoryConfig::default())?;
+    let traj = plan_trajectory_on(planner, topo, &TrajectoryConfig::default())?;
     let mut out = Vec::new();
     let mut travelled = 0.0;
     let mut last: Option<(f64, f64)> = None;
@@ -175,6 +177,14 @@ pub fn load(
         } else {
             None
         };
+        // One planner for every sequence of the floor.
+        let planner = match &rooms {
+            Some(_) if nearby.path_spacing > 0.0 => Some(
+                PathPlanner::new(&map, &TrajectoryConfig::default())
+                    .with_context(|| format!("planning paths on floor {f}"))?,
+            ),
+            _ => None,
+        };
         let seqs: Vec<_> = data.sequences_of_floor(f).collect();
         let done: Vec<SequencePlaces> = seqs
             .par_iter()
@@ -188,15 +198,17 @@ pub fn load(
                     views: Vec::new(),
                     path_views: Vec::new(),
                 };
-                if let Some(rooms) = rooms.as_ref().filter(|_| nearby.path_spacing > 0.0) {
-                    sp.path_views = path_views(&map, rooms, &s.topo, nearby.path_spacing)
+                if let (Some(rooms), Some(planner)) = (&rooms, &planner) {
+                    sp.path_views = path_views(&map, planner, rooms, &s.topo, nearby.path_spacing)
                         .with_context(|| format!("the trajectory of {}", s.name))?;
                 }
                 for (_, n) in s.topo.places() {
                     sp.node_ids.push(n.id);
                     sp.codes.push(n.class_code.clone());
                     let own = PolarGrid::from_floor_map(&map, n.x, n.y);
-                    if let Some(rooms) = rooms.as_ref().filter(|_| nearby.count > 0) {
+                    if nearby.count > 0
+                        && let Some(rooms) = &rooms
+                    {
                         let mut v = vec![own.clone()];
                         let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
                         if let Some(room) = room {
@@ -344,10 +356,12 @@ mod tests {
         let map = data.floor_map(4).unwrap();
         let rooms = data.rooms(4).unwrap();
         let spacing = 2.0;
-        let views = path_views(&map, &rooms, &seq.topo, spacing).unwrap();
-        let length = plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())
-            .unwrap()
-            .length();
+        let planner = PathPlanner::new(&map, &TrajectoryConfig::default()).unwrap();
+        let views = path_views(&map, &planner, &rooms, &seq.topo, spacing).unwrap();
+        let length =
+            toponet_mapping::plan_trajectory(&map, &seq.topo, &TrajectoryConfig::default())
+                .unwrap()
+                .length();
         let most = (length / spacing).floor() as usize;
         assert!(
             views.len() <= most && views.len() * 10 >= most * 8,
@@ -365,7 +379,10 @@ mod tests {
                 .iter()
                 .all(|(g, _)| g.count(CellState::Unknown) < g.cells().len())
         );
-        assert_eq!(views, path_views(&map, &rooms, &seq.topo, spacing).unwrap());
+        assert_eq!(
+            views,
+            path_views(&map, &planner, &rooms, &seq.topo, spacing).unwrap()
+        );
     }
 
     #[test]

@@ -66,4 +66,7 @@ pub use occupancy::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
 pub use polar::{Agreement, CellState, OccupancyMap, PolarExtractor, PolarGrid};
 pub use pose_gate::{PoseGate, PoseGateConfig, PoseRejection, PoseVerdict};
 pub use replay::{ReplayConfig, ReplayReport, replay_agreement};
-pub use trajectory::{Trajectory, TrajectoryConfig, TrajectorySample, plan_trajectory};
+pub use trajectory::{
+    PathPlanner, Trajectory, TrajectoryConfig, TrajectorySample, plan_trajectory,
+    plan_trajectory_on,
+};

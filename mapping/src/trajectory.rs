@@ -139,7 +139,16 @@ pub fn plan_trajectory(
     topo: &TopoMap,
     config: &TrajectoryConfig,
 ) -> Result<Trajectory, TrajectoryError> {
-    let planner = PathPlanner::new(map, config)?;
+    plan_trajectory_on(&PathPlanner::new(map, config)?, topo, config)
+}
+
+/// [`plan_trajectory`] on a planner already built for the floor map with
+/// the same `config` (one planner serves every sequence of a floor).
+pub fn plan_trajectory_on(
+    planner: &PathPlanner,
+    topo: &TopoMap,
+    config: &TrajectoryConfig,
+) -> Result<Trajectory, TrajectoryError> {
     let mut places: Vec<_> = topo.places().map(|(_, n)| n).collect();
     places.sort_by(|a, b| a.timestamp.total_cmp(&b.timestamp).then(a.id.cmp(&b.id)));
 

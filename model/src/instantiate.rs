@@ -419,23 +419,6 @@ impl Instantiation {
 
         let mut marginals = Vec::new();
         if request.marginals {
-            // Within-part posteriors S|_{Y_i=c} / S, once per distinct part
-            // slot (the log-linear pool reads their logs from `clamped`).
-            let linear = pooling == Pooling::Linear;
-            let mut post = vec![0.0; if linear { clamped.len() } else { 0 }];
-            for (id, p) in self.parts.iter().enumerate().filter(|_| linear) {
-                let ls = log_value[id];
-                if ls == f64::NEG_INFINITY {
-                    continue;
-                }
-                let o = self.slot_offset[id];
-                for s in 0..p.nodes.len() {
-                    for k in 0..c {
-                        let i = (o + s) * c + k;
-                        post[i] = (clamped[i] - ls).exp();
-                    }
-                }
-            }
             let w: Vec<f64> = if lse == f64::NEG_INFINITY {
                 vec![0.0; nd]
             } else {
@@ -454,20 +437,10 @@ impl Instantiation {
                 t.iter().map(|x| (x - z).exp()).collect()
             };
             marginals = vec![0.0; self.num_nodes * c];
-            if !linear {
-                self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals);
-            }
-            for (d, &wd) in w.iter().enumerate().filter(|_| linear) {
-                if wd == 0.0 {
-                    continue;
-                }
-                let slots = &self.slots[d * self.num_nodes..(d + 1) * self.num_nodes];
-                for (node, &(k, s)) in slots.iter().enumerate() {
-                    let i = (self.slot_offset[k as usize] + s as usize) * c;
-                    let m = &mut marginals[node * c..(node + 1) * c];
-                    for (mk, pk) in m.iter_mut().zip(&post[i..i + c]) {
-                        *mk += wd * pk;
-                    }
+            match pooling {
+                Pooling::Linear => self.pool_linear(c, &w, &clamped, &log_value, &mut marginals),
+                Pooling::LogLinear => {
+                    self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals)
                 }
             }
             // Remove rounding drift so each marginal sums to 1.
@@ -510,12 +483,53 @@ impl Instantiation {
             log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
         })
     }
-}
 
-impl Instantiation {
+    /// Adds into `marginals` (zeroed, `nodes * c`) the `w`-weighted mixture
+    /// of every decomposition's within-part posterior `S|_{Y_i=c} / S` of
+    /// each node; `clamped` holds `log S|_{Y_i=c}` per part slot and
+    /// `log_value` `log S` per part.
+    fn pool_linear(
+        &self,
+        c: usize,
+        w: &[f64],
+        clamped: &[f64],
+        log_value: &[f64],
+        marginals: &mut [f64],
+    ) {
+        // The posteriors once per distinct part slot.
+        let mut post = vec![0.0; clamped.len()];
+        for (id, p) in self.parts.iter().enumerate() {
+            let ls = log_value[id];
+            if ls == f64::NEG_INFINITY {
+                continue;
+            }
+            let o = self.slot_offset[id];
+            for s in 0..p.nodes.len() {
+                for k in 0..c {
+                    let i = (o + s) * c + k;
+                    post[i] = (clamped[i] - ls).exp();
+                }
+            }
+        }
+        for (d, &wd) in w.iter().enumerate() {
+            if wd == 0.0 {
+                continue;
+            }
+            let slots = &self.slots[d * self.num_nodes..(d + 1) * self.num_nodes];
+            for (node, &(k, s)) in slots.iter().enumerate() {
+                let i = (self.slot_offset[k as usize] + s as usize) * c;
+                let m = &mut marginals[node * c..(node + 1) * c];
+                for (mk, pk) in m.iter_mut().zip(&post[i..i + c]) {
+                    *mk += wd * pk;
+                }
+            }
+        }
+    }
+
     /// Writes into `marginals` (zeroed, `nodes * c`) the weighted geometric
     /// mean of every decomposition's within-part posterior of each node,
-    /// normalised; `clamped` and `log_value` as in `aggregate_pooled`.
+    /// normalised; arguments as in [`Instantiation::pool_linear`], whose
+    /// posteriors' logs are read straight from `clamped - log_value`.
     /// Decompositions of weight 0 take no part; nodes stay zero if all do.
     fn pool_log_linear(
         &self,

@@ -336,6 +336,7 @@ impl TopoNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::decompose::Decomposition;
     use crate::graph::Adjacency;
     use crate::instantiate::Instantiation;
     use proptest::prelude::*;
@@ -486,6 +487,17 @@ mod tests {
         }
     }
 
+    /// Each decomposition's own marginals: those of its instantiation alone.
+    fn own_marginals(model: &TopoNet, g: &SemanticGraph, ds: &[Decomposition]) -> Vec<Vec<f64>> {
+        (0..ds.len())
+            .map(|d| {
+                let one = Instantiation::new(&ds[d..d + 1]).unwrap();
+                let r = model.infer(g, &one, InferenceRequest::MARGINALS).unwrap();
+                r.marginals
+            })
+            .collect()
+    }
+
     /// Temperature 1 is `infer` itself; temperature 0 is the plain average
     /// of each decomposition's own marginals; log P(x) never changes.
     #[test]
@@ -504,10 +516,8 @@ mod tests {
             .unwrap();
         assert_eq!(exact.log_likelihood, t0.log_likelihood);
         let mut avg = vec![0.0; g.len() * 3];
-        for d in 0..ds.len() {
-            let one = Instantiation::new(&ds[d..d + 1]).unwrap();
-            let r = model.infer(&g, &one, InferenceRequest::MARGINALS).unwrap();
-            for (a, m) in avg.iter_mut().zip(&r.marginals) {
+        for own in own_marginals(&model, &g, &ds) {
+            for (a, m) in avg.iter_mut().zip(&own) {
                 *a += m / ds.len() as f64;
             }
         }
@@ -533,13 +543,7 @@ mod tests {
         let g = random_map(8, 3, 5, false);
         let ds = decompositions(&g, &model.templates, 4, 7);
         let inst = Instantiation::new(&ds).unwrap();
-        let own: Vec<Vec<f64>> = (0..ds.len())
-            .map(|d| {
-                let one = Instantiation::new(&ds[d..d + 1]).unwrap();
-                let r = model.infer(&g, &one, InferenceRequest::MARGINALS).unwrap();
-                r.marginals
-            })
-            .collect();
+        let own = own_marginals(&model, &g, &ds);
         let exact = model.infer(&g, &inst, InferenceRequest::ALL).unwrap();
         for t in [0.0, 0.3, 1.0] {
             let lin = model

@@ -2913,15 +2913,7 @@ mod tests {
         drop(pass);
         let pass = forward(net, ev, &layout, start, len, Mode::Max);
         bits.extend((0..len).map(|i| pass.log_value(out.block.index(), 0, i).to_bits()));
-        let nv = net.vars.len();
-        let mut assign = vec![MISSING; nv * len];
-        for v in 0..nv {
-            assign[v * len..(v + 1) * len].copy_from_slice(ev.values_of(
-                v as u32,
-                start,
-                start + len,
-            ));
-        }
+        let mut assign = ev.values_block(start, len);
         traceback(net, ev, &pass, 0, &mut assign, &mut |_| {});
         bits.extend(assign.iter().map(|&a| a as u64));
         let live = LiveLayout::new(net);

@@ -272,6 +272,15 @@ impl Evidence {
         &self.values[o + start..o + end]
     }
 
+    /// Every variable's values over the samples `[start, start + n)`,
+    /// variable-major (`[var * n + i]`): the assignment an MPE traceback
+    /// starts from and completes.
+    pub(crate) fn values_block(&self, start: usize, n: usize) -> Vec<u32> {
+        (0..self.num_vars())
+            .flat_map(|v| self.values_of(v as u32, start, start + n).iter().copied())
+            .collect()
+    }
+
     /// Soft log-weights of value `k` of variable `var` over `[start, end)`.
     pub(crate) fn soft_of(&self, var: u32, k: usize, start: usize, end: usize) -> &[f64] {
         let o = (self.soft_offset[var as usize] + k) * self.len;

@@ -264,14 +264,7 @@ impl Network {
                 let vals: Vec<f64> = (0..n)
                     .map(|i| pass.log_value(out.block.index(), out.channel as usize, i))
                     .collect();
-                let mut assign = vec![MISSING; nv * n];
-                for v in 0..nv {
-                    assign[v * n..(v + 1) * n].copy_from_slice(ev.values_of(
-                        v as u32,
-                        start,
-                        start + n,
-                    ));
-                }
+                let mut assign = ev.values_block(start, n);
                 eval::traceback(self, ev, &pass, o, &mut assign, &mut |_| {});
                 (start, n, vals, assign)
             })

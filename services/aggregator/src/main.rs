@@ -27,7 +27,7 @@ struct Args {
     /// How the decompositions' marginals are combined: linear (their
     /// mixture, exact at temperature 1) or log-linear (their weighted
     /// geometric mean).
-    #[arg(long, value_parser = |s: &str| s.parse::<Pooling>())]
+    #[arg(long)]
     decomposition_pooling: Option<Pooling>,
 }
 
