@@ -277,6 +277,7 @@ async fn killed_services_come_back_and_the_map_is_whole() {
         if n.kind == NodeKind::Place {
             assert_eq!(after.kind, NodeKind::Place, "place {} demoted", n.id);
             assert_eq!(after.polar, n.polar, "place {} got another grid", n.id);
+            assert_eq!(after.views, n.views, "place {} got other views", n.id);
         }
     }
     for (k, d) in got.deltas.iter().enumerate() {

@@ -130,12 +130,16 @@ pub fn tiny_models(dir: &Path, floors: &[u8], seed: u64) -> anyhow::Result<(Path
         let places: Vec<usize> = (0..topo.nodes().len())
             .filter(|&i| !topo.nodes()[i].placeholder)
             .collect();
-        let grids: Vec<PolarGrid> = places
+        // Each place seen from its view ring too, as the online pipeline
+        // sees it (the topo-mapper's default ring).
+        let grids: Vec<Vec<PolarGrid>> = places
             .iter()
-            .map(|&i| PolarGrid::from_floor_map(&map, topo.nodes()[i].x, topo.nodes()[i].y))
+            .map(|&i| {
+                toponet_mapping::ViewRing::DEFAULT.grids(&map, topo.nodes()[i].x, topo.nodes()[i].y)
+            })
             .collect();
-        let refs: Vec<&PolarGrid> = grids.iter().collect();
-        for (&i, lv) in places.iter().zip(place.log_likelihoods(&refs)?) {
+        let refs: Vec<Vec<&PolarGrid>> = grids.iter().map(|v| v.iter().collect()).collect();
+        for (&i, lv) in places.iter().zip(place.log_likelihoods_of_views(&refs)?) {
             values[i] = Some(lv);
         }
         sgs.push(SemanticGraph::from_topo(&topo, setup, &values)?);
@@ -213,5 +217,6 @@ pub fn test_pipeline(
         separate_sessions: true,
         graph_log: None,
         calibration: Default::default(),
+        place_views: toponet_mapping::ViewRing::DEFAULT,
     }
 }

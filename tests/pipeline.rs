@@ -9,7 +9,7 @@ use toponet_e2e::{
     Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, quantile, test_pipeline,
     tiny_models,
 };
-use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator};
+use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator, ViewRing};
 use toponet_model::PlaceModel;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
@@ -173,7 +173,7 @@ async fn published_posteriors_equal_the_offline_model() {
     let data = Dataset::open_default().unwrap();
     let (map, rooms) = (data.floor_map(4).unwrap(), data.rooms(4).unwrap());
     let online = score_online(&run.graph, &run.collected, ClassSetup::Six, &rooms);
-    let g = offline_graph(&run.graph, &models.place, &map, &rooms).unwrap();
+    let g = offline_graph(&run.graph, &models.place, &map, &rooms, ViewRing::DEFAULT).unwrap();
     let offline = score_offline(&g, &models.topo, DECOMPOSITIONS, 0, Default::default()).unwrap();
     eprintln!("online {online:?}\noffline {offline:?}");
     assert!(online.scored_places > 34, "{online:?}");

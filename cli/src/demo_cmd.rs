@@ -167,7 +167,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         &data,
         std::slice::from_ref(&a.split),
         &[a.classes],
-        a.model.nearby(),
+        a.model.views(),
     )?;
     let split = splits.remove(0);
     let Split { name, train, .. } = &split;
@@ -353,6 +353,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                     separate_sessions: a.separate_sessions,
                     graph_log: None,
                     calibration: knobs,
+                    place_views: a.models.model.views().ring,
                 })
                 .await
                 .with_context(|| {
@@ -488,7 +489,13 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     // model on the same graph (grids raytraced in the floor map).
     let scores = score_online(&graph, &collected, setup, &rooms);
     let same_graph = score_offline(
-        &offline_graph(&graph, &place.model, &map, &rooms)?,
+        &offline_graph(
+            &graph,
+            &place.model,
+            &map,
+            &rooms,
+            a.models.model.views().ring,
+        )?,
         &toponet.model,
         cfg.decompositions,
         seed,

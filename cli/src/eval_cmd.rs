@@ -12,7 +12,6 @@ use clap::Args;
 use rayon::prelude::*;
 use serde_json::json;
 use sha2::{Digest, Sha256};
-use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
 use toponet_model::decompose;
@@ -216,15 +215,15 @@ pub fn name_seed(name: &str) -> u64 {
 }
 
 /// The semantic graph of `seq` with place values from `model`, as the model
-/// gives them (scale with [`SemanticGraph::scaled`]).
+/// gives them (scale with [`SemanticGraph::scaled`]), each the mean over
+/// the grids its place is seen from ([`SequencePlaces::seen`]).
 pub fn semantic_graph(
     seq: &Sequence,
     sp: &SequencePlaces,
     model: &PlaceModel,
     setup: ClassSetup,
 ) -> anyhow::Result<SemanticGraph> {
-    let refs: Vec<&PolarGrid> = sp.grids.iter().collect();
-    let ll = model.log_likelihoods(&refs)?;
+    let ll = model.log_likelihoods_of_views(&sp.seen())?;
     let mut lv: Vec<Option<Vec<f64>>> = vec![None; seq.topo.len()];
     for (n, ((idx, node), v)) in seq.topo.places().zip(ll).enumerate() {
         if sp.node_ids.get(n) != Some(&node.id) {
@@ -633,7 +632,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes, a.model.nearby())?;
+    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views())?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,

@@ -142,6 +142,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
             separate_sessions: false,
             graph_log: None,
             calibration: Default::default(),
+            place_views: a.models.model.views().ring,
         })
         .await
         .with_context(|| format!("starting the services on {}", a.listen))?;

@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::trajectory::{PathPlanner, TrajectoryConfig, plan_trajectory_on};
-use toponet_mapping::{ClassSetup, Dataset};
+use toponet_mapping::{ClassSetup, Dataset, ViewRing};
 
 /// The places (not placeholders) of one sequence.
 pub struct SequencePlaces {
@@ -27,16 +27,26 @@ pub struct SequencePlaces {
     /// code of the room outline containing its pose (poses in no room are
     /// skipped). Empty otherwise.
     pub path_views: Vec<(PolarGrid, String)>,
+    /// Per place, the grids seen from its view ring's points (without its
+    /// own grid; see [`toponet_mapping::ViewRing`]); an empty list per
+    /// place when the ring has no points.
+    pub ring: Vec<Vec<PolarGrid>>,
 }
 
-/// Extra training views of each place: grids raytraced from points drawn
-/// uniformly in a disc around it, kept where the point is free on the
-/// floor map and inside the place's own room outline (so the label holds).
-/// A robot passing a place scans it from many such poses; the topological
-/// map keeps one. Seeded per (sequence, node), so the views do not depend
-/// on the order or the parallelism of extraction.
+/// Which grids the places are seen from besides their own.
+///
+/// Training: extra views of each training place, raytraced from points
+/// drawn uniformly in a disc around it, kept where the point is free on the
+/// floor map and inside the place's own room outline (so the label holds),
+/// and views along the simulated trajectory. A robot passing a place scans
+/// it from many such poses; the topological map keeps one. Seeded per
+/// (sequence, node), so the views do not depend on the order or the
+/// parallelism of extraction.
+///
+/// Every place, training or test: the grids of its view ring, which its
+/// place value is the mean over (deterministic, no labels used).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Nearby {
+pub struct Views {
     /// Views per place besides its own (0: none).
     pub count: usize,
     /// Radius of the disc, metres.
@@ -44,14 +54,17 @@ pub struct Nearby {
     /// Also a view every this many metres along the sequence's simulated
     /// trajectory (0: none); see [`SequencePlaces::path_views`].
     pub path_spacing: f64,
+    /// The ring of points every place is also seen from (training and test).
+    pub ring: ViewRing,
 }
 
-impl Nearby {
-    /// No extra views.
-    pub const NONE: Nearby = Nearby {
+impl Views {
+    /// No extra views: every place is its own grid alone.
+    pub const NONE: Views = Views {
         count: 0,
         radius: 0.0,
         path_spacing: 0.0,
+        ring: ViewRing::NONE,
     };
 }
 
@@ -97,15 +110,15 @@ fn nearby_points(
     map: &toponet_mapping::cold::FloorMap,
     room: &toponet_mapping::cold::Room,
     (x, y): (f64, f64),
-    nearby: Nearby,
+    views: Views,
     rng: &mut ChaCha8Rng,
 ) -> Vec<(f64, f64)> {
-    let mut out = Vec::with_capacity(nearby.count);
-    for _ in 0..8 * nearby.count {
-        if out.len() == nearby.count {
+    let mut out = Vec::with_capacity(views.count);
+    for _ in 0..8 * views.count {
+        if out.len() == views.count {
             break;
         }
-        let r = nearby.radius * rng.random::<f64>().sqrt();
+        let r = views.radius * rng.random::<f64>().sqrt();
         let a = std::f64::consts::TAU * rng.random::<f64>();
         let (px, py) = (x + r * a.cos(), y + r * a.sin());
         if map.is_free(px, py) && room.contains(px, py) {
@@ -119,6 +132,19 @@ impl SequencePlaces {
     /// Class index of every place under `setup` (None: unknown class).
     pub fn labels(&self, setup: ClassSetup) -> Vec<Option<usize>> {
         self.codes.iter().map(|c| setup.class_of_code(c)).collect()
+    }
+
+    /// Per place, every grid it is seen from: its own, then its ring's.
+    pub fn seen(&self) -> Vec<Vec<&PolarGrid>> {
+        self.grids
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                std::iter::once(g)
+                    .chain(self.ring.get(i).into_iter().flatten())
+                    .collect()
+            })
+            .collect()
     }
 }
 
@@ -149,12 +175,12 @@ pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
 }
 
 /// Extracts the places of every sequence on `floors`, keyed by sequence
-/// name, with `nearby` extra views of each place on the floors in
+/// name, with the extra training views of `views` of each place on the floors in
 /// `view_floors`.
 pub fn load(
     data: &Dataset,
     floors: &[u8],
-    nearby: Nearby,
+    views: Views,
     view_floors: &[u8],
 ) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
     let mut out = BTreeMap::new();
@@ -169,7 +195,7 @@ pub fn load(
         let map = data
             .floor_map(f)
             .with_context(|| format!("loading the map of floor {f}"))?;
-        let rooms = if (nearby.count > 0 || nearby.path_spacing > 0.0) && view_floors.contains(&f) {
+        let rooms = if (views.count > 0 || views.path_spacing > 0.0) && view_floors.contains(&f) {
             Some(
                 data.rooms(f)
                     .with_context(|| format!("loading the room outlines of floor {f}"))?,
@@ -179,7 +205,7 @@ pub fn load(
         };
         // One planner for every sequence of the floor.
         let planner = match &rooms {
-            Some(_) if nearby.path_spacing > 0.0 => Some(
+            Some(_) if views.path_spacing > 0.0 => Some(
                 PathPlanner::new(&map, &TrajectoryConfig::default())
                     .with_context(|| format!("planning paths on floor {f}"))?,
             ),
@@ -197,29 +223,37 @@ pub fn load(
                     grids: Vec::new(),
                     views: Vec::new(),
                     path_views: Vec::new(),
+                    ring: Vec::new(),
                 };
                 if let (Some(rooms), Some(planner)) = (&rooms, &planner) {
-                    sp.path_views = path_views(&map, planner, rooms, &s.topo, nearby.path_spacing)
+                    sp.path_views = path_views(&map, planner, rooms, &s.topo, views.path_spacing)
                         .with_context(|| format!("the trajectory of {}", s.name))?;
                 }
                 for (_, n) in s.topo.places() {
                     sp.node_ids.push(n.id);
                     sp.codes.push(n.class_code.clone());
                     let own = PolarGrid::from_floor_map(&map, n.x, n.y);
-                    if nearby.count > 0
+                    if views.count > 0
                         && let Some(rooms) = &rooms
                     {
                         let mut v = vec![own.clone()];
                         let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
                         if let Some(room) = room {
                             let mut rng = ChaCha8Rng::seed_from_u64(view_seed(&s.name, n.id));
-                            for (px, py) in nearby_points(&map, room, (n.x, n.y), nearby, &mut rng)
-                            {
+                            for (px, py) in nearby_points(&map, room, (n.x, n.y), views, &mut rng) {
                                 v.push(PolarGrid::from_floor_map(&map, px, py));
                             }
                         }
                         sp.views.push(v);
                     }
+                    sp.ring.push(
+                        views
+                            .ring
+                            .points(&map, n.x, n.y)
+                            .into_iter()
+                            .map(|(px, py)| PolarGrid::from_floor_map(&map, px, py))
+                            .collect(),
+                    );
                     sp.grids.push(own);
                 }
                 Ok(sp)
@@ -259,12 +293,13 @@ pub struct Protocol {
 
 impl Protocol {
     /// Parses `splits` and `classes` and extracts the places of their
-    /// floors, with `nearby` extra views on the training floors.
+    /// floors, with the extra training views of `views` on the training
+    /// floors and its view ring on all.
     pub fn load(
         data: &Dataset,
         splits: &[String],
         classes: &[usize],
-        nearby: Nearby,
+        views: Views,
     ) -> anyhow::Result<Protocol> {
         let t0 = std::time::Instant::now();
         let splits: Vec<Split> = splits
@@ -291,7 +326,7 @@ impl Protocol {
         train.sort_unstable();
         train.dedup();
         eprintln!("extracting polar grids of the places of floors {floors:?} ...");
-        let places = load(data, &floors, nearby, &train)?;
+        let places = load(data, &floors, views, &train)?;
         let views: usize = places.values().flat_map(|s| &s.views).map(Vec::len).sum();
         let path: usize = places.values().map(|s| s.path_views.len()).sum();
         eprintln!(
@@ -388,10 +423,11 @@ mod tests {
     #[test]
     fn nearby_points_stay_in_the_disc_the_room_and_free_space() {
         let (map, room) = map_and_room();
-        let nearby = Nearby {
+        let nearby = Views {
             path_spacing: 0.0,
             count: 50,
             radius: 0.5,
+            ring: ViewRing::NONE,
         };
         // A place 0.2 m from the wall: about half the disc is across it.
         let (x, y) = (1.8, 2.0);

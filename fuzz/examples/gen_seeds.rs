@@ -59,6 +59,7 @@ fn main() {
             PolarRequest::new(0.0, 0.0, 0.0, 0.0),
             PolarRequest::new(1.6, -0.8, 2.5, 1205846275.6),
             PolarRequest::new(-1e6, 1e6, 10.0, -1.0),
+            PolarRequest::new(0.8, 0.8, 2.0, 12.5).with_views(8, 0.2),
         ],
     );
     internal(
@@ -78,10 +79,19 @@ fn main() {
                 polar(5),
                 OccupancyPatch::new(0.0, 0.0, 0.05, 0, vec![]),
             ),
+            PolarReply::new(
+                0.8,
+                0.8,
+                12.5,
+                polar(1),
+                OccupancyPatch::new(0.0, 0.0, 0.5, 1, vec![1]),
+            )
+            .with_views(vec![polar(2), polar(3)]),
         ],
     );
     let nodes = vec![
-        NodeRecord::new(1, NodeKind::Place, 0.0, 0.8, 10.5, Some(polar(0))),
+        NodeRecord::new(1, NodeKind::Place, 0.0, 0.8, 10.5, Some(polar(0)))
+            .with_views(vec![polar(4)]),
         NodeRecord::new(2, NodeKind::Placeholder, 0.8, 0.8, 10.5, None),
         NodeRecord::new(3, NodeKind::Placeholder, 0.8, 1.6, 10.5, None),
     ];

@@ -63,7 +63,7 @@ pub use cold::{
 };
 pub use laser::{LaserConfig, LaserSimulator};
 pub use occupancy::{LaserScan, Pose2, RollingGrid, RollingGridConfig};
-pub use polar::{Agreement, CellState, OccupancyMap, PolarExtractor, PolarGrid};
+pub use polar::{Agreement, CellState, OccupancyMap, PolarExtractor, PolarGrid, ViewRing};
 pub use pose_gate::{PoseGate, PoseGateConfig, PoseRejection, PoseVerdict};
 pub use replay::{ReplayConfig, ReplayReport, replay_agreement};
 pub use trajectory::{

@@ -441,6 +441,112 @@ impl PolarExtractor {
     }
 }
 
+/// The points around a place that its grid is also seen from: `count`
+/// points evenly spaced on a circle of `radius` metres (the first on the
+/// map's +x axis), each kept only where the straight segment from the place
+/// to it crosses free cells alone (so no view looks from behind a wall or
+/// from unknown space). A robot at a place sees it from many nearby poses;
+/// the place model's value for the place is the mean over its views (see
+/// `PlaceModel::log_likelihoods_of_views` in `toponet-model`).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ViewRing {
+    /// Points on the circle (0: the place's own grid only).
+    pub count: usize,
+    /// Radius of the circle, metres.
+    pub radius: f64,
+}
+
+impl ViewRing {
+    /// No extra views: the place's own grid alone.
+    pub const NONE: ViewRing = ViewRing {
+        count: 0,
+        radius: 0.0,
+    };
+
+    /// The default: eight points 0.2 m around the place.
+    pub const DEFAULT: ViewRing = ViewRing {
+        count: 8,
+        radius: 0.2,
+    };
+
+    /// Most points a ring may have.
+    pub const MAX_COUNT: usize = 64;
+
+    /// Most radius (m) a ring may have.
+    pub const MAX_RADIUS: f64 = 2.0;
+
+    /// `Err` with the reason unless count and radius are within bounds.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.count > Self::MAX_COUNT {
+            return Err(format!(
+                "a view ring has at most {} points, got {}",
+                Self::MAX_COUNT,
+                self.count
+            ));
+        }
+        if !(self.radius.is_finite() && (0.0..=Self::MAX_RADIUS).contains(&self.radius)) {
+            return Err(format!(
+                "a view ring's radius must be within 0..={} m, got {}",
+                Self::MAX_RADIUS,
+                self.radius
+            ));
+        }
+        Ok(())
+    }
+
+    /// The ring's points around (x, y) that are in line of sight of it
+    /// through free cells of `map`, in angular order.
+    pub fn points<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> Vec<(f64, f64)> {
+        if self.validate().is_err() || self.radius == 0.0 {
+            return Vec::new();
+        }
+        let (gx, gy) = map.world_to_grid(x, y);
+        if !(gx.is_finite() && gy.is_finite()) {
+            return Vec::new();
+        }
+        let start = (gx.floor() as i64, gy.floor() as i64);
+        let mut out = Vec::with_capacity(self.count);
+        for k in 0..self.count {
+            let a = std::f64::consts::TAU * k as f64 / self.count as f64;
+            let (px, py) = (x + self.radius * a.cos(), y + self.radius * a.sin());
+            let (hx, hy) = map.world_to_grid(px, py);
+            // Samples a quarter cell apart: no cell the segment crosses
+            // by more than that is skipped.
+            let steps = (4.0 * (hx - gx).hypot(hy - gy)).ceil().max(1.0) as usize;
+            let clear = (1..=steps).all(|i| {
+                let t = i as f64 / steps as f64;
+                let c = (
+                    (gx + t * (hx - gx)).floor() as i64,
+                    (gy + t * (hy - gy)).floor() as i64,
+                );
+                c == start || map.state(c.0, c.1) == CellState::Free
+            });
+            if clear {
+                out.push((px, py));
+            }
+        }
+        out
+    }
+
+    /// The place's own grid followed by the grids seen from
+    /// [`ViewRing::points`] (never empty).
+    pub fn grids<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> Vec<PolarGrid> {
+        std::iter::once(PolarGrid::extract(map, x, y))
+            .chain(
+                self.points(map, x, y)
+                    .into_iter()
+                    .map(|(px, py)| PolarGrid::extract(map, px, py)),
+            )
+            .collect()
+    }
+}
+
+impl Default for ViewRing {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -529,6 +635,57 @@ mod tests {
 
     fn ring_of(r: f64) -> usize {
         RING_EDGES[1..].iter().position(|&e| r < e).unwrap()
+    }
+
+    #[test]
+    fn view_ring_keeps_the_points_in_line_of_sight() {
+        // Free everywhere but a wall 0.04 m thick at x in [0.1, 0.14) and
+        // an unknown patch at y > 0.12 (x < 0.1).
+        let map = synthetic(3.0, |x, y| {
+            if (0.1..0.14).contains(&x) {
+                CellState::Occupied
+            } else if y > 0.12 && x < 0.1 {
+                CellState::Unknown
+            } else {
+                CellState::Free
+            }
+        });
+        let ring = ViewRing {
+            count: 4,
+            radius: 0.2,
+        };
+        // From (0.01, 0.01): +x (behind the wall) and +y (unknown) are
+        // cut; -x and -y are clear.
+        let pts = ring.points(&map, 0.01, 0.01);
+        assert_eq!(pts.len(), 2, "{pts:?}");
+        assert!((pts[0].0 - (-0.19)).abs() < 1e-9 && (pts[0].1 - 0.01).abs() < 1e-9);
+        assert!((pts[1].0 - 0.01).abs() < 1e-9 && (pts[1].1 - (-0.19)).abs() < 1e-9);
+        let grids = ring.grids(&map, 0.01, 0.01);
+        assert_eq!(grids.len(), 3);
+        assert_eq!(grids[0], PolarGrid::from_floor_map(&map, 0.01, 0.01));
+        assert_eq!(grids[1], PolarGrid::from_floor_map(&map, -0.19, 0.01));
+        // Moving the viewpoint changes what it sees.
+        assert_ne!(grids[0], grids[1]);
+        // Far from the wall and the patch, every point is kept.
+        assert_eq!(ring.points(&map, -1.5, -1.5).len(), 4);
+        // No ring, no extra views; out-of-bounds rings give none either.
+        assert!(ViewRing::NONE.points(&map, -1.5, -1.5).is_empty());
+        assert_eq!(ViewRing::NONE.grids(&map, -1.5, -1.5).len(), 1);
+        let bad = ViewRing {
+            count: 8,
+            radius: f64::NAN,
+        };
+        assert!(bad.validate().is_err());
+        assert!(bad.points(&map, -1.5, -1.5).is_empty());
+        assert!(
+            ViewRing {
+                count: 1000,
+                radius: 0.2
+            }
+            .validate()
+            .is_err()
+        );
+        assert!(ViewRing::DEFAULT.validate().is_ok());
     }
 
     #[test]

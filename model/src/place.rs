@@ -318,6 +318,39 @@ impl PlaceModel {
         Ok(out)
     }
 
+    /// Place values of places seen from several points each: for every
+    /// place (row), the mean over its grids of `log P(x | y = c)`, a product
+    /// of experts like the ensemble's (a class must be likely from every
+    /// point). A place with one grid gets exactly [`PlaceModel::log_likelihoods`]
+    /// of it. Every place needs at least one grid.
+    pub fn log_likelihoods_of_views(
+        &self,
+        places: &[Vec<&PolarGrid>],
+    ) -> Result<Vec<Vec<f64>>, PlaceModelError> {
+        if let Some(i) = places.iter().position(|v| v.is_empty()) {
+            return Err(PlaceModelError::Input(format!("place {i} has no grid")));
+        }
+        let refs: Vec<&PolarGrid> = places.iter().flatten().copied().collect();
+        let all = self.log_likelihoods(&refs)?;
+        let mut rows = all.into_iter();
+        Ok(places
+            .iter()
+            .map(|v| {
+                let mut acc = rows.next().unwrap_or_default();
+                for row in rows.by_ref().take(v.len() - 1) {
+                    for (a, b) in acc.iter_mut().zip(row) {
+                        *a += b;
+                    }
+                }
+                if v.len() > 1 {
+                    let n = v.len() as f64;
+                    acc.iter_mut().for_each(|a| *a /= n);
+                }
+                acc
+            })
+            .collect())
+    }
+
     /// Like [`PlaceModel::log_likelihoods`] for raw cells (0 occupied,
     /// 1 free, 2 unknown), checking their count.
     pub fn log_likelihoods_of_cells(
@@ -891,6 +924,37 @@ mod tests {
             m.log_likelihoods(&refs).unwrap()
         );
         assert!(back.expect_setup(ClassSetup::Ten).is_err());
+    }
+
+    #[test]
+    fn a_place_seen_from_several_points_gets_the_mean_of_their_values() {
+        let m = PlaceModel::new(ClassSetup::Six, small()).unwrap();
+        let g: Vec<PolarGrid> = (0..5)
+            .map(|s| {
+                grid(move |a, r| {
+                    if (a * 7 + r * 3 + s) % 5 == 0 {
+                        CellState::Occupied
+                    } else if r < 12 {
+                        CellState::Free
+                    } else {
+                        CellState::Unknown
+                    }
+                })
+            })
+            .collect();
+        let each = m.log_likelihoods(&g.iter().collect::<Vec<_>>()).unwrap();
+        assert_ne!(each[0], each[1], "distinct grids, distinct values");
+        let places = vec![vec![&g[0]], vec![&g[1], &g[2], &g[3]], vec![&g[4], &g[0]]];
+        let got = m.log_likelihoods_of_views(&places).unwrap();
+        // One grid: exactly its own value.
+        assert_eq!(got[0], each[0]);
+        for c in 0..6 {
+            let three = (each[1][c] + each[2][c] + each[3][c]) / 3.0;
+            assert!((got[1][c] - three).abs() < 1e-12);
+            let two = (each[4][c] + each[0][c]) / 2.0;
+            assert!((got[2][c] - two).abs() < 1e-12);
+        }
+        assert!(m.log_likelihoods_of_views(&[vec![&g[0]], vec![]]).is_err());
     }
 
     #[test]

@@ -105,7 +105,9 @@ pub use codec::{
     decode, decode_json, encode, encode_json,
 };
 pub use keys::{InvalidName, Name};
-pub use mapper_to_integrator::{OccupancyPatch, POLAR_CELLS, PolarReply, PolarRequest};
+pub use mapper_to_integrator::{
+    MAX_VIEW_RADIUS, MAX_VIEWS, OccupancyPatch, POLAR_CELLS, PolarReply, PolarRequest,
+};
 pub use mapper_to_services::{GraphDelta, GraphSnapshot, NodeKind, NodeRecord};
 pub use place_worker_to_aggregator::{MAX_LOG_MAGNITUDE, PlaceLikelihoods};
 pub use robot_to_toponet::{

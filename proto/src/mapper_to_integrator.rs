@@ -13,6 +13,12 @@ pub const POLAR_CELLS: usize = 56 * 21;
 /// Largest side (cells) of an occupancy patch.
 pub const MAX_PATCH_SIDE: u32 = 1024;
 
+/// Most extra views of one place (grids seen from points around it).
+pub const MAX_VIEWS: u32 = 64;
+
+/// Largest radius (m) of the circle the extra views are seen from.
+pub const MAX_VIEW_RADIUS: f64 = 2.0;
+
 /// Query payload: the point to look from (within [`MAX_COORDINATE`] of
 /// the origin, like a pose).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -27,17 +33,33 @@ pub struct PolarRequest {
     /// Answer once a scan stamped at least this (s) is integrated, or on
     /// the integrator's deadline, whichever comes first.
     pub min_stamp: f64,
+    /// Extra views wanted: grids also seen from this many points evenly
+    /// spaced on a circle of `view_radius` around the point (the first on
+    /// +x), each only where the point sees it through free space; at most
+    /// [`MAX_VIEWS`] (0: none).
+    pub view_count: u32,
+    /// Radius (m) of that circle, within 0..=[`MAX_VIEW_RADIUS`].
+    pub view_radius: f64,
 }
 
 impl PolarRequest {
-    /// A request.
+    /// A request without extra views.
     pub fn new(x: f64, y: f64, patch_half_extent: f64, min_stamp: f64) -> Self {
         PolarRequest {
             x,
             y,
             patch_half_extent,
             min_stamp,
+            view_count: 0,
+            view_radius: 0.0,
         }
+    }
+
+    /// The request with `count` extra views on a circle of `radius` m.
+    pub fn with_views(mut self, count: u32, radius: f64) -> Self {
+        self.view_count = count;
+        self.view_radius = radius;
+        self
     }
 }
 
@@ -53,6 +75,18 @@ impl Internal for PolarRequest {
         }
         if !(0.0..=10.0).contains(&self.patch_half_extent) {
             return Err("patch_half_extent must be within 0..=10 m".into());
+        }
+        if self.view_count > MAX_VIEWS {
+            return Err(format!(
+                "view_count {} exceeds {MAX_VIEWS}",
+                self.view_count
+            ));
+        }
+        finite("view_radius", &[self.view_radius])?;
+        if !(0.0..=MAX_VIEW_RADIUS).contains(&self.view_radius) {
+            return Err(format!(
+                "view_radius must be within 0..={MAX_VIEW_RADIUS} m"
+            ));
         }
         Ok(())
     }
@@ -125,10 +159,13 @@ pub struct PolarReply {
     pub polar: Vec<u8>,
     /// The occupancy patch around the point.
     pub patch: OccupancyPatch,
+    /// The extra views asked for that could be seen, each [`POLAR_CELLS`]
+    /// cell states like `polar`, in angular order of their points.
+    pub views: Vec<Vec<u8>>,
 }
 
 impl PolarReply {
-    /// A reply.
+    /// A reply without extra views.
     pub fn new(x: f64, y: f64, stamp: f64, polar: Vec<u8>, patch: OccupancyPatch) -> Self {
         PolarReply {
             x,
@@ -136,8 +173,26 @@ impl PolarReply {
             stamp,
             polar,
             patch,
+            views: Vec::new(),
         }
     }
+
+    /// The reply with these extra views.
+    pub fn with_views(mut self, views: Vec<Vec<u8>>) -> Self {
+        self.views = views;
+        self
+    }
+}
+
+/// `Err` unless `views` are at most [`MAX_VIEWS`] polar grids.
+pub(crate) fn view_cells(views: &[Vec<u8>]) -> Result<(), String> {
+    if views.len() > MAX_VIEWS as usize {
+        return Err(format!("{} views exceed {MAX_VIEWS}", views.len()));
+    }
+    for (k, v) in views.iter().enumerate() {
+        polar_cells(v).map_err(|e| format!("view {k}: {e}"))?;
+    }
+    Ok(())
 }
 
 impl Internal for PolarReply {
@@ -145,6 +200,7 @@ impl Internal for PolarReply {
     fn validate(&self) -> Result<(), String> {
         finite("x, y, stamp", &[self.x, self.y, self.stamp])?;
         polar_cells(&self.polar)?;
+        view_cells(&self.views)?;
         self.patch.validate()
     }
 }

@@ -9,7 +9,7 @@ use std::collections::BTreeSet;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::{Internal, MessageKind, finite};
-use crate::mapper_to_integrator::polar_cells;
+use crate::mapper_to_integrator::{polar_cells, view_cells};
 
 /// What a graph node is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -47,6 +47,10 @@ pub struct NodeRecord {
     pub stamp: f64,
     /// A place's polar grid (1176 cell states); `None` for placeholders.
     pub polar: Option<Vec<u8>>,
+    /// More grids of a place, seen from points around it (at most
+    /// [`crate::MAX_VIEWS`]); its place value is the mean over these and
+    /// `polar`. Empty for placeholders.
+    pub views: Vec<Vec<u8>>,
 }
 
 impl NodeRecord {
@@ -66,11 +70,22 @@ impl NodeRecord {
             y,
             stamp,
             polar,
+            views: Vec::new(),
         }
+    }
+
+    /// The record with these extra views of its place.
+    pub fn with_views(mut self, views: Vec<Vec<u8>>) -> Self {
+        self.views = views;
+        self
     }
 
     fn validate(&self) -> Result<(), String> {
         finite("node x, y, stamp", &[self.x, self.y, self.stamp])?;
+        view_cells(&self.views)?;
+        if self.kind == NodeKind::Placeholder && !self.views.is_empty() {
+            return Err(format!("placeholder {} has views", self.id));
+        }
         match (self.kind, &self.polar) {
             (NodeKind::Place, Some(p)) => polar_cells(p),
             (NodeKind::Placeholder, None) => Ok(()),

@@ -76,8 +76,13 @@ fn round_trip<M: Internal + PartialEq + std::fmt::Debug>(m: &M) {
 #[test]
 fn every_internal_message_round_trips_strictly() {
     round_trip(&PolarRequest::new(1.0, -2.0, 2.5, 7.0));
+    round_trip(&PolarRequest::new(1.0, -2.0, 2.5, 7.0).with_views(8, 0.2));
     round_trip(&reply());
+    round_trip(&reply().with_views(vec![polar(), polar()]));
     round_trip(&delta());
+    let mut with_views = delta();
+    with_views.nodes[0] = with_views.nodes[0].clone().with_views(vec![polar()]);
+    round_trip(&with_views);
     round_trip(&GraphSnapshot::new(3, 1.0, delta().nodes, vec![(1, 2)]));
     round_trip(&PlaceLikelihoods::new(
         1,
@@ -376,4 +381,33 @@ fn json_numbers_round_trip_exactly() {
     // A range too large for an f32 is an error, not an infinite beam.
     let scan = br#"{"stamp":1,"angle_min":0,"angle_increment":0,"range_max":5,"ranges":[1e39]}"#;
     assert!(decode_json::<ScanMessage>(scan).is_err());
+}
+
+/// Extra views: bounded in number and radius, each a whole polar grid,
+/// never on a placeholder.
+#[test]
+fn views_out_of_bounds_are_refused() {
+    let req = |n: u32, r: f64| {
+        decode::<PolarRequest>(&encode(
+            &PolarRequest::new(0.0, 0.0, 1.0, 0.0).with_views(n, r),
+        ))
+    };
+    assert!(req(MAX_VIEWS, MAX_VIEW_RADIUS).is_ok());
+    assert!(req(MAX_VIEWS + 1, 0.2).is_err());
+    assert!(req(8, MAX_VIEW_RADIUS + 0.1).is_err());
+    assert!(req(8, -0.1).is_err());
+    assert!(req(8, f64::NAN).is_err());
+    let rep = |v: Vec<Vec<u8>>| decode::<PolarReply>(&encode(&reply().with_views(v)));
+    assert!(rep(vec![polar(); MAX_VIEWS as usize]).is_ok());
+    assert!(rep(vec![polar(); MAX_VIEWS as usize + 1]).is_err());
+    assert!(rep(vec![polar(), vec![1; 10]]).is_err());
+    assert!(rep(vec![vec![7; POLAR_CELLS]]).is_err());
+    let node = |kind, polar: Option<Vec<u8>>, views| {
+        let mut d = delta();
+        d.nodes[0] = NodeRecord::new(1, kind, 0.0, 0.8, 10.5, polar).with_views(views);
+        decode::<GraphDelta>(&encode(&d))
+    };
+    assert!(node(NodeKind::Place, Some(polar()), vec![polar()]).is_ok());
+    assert!(node(NodeKind::Place, Some(polar()), vec![vec![0; 3]]).is_err());
+    assert!(node(NodeKind::Placeholder, None, vec![polar()]).is_err());
 }

@@ -55,6 +55,9 @@ pub struct PipelineConfig {
     pub graph_log: Option<PathBuf>,
     /// The aggregator's place-value scale and decomposition temperature.
     pub calibration: score::Calibration,
+    /// The points around each new place it is also seen from (the
+    /// topo-mapper's `place_views`).
+    pub place_views: toponet_mapping::ViewRing,
 }
 
 struct Service {
@@ -164,6 +167,7 @@ impl Pipeline {
                 let cfg = toponet_topo_mapper::Config {
                     robot: r,
                     graph_log,
+                    place_views: self.config.place_views,
                     ..Default::default()
                 };
                 self.spawn(name, s.clone(), |stop| {

@@ -11,7 +11,7 @@
 
 use std::collections::BTreeMap;
 
-use toponet_mapping::{ClassSetup, FloorMap, PolarGrid, RoomOutlines};
+use toponet_mapping::{ClassSetup, FloorMap, PolarGrid, RoomOutlines, ViewRing};
 use toponet_model::PlaceModel;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
@@ -114,22 +114,24 @@ pub fn score_online(
 }
 
 /// The semantic graph of a published graph: ground truth from `rooms`,
-/// place values from `place` on grids raytraced in `map` at each place.
+/// place values from `place` on grids raytraced in `map` at each place and
+/// at the points of its view ring `ring` (the mean over them, as online).
 pub fn offline_graph(
     graph: &GraphSnapshot,
     place: &PlaceModel,
     map: &FloorMap,
     rooms: &RoomOutlines,
+    ring: ViewRing,
 ) -> anyhow::Result<SemanticGraph> {
     let setup = place.setup();
-    let grids: Vec<PolarGrid> = graph
+    let grids: Vec<Vec<PolarGrid>> = graph
         .nodes
         .iter()
         .filter(|n| n.kind == NodeKind::Place)
-        .map(|n| PolarGrid::from_floor_map(map, n.x, n.y))
+        .map(|n| ring.grids(map, n.x, n.y))
         .collect();
-    let refs: Vec<&PolarGrid> = grids.iter().collect();
-    let mut values = place.log_likelihoods(&refs)?.into_iter();
+    let refs: Vec<Vec<&PolarGrid>> = grids.iter().map(|v| v.iter().collect()).collect();
+    let mut values = place.log_likelihoods_of_views(&refs)?.into_iter();
     let mut g = SemanticGraph::new(setup.num_classes());
     let mut index = BTreeMap::new();
     for n in &graph.nodes {

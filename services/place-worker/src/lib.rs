@@ -179,11 +179,18 @@ pub async fn run(
     Ok(())
 }
 
-/// Per place: the grid evaluated and the message published.
-type Done = BTreeMap<u64, (Vec<u8>, PlaceLikelihoods)>;
+/// Per place: the grids evaluated (its own, then its views) and the
+/// message published.
+type Done = BTreeMap<u64, (Vec<Vec<u8>>, PlaceLikelihoods)>;
 
-/// Evaluates the places among `nodes` whose grid is new and publishes
-/// their likelihoods, as of graph delta `seq`.
+/// A place's grids as the wire carries them: its own, then its views.
+fn grids_of(n: &NodeRecord) -> Vec<Vec<u8>> {
+    n.polar.iter().chain(n.views.iter()).cloned().collect()
+}
+
+/// Evaluates the places among `nodes` whose grids are new and publishes
+/// their likelihoods (the mean over each place's grids), as of graph
+/// delta `seq`.
 async fn evaluate(
     session: &zenoh::Session,
     robot: &toponet_proto::Name,
@@ -193,29 +200,35 @@ async fn evaluate(
     nodes: Vec<NodeRecord>,
     seq: u64,
 ) {
-    let todo: Vec<NodeRecord> = nodes
+    let todo: Vec<(NodeRecord, Vec<Vec<u8>>)> = nodes
         .into_iter()
         .filter(|n| n.kind == NodeKind::Place)
-        .filter(|n| {
-            done.get(&n.id)
-                .is_none_or(|(g, _)| Some(g) != n.polar.as_ref())
+        .map(|n| {
+            let g = grids_of(&n);
+            (n, g)
         })
+        .filter(|(n, g)| done.get(&n.id).is_none_or(|(d, _)| d != g))
         .collect();
     if todo.is_empty() {
         return;
     }
     let m = Arc::clone(model);
-    let grids: Vec<PolarGrid> = todo
+    let grids: Option<Vec<Vec<PolarGrid>>> = todo
         .iter()
-        .filter_map(|n| n.polar.as_deref().and_then(PolarGrid::from_u8_slice))
+        .map(|(_, g)| {
+            g.iter()
+                .map(|c| PolarGrid::from_u8_slice(c))
+                .collect::<Option<Vec<_>>>()
+                .filter(|v| !v.is_empty())
+        })
         .collect();
-    if grids.len() != todo.len() {
+    let Some(grids) = grids else {
         health.reject("polar_grid", "a place's grid has the wrong size");
         return;
-    }
+    };
     let values = tokio::task::spawn_blocking(move || {
-        let refs: Vec<&PolarGrid> = grids.iter().collect();
-        m.log_likelihoods(&refs)
+        let refs: Vec<Vec<&PolarGrid>> = grids.iter().map(|v| v.iter().collect()).collect();
+        m.log_likelihoods_of_views(&refs)
     })
     .await;
     let values = match values {
@@ -229,7 +242,7 @@ async fn evaluate(
             return;
         }
     };
-    for (n, lv) in todo.into_iter().zip(values) {
+    for ((n, g), lv) in todo.into_iter().zip(values) {
         let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
         let key = keys::likelihood(robot, n.id);
         if let Err(e) = session
@@ -241,6 +254,6 @@ async fn evaluate(
             tracing::warn!("likelihood put failed: {e}");
         }
         health.incr("places_evaluated");
-        done.insert(n.id, (n.polar.unwrap_or_default(), msg));
+        done.insert(n.id, (g, msg));
     }
 }

@@ -34,6 +34,7 @@ use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::GridPatch;
 use toponet_mapping::{
     LaserScan, Pose2, PoseGate, PoseGateConfig, PoseVerdict, RollingGrid, RollingGridConfig,
+    ViewRing,
 };
 use toponet_proto::{OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys};
 use toponet_runtime::wire::{read_binary, read_json};
@@ -280,6 +281,16 @@ impl Integrator {
         } else {
             0.0
         };
+        // The request was validated, so the ring is within bounds.
+        let ring = ViewRing {
+            count: r.view_count as usize,
+            radius: r.view_radius,
+        };
+        let views = ring
+            .points(&self.grid, r.x, r.y)
+            .into_iter()
+            .map(|(px, py)| self.grid.polar_grid(px, py).to_u8_vec())
+            .collect();
         PolarReply::new(
             r.x,
             r.y,
@@ -293,6 +304,7 @@ impl Integrator {
                 cells,
             ),
         )
+        .with_views(views)
     }
 }
 
@@ -519,6 +531,20 @@ mod tests {
             .count();
         assert!(ring > 200, "{ring} occupied cells on the ring");
         assert_eq!(at(0.0, 2.4), CellState::Unknown, "behind the ring");
+        assert!(reply.views.is_empty(), "no views asked for");
+        // Eight views 0.2 m around the centre: all in the free disc, each
+        // the grid seen from its point of the circle.
+        let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0).with_views(8, 0.2));
+        assert_eq!(reply.views.len(), 8);
+        assert_eq!(reply.views[0], it.grid.polar_grid(0.2, 0.0).to_u8_vec());
+        assert_ne!(reply.views[0], reply.polar);
+        // Views from 2.1 m out would look from behind the wall: none kept.
+        let far = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0).with_views(8, 2.0));
+        assert!(
+            far.views.len() < 8,
+            "{} views through the wall",
+            far.views.len()
+        );
     }
 
     #[test]

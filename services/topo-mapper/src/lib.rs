@@ -38,7 +38,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::{GridPatch, GrownKind, GrowthConfig, TopoGrowth};
-use toponet_mapping::{CellState, PoseGate, PoseGateConfig, PoseVerdict};
+use toponet_mapping::{CellState, PoseGate, PoseGateConfig, PoseVerdict, ViewRing};
 use toponet_proto::{
     GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage, keys,
 };
@@ -65,6 +65,10 @@ pub struct Config {
     pub patch_half_extent: f64,
     /// Timeout (ms) of a polar query.
     pub query_timeout_ms: u64,
+    /// The points around a new place that the scan-integrator also
+    /// raytraces it from (the place value is the mean over these grids and
+    /// the place's own; `toponet place eval --place-views` measures it).
+    pub place_views: ViewRing,
     /// Which poses to believe (the scan-integrator's gate should be the same).
     pub pose_gate: PoseGateConfig,
     /// Health report period (ms).
@@ -84,6 +88,7 @@ impl Default for Config {
             growth: GrowthConfig::default(),
             patch_half_extent: 2.0,
             query_timeout_ms: 5000,
+            place_views: ViewRing::DEFAULT,
             pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
             graph_log: None,
@@ -95,6 +100,7 @@ impl Default for Config {
 struct Mapper {
     growth: TopoGrowth,
     polar: BTreeMap<u64, Vec<u8>>,
+    views: BTreeMap<u64, Vec<Vec<u8>>>,
     stamps: BTreeMap<u64, f64>,
     seq: u64,
     stamp: f64,
@@ -110,7 +116,11 @@ impl Mapper {
             GrownKind::Placeholder => NodeKind::Placeholder,
         };
         let polar = (kind == NodeKind::Place).then(|| self.polar[&id].clone());
-        NodeRecord::new(id, kind, n.x, n.y, self.stamps[&id], polar)
+        let views = match kind {
+            NodeKind::Place => self.views.get(&id).cloned().unwrap_or_default(),
+            _ => Vec::new(),
+        };
+        NodeRecord::new(id, kind, n.x, n.y, self.stamps[&id], polar).with_views(views)
     }
 
     /// Applies a polar reply for a reached lattice point (`Err` if growth
@@ -136,6 +146,7 @@ impl Mapper {
             .add_place(p, r.x, r.y, &patch)
             .map_err(|e| e.to_string())?;
         self.polar.insert(d.place, reply.polar.clone());
+        self.views.insert(d.place, reply.views.clone());
         self.stamps.insert(d.place, r.stamp);
         for &ph in &d.placeholders {
             self.stamps.insert(ph, r.stamp);
@@ -180,9 +191,14 @@ pub async fn run(
 ) -> Result<(), RuntimeError> {
     let robot = toponet_runtime::config_name(config.robot.clone())?;
     let growth = TopoGrowth::new(config.growth).map_err(|e| RuntimeError::Config(e.to_string()))?;
+    config
+        .place_views
+        .validate()
+        .map_err(|e| RuntimeError::Config(format!("place_views: {e}")))?;
     let mut mapper = Mapper {
         growth,
         polar: BTreeMap::new(),
+        views: BTreeMap::new(),
         stamps: BTreeMap::new(),
         seq: 0,
         stamp: 0.0,
@@ -268,7 +284,8 @@ pub async fn run(
                 }
                 health.incr("poses");
                 let Some(p) = mapper.growth.reached(pose.x, pose.y) else { continue };
-                let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp);
+                let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp)
+                    .with_views(config.place_views.count as u32, config.place_views.radius);
                 let reply = tokio::select! {
                     r = ask_polar(&session, &polar_key, &request, config.query_timeout_ms) => r,
                     () = &mut shutdown => break,

@@ -19,6 +19,14 @@ struct Args {
     /// missing). Without it a restart starts a new graph.
     #[arg(long, value_name = "FILE")]
     graph_log: Option<std::path::PathBuf>,
+    /// Points around each new place that it is also raytraced from, on a
+    /// circle of --place-view-radius; its place value is the mean over
+    /// those grids and its own (default 8; 0: its own grid alone).
+    #[arg(long, value_name = "N")]
+    place_views: Option<usize>,
+    /// Radius (m) of the circle of --place-views (default 0.2).
+    #[arg(long, value_name = "M")]
+    place_view_radius: Option<f64>,
 }
 
 #[tokio::main]
@@ -32,6 +40,12 @@ async fn main() -> anyhow::Result<()> {
             }
             if let Some(p) = args.graph_log {
                 config.graph_log = Some(p);
+            }
+            if let Some(n) = args.place_views {
+                config.place_views.count = n;
+            }
+            if let Some(r) = args.place_view_radius {
+                config.place_views.radius = r;
             }
         },
         run,
