@@ -66,7 +66,7 @@ pub struct PlaceModelArgs {
     /// Passes over the training places.
     #[arg(long, default_value_t = 12)]
     pub epochs: usize,
-    /// Adam step size. Measured over the four splits with 6 classes: 0.02
+    /// Adam step size. Measured (--place-views 0) over the four splits with 6 classes: 0.02
     /// with --batch-size 32 gave 91.17% against 92.87% for the defaults.
     #[arg(long, default_value_t = 0.05)]
     pub learning_rate: f64,
@@ -84,7 +84,7 @@ pub struct PlaceModelArgs {
     pub cell_dropout: f64,
     /// Label smoothing of the training cross-entropy: this share of each
     /// target goes evenly to all classes (0: plain cross-entropy).
-    /// Measured with 6 classes on split 456-7: 0.1 gave 90.00% against
+    /// Measured (--place-views 0) with 6 classes on split 456-7: 0.1 gave 90.00% against
     /// 95.64% without.
     #[arg(long, default_value_t = 0.0, value_name = "EPS")]
     pub label_smoothing: f64,
@@ -92,13 +92,13 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
     /// Sums at the root of each 45-degree view's sub-SPN: the channels the
-    /// top sub-SPN mixes over the eight views. Measured over the four
+    /// top sub-SPN mixes over the eight views. Measured (--place-views 0) over the four
     /// splits (6 / 10 classes): 4 gives 92.66% / 69.91%, 14 (the default,
     /// as in the original DGSM code) 92.87% / 70.55%.
     #[arg(long, default_value_t = PlaceModelConfig::default().view_outputs as u16, value_name = "N",
           value_parser = clap::value_parser!(u16).range(1..=64))]
     pub view_outputs: u16,
-    /// Sums per internal region of each view's sub-SPN. Measured over the
+    /// Sums per internal region of each view's sub-SPN. Measured (--place-views 0) over the
     /// four splits with 6 classes and 4 view outputs: 4 gives 92.66%, 8
     /// gives 91.89% for 1.5 times the training time.
     #[arg(long, default_value_t = PlaceModelConfig::default().view.mixtures as u16, value_name = "M",
@@ -108,15 +108,15 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Ensemble members, each trained on its own (seeds SEED, SEED+1, ...);
-    /// the place values are the mean of their log-likelihoods. Measured over
-    /// the four splits with 6 classes and 4 view outputs: 1 gives 89.67%,
+    /// the place values are the mean of their log-likelihoods. Measured (--place-views 0)
+    /// over the four splits with 6 classes and 4 view outputs: 1 gives 89.67%,
     /// 3 gives 92.66%, 4 gives 92.98%, within the seed noise (5 members of
     /// 8 epochs: 91.40%).
     #[arg(long, default_value_t = 3, value_name = "K")]
     pub members: usize,
     /// Extra training views per place: grids seen from random free points
     /// near it in the same room; each epoch trains on one view per place
-    /// (0: only the place's own grid). Measured over the four splits with
+    /// (0: only the place's own grid). Measured (--place-views 0) over the four splits with
     /// 6 classes, one member and 4 view outputs: 0 gives 88.33%, 2 gives
     /// 88.32%, 4 gives 89.67%.
     #[arg(long, default_value_t = 4, value_name = "N")]
@@ -127,7 +127,7 @@ pub struct PlaceModelArgs {
     /// Also train on a grid every this many metres along each training
     /// sequence's simulated trajectory (clearance-aware shortest paths
     /// between its places in timestamp order), labelled by the room outline
-    /// containing the pose; 0: none. Measured over the four splits with
+    /// containing the pose; 0: none. Measured (--place-views 0) over the four splits with
     /// 1 m (about 3,500 extra views per split, 1.7 times the training time):
     /// 92.62% against 92.87% (6 classes), 71.97% against 70.55% (10
     /// classes), both within the seed noise.
@@ -287,8 +287,8 @@ pub struct PlaceEvalArgs {
     /// Classify with the training floors' class frequencies raised to this
     /// power as the prior: 0 (default) is a uniform prior, the argmax of
     /// the place values; 1 adds the training prior; -1 divides it out.
-    /// Measured over the four splits with 4 view outputs (6 / 10 classes):
-    /// 0 gives 92.66% / 69.91%, -0.5 gives 92.62% / 69.80%, -1 gives
+    /// Measured over the four splits with 4 view outputs and one grid per
+    /// place (6 / 10 classes): 0 gives 92.66% / 69.91%, -0.5 gives 92.62% / 69.80%, -1 gives
     /// 92.48% / 69.62%.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub prior_weight: f64,
