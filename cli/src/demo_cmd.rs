@@ -63,8 +63,9 @@ pub struct DemoModelArgs {
     /// eval` does. Off by default: the knobs are chosen on the COLD
     /// topological maps with floor-map grids, not on the online graph the
     /// topo-mapper builds from laser scans; there (floor7_cloudy_a1) they
-    /// move TopoNet's place accuracy from 88.8% to 87.9% and its placeholder
-    /// accuracy from 79.3% to 82.8%. Without it the model runs exactly as
+    /// leave TopoNet's online place and placeholder accuracies where they
+    /// were (88.8% and 79.3%), while on the sequence's COLD map they move
+    /// them from 97.0% and 95.2% to 99.0% and 100.0%. Without it the model runs exactly as
     /// trained, or with --place-value-scale, --decomposition-temperature and
     /// --decomposition-pooling.
     #[arg(long)]
