@@ -140,9 +140,9 @@ pub struct PlaceModelArgs {
     /// alone). Not part of training: cached models serve any value.
     /// Measured over the four splits (6 / 10 classes): 0 gives 92.87% /
     /// 70.55%, 8 at 0.2 m 94.72% / 72.59%.
-    #[arg(long, default_value_t = ViewRing::DEFAULT.count, value_name = "N",
-          value_parser = parse_view_count)]
-    pub place_views: usize,
+    #[arg(long, default_value_t = ViewRing::DEFAULT.count as u16, value_name = "N",
+          value_parser = clap::value_parser!(u16).range(0..=ViewRing::MAX_COUNT as i64))]
+    pub place_views: u16,
     /// Radius (m) of the circle of --place-views. Measured (8 views, 6 /
     /// 10 classes): 0.1 m 93.85% / 71.53%, 0.15 m 94.39% / 72.71%, 0.2 m
     /// 94.72% / 72.59%, 0.3 m 94.44% / 72.46%, 0.4 m 94.29% / 72.10%,
@@ -152,21 +152,11 @@ pub struct PlaceModelArgs {
     pub place_view_radius: f64,
 }
 
-fn parse_view_count(s: &str) -> Result<usize, String> {
-    let n: usize = s.parse().map_err(|e| format!("{e}"))?;
-    ViewRing {
-        count: n,
-        radius: ViewRing::DEFAULT.radius,
-    }
-    .validate()?;
-    Ok(n)
-}
-
 fn parse_view_radius(s: &str) -> Result<f64, String> {
     let r: f64 = s.parse().map_err(|e| format!("{e}"))?;
     ViewRing {
-        count: 1,
         radius: r,
+        ..ViewRing::DEFAULT
     }
     .validate()?;
     Ok(r)
@@ -178,7 +168,7 @@ impl PlaceModelArgs {
     pub fn views(&self) -> Views {
         let mut n = Views::NONE;
         n.ring = ViewRing {
-            count: self.place_views,
+            count: usize::from(self.place_views),
             radius: self.place_view_radius,
         };
         if self.nearby > 0 {
@@ -482,7 +472,12 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let floors = parse_floors(&a.floors)?;
     let data = a.data.open()?;
     let t0 = Instant::now();
-    let all = places::load(&data, &floors, a.model.views(), &floors)?;
+    // Training alone never reads the view ring: no need to raytrace it.
+    let views = Views {
+        ring: ViewRing::NONE,
+        ..a.model.views()
+    };
+    let all = places::load(&data, &floors, views, &floors)?;
     let (views, labels) = training_set(&all, &floors, setup);
     let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
     if grids.is_empty() {
@@ -558,15 +553,8 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             let mut per_sequence = BTreeMap::new();
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
-                let seen = sp.seen();
-                let pred: Vec<usize> = model
-                    .log_likelihoods_of_views(&seen)?
-                    .iter()
-                    .map(|row| {
-                        let post: Vec<f64> = row.iter().zip(&prior).map(|(l, p)| l + p).collect();
-                        toponet_model::metrics::argmax(&post)
-                    })
-                    .collect();
+                // A zero prior (the default) leaves the argmax of the place values.
+                let pred = model.classify_with_prior(&sp.seen(), &prior)?;
                 let truth = sp.labels(setup);
                 confusion.add(&pred, &truth);
                 tested += truth.iter().filter(|t| t.is_some()).count();

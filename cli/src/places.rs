@@ -246,14 +246,7 @@ pub fn load(
                         }
                         sp.views.push(v);
                     }
-                    sp.ring.push(
-                        views
-                            .ring
-                            .points(&map, n.x, n.y)
-                            .into_iter()
-                            .map(|(px, py)| PolarGrid::from_floor_map(&map, px, py))
-                            .collect(),
-                    );
+                    sp.ring.push(views.ring.views(&map, n.x, n.y));
                     sp.grids.push(own);
                 }
                 Ok(sp)

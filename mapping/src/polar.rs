@@ -449,6 +449,7 @@ impl PolarExtractor {
 /// the place model's value for the place is the mean over its views (see
 /// `PlaceModel::log_likelihoods_of_views` in `toponet-model`).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct ViewRing {
     /// Points on the circle (0: the place's own grid only).
     pub count: usize,
@@ -528,16 +529,19 @@ impl ViewRing {
         out
     }
 
-    /// The place's own grid followed by the grids seen from
-    /// [`ViewRing::points`] (never empty).
-    pub fn grids<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> Vec<PolarGrid> {
-        std::iter::once(PolarGrid::extract(map, x, y))
-            .chain(
-                self.points(map, x, y)
-                    .into_iter()
-                    .map(|(px, py)| PolarGrid::extract(map, px, py)),
-            )
+    /// The grids seen from [`ViewRing::points`], without the place's own.
+    pub fn views<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> Vec<PolarGrid> {
+        self.points(map, x, y)
+            .into_iter()
+            .map(|(px, py)| PolarGrid::extract(map, px, py))
             .collect()
+    }
+
+    /// The place's own grid followed by its [`ViewRing::views`] (never empty).
+    pub fn grids<M: OccupancyMap + ?Sized>(&self, map: &M, x: f64, y: f64) -> Vec<PolarGrid> {
+        let mut out = vec![PolarGrid::extract(map, x, y)];
+        out.extend(self.views(map, x, y));
+        out
     }
 }
 
@@ -664,6 +668,7 @@ mod tests {
         assert_eq!(grids.len(), 3);
         assert_eq!(grids[0], PolarGrid::from_floor_map(&map, 0.01, 0.01));
         assert_eq!(grids[1], PolarGrid::from_floor_map(&map, -0.19, 0.01));
+        assert_eq!(grids[1..], ring.views(&map, 0.01, 0.01)[..]);
         // Moving the viewpoint changes what it sees.
         assert_ne!(grids[0], grids[1]);
         // Far from the wall and the patch, every point is kept.

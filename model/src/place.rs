@@ -387,12 +387,13 @@ impl PlaceModel {
             .collect())
     }
 
-    /// The most likely class of every grid under the class prior
+    /// The most likely class of every place under the class prior
     /// `log_prior` (one log-probability per class): `argmax_c log P(x | c)
-    /// + log P(c)`.
+    /// + log P(c)`, with each place's value taken over its grids as in
+    /// [`PlaceModel::log_likelihoods_of_views`].
     pub fn classify_with_prior(
         &self,
-        grids: &[&PolarGrid],
+        places: &[Vec<&PolarGrid>],
         log_prior: &[f64],
     ) -> Result<Vec<usize>, PlaceModelError> {
         if log_prior.len() != self.setup.num_classes() {
@@ -403,7 +404,7 @@ impl PlaceModel {
             )));
         }
         Ok(self
-            .log_likelihoods(grids)?
+            .log_likelihoods_of_views(places)?
             .iter()
             .map(|row| {
                 let post: Vec<f64> = row.iter().zip(log_prior).map(|(l, p)| l + p).collect();
@@ -971,7 +972,7 @@ mod tests {
         assert!(m.log_likelihoods_of_cells(&[vec![0; 10]]).is_err());
         assert!(m.log_likelihoods_of_cells(&[vec![7; NUM_CELLS]]).is_err());
         let g = grid(|_, _| CellState::Free);
-        assert!(m.classify_with_prior(&[&g], &[0.0; 3]).is_err());
+        assert!(m.classify_with_prior(&[vec![&g]], &[0.0; 3]).is_err());
         let mut m = m;
         let views: Vec<&[PolarGrid]> = vec![std::slice::from_ref(&g), &[]];
         let err = m
@@ -1105,11 +1106,17 @@ mod tests {
             }
         });
         let plain = m.classify(&[&g]).unwrap();
-        assert_eq!(plain, m.classify_with_prior(&[&g], &[0.0; 6]).unwrap());
+        assert_eq!(
+            plain,
+            m.classify_with_prior(&[vec![&g]], &[0.0; 6]).unwrap()
+        );
         let other = (plain[0] + 1) % 6;
         let mut prior = vec![-1e6; 6];
         prior[other] = 0.0;
-        assert_eq!(m.classify_with_prior(&[&g], &prior).unwrap(), vec![other]);
+        assert_eq!(
+            m.classify_with_prior(&[vec![&g]], &prior).unwrap(),
+            vec![other]
+        );
         let p = PlaceModel::log_prior_of(ClassSetup::Six, &[0, 0, 0, 1]);
         let total: f64 = p.iter().map(|x| x.exp()).sum();
         assert!((total - 1.0).abs() < 1e-12 && p[0] > p[1] && p[1] > p[2]);

@@ -184,8 +184,8 @@ pub async fn run(
 type Done = BTreeMap<u64, (Vec<Vec<u8>>, PlaceLikelihoods)>;
 
 /// A place's grids as the wire carries them: its own, then its views.
-fn grids_of(n: &NodeRecord) -> Vec<Vec<u8>> {
-    n.polar.iter().chain(n.views.iter()).cloned().collect()
+fn grids_of(n: &NodeRecord) -> impl Iterator<Item = &Vec<u8>> {
+    n.polar.iter().chain(&n.views)
 }
 
 /// Evaluates the places among `nodes` whose grids are new and publishes
@@ -200,14 +200,13 @@ async fn evaluate(
     nodes: Vec<NodeRecord>,
     seq: u64,
 ) {
-    let todo: Vec<(NodeRecord, Vec<Vec<u8>>)> = nodes
+    let todo: Vec<NodeRecord> = nodes
         .into_iter()
         .filter(|n| n.kind == NodeKind::Place)
-        .map(|n| {
-            let g = grids_of(&n);
-            (n, g)
+        .filter(|n| {
+            done.get(&n.id)
+                .is_none_or(|(d, _)| !d.iter().eq(grids_of(n)))
         })
-        .filter(|(n, g)| done.get(&n.id).is_none_or(|(d, _)| d != g))
         .collect();
     if todo.is_empty() {
         return;
@@ -215,8 +214,8 @@ async fn evaluate(
     let m = Arc::clone(model);
     let grids: Option<Vec<Vec<PolarGrid>>> = todo
         .iter()
-        .map(|(_, g)| {
-            g.iter()
+        .map(|n| {
+            grids_of(n)
                 .map(|c| PolarGrid::from_u8_slice(c))
                 .collect::<Option<Vec<_>>>()
                 .filter(|v| !v.is_empty())
@@ -242,7 +241,7 @@ async fn evaluate(
             return;
         }
     };
-    for ((n, g), lv) in todo.into_iter().zip(values) {
+    for (n, lv) in todo.into_iter().zip(values) {
         let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
         let key = keys::likelihood(robot, n.id);
         if let Err(e) = session
@@ -254,6 +253,7 @@ async fn evaluate(
             tracing::warn!("likelihood put failed: {e}");
         }
         health.incr("places_evaluated");
-        done.insert(n.id, (g, msg));
+        let grids = grids_of(&n).cloned().collect();
+        done.insert(n.id, (grids, msg));
     }
 }

@@ -33,8 +33,8 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::GridPatch;
 use toponet_mapping::{
-    LaserScan, Pose2, PoseGate, PoseGateConfig, PoseVerdict, RollingGrid, RollingGridConfig,
-    ViewRing,
+    LaserScan, PolarGrid, Pose2, PoseGate, PoseGateConfig, PoseVerdict, RollingGrid,
+    RollingGridConfig, ViewRing,
 };
 use toponet_proto::{OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys};
 use toponet_runtime::wire::{read_binary, read_json};
@@ -287,9 +287,9 @@ impl Integrator {
             radius: r.view_radius,
         };
         let views = ring
-            .points(&self.grid, r.x, r.y)
-            .into_iter()
-            .map(|(px, py)| self.grid.polar_grid(px, py).to_u8_vec())
+            .views(&self.grid, r.x, r.y)
+            .iter()
+            .map(PolarGrid::to_u8_vec)
             .collect();
         PolarReply::new(
             r.x,

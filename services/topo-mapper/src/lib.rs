@@ -99,8 +99,8 @@ impl Default for Config {
 /// Growth state and what has been published of it.
 struct Mapper {
     growth: TopoGrowth,
-    polar: BTreeMap<u64, Vec<u8>>,
-    views: BTreeMap<u64, Vec<Vec<u8>>>,
+    /// Per place: its polar grid and its extra views.
+    seen: BTreeMap<u64, (Vec<u8>, Vec<Vec<u8>>)>,
     stamps: BTreeMap<u64, f64>,
     seq: u64,
     stamp: f64,
@@ -111,14 +111,12 @@ struct Mapper {
 impl Mapper {
     fn record(&self, id: u64) -> NodeRecord {
         let n = self.growth.node(id).expect("a grown node");
-        let kind = match n.kind {
-            GrownKind::Place => NodeKind::Place,
-            GrownKind::Placeholder => NodeKind::Placeholder,
-        };
-        let polar = (kind == NodeKind::Place).then(|| self.polar[&id].clone());
-        let views = match kind {
-            NodeKind::Place => self.views.get(&id).cloned().unwrap_or_default(),
-            _ => Vec::new(),
+        let (kind, polar, views) = match n.kind {
+            GrownKind::Place => {
+                let (polar, views) = self.seen[&id].clone();
+                (NodeKind::Place, Some(polar), views)
+            }
+            GrownKind::Placeholder => (NodeKind::Placeholder, None, Vec::new()),
         };
         NodeRecord::new(id, kind, n.x, n.y, self.stamps[&id], polar).with_views(views)
     }
@@ -145,8 +143,8 @@ impl Mapper {
             .growth
             .add_place(p, r.x, r.y, &patch)
             .map_err(|e| e.to_string())?;
-        self.polar.insert(d.place, reply.polar.clone());
-        self.views.insert(d.place, reply.views.clone());
+        self.seen
+            .insert(d.place, (reply.polar.clone(), reply.views.clone()));
         self.stamps.insert(d.place, r.stamp);
         for &ph in &d.placeholders {
             self.stamps.insert(ph, r.stamp);
@@ -197,8 +195,7 @@ pub async fn run(
         .map_err(|e| RuntimeError::Config(format!("place_views: {e}")))?;
     let mut mapper = Mapper {
         growth,
-        polar: BTreeMap::new(),
-        views: BTreeMap::new(),
+        seen: BTreeMap::new(),
         stamps: BTreeMap::new(),
         seq: 0,
         stamp: 0.0,
@@ -403,4 +400,26 @@ async fn ask_polar(
         }
     }
     Err(last)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A ring the config accepts is one the wire accepts: the bounds of
+    /// `ViewRing` (mapping) and of `PolarRequest` (proto) agree.
+    #[test]
+    fn view_ring_bounds_are_the_wire_bounds() {
+        assert_eq!(ViewRing::MAX_COUNT, toponet_proto::MAX_VIEWS as usize);
+        assert_eq!(ViewRing::MAX_RADIUS, toponet_proto::MAX_VIEW_RADIUS);
+        let widest = ViewRing {
+            count: ViewRing::MAX_COUNT,
+            radius: ViewRing::MAX_RADIUS,
+        };
+        assert!(widest.validate().is_ok());
+        let request =
+            PolarRequest::new(0.0, 0.0, 2.0, 0.0).with_views(widest.count as u32, widest.radius);
+        let bytes = toponet_proto::encode(&request);
+        assert!(toponet_proto::decode::<PolarRequest>(&bytes).is_ok());
+    }
 }
