@@ -99,7 +99,8 @@ start aggregator "$bin/toponet-aggregator" --model "$TOPONET_MODEL" \
     --decompositions "$TOPONET_DECOMPOSITIONS" \
     --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
     --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}" \
-    --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}"
+    --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}" \
+    --context-rounds "${TOPONET_CONTEXT_ROUNDS:-1}"
 
 sleep 1
 for i in "${!pids[@]}"; do

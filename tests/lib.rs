@@ -36,8 +36,32 @@ pub fn offline(
     likelihoods: &[PlaceLikelihoods],
     decompositions: usize,
 ) -> Vec<NodeSemantics> {
+    offline_with(
+        topo,
+        deltas,
+        likelihoods,
+        decompositions,
+        &score::Calibration::default(),
+    )
+}
+
+/// [`offline`] under the aggregator's test-time knobs `calibration`.
+pub fn offline_with(
+    topo: &TopoNet,
+    deltas: &[GraphDelta],
+    likelihoods: &[PlaceLikelihoods],
+    decompositions: usize,
+    calibration: &score::Calibration,
+) -> Vec<NodeSemantics> {
     let setup = ClassSetup::from_count(topo.num_classes()).expect("a known class setup");
-    let mut state = MapState::new(setup, topo.templates(), decompositions, 0);
+    let mut state = MapState::new(setup, topo.templates(), decompositions, 0)
+        .with_calibration(
+            calibration.place_value_scale,
+            calibration.decomposition_temperature,
+            calibration.decomposition_pooling,
+        )
+        .and_then(|s| s.with_propagation(calibration.context_rounds, calibration.context_damping))
+        .expect("valid knobs");
     let mut sorted = deltas.to_vec();
     sorted.sort_by_key(|d| d.seq);
     for d in &sorted {
@@ -48,13 +72,18 @@ pub fn offline(
             .set_likelihoods(l.place, l.log_likelihoods.clone(), l.stamp)
             .expect("likelihoods fit");
     }
-    let plan = state.plan().expect("plan").expect("a graph");
-    let results: Vec<_> = plan
-        .requests
-        .iter()
-        .map(|b| evaluate_parts(topo.spn(b.template).expect("an SPN"), b).expect("evaluation"))
-        .collect();
-    let inference = state.complete(plan, &results).expect("aggregation");
+    let mut plan = state.plan().expect("plan").expect("a graph");
+    let inference = loop {
+        let results: Vec<_> = plan
+            .requests
+            .iter()
+            .map(|b| evaluate_parts(topo.spn(b.template).expect("an SPN"), b).expect("evaluation"))
+            .collect();
+        match state.complete(plan, &results).expect("aggregation") {
+            toponet_aggregator::state::Step::Done(i) => break i,
+            toponet_aggregator::state::Step::Next(next) => plan = *next,
+        }
+    };
     state.semantics(&inference)
 }
 
@@ -206,6 +235,25 @@ pub fn test_pipeline(
     workers_per_family: usize,
     decompositions: usize,
 ) -> PipelineConfig {
+    test_pipeline_with(
+        place_model,
+        topo_model,
+        templates,
+        workers_per_family,
+        decompositions,
+        Default::default(),
+    )
+}
+
+/// [`test_pipeline`] with the aggregator's test-time knobs `calibration`.
+pub fn test_pipeline_with(
+    place_model: PathBuf,
+    topo_model: PathBuf,
+    templates: Vec<String>,
+    workers_per_family: usize,
+    decompositions: usize,
+    calibration: score::Calibration,
+) -> PipelineConfig {
     PipelineConfig {
         robot: "r1".into(),
         listen: format!("tcp/127.0.0.1:{}", free_port()),
@@ -216,7 +264,7 @@ pub fn test_pipeline(
         decompositions,
         separate_sessions: true,
         graph_log: None,
-        calibration: Default::default(),
+        calibration,
         place_views: toponet_mapping::ViewRing::DEFAULT,
     }
 }

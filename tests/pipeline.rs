@@ -4,13 +4,14 @@
 
 use std::time::{Duration, Instant};
 
-use toponet_e2e::score::{offline_graph, score_offline, score_online};
+use toponet_e2e::score::{Calibration, offline_graph, score_offline, score_online};
 use toponet_e2e::{
-    Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, quantile, test_pipeline,
-    tiny_models,
+    Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, offline_with, quantile,
+    test_pipeline, test_pipeline_with, tiny_models,
 };
 use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator, ViewRing};
 use toponet_model::PlaceModel;
+use toponet_model::instantiate::Pooling;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
 use toponet_runtime::wire::fetch_likelihoods;
@@ -28,6 +29,7 @@ struct Run {
     likelihoods: Vec<PlaceLikelihoods>,
     collected: toponet_e2e::Collected,
     latencies: Vec<f64>,
+    calibration: Calibration,
 }
 
 struct Models {
@@ -35,19 +37,25 @@ struct Models {
     topo: TopoNet,
 }
 
-async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Result<(Run, Models)> {
+async fn replay(
+    tag: &str,
+    workers: usize,
+    kill_half_way: bool,
+    calibration: Calibration,
+) -> anyhow::Result<(Run, Models)> {
     toponet_runtime::cli::init_tracing();
     let dir = std::env::temp_dir().join(format!("toponet-e2e-{tag}-{}", std::process::id()));
     let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7)?;
     let topo = TopoNet::load(&topo_model)?;
     let place = PlaceModel::load(&place_model)?;
     let templates = topo.template_names();
-    let mut pipeline = Pipeline::start(test_pipeline(
+    let mut pipeline = Pipeline::start(test_pipeline_with(
         place_model,
         topo_model,
         templates.clone(),
         workers,
         DECOMPOSITIONS,
+        calibration,
     ))
     .await?;
     let robot = pipeline.robot.clone();
@@ -102,7 +110,8 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
                 c.nodes[id].local.is_some() && likelihoods.iter().any(|l| l.place == *id)
             });
         if complete {
-            let expected = offline(&topo, &recorded, &likelihoods, DECOMPOSITIONS);
+            let expected =
+                offline_with(&topo, &recorded, &likelihoods, DECOMPOSITIONS, &calibration);
             let settled = expected
                 .iter()
                 .all(|e| c.nodes.get(&e.id).is_some_and(|n| close(n, e)));
@@ -119,6 +128,7 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
                         likelihoods,
                         collected: c,
                         latencies,
+                        calibration,
                     },
                     Models { place, topo },
                 ));
@@ -134,7 +144,13 @@ async fn replay(tag: &str, workers: usize, kill_half_way: bool) -> anyhow::Resul
 }
 
 fn check(run: &Run, models: &Models, what: &str) {
-    let expected = offline(&models.topo, &run.deltas, &run.likelihoods, DECOMPOSITIONS);
+    let expected = offline_with(
+        &models.topo,
+        &run.deltas,
+        &run.likelihoods,
+        DECOMPOSITIONS,
+        &run.calibration,
+    );
     assert!(
         expected.len() >= PLACES,
         "{what}: only {} nodes",
@@ -165,7 +181,9 @@ fn check(run: &Run, models: &Models, what: &str) {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn published_posteriors_equal_the_offline_model() {
-    let (run, models) = replay("one", 1, false).await.unwrap();
+    let (run, models) = replay("one", 1, false, Calibration::default())
+        .await
+        .unwrap();
     check(&run, &models, "one worker per family");
 
     // Online accuracy against the room outlines, beside the offline model
@@ -193,8 +211,21 @@ async fn published_posteriors_equal_the_offline_model() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_worker_killed_half_way_changes_nothing() {
-    let (run, models) = replay("kill", 2, true).await.unwrap();
-    check(&run, &models, "two workers per family, one killed");
+    // Calibrated knobs with context propagation: every update takes three
+    // rounds of part evaluations through the workers, one killed meanwhile.
+    let knobs = Calibration {
+        place_value_scale: 0.5,
+        decomposition_temperature: 0.0,
+        decomposition_pooling: Pooling::LogLinear,
+        context_rounds: 3,
+        context_damping: 0.5,
+    };
+    let (run, models) = replay("kill", 2, true, knobs).await.unwrap();
+    check(
+        &run,
+        &models,
+        "two workers per family, one killed, three rounds",
+    );
 }
 
 /// Two robots at once on one set of template workers: each its own

@@ -197,6 +197,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
             cache: &a.cache,
             calibration: &grids,
             seed: a.toponet.seed,
+            damping: a.toponet.context_damping,
         };
         let bp = BpConfig {
             seed: a.toponet.seed,
@@ -205,11 +206,12 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         let cal = eval_cmd::calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?;
         eprintln!(
             "calibrated on held-out training floors in {:.1} s: place-value scale {}, \
-             decomposition temperature {}, pooling {}",
+             decomposition temperature {}, pooling {}, context rounds {}",
             t.elapsed().as_secs_f64(),
             cal.toponet_scale,
             cal.temperature,
-            cal.pooling
+            cal.pooling,
+            cal.rounds
         );
         cal
     };
@@ -217,6 +219,8 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         place_value_scale: cal.toponet_scale,
         decomposition_temperature: cal.temperature,
         decomposition_pooling: cal.pooling,
+        context_rounds: cal.rounds,
+        context_damping: a.toponet.context_damping,
     };
     Ok(Prepared {
         data,
@@ -251,6 +255,7 @@ pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
         "TOPONET_DECOMPOSITION_POOLING={}",
         p.knobs.decomposition_pooling
     );
+    println!("TOPONET_CONTEXT_ROUNDS={}", p.knobs.context_rounds);
     Ok(())
 }
 

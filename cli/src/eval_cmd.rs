@@ -16,7 +16,7 @@ use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
-use toponet_model::instantiate::{InferenceRequest, Pooling};
+use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, Pooling};
 use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{
@@ -116,6 +116,19 @@ pub struct TopoNetArgs {
     /// --calibration-folds is 0.
     #[arg(long, default_value_t = Pooling::Linear, value_name = "POOLING")]
     pub decomposition_pooling: Pooling,
+    /// Rounds of context propagation between the parts with log-linear
+    /// pooling: 1 is the pooling itself (a node hears the nodes of its
+    /// parts); each further round evaluates every part once more on what
+    /// the rest of the map says about its nodes, so evidence travels one
+    /// part further (calibrated by `toponet eval` over --rounds-grid unless
+    /// --calibration-folds is 0).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=32), value_name = "N")]
+    pub context_rounds: u16,
+    /// Damping of the context messages between rounds: each round keeps this
+    /// share of the previous round's message (in log space), against the
+    /// oscillations of loopy message passing.
+    #[arg(long, default_value_t = 0.5, value_name = "D")]
+    pub context_damping: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
     pub seed: u64,
@@ -191,11 +204,16 @@ pub struct CalibrationArgs {
     /// (TopoNet only; see --decomposition-pooling).
     #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL)]
     pub pooling_grid: Vec<Pooling>,
+    /// Rounds of context propagation tried with log-linear pooling (see
+    /// --context-rounds).
+    #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
+    pub rounds_grid: Vec<u16>,
 }
 
 /// The calibration's default grids.
 pub const SCALE_GRID: [f64; 8] = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0];
 pub const TEMPERATURE_GRID: [f64; 4] = [0.0, 0.1, 0.3, 1.0];
+pub const ROUNDS_GRID: [u16; 5] = [1, 2, 4, 8, 16];
 
 impl CalibrationArgs {
     /// `folds` inner folds over the default grids.
@@ -205,6 +223,7 @@ impl CalibrationArgs {
             scale_grid: SCALE_GRID.to_vec(),
             temperature_grid: TEMPERATURE_GRID.to_vec(),
             pooling_grid: Pooling::ALL.to_vec(),
+            rounds_grid: ROUNDS_GRID.to_vec(),
         }
     }
 }
@@ -412,6 +431,8 @@ pub(crate) struct Calibration {
     pub toponet_scale: f64,
     pub temperature: f64,
     pub pooling: Pooling,
+    /// Rounds of context propagation (log-linear pooling only; 1 otherwise).
+    pub rounds: usize,
     pub mrf_scale: f64,
     /// Held-out objective reached (mean of place and placeholder accuracy),
     /// `NaN` when not calibrated.
@@ -425,6 +446,7 @@ impl Calibration {
             toponet_scale: t.place_value_scale,
             temperature: t.decomposition_temperature,
             pooling: t.decomposition_pooling,
+            rounds: usize::from(t.context_rounds),
             mrf_scale: t.place_value_scale,
             toponet_objective: f64::NAN,
             mrf_objective: f64::NAN,
@@ -436,6 +458,7 @@ impl Calibration {
         json!({"toponet": {"place_value_scale": self.toponet_scale,
                            "decomposition_temperature": self.temperature,
                            "decomposition_pooling": self.pooling.name(),
+                           "context_rounds": self.rounds,
                            "held_out_objective": f(self.toponet_objective)},
                "mrf": {"place_value_scale": self.mrf_scale,
                        "held_out_objective": f(self.mrf_objective)}})
@@ -459,6 +482,25 @@ pub(crate) struct CalibrationInputs<'a> {
     pub calibration: &'a CalibrationArgs,
     /// The TopoNet seed (decompositions of the held-out maps).
     pub seed: u64,
+    /// Damping of context propagation (--context-damping).
+    pub damping: f64,
+}
+
+/// TopoNet's marginals under the test-time knobs (temperature, pooling,
+/// rounds of context propagation, damping).
+pub(crate) fn toponet_marginals(
+    toponet: &TopoNet,
+    g: &SemanticGraph,
+    inst: &Instantiation,
+    (temperature, pooling, rounds, damping): (f64, Pooling, usize, f64),
+) -> anyhow::Result<MapInference> {
+    let ask = InferenceRequest::MARGINALS;
+    Ok(match pooling {
+        Pooling::LogLinear if rounds > 1 => {
+            toponet.infer_propagated(g, inst, ask, temperature, rounds, damping)?
+        }
+        _ => toponet.infer_pooled(g, inst, ask, temperature, pooling)?,
+    })
 }
 
 /// Chooses the place-value scale of each method and the decomposition
@@ -495,21 +537,30 @@ pub(crate) fn calibrate(
     if c.pooling_grid.is_empty() {
         bail!("--pooling-grid needs at least one pooling");
     }
-    let (ns, nt, npool) = (
-        c.scale_grid.len(),
-        c.temperature_grid.len(),
-        c.pooling_grid.len(),
-    );
-    // TopoNet grid point i: scale i / (nt npool), temperature
-    // (i / npool) % nt, pooling i % npool.
-    let point = |i: usize| {
-        (
-            c.scale_grid[i / (nt * npool)],
-            c.temperature_grid[(i / npool) % nt],
-            c.pooling_grid[i % npool],
-        )
-    };
-    let mut sum_t = vec![0.0; ns * nt * npool];
+    if c.rounds_grid.is_empty() || c.rounds_grid.contains(&0) {
+        bail!("--rounds-grid needs round counts >= 1");
+    }
+    if !(0.0..1.0).contains(&a.damping) {
+        bail!("--context-damping must be in [0, 1)");
+    }
+    let ns = c.scale_grid.len();
+    // The TopoNet grid: every scale, temperature and pooling, and with
+    // log-linear pooling every round count (linear pooling has one round).
+    let mut points: Vec<(f64, f64, Pooling, usize)> = Vec::new();
+    for &s in &c.scale_grid {
+        for &t in &c.temperature_grid {
+            for &p in &c.pooling_grid {
+                match p {
+                    Pooling::Linear => points.push((s, t, p, 1)),
+                    Pooling::LogLinear => {
+                        points.extend(c.rounds_grid.iter().map(|&r| (s, t, p, usize::from(r))))
+                    }
+                }
+            }
+        }
+    }
+    let per_scale = points.len() / ns;
+    let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
     for &held in train.iter().rev().take(c.calibration_folds) {
@@ -535,21 +586,15 @@ pub(crate) fn calibrate(
                 let g = sequence_graph(data, sp, &place, setup)?;
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
-                let mut t_scores = Vec::with_capacity(ns * nt * npool);
+                let mut t_scores = Vec::with_capacity(points.len());
                 let mut m_scores = Vec::with_capacity(ns);
-                for &scale in &c.scale_grid {
+                for (si, &scale) in c.scale_grid.iter().enumerate() {
                     let gs = g.scaled(scale)?;
-                    for &temp in &c.temperature_grid {
-                        for &pooling in &c.pooling_grid {
-                            let r = toponet.infer_pooled(
-                                &gs,
-                                &inst,
-                                InferenceRequest::MARGINALS,
-                                temp,
-                                pooling,
-                            )?;
-                            t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
-                        }
+                    for &(_, temp, pooling, rounds) in &points[si * per_scale..(si + 1) * per_scale]
+                    {
+                        let knobs = (temp, pooling, rounds, a.damping);
+                        let r = toponet_marginals(&toponet, &gs, &inst, knobs)?;
+                        t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
                     }
                     let b = mrf.infer(&gs, &BpConfig { seed, ..*bp })?;
                     m_scores.push(objective(&gs, &b.argmax(nc)).unwrap_or(0.0));
@@ -566,17 +611,18 @@ pub(crate) fn calibrate(
     if maps == 0 {
         bail!("calibration: no held-out maps");
     }
-    // Ties go to linear pooling, the exact mixture.
+    // Ties go to linear pooling, the exact mixture, then to fewer rounds.
     let bt = best_point(&sum_t, |i| {
-        let (s, t, p) = point(i);
-        (s, t, u8::from(p == Pooling::Linear))
+        let (s, t, p, r) = points[i];
+        (s, t, u8::from(p == Pooling::Linear), u16::MAX - r as u16)
     });
-    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0, 0));
-    let (toponet_scale, temperature, pooling) = point(bt);
+    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0, 0, 0));
+    let (toponet_scale, temperature, pooling, rounds) = points[bt];
     Ok(Calibration {
         toponet_scale,
         temperature,
         pooling,
+        rounds,
         mrf_scale: c.scale_grid[bm],
         toponet_objective: sum_t[bt] / maps as f64,
         mrf_objective: sum_m[bm] / maps as f64,
@@ -585,8 +631,8 @@ pub(crate) fn calibrate(
 
 /// The index of the best of `scores` (not empty): the highest, and among
 /// scores equal to within 1e-12 the one whose `key` (scale, temperature,
-/// preference) is largest, lexicographically.
-fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8)) -> usize {
+/// preferences) is largest, lexicographically.
+fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8, u16)) -> usize {
     let mut best = 0;
     for i in 1..scores.len() {
         let (x, y) = (scores[i], scores[best]);
@@ -680,12 +726,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     cache: &a.cache,
                     calibration: &a.calibration,
                     seed: a.toponet.seed,
+                    damping: a.toponet.context_damping,
                 };
                 calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?
             };
             eprintln!(
-                "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {}, MRF scale {}",
-                cal.toponet_scale, cal.temperature, cal.pooling, cal.mrf_scale
+                "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {} rounds {}, MRF scale {}",
+                cal.toponet_scale, cal.temperature, cal.pooling, cal.rounds, cal.mrf_scale
             );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
@@ -700,13 +747,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let bp_r = mrf.infer(&gm, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
                     let inst = toponet.instantiate(&gt, cfg.decompositions, seed)?;
-                    let r = toponet.infer_pooled(
-                        &gt,
-                        &inst,
-                        InferenceRequest::MARGINALS,
+                    let knobs = (
                         cal.temperature,
                         cal.pooling,
-                    )?;
+                        cal.rounds,
+                        a.toponet.context_damping,
+                    );
+                    let r = toponet_marginals(&toponet, &gt, &inst, knobs)?;
                     let pred = r.argmax();
                     if std::env::var_os("TOPONET_DIAG").is_some() {
                         diagnose(&sp.name, &gt, &inst, &r, &pred);
@@ -1078,11 +1125,11 @@ mod tests {
     #[test]
     fn the_best_point_wins_and_ties_go_to_the_larger_knobs() {
         let keys = [
-            (0.1, 0.0, 0),
-            (0.1, 1.0, 0),
-            (0.5, 0.0, 0),
-            (1.0, 0.0, 0),
-            (1.0, 0.0, 1),
+            (0.1, 0.0, 0, 0),
+            (0.1, 1.0, 0, 0),
+            (0.5, 0.0, 0, 0),
+            (1.0, 0.0, 0, 0),
+            (1.0, 0.0, 1, 0),
         ];
         let key = |i: usize| keys[i];
         assert_eq!(best_point(&[0.2, 0.9, 0.3, 0.1, 0.1], key), 1);

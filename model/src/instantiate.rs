@@ -266,6 +266,16 @@ impl Instantiation {
         clamp_known: bool,
         outputs: PartOutputs,
     ) -> Result<Vec<PartJob>, ModelError> {
+        self.check_graph(g)?;
+        self.jobs_with_slot_values(g, &self.slot_values(g), clamp_known, outputs)
+    }
+
+    /// Number of part slots: the sizes of the distinct parts, summed.
+    pub fn num_slots(&self) -> usize {
+        self.slot_offset[self.parts.len()]
+    }
+
+    fn check_graph(&self, g: &SemanticGraph) -> Result<(), ModelError> {
         if g.len() != self.num_nodes {
             return Err(ModelError::Mismatch(format!(
                 "graph of {} nodes for an instantiation over {}",
@@ -273,7 +283,41 @@ impl Instantiation {
                 self.num_nodes
             )));
         }
+        Ok(())
+    }
+
+    /// `[slot * C + c]`: each part slot's node's place values (the leaves
+    /// of [`Instantiation::jobs`]). `g` must have this instantiation's nodes.
+    pub fn slot_values(&self, g: &SemanticGraph) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.num_slots() * g.num_classes());
+        for p in &self.parts {
+            for &n in &p.nodes {
+                out.extend_from_slice(g.log_values(n));
+            }
+        }
+        out
+    }
+
+    /// [`Instantiation::jobs`] with every slot's leaf log-values given,
+    /// `[slot * C + c]` (as [`Instantiation::slot_values`] lays them out),
+    /// instead of its node's place values: the batches of a propagation
+    /// round ([`Instantiation::propagate`]).
+    pub fn jobs_with_slot_values(
+        &self,
+        g: &SemanticGraph,
+        slot_values: &[f64],
+        clamp_known: bool,
+        outputs: PartOutputs,
+    ) -> Result<Vec<PartJob>, ModelError> {
+        self.check_graph(g)?;
         let c = g.num_classes();
+        if slot_values.len() != self.num_slots() * c {
+            return Err(ModelError::Mismatch(format!(
+                "{} slot values for {} slots of {c} classes",
+                slot_values.len(),
+                self.num_slots()
+            )));
+        }
         let mut by_template: Vec<(Template, PartJob)> = Vec::new();
         for (id, p) in self.parts.iter().enumerate() {
             let pos = match by_template.iter().position(|(t, _)| *t == p.template) {
@@ -297,8 +341,11 @@ impl Instantiation {
             };
             let job = &mut by_template[pos].1;
             job.part_ids.push(id as u32);
+            let o = self.slot_offset[id];
+            job.batch
+                .log_values
+                .extend_from_slice(&slot_values[o * c..(o + p.nodes.len()) * c]);
             for &n in &p.nodes {
-                job.batch.log_values.extend_from_slice(g.log_values(n));
                 if clamp_known {
                     job.batch.clamps.push(g.node(n).class.unwrap_or(MISSING));
                 }
@@ -356,6 +403,222 @@ impl Instantiation {
             )));
         }
         let c = num_classes;
+        let Collected {
+            log_value,
+            clamped,
+            mpe_value,
+            mpe_assign,
+        } = self.collect(c, jobs, request)?;
+        let nd = self.decompositions.len();
+        let ln_n = (nd as f64).ln();
+        let l: Vec<f64> = self
+            .decompositions
+            .iter()
+            .map(|d| d.iter().map(|&k| log_value[k as usize]).sum())
+            .collect();
+        let lse = log_sum_exp(&l);
+        let log_likelihood = lse - ln_n;
+
+        let mut marginals = Vec::new();
+        if request.marginals {
+            let w = pool_weights(&l, temperature);
+            marginals = vec![0.0; self.num_nodes * c];
+            match pooling {
+                Pooling::Linear => self.pool_linear(c, &w, &clamped, &log_value, &mut marginals),
+                Pooling::LogLinear => {
+                    self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals)
+                }
+            }
+            // Remove rounding drift so each marginal sums to 1.
+            for m in marginals.chunks_mut(c) {
+                let z: f64 = m.iter().sum();
+                if z > 0.0 {
+                    m.iter_mut().for_each(|x| *x /= z);
+                }
+            }
+        }
+
+        let mpe = if request.mpe {
+            let (best, value) = self
+                .decompositions
+                .iter()
+                .map(|d| d.iter().map(|&k| mpe_value[k as usize]).sum::<f64>())
+                .enumerate()
+                .fold(
+                    (0, f64::NEG_INFINITY),
+                    |a, (d, v)| if v > a.1 { (d, v) } else { a },
+                );
+            let mut assignment = vec![MISSING; self.num_nodes];
+            let slots = &self.slots[best * self.num_nodes..(best + 1) * self.num_nodes];
+            for (node, &(k, s)) in slots.iter().enumerate() {
+                assignment[node] = mpe_assign[self.slot_offset[k as usize] + s as usize];
+            }
+            Some(MapMpe {
+                log_value: value - ln_n,
+                assignment,
+                decomposition: best,
+            })
+        } else {
+            None
+        };
+        Ok(MapInference {
+            num_classes: c,
+            log_likelihood,
+            marginals,
+            mpe,
+            log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
+        })
+    }
+
+    /// One round of context propagation between the parts: a loopy
+    /// message passing in which every distinct part `k` is a factor of
+    /// weight `omega_k = sum_{d contains k} w_d` (`weights`, the pooling
+    /// weights `w_d` of [`pool_weights`]) and the jobs' results are the
+    /// parts evaluated on leaves `slot_values`.
+    ///
+    /// - The context of part `k` at its slot of node `i` is what the part
+    ///   adds to the leaf it was given: `log S_k|_{Y_i=c} - log S_k -
+    ///   leaf(c)`, normalised over `c`, then damped towards `previous`
+    ///   (`(1 - damping) new + damping old`).
+    /// - Node `i`'s belief is its place values plus the `omega`-weighted sum
+    ///   of its parts' contexts; the marginal is the belief normalised.
+    /// - The next leaf of that slot is the belief without that part's own
+    ///   context, normalised: what the rest of the map says about node `i`.
+    ///
+    /// On the leaves of [`Instantiation::jobs`] (the first round) the
+    /// marginals are [`Pooling::LogLinear`]'s at the same weights: each
+    /// node hears its parts' neighbours. Every further round (parts
+    /// re-evaluated on the returned `slot_values`) carries evidence one
+    /// part further, so a node hears the whole map as loopy belief
+    /// propagation does, while `log P(x)` and the MPE stay those of the
+    /// first round.
+    pub fn propagate(
+        &self,
+        g: &SemanticGraph,
+        jobs: &[(&PartJob, &PartResults)],
+        slot_values: &[f64],
+        weights: &[f64],
+        previous: Option<&[f64]>,
+        damping: f64,
+    ) -> Result<Propagated, ModelError> {
+        self.check_graph(g)?;
+        let c = g.num_classes();
+        let ns = self.num_slots();
+        if slot_values.len() != ns * c || previous.is_some_and(|p| p.len() != ns * c) {
+            return Err(ModelError::Mismatch(format!(
+                "slot values or contexts do not fit {ns} slots of {c} classes"
+            )));
+        }
+        if weights.len() != self.decompositions.len() {
+            return Err(ModelError::Mismatch(format!(
+                "{} weights for {} decompositions",
+                weights.len(),
+                self.decompositions.len()
+            )));
+        }
+        if !(0.0..1.0).contains(&damping) {
+            return Err(ModelError::Mismatch(format!(
+                "damping {damping} is outside [0, 1)"
+            )));
+        }
+        let col = self.collect(c, jobs, InferenceRequest::MARGINALS)?;
+        let mut omega = vec![0.0; self.parts.len()];
+        for (d, &wd) in weights.iter().enumerate() {
+            for &k in &self.decompositions[d] {
+                omega[k as usize] += wd;
+            }
+        }
+        let mut contexts = vec![0.0; ns * c];
+        for (k, p) in self.parts.iter().enumerate() {
+            let ls = col.log_value[k];
+            let o = self.slot_offset[k];
+            for s in 0..p.nodes.len() {
+                let q = (o + s) * c;
+                let out = &mut contexts[q..q + c];
+                if ls == f64::NEG_INFINITY {
+                    // A part of probability 0 says nothing.
+                    continue;
+                }
+                for (j, x) in out.iter_mut().enumerate() {
+                    let leaf = slot_values[q + j];
+                    *x = if leaf == f64::NEG_INFINITY {
+                        f64::NEG_INFINITY
+                    } else {
+                        col.clamped[q + j] - ls - leaf
+                    };
+                }
+                let z = log_sum_exp(out);
+                if !z.is_finite() {
+                    out.fill(0.0);
+                    continue;
+                }
+                out.iter_mut().for_each(|x| *x -= z);
+                if let Some(prev) = previous {
+                    for (x, &old) in out.iter_mut().zip(&prev[q..q + c]) {
+                        if x.is_finite() && old.is_finite() {
+                            *x = (1.0 - damping) * *x + damping * old;
+                        }
+                    }
+                }
+            }
+        }
+        let mut belief = Vec::with_capacity(self.num_nodes * c);
+        for i in 0..self.num_nodes {
+            belief.extend_from_slice(g.log_values(i));
+        }
+        let scaled = |w: f64, x: f64| if w == 0.0 { 0.0 } else { w * x };
+        for (k, p) in self.parts.iter().enumerate() {
+            let o = self.slot_offset[k];
+            for (s, &i) in p.nodes.iter().enumerate() {
+                for j in 0..c {
+                    belief[i * c + j] += scaled(omega[k], contexts[(o + s) * c + j]);
+                }
+            }
+        }
+        let mut next = vec![0.0; ns * c];
+        for (k, p) in self.parts.iter().enumerate() {
+            let o = self.slot_offset[k];
+            for (s, &i) in p.nodes.iter().enumerate() {
+                let q = (o + s) * c;
+                let out = &mut next[q..q + c];
+                for (j, x) in out.iter_mut().enumerate() {
+                    let own = contexts[q + j];
+                    let b = belief[i * c + j];
+                    // A class only this part rules out stays out.
+                    *x = if own == f64::NEG_INFINITY {
+                        f64::NEG_INFINITY
+                    } else {
+                        b - scaled(omega[k], own)
+                    };
+                }
+                let z = log_sum_exp(out);
+                if z.is_finite() {
+                    out.iter_mut().for_each(|x| *x -= z);
+                }
+            }
+        }
+        let mut marginals = vec![0.0; self.num_nodes * c];
+        for (m, b) in marginals.chunks_mut(c).zip(belief.chunks(c)) {
+            let z = log_sum_exp(b);
+            if z.is_finite() {
+                m.iter_mut().zip(b).for_each(|(m, x)| *m = (x - z).exp());
+            }
+        }
+        Ok(Propagated {
+            marginals,
+            contexts,
+            slot_values: next,
+        })
+    }
+
+    /// Gathers the results of every job into per-part `log S` and per-slot
+    /// clamped values (and part MPEs if asked), checking that they fit.
+    fn collect(
+        &self,
+        c: usize,
+        jobs: &[(&PartJob, &PartResults)],
+        request: InferenceRequest,
+    ) -> Result<Collected, ModelError> {
         let np = self.parts.len();
         let mut log_value = vec![f64::NAN; np];
         let mut clamped = if request.marginals {
@@ -407,80 +670,11 @@ impl Instantiation {
                 self.parts[id].template
             )));
         }
-        let nd = self.decompositions.len();
-        let ln_n = (nd as f64).ln();
-        let l: Vec<f64> = self
-            .decompositions
-            .iter()
-            .map(|d| d.iter().map(|&k| log_value[k as usize]).sum())
-            .collect();
-        let lse = log_sum_exp(&l);
-        let log_likelihood = lse - ln_n;
-
-        let mut marginals = Vec::new();
-        if request.marginals {
-            let w: Vec<f64> = if lse == f64::NEG_INFINITY {
-                vec![0.0; nd]
-            } else {
-                // Decompositions of probability 0 stay out at any temperature.
-                let t: Vec<f64> = l
-                    .iter()
-                    .map(|&x| {
-                        if x == f64::NEG_INFINITY {
-                            x
-                        } else {
-                            temperature * x
-                        }
-                    })
-                    .collect();
-                let z = log_sum_exp(&t);
-                t.iter().map(|x| (x - z).exp()).collect()
-            };
-            marginals = vec![0.0; self.num_nodes * c];
-            match pooling {
-                Pooling::Linear => self.pool_linear(c, &w, &clamped, &log_value, &mut marginals),
-                Pooling::LogLinear => {
-                    self.pool_log_linear(c, &w, &clamped, &log_value, &mut marginals)
-                }
-            }
-            // Remove rounding drift so each marginal sums to 1.
-            for m in marginals.chunks_mut(c) {
-                let z: f64 = m.iter().sum();
-                if z > 0.0 {
-                    m.iter_mut().for_each(|x| *x /= z);
-                }
-            }
-        }
-
-        let mpe = if request.mpe {
-            let (best, value) = self
-                .decompositions
-                .iter()
-                .map(|d| d.iter().map(|&k| mpe_value[k as usize]).sum::<f64>())
-                .enumerate()
-                .fold(
-                    (0, f64::NEG_INFINITY),
-                    |a, (d, v)| if v > a.1 { (d, v) } else { a },
-                );
-            let mut assignment = vec![MISSING; self.num_nodes];
-            let slots = &self.slots[best * self.num_nodes..(best + 1) * self.num_nodes];
-            for (node, &(k, s)) in slots.iter().enumerate() {
-                assignment[node] = mpe_assign[self.slot_offset[k as usize] + s as usize];
-            }
-            Some(MapMpe {
-                log_value: value - ln_n,
-                assignment,
-                decomposition: best,
-            })
-        } else {
-            None
-        };
-        Ok(MapInference {
-            num_classes: c,
-            log_likelihood,
-            marginals,
-            mpe,
-            log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
+        Ok(Collected {
+            log_value,
+            clamped,
+            mpe_value,
+            mpe_assign,
         })
     }
 
@@ -565,6 +759,49 @@ impl Instantiation {
             m.iter_mut().for_each(|x| *x = (*x - z).exp());
         }
     }
+}
+
+/// The pooling weights `w_d` of the decompositions from their log-values
+/// `l_d` (`log P(x | d)` up to a constant): proportional to
+/// `P(x | d)^temperature`, summing to 1; all 0 if every decomposition has
+/// probability 0. Decompositions of probability 0 stay out at any
+/// temperature.
+pub fn pool_weights(l: &[f64], temperature: f64) -> Vec<f64> {
+    if l.iter().all(|&x| x == f64::NEG_INFINITY) {
+        return vec![0.0; l.len()];
+    }
+    let t: Vec<f64> = l
+        .iter()
+        .map(|&x| {
+            if x == f64::NEG_INFINITY {
+                x
+            } else {
+                temperature * x
+            }
+        })
+        .collect();
+    let z = log_sum_exp(&t);
+    t.iter().map(|x| (x - z).exp()).collect()
+}
+
+/// One round of context propagation (see [`Instantiation::propagate`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Propagated {
+    /// `[node * C + c]`: the node marginals after this round.
+    pub marginals: Vec<f64>,
+    /// `[slot * C + c]`: the normalised log context message of every part
+    /// slot, damped (the next round's `previous`).
+    pub contexts: Vec<f64>,
+    /// `[slot * C + c]`: the leaf log-values of the next round's parts.
+    pub slot_values: Vec<f64>,
+}
+
+/// Results of one round of part evaluations, laid out by part and slot.
+struct Collected {
+    log_value: Vec<f64>,
+    clamped: Vec<f64>,
+    mpe_value: Vec<f64>,
+    mpe_assign: Vec<u32>,
 }
 
 fn log_sum_exp(xs: &[f64]) -> f64 {

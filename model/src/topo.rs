@@ -14,8 +14,8 @@ use crate::graph::SemanticGraph;
 use crate::instantiate::{InferenceRequest, Instantiation, MapInference, Pooling};
 use crate::template::Template;
 use crate::template_spn::{
-    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts_with_leaves,
-    structure,
+    PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts,
+    evaluate_parts_with_leaves, structure,
 };
 
 /// The default sums per region of the SPNs of the stars and the long paths.
@@ -281,6 +281,60 @@ impl TopoNet {
             .collect::<Result<_, _>>()?;
         let pairs: Vec<_> = jobs.iter().zip(&results).collect();
         inst.aggregate_pooled(self.num_classes, &pairs, request, temperature, pooling)
+    }
+
+    /// [`TopoNet::infer_pooled`] with log-linear pooling and `rounds`
+    /// rounds of context propagation between the parts (see
+    /// [`Instantiation::propagate`]; `damping` in `[0, 1)`). One round is
+    /// `infer_pooled` with [`Pooling::LogLinear`] (to rounding); each
+    /// further round evaluates every part once more, on leaves that carry
+    /// what the rest of the map says about its nodes, so evidence reaches
+    /// beyond a part's own nodes. `log P(x)` and the MPE are the first
+    /// round's, the exact ones.
+    pub fn infer_propagated(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+        temperature: f64,
+        rounds: usize,
+        damping: f64,
+    ) -> Result<MapInference, ModelError> {
+        if rounds == 0 {
+            return Err(ModelError::Mismatch(
+                "context propagation needs at least one round".into(),
+            ));
+        }
+        let first = self.infer_pooled(g, inst, request, temperature, Pooling::LogLinear)?;
+        if rounds == 1 || !request.marginals {
+            return Ok(first);
+        }
+        let w = crate::instantiate::pool_weights(&first.log_decomposition_weights, temperature);
+        let outputs = InferenceRequest::MARGINALS.part_outputs();
+        let mut slot_values = inst.slot_values(g);
+        let mut previous: Option<Vec<f64>> = None;
+        let mut marginals = Vec::new();
+        for _ in 0..rounds {
+            let jobs = inst.jobs_with_slot_values(g, &slot_values, request.clamp_known, outputs)?;
+            let results: Vec<PartResults> = jobs
+                .par_iter()
+                .map(|j| {
+                    let spn = self.spn(j.batch.template).ok_or_else(|| {
+                        ModelError::Mismatch(format!(
+                            "no SPN for the {} template",
+                            j.batch.template
+                        ))
+                    })?;
+                    evaluate_parts(spn, &j.batch)
+                })
+                .collect::<Result<_, _>>()?;
+            let pairs: Vec<_> = jobs.iter().zip(&results).collect();
+            let p = inst.propagate(g, &pairs, &slot_values, &w, previous.as_deref(), damping)?;
+            slot_values = p.slot_values;
+            previous = Some(p.contexts);
+            marginals = p.marginals;
+        }
+        Ok(MapInference { marginals, ..first })
     }
 
     /// Serialises every template SPN.
@@ -617,5 +671,94 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A path of `n` nodes, all places with random place values.
+    fn path_map(n: usize, c: usize, seed: u64) -> SemanticGraph {
+        let mut g = random_map(n, c, seed, false);
+        let mut p = SemanticGraph::new(c);
+        for i in 0..n {
+            p.add_node(
+                i as i64,
+                g.node(i).kind,
+                g.node(i).class,
+                Some(g.log_values(i).to_vec()),
+            )
+            .unwrap();
+        }
+        for i in 1..n {
+            p.add_edge(i - 1, i).unwrap();
+        }
+        g = p;
+        g
+    }
+
+    /// One round of propagation is log-linear pooling; further rounds keep
+    /// log P(x) and the MPE, give marginals that sum to 1, and carry a
+    /// node's evidence further than its parts reach: on a path decomposed
+    /// into pairs and singletons, node 0's place values do not touch node
+    /// 3's marginal after one round, and do after three.
+    #[test]
+    fn propagation_rounds_reach_beyond_a_part() {
+        let pairs = [Template::Pair];
+        let model = trained_model_with(3, 2, &pairs);
+        let g = path_map(7, 3, 9);
+        let inst = model.instantiate(&g, 8, 5).unwrap();
+        let ask = InferenceRequest::ALL;
+        for t in [0.0, 1.0] {
+            let pooled = model
+                .infer_pooled(&g, &inst, ask, t, Pooling::LogLinear)
+                .unwrap();
+            let one = model.infer_propagated(&g, &inst, ask, t, 1, 0.0).unwrap();
+            assert_eq!(one, pooled);
+            let three = model.infer_propagated(&g, &inst, ask, t, 3, 0.3).unwrap();
+            assert_eq!(three.log_likelihood, pooled.log_likelihood);
+            assert_eq!(three.mpe, pooled.mpe);
+            for m in three.marginals.chunks(3) {
+                assert!((m.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                assert!(m.iter().all(|x| x.is_finite() && *x >= 0.0));
+            }
+        }
+        // The propagation at one round equals log-linear pooling computed
+        // from the parts, not only the shortcut taken for one round.
+        let w = crate::instantiate::pool_weights(
+            &model
+                .infer_pooled(&g, &inst, ask, 0.0, Pooling::LogLinear)
+                .unwrap()
+                .log_decomposition_weights,
+            0.0,
+        );
+        let jobs = inst.jobs(&g, false, ask.part_outputs()).unwrap();
+        let res: Vec<_> = jobs
+            .iter()
+            .map(|j| evaluate_parts(model.spn(j.batch.template).unwrap(), &j.batch).unwrap())
+            .collect();
+        let pairs_: Vec<_> = jobs.iter().zip(&res).collect();
+        let p = inst
+            .propagate(&g, &pairs_, &inst.slot_values(&g), &w, None, 0.0)
+            .unwrap();
+        let pooled = model
+            .infer_pooled(&g, &inst, ask, 0.0, Pooling::LogLinear)
+            .unwrap();
+        for (a, b) in p.marginals.iter().zip(&pooled.marginals) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        // Reach: change node 0's evidence.
+        let mut h = g.clone();
+        h.set_log_values(0, Some(vec![0.0, -9.0, -9.0])).unwrap();
+        let at = |g: &SemanticGraph, rounds: usize| {
+            model
+                .infer_propagated(g, &inst, InferenceRequest::MARGINALS, 0.0, rounds, 0.0)
+                .unwrap()
+                .marginal(3)
+                .to_vec()
+        };
+        assert_eq!(at(&g, 1), at(&h, 1));
+        let (a, b) = (at(&g, 3), at(&h, 3));
+        let moved: f64 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum();
+        assert!(moved > 1e-6, "node 0 did not reach node 3: {a:?} vs {b:?}");
+        // Bad knobs are errors.
+        assert!(model.infer_propagated(&g, &inst, ask, 0.0, 0, 0.0).is_err());
+        assert!(model.infer_propagated(&g, &inst, ask, 0.0, 2, 1.0).is_err());
     }
 }

@@ -35,7 +35,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
 use crate::dispatch::Dispatcher;
-use crate::state::MapState;
+use crate::state::{MapState, Step};
 
 /// The service's name in health keys.
 pub const SERVICE: &str = "aggregator";
@@ -70,6 +70,12 @@ pub struct Config {
     /// (`"linear"`: their mixture, exact at temperature 1; `"log-linear"`:
     /// their weighted geometric mean).
     pub decomposition_pooling: Pooling,
+    /// Rounds of context propagation between the parts with log-linear
+    /// pooling (1: none; what `toponet eval` calibrated). Each round past
+    /// the first sends every part to the workers once more.
+    pub context_rounds: usize,
+    /// Share of the previous round's context messages each round keeps.
+    pub context_damping: f64,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -90,6 +96,8 @@ impl Default for Config {
             place_value_scale: 1.0,
             decomposition_temperature: 1.0,
             decomposition_pooling: Pooling::Linear,
+            context_rounds: 1,
+            context_damping: 0.5,
             health_interval_ms: 1000,
         }
     }
@@ -135,6 +143,7 @@ pub async fn run(
             config.decomposition_temperature,
             config.decomposition_pooling,
         )
+        .and_then(|s| s.with_propagation(config.context_rounds, config.context_damping))
         .map_err(RuntimeError::Config)?;
     drop(model);
     let (health, health_task) =
@@ -203,7 +212,7 @@ pub async fn run(
             continue;
         }
         dirty = false;
-        let plan = match state.plan() {
+        let mut plan = match state.plan() {
             Ok(Some(p)) => p,
             Ok(None) => continue,
             Err(e) => {
@@ -211,45 +220,60 @@ pub async fn run(
                 continue;
             }
         };
-        // Evaluate the uncached parts while still answering queries.
-        let requests = plan.requests.clone();
-        let evaluation = async {
-            let mut out = Vec::with_capacity(requests.len());
-            for r in &requests {
-                out.push(dispatcher.evaluate(r).await?);
-            }
-            Ok::<_, RuntimeError>(out)
-        };
-        tokio::pin!(evaluation);
-        let results = loop {
-            tokio::select! {
-                r = &mut evaluation => break r,
-                q = queryable.recv_async() => {
-                    let Ok(q) = q else { break 'outer };
-                    health.incr("queries");
-                    published.answer(q).await;
+        // One round per pass (more with context propagation); no delta is
+        // applied between the rounds of one update.
+        let inference = loop {
+            // Evaluate the uncached parts while still answering queries.
+            let requests = plan.requests.clone();
+            let evaluation = async {
+                let mut out = Vec::with_capacity(requests.len());
+                for r in &requests {
+                    out.push(dispatcher.evaluate(r).await?);
                 }
-                () = &mut shutdown => break 'outer,
-            }
-        };
-        let results = match results {
-            Ok(r) => r,
-            Err(e) => {
-                tracing::error!("evaluation failed: {e}; retrying in 1 s");
-                dirty = true;
+                Ok::<_, RuntimeError>(out)
+            };
+            tokio::pin!(evaluation);
+            let results = loop {
                 tokio::select! {
-                    () = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    r = &mut evaluation => break r,
+                    q = queryable.recv_async() => {
+                        let Ok(q) = q else { break 'outer };
+                        health.incr("queries");
+                        published.answer(q).await;
+                    }
                     () = &mut shutdown => break 'outer,
                 }
-                continue;
+            };
+            let results = match results {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::error!("evaluation failed: {e}; retrying in 1 s");
+                    break Err(true);
+                }
+            };
+            let asked: usize = plan.requests.iter().map(|r| r.len()).sum();
+            health.add("parts_evaluated", asked as u64);
+            match state.complete(plan, &results) {
+                Ok(Step::Done(i)) => break Ok(i),
+                Ok(Step::Next(next)) => plan = *next,
+                Err(e) => {
+                    tracing::error!("aggregation failed: {e}");
+                    break Err(false);
+                }
             }
         };
-        let asked: usize = plan.requests.iter().map(|r| r.len()).sum();
-        health.add("parts_evaluated", asked as u64);
-        let inference = match state.complete(plan, &results) {
+        // `Err(true)`: the workers failed, try again; `Err(false)`: the
+        // results did not fit, wait for the next change.
+        let inference = match inference {
             Ok(i) => i,
-            Err(e) => {
-                tracing::error!("aggregation failed: {e}");
+            Err(retry) => {
+                if retry {
+                    dirty = true;
+                    tokio::select! {
+                        () = tokio::time::sleep(Duration::from_secs(1)) => {}
+                        () = &mut shutdown => break 'outer,
+                    }
+                }
                 continue;
             }
         };

@@ -29,6 +29,13 @@ struct Args {
     /// geometric mean).
     #[arg(long)]
     decomposition_pooling: Option<Pooling>,
+    /// Rounds of context propagation between the parts, with log-linear
+    /// pooling (1 = none; `toponet eval` calibrates it).
+    #[arg(long)]
+    context_rounds: Option<usize>,
+    /// Share of the previous round's context messages each round keeps.
+    #[arg(long)]
+    context_damping: Option<f64>,
 }
 
 #[tokio::main]
@@ -51,6 +58,12 @@ async fn main() -> anyhow::Result<()> {
             }
             if let Some(p) = args.decomposition_pooling {
                 config.decomposition_pooling = p;
+            }
+            if let Some(r) = args.context_rounds {
+                config.context_rounds = r;
+            }
+            if let Some(d) = args.context_damping {
+                config.context_damping = d;
             }
         },
         run,

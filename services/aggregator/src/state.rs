@@ -18,7 +18,9 @@ use toponet_mapping::ClassSetup;
 use toponet_model::decompose::{Decomposition, decompose};
 use toponet_model::error::ModelError;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
-use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob, Pooling};
+use toponet_model::instantiate::{
+    InferenceRequest, Instantiation, MapInference, PartJob, Pooling, pool_weights,
+};
 use toponet_model::template::Template;
 use toponet_model::template_spn::{PartBatch, PartOutputs, PartResults};
 use toponet_proto::{
@@ -68,6 +70,51 @@ pub struct Plan {
     /// One batch per template of the parts not in the cache (possibly none).
     pub requests: Vec<PartBatch>,
     request_keys: Vec<Vec<PartKey>>,
+    /// Where context propagation stands: `None` in the first round.
+    rounds: Option<Rounds>,
+    /// The keys of this update's earlier rounds (kept in the cache).
+    earlier: Vec<PartKey>,
+}
+
+impl Plan {
+    /// The round of context propagation this plan evaluates, from 1.
+    pub fn round(&self) -> usize {
+        self.rounds.as_ref().map_or(1, |r| r.done + 1)
+    }
+}
+
+/// Context propagation between rounds (see `Instantiation::propagate`).
+#[derive(Debug)]
+struct Rounds {
+    /// The first round's answers (`log P(x)`, MPE, weights).
+    first: MapInference,
+    weights: Vec<f64>,
+    /// The leaves the next round evaluates, and the last contexts.
+    slot_values: Vec<f64>,
+    contexts: Vec<f64>,
+    marginals: Vec<f64>,
+    /// Rounds done.
+    done: usize,
+}
+
+/// What [`MapState::complete`] leads to.
+#[derive(Debug)]
+pub enum Step {
+    /// The update's answers.
+    Done(MapInference),
+    /// Another round of context propagation: evaluate its requests and
+    /// complete it in turn.
+    Next(Box<Plan>),
+}
+
+impl Step {
+    /// The answers if this was the last round.
+    pub fn done(self) -> Option<MapInference> {
+        match self {
+            Step::Done(i) => Some(i),
+            Step::Next(_) => None,
+        }
+    }
 }
 
 /// Counters of cache use.
@@ -104,6 +151,9 @@ pub struct MapState {
     temperature: f64,
     /// How the decompositions' marginals are combined.
     pooling: Pooling,
+    /// Rounds of context propagation (log-linear pooling) and their damping.
+    context_rounds: usize,
+    context_damping: f64,
 }
 
 impl MapState {
@@ -129,6 +179,8 @@ impl MapState {
             scale: 1.0,
             temperature: 1.0,
             pooling: Pooling::Linear,
+            context_rounds: 1,
+            context_damping: 0.5,
         }
     }
 
@@ -156,6 +208,23 @@ impl MapState {
         self.scale = scale;
         self.temperature = temperature;
         self.pooling = pooling;
+        Ok(self)
+    }
+
+    /// The same state with `rounds` rounds of context propagation between
+    /// the parts, damped by `damping` (as `TopoNet::infer_propagated`; with
+    /// log-linear pooling only, 1 round otherwise). Every round past the
+    /// first is one more evaluation of every part by the workers:
+    /// [`MapState::complete`] answers [`Step::Next`] until the last.
+    pub fn with_propagation(mut self, rounds: usize, damping: f64) -> Result<Self, String> {
+        if rounds == 0 {
+            return Err("context propagation needs at least one round".into());
+        }
+        if !(0.0..1.0).contains(&damping) {
+            return Err(format!("context damping {damping} is outside [0, 1)"));
+        }
+        self.context_rounds = rounds;
+        self.context_damping = damping;
         Ok(self)
     }
 
@@ -358,6 +427,11 @@ impl MapState {
         }
         let inst = Instantiation::new(&self.decompositions)?;
         let jobs = inst.jobs(&self.graph, false, PartOutputs::ALL)?;
+        Ok(Some(self.plan_jobs(inst, jobs)))
+    }
+
+    /// The plan of `jobs`: their parts not in the cache.
+    fn plan_jobs(&self, inst: Instantiation, jobs: Vec<PartJob>) -> Plan {
         let c = self.setup.num_classes();
         let mut keys = Vec::with_capacity(jobs.len());
         let mut requests = Vec::new();
@@ -393,22 +467,21 @@ impl MapState {
             }
             keys.push(job_keys);
         }
-        Ok(Some(Plan {
+        Plan {
             inst,
             jobs,
             keys,
             requests,
             request_keys,
-        }))
+            rounds: None,
+            earlier: Vec::new(),
+        }
     }
 
-    /// Finishes an update: caches `results` (one per `plan.requests`, in
-    /// order) and aggregates every part into the map-level answers.
-    pub fn complete(
-        &mut self,
-        plan: Plan,
-        results: &[PartResults],
-    ) -> Result<MapInference, ModelError> {
+    /// Finishes a round of an update: caches `results` (one per
+    /// `plan.requests`, in order) and aggregates every part into the
+    /// map-level answers, or into the next round of context propagation.
+    pub fn complete(&mut self, plan: Plan, results: &[PartResults]) -> Result<Step, ModelError> {
         if results.len() != plan.requests.len() {
             return Err(ModelError::Mismatch(format!(
                 "{} results for {} requests",
@@ -466,17 +539,83 @@ impl MapState {
         let total: u64 = plan.keys.iter().map(|k| k.len() as u64).sum();
         let asked: u64 = plan.request_keys.iter().map(|k| k.len() as u64).sum();
         self.stats.hits += total - asked;
-        // Keep only what the current decompositions use.
-        let used: HashSet<&PartKey> = plan.keys.iter().flatten().collect();
-        self.cache.retain(|k, _| used.contains(k));
         let pairs: Vec<(&PartJob, &PartResults)> = plan.jobs.iter().zip(&full).collect();
-        plan.inst.aggregate_pooled(
-            self.setup.num_classes(),
-            &pairs,
-            InferenceRequest::ALL,
-            self.temperature,
-            self.pooling,
-        )
+        let propagating = self.context_rounds > 1 && self.pooling == Pooling::LogLinear;
+        let mut rounds = match plan.rounds {
+            None => {
+                let first = plan.inst.aggregate_pooled(
+                    self.setup.num_classes(),
+                    &pairs,
+                    InferenceRequest::ALL,
+                    self.temperature,
+                    self.pooling,
+                )?;
+                if !propagating {
+                    self.keep_only(&plan.keys, &plan.earlier);
+                    return Ok(Step::Done(first));
+                }
+                let weights = pool_weights(&first.log_decomposition_weights, self.temperature);
+                let slots = plan.inst.slot_values(&self.graph);
+                let p = plan.inst.propagate(
+                    &self.graph,
+                    &pairs,
+                    &slots,
+                    &weights,
+                    None,
+                    self.context_damping,
+                )?;
+                Rounds {
+                    first,
+                    weights,
+                    slot_values: p.slot_values,
+                    contexts: p.contexts,
+                    marginals: p.marginals,
+                    done: 1,
+                }
+            }
+            Some(mut r) => {
+                let p = plan.inst.propagate(
+                    &self.graph,
+                    &pairs,
+                    &r.slot_values,
+                    &r.weights,
+                    Some(&r.contexts),
+                    self.context_damping,
+                )?;
+                r.slot_values = p.slot_values;
+                r.contexts = p.contexts;
+                r.marginals = p.marginals;
+                r.done += 1;
+                r
+            }
+        };
+        let mut earlier = plan.earlier;
+        earlier.extend(plan.keys.into_iter().flatten());
+        if rounds.done >= self.context_rounds {
+            self.keep_only(&[], &earlier);
+            let marginals = std::mem::take(&mut rounds.marginals);
+            return Ok(Step::Done(MapInference {
+                marginals,
+                ..rounds.first
+            }));
+        }
+        // Later rounds ask for MPEs too, so that every cached entry is whole.
+        let jobs = plan.inst.jobs_with_slot_values(
+            &self.graph,
+            &rounds.slot_values,
+            false,
+            PartOutputs::ALL,
+        )?;
+        let mut next = self.plan_jobs(plan.inst, jobs);
+        next.rounds = Some(rounds);
+        next.earlier = earlier;
+        Ok(Step::Next(Box::new(next)))
+    }
+
+    /// Drops every cached part this update did not use.
+    fn keep_only(&mut self, keys: &[Vec<PartKey>], earlier: &[PartKey]) {
+        let used: HashSet<&PartKey> = keys.iter().flatten().chain(earlier).collect();
+        self.cache.retain(|k, _| used.contains(k));
     }
 
     /// The public semantics of every node under `inference`.
@@ -657,7 +796,7 @@ mod tests {
             let plan = state.plan().unwrap().unwrap();
             evaluated_total += plan.requests.iter().map(|r| r.len() as u64).sum::<u64>();
             let results = evaluate_locally(&model, &plan);
-            let online = state.complete(plan, &results).unwrap();
+            let online = state.complete(plan, &results).unwrap().done().unwrap();
             let inst = Instantiation::new(state.decompositions()).unwrap();
             let scratch = model
                 .infer(state.graph(), &inst, InferenceRequest::ALL)
@@ -763,7 +902,7 @@ mod tests {
         assert_eq!(Some(lv0.as_slice()), raw.node(0).log_values.as_deref());
         let plan = state.plan().unwrap().unwrap();
         let results = evaluate_locally(&model, &plan);
-        let online = state.complete(plan, &results).unwrap();
+        let online = state.complete(plan, &results).unwrap().done().unwrap();
         // The model sees the scaled values and pools at the temperature.
         let scaled = raw.scaled(scale).unwrap();
         for i in 0..scaled.len() {
@@ -863,5 +1002,102 @@ mod tests {
                 .unwrap();
         }
         assert!(state.set_likelihoods(99_999, vec![-1.0; 6], 0.0).is_err());
+    }
+
+    /// With context propagation the state asks for one more evaluation per
+    /// round and ends on the offline `infer_propagated`'s marginals, with
+    /// the first round's log P(x) and MPE; an unchanged map asks nothing new.
+    #[test]
+    fn propagation_rounds_run_through_the_workers_like_offline() {
+        let setup = ClassSetup::Six;
+        let model = tiny_model(6, 3);
+        let (rounds, damping) = (4, 0.5);
+        let mut state = MapState::new(setup, model.templates(), 8, 11)
+            .with_calibration(1.0, 0.0, Pooling::LogLinear)
+            .unwrap()
+            .with_propagation(rounds, damping)
+            .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for seq in 1..=6 {
+            state.apply_delta(&delta(seq)).unwrap();
+            let lv: Vec<f64> = (0..6).map(|_| rng.random_range(-6.0..-0.5)).collect();
+            state.set_likelihoods(2 * seq - 1, lv, seq as f64).unwrap();
+        }
+        let run = |state: &mut MapState| {
+            let mut plan = state.plan().unwrap().unwrap();
+            let mut seen = Vec::new();
+            loop {
+                seen.push((
+                    plan.round(),
+                    plan.requests.iter().map(|r| r.len()).sum::<usize>(),
+                ));
+                let results = evaluate_locally(&model, &plan);
+                match state.complete(plan, &results).unwrap() {
+                    Step::Done(i) => return (i, seen),
+                    Step::Next(next) => plan = *next,
+                }
+            }
+        };
+        let (online, seen) = run(&mut state);
+        assert_eq!(
+            seen.iter().map(|s| s.0).collect::<Vec<_>>(),
+            (1..=rounds).collect::<Vec<_>>()
+        );
+        assert!(
+            seen.iter().all(|s| s.1 > 0),
+            "every round evaluates parts: {seen:?}"
+        );
+        let inst = Instantiation::new(state.decompositions()).unwrap();
+        let offline = model
+            .infer_propagated(
+                state.graph(),
+                &inst,
+                InferenceRequest::ALL,
+                0.0,
+                rounds,
+                damping,
+            )
+            .unwrap();
+        assert!((online.log_likelihood - offline.log_likelihood).abs() < 1e-9);
+        assert_eq!(
+            online.mpe.as_ref().map(|m| &m.assignment),
+            offline.mpe.as_ref().map(|m| &m.assignment)
+        );
+        for (a, b) in online.marginals.iter().zip(&offline.marginals) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        let one_round = model
+            .infer_pooled(
+                state.graph(),
+                &inst,
+                InferenceRequest::ALL,
+                0.0,
+                Pooling::LogLinear,
+            )
+            .unwrap();
+        let moved = online
+            .marginals
+            .iter()
+            .zip(&one_round.marginals)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(moved > 1e-6, "the rounds change the marginals");
+        // Nothing changed: every round is answered from the cache.
+        state
+            .set_likelihoods(1, state.nodes()[0].likelihoods.clone().unwrap(), 30.0)
+            .unwrap();
+        let (again, seen) = run(&mut state);
+        assert!(seen.iter().all(|s| s.1 == 0), "{seen:?}");
+        assert_eq!(again.marginals, online.marginals);
+        assert!(
+            MapState::new(setup, model.templates(), 8, 11)
+                .with_propagation(0, 0.5)
+                .is_err()
+        );
+        assert!(
+            MapState::new(setup, model.templates(), 8, 11)
+                .with_propagation(2, 1.0)
+                .is_err()
+        );
     }
 }

@@ -192,6 +192,8 @@ impl Pipeline {
                     place_value_scale: self.config.calibration.place_value_scale,
                     decomposition_temperature: self.config.calibration.decomposition_temperature,
                     decomposition_pooling: self.config.calibration.decomposition_pooling,
+                    context_rounds: self.config.calibration.context_rounds,
+                    context_damping: self.config.calibration.context_damping,
                     ..Default::default()
                 };
                 self.spawn(name, s.clone(), |stop| {

@@ -163,6 +163,10 @@ pub struct Calibration {
     pub decomposition_temperature: f64,
     /// How the decompositions' marginals are combined under those weights.
     pub decomposition_pooling: Pooling,
+    /// Rounds of context propagation between the parts (log-linear pooling).
+    pub context_rounds: usize,
+    /// Damping of the context messages between rounds.
+    pub context_damping: f64,
 }
 
 impl Default for Calibration {
@@ -171,6 +175,8 @@ impl Default for Calibration {
             place_value_scale: 1.0,
             decomposition_temperature: 1.0,
             decomposition_pooling: Pooling::Linear,
+            context_rounds: 1,
+            context_damping: 0.5,
         }
     }
 }
@@ -187,15 +193,20 @@ pub fn score_offline(
 ) -> anyhow::Result<Scores> {
     let scaled = g.scaled(calibration.place_value_scale)?;
     let inst = topo.instantiate(&scaled, decompositions, seed)?;
-    let pred = topo
-        .infer_pooled(
+    let ask = InferenceRequest::MARGINALS;
+    let t = calibration.decomposition_temperature;
+    let pred = match calibration.decomposition_pooling {
+        Pooling::LogLinear if calibration.context_rounds > 1 => topo.infer_propagated(
             &scaled,
             &inst,
-            InferenceRequest::MARGINALS,
-            calibration.decomposition_temperature,
-            calibration.decomposition_pooling,
-        )?
-        .argmax();
+            ask,
+            t,
+            calibration.context_rounds,
+            calibration.context_damping,
+        )?,
+        p => topo.infer_pooled(&scaled, &inst, ask, t, p)?,
+    }
+    .argmax();
     let (mut local, mut places, mut holders) =
         (Tally::default(), Tally::default(), Tally::default());
     let mut s = Scores::default();
