@@ -46,6 +46,11 @@ pub struct BenchArgs {
     /// (comma-separated; the paper timed 105 and 155 nodes).
     #[arg(long, value_delimiter = ',', default_values_t = [155usize, 105])]
     pub near: Vec<usize>,
+    /// Rounds of context propagation timed besides the exact marginals
+    /// (`propagated_s`: log-linear pooling, temperature 0, as `toponet
+    /// eval` calibrates it; 16 is the largest count of its grid).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..=64), value_name = "N")]
+    pub propagation_rounds: u16,
     /// Write the figures as JSON.
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
@@ -117,6 +122,18 @@ fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()>
     let ll = time(reps, || {
         Ok(toponet.infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?)
     })?;
+    let rounds = usize::from(a.propagation_rounds);
+    let damping = a.toponet.context_damping;
+    let propagated = time(reps, || {
+        Ok(toponet.infer_propagated(
+            &g,
+            &inst,
+            InferenceRequest::MARGINALS,
+            0.0,
+            rounds,
+            damping,
+        )?)
+    })?;
     let log_likelihood = toponet
         .infer(&g, &inst, InferenceRequest::LOG_LIKELIHOOD)?
         .log_likelihood;
@@ -128,6 +145,8 @@ fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()>
         "marginals_s": stats(marg),
         "mpe_s": stats(mpe),
         "loglik_s": stats(ll),
+        "propagated_s": stats(propagated),
+        "propagation_rounds": rounds,
         "log_likelihood": log_likelihood,
         "peak_rss_bytes": peak_rss(),
     });
@@ -214,6 +233,10 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             .arg(cfg.decompositions.to_string())
             .arg("--repeats")
             .arg(a.repeats.to_string())
+            .arg("--propagation-rounds")
+            .arg(a.propagation_rounds.to_string())
+            .arg("--context-damping")
+            .arg(a.toponet.context_damping.to_string())
             .stderr(std::process::Stdio::inherit())
             .output()
             .with_context(|| format!("running {}", exe.display()))?;

@@ -11,7 +11,7 @@ use toponet_spn::{MISSING, SoftLeaf};
 use crate::decompose::{DEFAULT_DECOMPOSITIONS, decompositions};
 use crate::error::ModelError;
 use crate::graph::SemanticGraph;
-use crate::instantiate::{InferenceRequest, Instantiation, MapInference, Pooling};
+use crate::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob, Pooling};
 use crate::template::Template;
 use crate::template_spn::{
     PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts,
@@ -305,19 +305,11 @@ impl TopoNet {
                 "context propagation needs at least one round".into(),
             ));
         }
-        let first = self.infer_pooled(g, inst, request, temperature, Pooling::LogLinear)?;
         if rounds == 1 || !request.marginals {
-            return Ok(first);
+            return self.infer_pooled(g, inst, request, temperature, Pooling::LogLinear);
         }
-        let w = crate::instantiate::pool_weights(&first.log_decomposition_weights, temperature);
-        let outputs = InferenceRequest::MARGINALS.part_outputs();
-        let mut slot_values = inst.slot_values(g);
-        let mut previous: Option<Vec<f64>> = None;
-        let mut marginals = Vec::new();
-        for _ in 0..rounds {
-            let jobs = inst.jobs_with_slot_values(g, &slot_values, request.clamp_known, outputs)?;
-            let results: Vec<PartResults> = jobs
-                .par_iter()
+        let evaluate = |jobs: &[PartJob]| -> Result<Vec<PartResults>, ModelError> {
+            jobs.par_iter()
                 .map(|j| {
                     let spn = self.spn(j.batch.template).ok_or_else(|| {
                         ModelError::Mismatch(format!(
@@ -327,7 +319,34 @@ impl TopoNet {
                     })?;
                     evaluate_parts(spn, &j.batch)
                 })
-                .collect::<Result<_, _>>()?;
+                .collect()
+        };
+        // The first round is log-linear pooling, with whatever else was asked.
+        let mut slot_values = inst.slot_values(g);
+        let mut jobs = inst.jobs_with_slot_values(
+            g,
+            &slot_values,
+            request.clamp_known,
+            request.part_outputs(),
+        )?;
+        let mut results = evaluate(&jobs)?;
+        let pairs: Vec<_> = jobs.iter().zip(&results).collect();
+        let first = inst.aggregate_pooled(
+            self.num_classes,
+            &pairs,
+            request,
+            temperature,
+            Pooling::LogLinear,
+        )?;
+        let w = crate::instantiate::pool_weights(&first.log_decomposition_weights, temperature);
+        let outputs = InferenceRequest::MARGINALS.part_outputs();
+        let mut previous: Option<Vec<f64>> = None;
+        let mut marginals = Vec::new();
+        for round in 1..=rounds {
+            if round > 1 {
+                jobs = inst.jobs_with_slot_values(g, &slot_values, request.clamp_known, outputs)?;
+                results = evaluate(&jobs)?;
+            }
             let pairs: Vec<_> = jobs.iter().zip(&results).collect();
             let p = inst.propagate(g, &pairs, &slot_values, &w, previous.as_deref(), damping)?;
             slot_values = p.slot_values;
