@@ -59,15 +59,17 @@ pub struct DemoModelArgs {
     #[arg(long, default_value = "456-7")]
     pub split: String,
     /// Calibrate the aggregator's place-value scale, decomposition
-    /// temperature and pooling on a held-out training floor, as `toponet
-    /// eval` does. Off by default: the knobs are chosen on the COLD
-    /// topological maps with floor-map grids, not on the online graph the
-    /// topo-mapper builds from laser scans; there (floor7_cloudy_a1) they
-    /// leave TopoNet's online place and placeholder accuracies where they
-    /// were (88.8% and 79.3%), while on the sequence's COLD map they move
-    /// them from 97.0% and 95.2% to 99.0% and 100.0%. Without it the model runs exactly as
-    /// trained, or with --place-value-scale, --decomposition-temperature and
-    /// --decomposition-pooling.
+    /// temperature, pooling and context rounds on held-out training floors,
+    /// as `toponet eval` does. Off by default: the knobs are chosen on the
+    /// COLD topological maps with floor-map grids, not on the online graph
+    /// the topo-mapper builds from laser scans; there (floor7_cloudy_a1,
+    /// scale 0.2, log-linear, 16 rounds) they move TopoNet's online place
+    /// and placeholder accuracies from 88.8% and 79.3% to 87.9% and 82.8%,
+    /// and on the sequence's COLD map from 97.0% and 95.2% to 99.0% and
+    /// 100.0%; the latency p50 goes from 37 to 59 ms (16 rounds of part
+    /// evaluations). Without it the model runs exactly as trained, or with
+    /// --place-value-scale, --decomposition-temperature,
+    /// --decomposition-pooling and --context-rounds.
     #[arg(long)]
     pub calibrate: bool,
 }
@@ -190,7 +192,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let cal = if !a.calibrate {
         eval_cmd::Calibration::fixed(&a.toponet)
     } else {
-        let grids = CalibrationArgs::with_folds(1);
+        let grids = CalibrationArgs::with_folds(eval_cmd::CALIBRATION_FOLDS);
         let t = Instant::now();
         let inputs = eval_cmd::CalibrationInputs {
             model: &a.model,

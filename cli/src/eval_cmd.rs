@@ -190,9 +190,15 @@ pub struct CalibrationArgs {
     /// Inner folds per split: each holds out one training floor (the last
     /// ones of the split's list first), trains the place model, TopoNet and
     /// MRF on the other training floors, and scores every grid point on the
-    /// held-out floor. 0 turns calibration off and uses --place-value-scale
-    /// and --decomposition-temperature as given.
-    #[arg(long, default_value_t = 1, value_name = "N")]
+    /// held-out floor; the scores add up over the folds. 0 turns calibration
+    /// off and uses --place-value-scale, --decomposition-temperature,
+    /// --decomposition-pooling and --context-rounds as given. Measured over
+    /// the four splits on the same models (6 / 10 classes): 1 fold gives
+    /// TopoNet places 97.29% / 77.42%, placeholders 96.68% / 72.73%, Table A
+    /// 4/8, Table B 5/8; 2 folds (the default) 97.42% / 77.37%, 96.80% /
+    /// 72.92%, Table A 6/8, Table B 5/8, for two more place models per
+    /// split to train.
+    #[arg(long, default_value_t = CALIBRATION_FOLDS, value_name = "N")]
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own).
     #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID)]
@@ -212,6 +218,9 @@ pub struct CalibrationArgs {
     #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
     pub rounds_grid: Vec<u16>,
 }
+
+/// Inner folds of the calibration by default.
+pub const CALIBRATION_FOLDS: usize = 2;
 
 /// The calibration's default grids.
 pub const SCALE_GRID: [f64; 8] = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0];
