@@ -16,6 +16,11 @@
 //!   assignments of the best decomposition.
 //!
 //! Parts shared by several decompositions are evaluated once.
+//!
+//! Beyond the exact answers, [`Instantiation::propagate`] runs rounds of
+//! loopy message passing with the parts as factors, each round one more
+//! evaluation of every part on new soft evidence (a test-time knob the
+//! calibration chooses; see ARCHITECTURE.md, "A fourth knob").
 
 use std::collections::HashMap;
 
