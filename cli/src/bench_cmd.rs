@@ -16,7 +16,7 @@ use clap::Args;
 use serde_json::json;
 use toponet_mapping::ClassSetup;
 use toponet_model::graph::{Adjacency, SemanticGraph};
-use toponet_model::instantiate::InferenceRequest;
+use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::topo::TopoNet;
 
@@ -130,6 +130,7 @@ fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()>
             &inst,
             InferenceRequest::MARGINALS,
             0.0,
+            Pooling::LogLinear,
             rounds,
             damping,
         )?)

@@ -16,7 +16,7 @@ use toponet_mapping::{ClassSetup, Dataset, Sequence};
 use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
-use toponet_model::instantiate::{InferenceRequest, Instantiation, MapInference, Pooling};
+use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::metrics::{MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{
@@ -498,23 +498,6 @@ pub(crate) struct CalibrationInputs<'a> {
     pub damping: f64,
 }
 
-/// TopoNet's marginals under the test-time knobs (temperature, pooling,
-/// rounds of context propagation, damping).
-pub(crate) fn toponet_marginals(
-    toponet: &TopoNet,
-    g: &SemanticGraph,
-    inst: &Instantiation,
-    (temperature, pooling, rounds, damping): (f64, Pooling, usize, f64),
-) -> anyhow::Result<MapInference> {
-    let ask = InferenceRequest::MARGINALS;
-    Ok(match pooling {
-        Pooling::LogLinear if rounds > 1 => {
-            toponet.infer_propagated(g, inst, ask, temperature, rounds, damping)?
-        }
-        _ => toponet.infer_pooled(g, inst, ask, temperature, pooling)?,
-    })
-}
-
 /// Chooses the place-value scale of each method and the decomposition
 /// temperature on held-out training floors: for each inner fold, trains a
 /// place model, TopoNet and MRF on the other training floors (cached like
@@ -571,7 +554,7 @@ pub(crate) fn calibrate(
             }
         }
     }
-    let per_scale = points.len() / ns;
+    let rounds: Vec<usize> = c.rounds_grid.iter().map(|&r| usize::from(r)).collect();
     let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
@@ -600,13 +583,26 @@ pub(crate) fn calibrate(
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
                 let mut t_scores = Vec::with_capacity(points.len());
                 let mut m_scores = Vec::with_capacity(ns);
-                for (si, &scale) in c.scale_grid.iter().enumerate() {
+                let ask = InferenceRequest::MARGINALS;
+                for &scale in &c.scale_grid {
                     let gs = g.scaled(scale)?;
-                    for &(_, temp, pooling, rounds) in &points[si * per_scale..(si + 1) * per_scale]
-                    {
-                        let knobs = (temp, pooling, rounds, a.damping);
-                        let r = toponet_marginals(&toponet, &gs, &inst, knobs)?;
-                        t_scores.push(objective(&gs, &r.argmax()).unwrap_or(0.0));
+                    // In the order of `points`; every round count of the
+                    // grid from one propagation run.
+                    for &temp in &c.temperature_grid {
+                        for &pooling in &c.pooling_grid {
+                            let answers = match pooling {
+                                Pooling::Linear => {
+                                    vec![toponet.infer_pooled(&gs, &inst, ask, temp, pooling)?]
+                                }
+                                Pooling::LogLinear => toponet
+                                    .propagated_at(&gs, &inst, ask, temp, a.damping, &rounds)?,
+                            };
+                            t_scores.extend(
+                                answers
+                                    .iter()
+                                    .map(|r| objective(&gs, &r.argmax()).unwrap_or(0.0)),
+                            );
+                        }
                     }
                     let b = mrf.infer(&gs, &BpConfig { seed, ..*bp })?;
                     m_scores.push(objective(&gs, &b.argmax(nc)).unwrap_or(0.0));
@@ -759,13 +755,15 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let bp_r = mrf.infer(&gm, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
                     let inst = toponet.instantiate(&gt, cfg.decompositions, seed)?;
-                    let knobs = (
+                    let r = toponet.infer_propagated(
+                        &gt,
+                        &inst,
+                        InferenceRequest::MARGINALS,
                         cal.temperature,
                         cal.pooling,
                         cal.rounds,
                         a.toponet.context_damping,
-                    );
-                    let r = toponet_marginals(&toponet, &gt, &inst, knobs)?;
+                    )?;
                     let pred = r.argmax();
                     if std::env::var_os("TOPONET_DIAG").is_some() {
                         diagnose(&sp.name, &gt, &inst, &r, &pred);

@@ -17,7 +17,7 @@
 //!
 //! Parts shared by several decompositions are evaluated once.
 //!
-//! Beyond the exact answers, [`Instantiation::propagate`] runs rounds of
+//! Beyond the exact answers, [`Propagation`] runs rounds of
 //! loopy message passing with the parts as factors, each round one more
 //! evaluation of every part on new soft evidence (a test-time knob the
 //! calibration chooses; see ARCHITECTURE.md, "A fourth knob").
@@ -293,7 +293,7 @@ impl Instantiation {
 
     /// `[slot * C + c]`: each part slot's node's place values (the leaves
     /// of [`Instantiation::jobs`]). `g` must have this instantiation's nodes.
-    pub fn slot_values(&self, g: &SemanticGraph) -> Vec<f64> {
+    fn slot_values(&self, g: &SemanticGraph) -> Vec<f64> {
         let mut out = Vec::with_capacity(self.num_slots() * g.num_classes());
         for p in &self.parts {
             for &n in &p.nodes {
@@ -306,8 +306,8 @@ impl Instantiation {
     /// [`Instantiation::jobs`] with every slot's leaf log-values given,
     /// `[slot * C + c]` (as [`Instantiation::slot_values`] lays them out),
     /// instead of its node's place values: the batches of a propagation
-    /// round ([`Instantiation::propagate`]).
-    pub fn jobs_with_slot_values(
+    /// round.
+    fn jobs_with_slot_values(
         &self,
         g: &SemanticGraph,
         slot_values: &[f64],
@@ -475,29 +475,10 @@ impl Instantiation {
         })
     }
 
-    /// One round of context propagation between the parts: a loopy
-    /// message passing in which every distinct part `k` is a factor of
-    /// weight `omega_k = sum_{d contains k} w_d` (`weights`, the pooling
-    /// weights `w_d` of [`pool_weights`]) and the jobs' results are the
-    /// parts evaluated on leaves `slot_values`.
-    ///
-    /// - The context of part `k` at its slot of node `i` is what the part
-    ///   adds to the leaf it was given: `log S_k|_{Y_i=c} - log S_k -
-    ///   leaf(c)`, normalised over `c`, then damped towards `previous`
-    ///   (`(1 - damping) new + damping old`).
-    /// - Node `i`'s belief is its place values plus the `omega`-weighted sum
-    ///   of its parts' contexts; the marginal is the belief normalised.
-    /// - The next leaf of that slot is the belief without that part's own
-    ///   context, normalised: what the rest of the map says about node `i`.
-    ///
-    /// On the leaves of [`Instantiation::jobs`] (the first round) the
-    /// marginals are [`Pooling::LogLinear`]'s at the same weights: each
-    /// node hears its parts' neighbours. Every further round (parts
-    /// re-evaluated on the returned `slot_values`) carries evidence one
-    /// part further, so a node hears the whole map as loopy belief
-    /// propagation does, while `log P(x)` and the MPE stay those of the
-    /// first round.
-    pub fn propagate(
+    /// One round of context propagation: the jobs' results are the parts
+    /// evaluated on leaves `slot_values`; `previous` are the last round's
+    /// contexts (see [`Propagation`]).
+    fn propagate(
         &self,
         g: &SemanticGraph,
         jobs: &[(&PartJob, &PartResults)],
@@ -509,23 +490,12 @@ impl Instantiation {
         self.check_graph(g)?;
         let c = g.num_classes();
         let ns = self.num_slots();
-        if slot_values.len() != ns * c || previous.is_some_and(|p| p.len() != ns * c) {
+        if slot_values.len() != ns * c || weights.len() != self.decompositions.len() {
             return Err(ModelError::Mismatch(format!(
-                "slot values or contexts do not fit {ns} slots of {c} classes"
+                "a propagation made for another instantiation (not {ns} slots of {c} classes)"
             )));
         }
-        if weights.len() != self.decompositions.len() {
-            return Err(ModelError::Mismatch(format!(
-                "{} weights for {} decompositions",
-                weights.len(),
-                self.decompositions.len()
-            )));
-        }
-        if !(0.0..1.0).contains(&damping) {
-            return Err(ModelError::Mismatch(format!(
-                "damping {damping} is outside [0, 1)"
-            )));
-        }
+        // Weights and damping were checked by `Propagation::new`.
         let col = self.collect(c, jobs, InferenceRequest::MARGINALS)?;
         let mut omega = vec![0.0; self.parts.len()];
         for (d, &wd) in weights.iter().enumerate() {
@@ -789,16 +759,128 @@ pub fn pool_weights(l: &[f64], temperature: f64) -> Vec<f64> {
     t.iter().map(|x| (x - z).exp()).collect()
 }
 
-/// One round of context propagation (see [`Instantiation::propagate`]).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Propagated {
+/// One round of context propagation.
+struct Propagated {
     /// `[node * C + c]`: the node marginals after this round.
-    pub marginals: Vec<f64>,
+    marginals: Vec<f64>,
     /// `[slot * C + c]`: the normalised log context message of every part
     /// slot, damped (the next round's `previous`).
-    pub contexts: Vec<f64>,
+    contexts: Vec<f64>,
     /// `[slot * C + c]`: the leaf log-values of the next round's parts.
-    pub slot_values: Vec<f64>,
+    slot_values: Vec<f64>,
+}
+
+/// Context propagation between the parts of one map, round by round: a
+/// loopy message passing in which every distinct part `k` is a factor of
+/// weight `omega_k = sum_{d contains k} w_d` (the pooling weights `w_d` of
+/// [`pool_weights`]).
+///
+/// - The context of part `k` at its slot of node `i` is what the part adds
+///   to the leaf it was given: `log S_k|_{Y_i=c} - log S_k - leaf(c)`,
+///   normalised over `c`, then damped towards the last round's
+///   (`(1 - damping) new + damping old`).
+/// - Node `i`'s belief is its place values plus the `omega`-weighted sum of
+///   its parts' contexts; the marginal is the belief normalised.
+/// - The next leaf of that slot is the belief without that part's own
+///   context, normalised: what the rest of the map says about node `i`.
+///
+/// The first round's leaves are the place values ([`Instantiation::jobs`]),
+/// and its marginals are [`Pooling::LogLinear`]'s at the same weights: each
+/// node hears its parts' neighbours. Every further round carries evidence
+/// one part further, so a node hears the whole map as loopy belief
+/// propagation does, while `log P(x)` and the MPE stay those of the first
+/// round. Whoever evaluates the parts (this process or the template
+/// workers) drives it: [`Propagation::jobs`], evaluate, [`Propagation::absorb`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Propagation {
+    weights: Vec<f64>,
+    damping: f64,
+    /// `[slot * C + c]`: the leaves of the next round.
+    slot_values: Vec<f64>,
+    /// The last round's damped contexts (none before the first round).
+    contexts: Option<Vec<f64>>,
+    marginals: Vec<f64>,
+    rounds: usize,
+}
+
+impl Propagation {
+    /// Propagation over `g` (the graph `inst` was made for), before its
+    /// first round, with the decompositions weighted as the first round's
+    /// answers `log_decomposition_weights` give at `temperature`.
+    pub fn new(
+        inst: &Instantiation,
+        g: &SemanticGraph,
+        log_decomposition_weights: &[f64],
+        temperature: f64,
+        damping: f64,
+    ) -> Result<Self, ModelError> {
+        inst.check_graph(g)?;
+        if log_decomposition_weights.len() != inst.decompositions.len() {
+            return Err(ModelError::Mismatch(format!(
+                "{} weights for {} decompositions",
+                log_decomposition_weights.len(),
+                inst.decompositions.len()
+            )));
+        }
+        if !(0.0..1.0).contains(&damping) {
+            return Err(ModelError::Mismatch(format!(
+                "damping {damping} is outside [0, 1)"
+            )));
+        }
+        Ok(Propagation {
+            weights: pool_weights(log_decomposition_weights, temperature),
+            damping,
+            slot_values: inst.slot_values(g),
+            contexts: None,
+            marginals: Vec::new(),
+            rounds: 0,
+        })
+    }
+
+    /// The part batches of the next round (the first round's are
+    /// [`Instantiation::jobs`]'s).
+    pub fn jobs(
+        &self,
+        inst: &Instantiation,
+        g: &SemanticGraph,
+        clamp_known: bool,
+        outputs: PartOutputs,
+    ) -> Result<Vec<PartJob>, ModelError> {
+        inst.jobs_with_slot_values(g, &self.slot_values, clamp_known, outputs)
+    }
+
+    /// Takes in the results of the next round's jobs: the round is done.
+    pub fn absorb(
+        &mut self,
+        inst: &Instantiation,
+        g: &SemanticGraph,
+        jobs: &[(&PartJob, &PartResults)],
+    ) -> Result<(), ModelError> {
+        let p = inst.propagate(
+            g,
+            jobs,
+            &self.slot_values,
+            &self.weights,
+            self.contexts.as_deref(),
+            self.damping,
+        )?;
+        self.slot_values = p.slot_values;
+        self.contexts = Some(p.contexts);
+        self.marginals = p.marginals;
+        self.rounds += 1;
+        Ok(())
+    }
+
+    /// Rounds done.
+    pub fn rounds(&self) -> usize {
+        self.rounds
+    }
+
+    /// `[node * C + c]`: the marginals after the last round (empty before
+    /// the first).
+    pub fn marginals(&self) -> &[f64] {
+        &self.marginals
+    }
 }
 
 /// Results of one round of part evaluations, laid out by part and slot.

@@ -11,7 +11,9 @@ use toponet_spn::{MISSING, SoftLeaf};
 use crate::decompose::{DEFAULT_DECOMPOSITIONS, decompositions};
 use crate::error::ModelError;
 use crate::graph::SemanticGraph;
-use crate::instantiate::{InferenceRequest, Instantiation, MapInference, PartJob, Pooling};
+use crate::instantiate::{
+    InferenceRequest, Instantiation, MapInference, PartJob, Pooling, Propagation,
+};
 use crate::template::Template;
 use crate::template_spn::{
     PartResults, PartSample, TemplateSpn, TemplateTrainConfig, evaluate_parts,
@@ -247,6 +249,19 @@ impl TopoNet {
         temperature: f64,
         pooling: Pooling,
     ) -> Result<MapInference, ModelError> {
+        let (jobs, results) = self.first_round(g, inst, request)?;
+        let pairs: Vec<_> = jobs.iter().zip(&results).collect();
+        inst.aggregate_pooled(self.num_classes, &pairs, request, temperature, pooling)
+    }
+
+    /// Every part of `inst` evaluated on the place values of `g`: the jobs
+    /// and their results.
+    fn first_round(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+    ) -> Result<(Vec<PartJob>, Vec<PartResults>), ModelError> {
         if g.num_classes() != self.num_classes {
             return Err(ModelError::Mismatch(format!(
                 "a map over {} classes for a model over {}",
@@ -268,35 +283,39 @@ impl TopoNet {
             .collect::<Result<_, _>>()?;
         // Templates in parallel; the engine splits each batch further.
         let parts = inst.parts();
-        let results: Vec<PartResults> = jobs
+        let results = jobs
             .par_iter()
             .map(|j| {
-                let spn = self.spn(j.batch.template).ok_or_else(|| {
-                    ModelError::Mismatch(format!("no SPN for the {} template", j.batch.template))
-                })?;
-                evaluate_parts_with_leaves(spn, &j.batch, |p, s| {
+                evaluate_parts_with_leaves(self.spn_for(j)?, &j.batch, |p, s| {
                     &leaves[parts[j.part_ids[p] as usize].nodes[s]]
                 })
             })
             .collect::<Result<_, _>>()?;
-        let pairs: Vec<_> = jobs.iter().zip(&results).collect();
-        inst.aggregate_pooled(self.num_classes, &pairs, request, temperature, pooling)
+        Ok((jobs, results))
     }
 
-    /// [`TopoNet::infer_pooled`] with log-linear pooling and `rounds`
-    /// rounds of context propagation between the parts (see
-    /// [`Instantiation::propagate`]; `damping` in `[0, 1)`). One round is
-    /// `infer_pooled` with [`Pooling::LogLinear`] (to rounding); each
-    /// further round evaluates every part once more, on leaves that carry
-    /// what the rest of the map says about its nodes, so evidence reaches
-    /// beyond a part's own nodes. `log P(x)` and the MPE are the first
-    /// round's, the exact ones.
+    fn spn_for(&self, job: &PartJob) -> Result<&TemplateSpn, ModelError> {
+        self.spn(job.batch.template).ok_or_else(|| {
+            ModelError::Mismatch(format!("no SPN for the {} template", job.batch.template))
+        })
+    }
+
+    /// [`TopoNet::infer_pooled`] followed by `rounds - 1` more rounds of
+    /// context propagation between the parts (see [`Propagation`];
+    /// `damping` in `[0, 1)`). One round is `infer_pooled` itself; more
+    /// need log-linear pooling, whose first round they continue, and each
+    /// evaluates every part once more, on leaves that carry what the rest
+    /// of the map says about its nodes, so evidence reaches beyond a
+    /// part's own nodes. `log P(x)` and the MPE are the first round's, the
+    /// exact ones.
+    #[allow(clippy::too_many_arguments)]
     pub fn infer_propagated(
         &self,
         g: &SemanticGraph,
         inst: &Instantiation,
         request: InferenceRequest,
         temperature: f64,
+        pooling: Pooling,
         rounds: usize,
         damping: f64,
     ) -> Result<MapInference, ModelError> {
@@ -306,30 +325,35 @@ impl TopoNet {
             ));
         }
         if rounds == 1 || !request.marginals {
-            return self.infer_pooled(g, inst, request, temperature, Pooling::LogLinear);
+            return self.infer_pooled(g, inst, request, temperature, pooling);
         }
-        let evaluate = |jobs: &[PartJob]| -> Result<Vec<PartResults>, ModelError> {
-            jobs.par_iter()
-                .map(|j| {
-                    let spn = self.spn(j.batch.template).ok_or_else(|| {
-                        ModelError::Mismatch(format!(
-                            "no SPN for the {} template",
-                            j.batch.template
-                        ))
-                    })?;
-                    evaluate_parts(spn, &j.batch)
-                })
-                .collect()
-        };
-        // The first round is log-linear pooling, with whatever else was asked.
-        let mut slot_values = inst.slot_values(g);
-        let mut jobs = inst.jobs_with_slot_values(
-            g,
-            &slot_values,
-            request.clamp_known,
-            request.part_outputs(),
-        )?;
-        let mut results = evaluate(&jobs)?;
+        if pooling != Pooling::LogLinear {
+            return Err(ModelError::Mismatch(format!(
+                "{rounds} rounds of context propagation need log-linear pooling, not {pooling}"
+            )));
+        }
+        let mut out = self.propagated_at(g, inst, request, temperature, damping, &[rounds])?;
+        Ok(out.remove(0))
+    }
+
+    /// The answers of [`TopoNet::infer_propagated`] with log-linear pooling
+    /// after each of `rounds` (any order, each at least 1), from one run of
+    /// `max(rounds)` rounds: what a calibration over round counts needs.
+    pub fn propagated_at(
+        &self,
+        g: &SemanticGraph,
+        inst: &Instantiation,
+        request: InferenceRequest,
+        temperature: f64,
+        damping: f64,
+        rounds: &[usize],
+    ) -> Result<Vec<MapInference>, ModelError> {
+        if rounds.contains(&0) {
+            return Err(ModelError::Mismatch(
+                "context propagation needs at least one round".into(),
+            ));
+        }
+        let (jobs, results) = self.first_round(g, inst, request)?;
         let pairs: Vec<_> = jobs.iter().zip(&results).collect();
         let first = inst.aggregate_pooled(
             self.num_classes,
@@ -338,22 +362,43 @@ impl TopoNet {
             temperature,
             Pooling::LogLinear,
         )?;
-        let w = crate::instantiate::pool_weights(&first.log_decomposition_weights, temperature);
-        let outputs = InferenceRequest::MARGINALS.part_outputs();
-        let mut previous: Option<Vec<f64>> = None;
-        let mut marginals = Vec::new();
-        for round in 1..=rounds {
-            if round > 1 {
-                jobs = inst.jobs_with_slot_values(g, &slot_values, request.clamp_known, outputs)?;
-                results = evaluate(&jobs)?;
+        let last = rounds.iter().copied().max().unwrap_or(1);
+        let mut out = vec![None; rounds.len()];
+        let mut keep = |done: usize, m: &[f64]| {
+            for (o, _) in out.iter_mut().zip(rounds).filter(|(_, r)| **r == done) {
+                *o = Some(MapInference {
+                    marginals: m.to_vec(),
+                    ..first.clone()
+                });
             }
-            let pairs: Vec<_> = jobs.iter().zip(&results).collect();
-            let p = inst.propagate(g, &pairs, &slot_values, &w, previous.as_deref(), damping)?;
-            slot_values = p.slot_values;
-            previous = Some(p.contexts);
-            marginals = p.marginals;
+        };
+        // One round is log-linear pooling itself, bit for bit.
+        keep(1, &first.marginals);
+        if request.marginals && last > 1 {
+            let mut prop = Propagation::new(
+                inst,
+                g,
+                &first.log_decomposition_weights,
+                temperature,
+                damping,
+            )?;
+            prop.absorb(inst, g, &pairs)?;
+            let outputs = InferenceRequest::MARGINALS.part_outputs();
+            while prop.rounds() < last {
+                let jobs = prop.jobs(inst, g, request.clamp_known, outputs)?;
+                let results = jobs
+                    .par_iter()
+                    .map(|j| evaluate_parts(self.spn_for(j)?, &j.batch))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let pairs: Vec<_> = jobs.iter().zip(&results).collect();
+                prop.absorb(inst, g, &pairs)?;
+                keep(prop.rounds(), prop.marginals());
+            }
         }
-        Ok(MapInference { marginals, ..first })
+        Ok(out
+            .into_iter()
+            .map(|o| o.unwrap_or_else(|| first.clone()))
+            .collect())
     }
 
     /// Serialises every template SPN.
@@ -694,7 +739,7 @@ mod tests {
 
     /// A path of `n` nodes, all places with random place values.
     fn path_map(n: usize, c: usize, seed: u64) -> SemanticGraph {
-        let mut g = random_map(n, c, seed, false);
+        let g = random_map(n, c, seed, false);
         let mut p = SemanticGraph::new(c);
         for i in 0..n {
             p.add_node(
@@ -708,8 +753,7 @@ mod tests {
         for i in 1..n {
             p.add_edge(i - 1, i).unwrap();
         }
-        g = p;
-        g
+        p
     }
 
     /// One round of propagation is log-linear pooling; further rounds keep
@@ -728,9 +772,18 @@ mod tests {
             let pooled = model
                 .infer_pooled(&g, &inst, ask, t, Pooling::LogLinear)
                 .unwrap();
-            let one = model.infer_propagated(&g, &inst, ask, t, 1, 0.0).unwrap();
+            let one = model
+                .infer_propagated(&g, &inst, ask, t, Pooling::LogLinear, 1, 0.0)
+                .unwrap();
             assert_eq!(one, pooled);
-            let three = model.infer_propagated(&g, &inst, ask, t, 3, 0.3).unwrap();
+            let three = model
+                .infer_propagated(&g, &inst, ask, t, Pooling::LogLinear, 3, 0.3)
+                .unwrap();
+            // One run answers for every round count at once.
+            let each = model
+                .propagated_at(&g, &inst, ask, t, 0.3, &[3, 1, 3])
+                .unwrap();
+            assert_eq!(each, vec![three.clone(), pooled.clone(), three.clone()]);
             assert_eq!(three.log_likelihood, pooled.log_likelihood);
             assert_eq!(three.mpe, pooled.mpe);
             for m in three.marginals.chunks(3) {
@@ -740,26 +793,20 @@ mod tests {
         }
         // The propagation at one round equals log-linear pooling computed
         // from the parts, not only the shortcut taken for one round.
-        let w = crate::instantiate::pool_weights(
-            &model
-                .infer_pooled(&g, &inst, ask, 0.0, Pooling::LogLinear)
-                .unwrap()
-                .log_decomposition_weights,
-            0.0,
-        );
+        let pooled = model
+            .infer_pooled(&g, &inst, ask, 0.0, Pooling::LogLinear)
+            .unwrap();
         let jobs = inst.jobs(&g, false, ask.part_outputs()).unwrap();
         let res: Vec<_> = jobs
             .iter()
             .map(|j| evaluate_parts(model.spn(j.batch.template).unwrap(), &j.batch).unwrap())
             .collect();
         let pairs_: Vec<_> = jobs.iter().zip(&res).collect();
-        let p = inst
-            .propagate(&g, &pairs_, &inst.slot_values(&g), &w, None, 0.0)
-            .unwrap();
-        let pooled = model
-            .infer_pooled(&g, &inst, ask, 0.0, Pooling::LogLinear)
-            .unwrap();
-        for (a, b) in p.marginals.iter().zip(&pooled.marginals) {
+        let mut p =
+            Propagation::new(&inst, &g, &pooled.log_decomposition_weights, 0.0, 0.0).unwrap();
+        p.absorb(&inst, &g, &pairs_).unwrap();
+        assert_eq!(p.rounds(), 1);
+        for (a, b) in p.marginals().iter().zip(&pooled.marginals) {
             assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }
         // Reach: change node 0's evidence.
@@ -767,7 +814,15 @@ mod tests {
         h.set_log_values(0, Some(vec![0.0, -9.0, -9.0])).unwrap();
         let at = |g: &SemanticGraph, rounds: usize| {
             model
-                .infer_propagated(g, &inst, InferenceRequest::MARGINALS, 0.0, rounds, 0.0)
+                .infer_propagated(
+                    g,
+                    &inst,
+                    InferenceRequest::MARGINALS,
+                    0.0,
+                    Pooling::LogLinear,
+                    rounds,
+                    0.0,
+                )
                 .unwrap()
                 .marginal(3)
                 .to_vec()
@@ -777,7 +832,17 @@ mod tests {
         let moved: f64 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum();
         assert!(moved > 1e-6, "node 0 did not reach node 3: {a:?} vs {b:?}");
         // Bad knobs are errors.
-        assert!(model.infer_propagated(&g, &inst, ask, 0.0, 0, 0.0).is_err());
-        assert!(model.infer_propagated(&g, &inst, ask, 0.0, 2, 1.0).is_err());
+        let knobs = |pooling, rounds, damping| {
+            model.infer_propagated(&g, &inst, ask, 0.0, pooling, rounds, damping)
+        };
+        assert!(knobs(Pooling::LogLinear, 0, 0.0).is_err());
+        assert!(knobs(Pooling::LogLinear, 2, 1.0).is_err());
+        assert!(knobs(Pooling::Linear, 2, 0.0).is_err());
+        assert_eq!(
+            knobs(Pooling::Linear, 1, 0.0).unwrap(),
+            model
+                .infer_pooled(&g, &inst, ask, 0.0, Pooling::Linear)
+                .unwrap()
+        );
     }
 }

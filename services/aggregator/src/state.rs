@@ -19,7 +19,7 @@ use toponet_model::decompose::{Decomposition, decompose};
 use toponet_model::error::ModelError;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
 use toponet_model::instantiate::{
-    InferenceRequest, Instantiation, MapInference, PartJob, Pooling, pool_weights,
+    InferenceRequest, Instantiation, MapInference, PartJob, Pooling, Propagation,
 };
 use toponet_model::template::Template;
 use toponet_model::template_spn::{PartBatch, PartOutputs, PartResults};
@@ -79,22 +79,18 @@ pub struct Plan {
 impl Plan {
     /// The round of context propagation this plan evaluates, from 1.
     pub fn round(&self) -> usize {
-        self.rounds.as_ref().map_or(1, |r| r.done + 1)
+        self.rounds
+            .as_ref()
+            .map_or(1, |r| r.propagation.rounds() + 1)
     }
 }
 
-/// Context propagation between rounds (see `Instantiation::propagate`).
+/// Context propagation between rounds.
 #[derive(Debug)]
 struct Rounds {
     /// The first round's answers (`log P(x)`, MPE, weights).
     first: MapInference,
-    weights: Vec<f64>,
-    /// The leaves the next round evaluates, and the last contexts.
-    slot_values: Vec<f64>,
-    contexts: Vec<f64>,
-    marginals: Vec<f64>,
-    /// Rounds done.
-    done: usize,
+    propagation: Propagation,
 }
 
 /// What [`MapState::complete`] leads to.
@@ -212,13 +208,20 @@ impl MapState {
     }
 
     /// The same state with `rounds` rounds of context propagation between
-    /// the parts, damped by `damping` (as `TopoNet::infer_propagated`; with
-    /// log-linear pooling only, 1 round otherwise). Every round past the
-    /// first is one more evaluation of every part by the workers:
+    /// the parts, damped by `damping` (as `TopoNet::infer_propagated`; more
+    /// than one round needs log-linear pooling, set by
+    /// [`MapState::with_calibration`] first). Every round past the first is
+    /// one more evaluation of every part by the workers:
     /// [`MapState::complete`] answers [`Step::Next`] until the last.
     pub fn with_propagation(mut self, rounds: usize, damping: f64) -> Result<Self, String> {
         if rounds == 0 {
             return Err("context propagation needs at least one round".into());
+        }
+        if rounds > 1 && self.pooling != Pooling::LogLinear {
+            return Err(format!(
+                "{rounds} rounds of context propagation need log-linear pooling, not {}",
+                self.pooling
+            ));
         }
         if !(0.0..1.0).contains(&damping) {
             return Err(format!("context damping {damping} is outside [0, 1)"));
@@ -540,7 +543,6 @@ impl MapState {
         let asked: u64 = plan.request_keys.iter().map(|k| k.len() as u64).sum();
         self.stats.hits += total - asked;
         let pairs: Vec<(&PartJob, &PartResults)> = plan.jobs.iter().zip(&full).collect();
-        let propagating = self.context_rounds > 1 && self.pooling == Pooling::LogLinear;
         let mut rounds = match plan.rounds {
             None => {
                 let first = plan.inst.aggregate_pooled(
@@ -550,62 +552,35 @@ impl MapState {
                     self.temperature,
                     self.pooling,
                 )?;
-                if !propagating {
+                if self.context_rounds == 1 {
                     self.keep_only(&plan.keys, &plan.earlier);
                     return Ok(Step::Done(first));
                 }
-                let weights = pool_weights(&first.log_decomposition_weights, self.temperature);
-                let slots = plan.inst.slot_values(&self.graph);
-                let p = plan.inst.propagate(
+                let propagation = Propagation::new(
+                    &plan.inst,
                     &self.graph,
-                    &pairs,
-                    &slots,
-                    &weights,
-                    None,
+                    &first.log_decomposition_weights,
+                    self.temperature,
                     self.context_damping,
                 )?;
-                Rounds {
-                    first,
-                    weights,
-                    slot_values: p.slot_values,
-                    contexts: p.contexts,
-                    marginals: p.marginals,
-                    done: 1,
-                }
+                Rounds { first, propagation }
             }
-            Some(mut r) => {
-                let p = plan.inst.propagate(
-                    &self.graph,
-                    &pairs,
-                    &r.slot_values,
-                    &r.weights,
-                    Some(&r.contexts),
-                    self.context_damping,
-                )?;
-                r.slot_values = p.slot_values;
-                r.contexts = p.contexts;
-                r.marginals = p.marginals;
-                r.done += 1;
-                r
-            }
+            Some(r) => r,
         };
+        rounds.propagation.absorb(&plan.inst, &self.graph, &pairs)?;
         let mut earlier = plan.earlier;
         earlier.extend(plan.keys.into_iter().flatten());
-        if rounds.done >= self.context_rounds {
+        if rounds.propagation.rounds() >= self.context_rounds {
             self.keep_only(&[], &earlier);
-            let marginals = std::mem::take(&mut rounds.marginals);
             return Ok(Step::Done(MapInference {
-                marginals,
+                marginals: rounds.propagation.marginals().to_vec(),
                 ..rounds.first
             }));
         }
         // Later rounds ask for MPEs too, so that every cached entry is whole.
-        let jobs = plan.inst.jobs_with_slot_values(
-            &self.graph,
-            &rounds.slot_values,
-            false,
-            PartOutputs::ALL,
-        )?;
+        let jobs = rounds
+            .propagation
+            .jobs(&plan.inst, &self.graph, false, PartOutputs::ALL)?;
         let mut next = self.plan_jobs(plan.inst, jobs);
         next.rounds = Some(rounds);
         next.earlier = earlier;
@@ -1054,6 +1029,7 @@ mod tests {
                 &inst,
                 InferenceRequest::ALL,
                 0.0,
+                Pooling::LogLinear,
                 rounds,
                 damping,
             )

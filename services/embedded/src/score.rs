@@ -193,20 +193,17 @@ pub fn score_offline(
 ) -> anyhow::Result<Scores> {
     let scaled = g.scaled(calibration.place_value_scale)?;
     let inst = topo.instantiate(&scaled, decompositions, seed)?;
-    let ask = InferenceRequest::MARGINALS;
-    let t = calibration.decomposition_temperature;
-    let pred = match calibration.decomposition_pooling {
-        Pooling::LogLinear if calibration.context_rounds > 1 => topo.infer_propagated(
+    let pred = topo
+        .infer_propagated(
             &scaled,
             &inst,
-            ask,
-            t,
+            InferenceRequest::MARGINALS,
+            calibration.decomposition_temperature,
+            calibration.decomposition_pooling,
             calibration.context_rounds,
             calibration.context_damping,
-        )?,
-        p => topo.infer_pooled(&scaled, &inst, ask, t, p)?,
-    }
-    .argmax();
+        )?
+        .argmax();
     let (mut local, mut places, mut holders) =
         (Tally::default(), Tally::default(), Tally::default());
     let mut s = Scores::default();
