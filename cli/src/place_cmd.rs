@@ -73,7 +73,9 @@ pub struct PlaceModelArgs {
     /// Places per Adam step.
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
-    /// How unknown cells enter the model.
+    /// How unknown cells enter the model. Measured over the four splits
+    /// (6 / 10 classes, other options default): marginalise 94.72% /
+    /// 72.59%, third-value 92.34% / 72.77%.
     #[arg(long, value_enum, default_value_t = UnknownArg::Marginalise)]
     pub unknown: UnknownArg,
     /// Also train on every grid rotated by 90, 180 and 270 degrees.
@@ -89,6 +91,8 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0.0, value_name = "EPS")]
     pub label_smoothing: f64,
     /// Rounds of generative EM per class before the discriminative epochs.
+    /// Measured over the four splits (6 / 10 classes, other options
+    /// default): 0 gives 94.72% / 72.59%, 5 gives 94.08% / 72.27%.
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
     /// Sums at the root of each 45-degree view's sub-SPN: the channels the
