@@ -17,7 +17,7 @@ use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
-use toponet_model::metrics::{MeanStd, argmax};
+use toponet_model::metrics::{Confusion, MeanStd, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{
     Roc, paper_swap_count, per_node_score, roc, structure_score, swap_pairs,
@@ -28,10 +28,11 @@ use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_spn::learn::EmConfig;
 
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set,
-    write_json,
+    CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, print_confusion,
+    training_set, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
+use crate::render;
 use crate::render_map::{self, DrawNode};
 
 /// The paper's figures (DESIGN.md section 6), as fractions.
@@ -212,9 +213,12 @@ pub struct CalibrationArgs {
     pub pooling_grid: Vec<Pooling>,
     /// Rounds of context propagation tried with log-linear pooling (see
     /// --context-rounds). Measured over the four splits on the same models
-    /// (6 / 10 classes): 1 alone gives places 96.95% / 76.99% and
-    /// placeholders 96.28% / 70.98%, the default grid 97.29% / 77.42% and
-    /// 96.68% / 72.73%.
+    /// with one calibration fold (6 / 10 classes): 1 alone gives places
+    /// 96.95% / 76.99% and placeholders 96.28% / 70.98%, the default grid
+    /// 97.29% / 77.42% and 96.68% / 72.73%. With two folds the default grid
+    /// gives 97.42% / 77.37% and 96.80% / 72.92%; adding 32 rounds, chosen
+    /// in two cells, gives 97.42% / 77.33% and the same placeholders, so the
+    /// messages have settled by 16.
     #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
     pub rounds_grid: Vec<u16>,
 }
@@ -381,6 +385,68 @@ pub fn node_accuracy(g: &SemanticGraph, pred: &[usize], kind: NodeKind) -> Optio
     (total > 0).then(|| right as f64 / total as f64)
 }
 
+/// The known classes of the nodes of `kind` (`None` elsewhere).
+fn truth_of(g: &SemanticGraph, kind: NodeKind) -> Vec<Option<usize>> {
+    g.nodes()
+        .iter()
+        .map(|n| n.class.filter(|_| n.kind == kind).map(|c| c as usize))
+        .collect()
+}
+
+/// Confusion matrices (truth by prediction) of one map or many: places
+/// by each method, placeholders by the two that answer them.
+#[derive(Clone, Debug)]
+struct Confusions {
+    local: Confusion,
+    mrf: Confusion,
+    toponet: Confusion,
+    ph_mrf: Confusion,
+    ph_toponet: Confusion,
+}
+
+impl Confusions {
+    fn new(classes: usize) -> Self {
+        let e = Confusion::new(classes);
+        Confusions {
+            local: e.clone(),
+            mrf: e.clone(),
+            toponet: e.clone(),
+            ph_mrf: e.clone(),
+            ph_toponet: e,
+        }
+    }
+
+    fn of(g: &SemanticGraph, local: &[usize], mrf: &[usize], toponet: &[usize]) -> Self {
+        let mut c = Confusions::new(g.num_classes());
+        let (places, placeholders) = (
+            truth_of(g, NodeKind::Place),
+            truth_of(g, NodeKind::Placeholder),
+        );
+        c.local.add(local, &places);
+        c.mrf.add(mrf, &places);
+        c.toponet.add(toponet, &places);
+        c.ph_mrf.add(mrf, &placeholders);
+        c.ph_toponet.add(toponet, &placeholders);
+        c
+    }
+
+    fn merge(&mut self, o: &Confusions) {
+        self.local.merge(&o.local);
+        self.mrf.merge(&o.mrf);
+        self.toponet.merge(&o.toponet);
+        self.ph_mrf.merge(&o.ph_mrf);
+        self.ph_toponet.merge(&o.ph_toponet);
+    }
+
+    fn json(&self, labels: &[&str]) -> serde_json::Value {
+        json!({
+            "labels": labels,
+            "places": {"local": self.local.counts, "mrf": self.mrf.counts, "toponet": self.toponet.counts},
+            "placeholders": {"mrf": self.ph_mrf.counts, "toponet": self.ph_toponet.counts},
+        })
+    }
+}
+
 /// The local model's answer: the argmax of each node's place values.
 fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
     (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
@@ -399,6 +465,7 @@ struct SeqResult {
     /// Novelty scores of both methods.
     nov: NoveltyScores,
     toponet_pred: Vec<usize>,
+    confusion: Confusions,
 }
 
 /// One method's novelty scores of a test map: the original map, then its
@@ -790,6 +857,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         bp_iterations: bp_r.iterations,
                         bp_converged: bp_r.converged,
                         nov,
+                        confusion: Confusions::of(&g, &local, &mrf_pred, &pred),
                         toponet_pred: pred,
                     })
                 })
@@ -963,6 +1031,28 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 format!("{:.2}%", 100.0 * p.ph_toponet)
             );
         }
+        let mut conf = Confusions::new(nc);
+        for r in &every {
+            conf.merge(&r.confusion);
+        }
+        println!();
+        println!(
+            "TopoNet on the places of every test floor, {nc} classes (rows: truth, columns: answer):"
+        );
+        print_confusion(setup, &conf.toponet);
+        println!("and on the placeholders:");
+        print_confusion(setup, &conf.ph_toponet);
+        let png = a.out.join(format!("confusion-toponet-{nc}cls.png"));
+        render::confusion_png(
+            &png,
+            &format!(
+                "TOPONET PLACES {nc} CLASSES  ACC {:.1}%",
+                100.0 * conf.toponet.accuracy()
+            ),
+            setup.classes(),
+            &conf.toponet.counts,
+        )?;
+        eprintln!("wrote {}", png.display());
         // A ROC is a threshold on one model's scores: each split has its own
         // models (and calibrated scales), so the figure is the mean of the
         // per-split AUCs; the ROC pooled over the splits' models is reported
@@ -1041,6 +1131,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
+                "confusion": conf.json(setup.classes()),
             },
             "paper": p.as_ref().map(|p| json!({
                 "places": {"local": p.local, "mrf": p.mrf, "toponet": p.toponet},
@@ -1164,5 +1255,29 @@ mod tests {
         let mut h = SemanticGraph::new(2);
         h.add_node(0, NodeKind::Place, None, None).unwrap();
         assert_eq!(objective(&h, &[0]), None);
+    }
+
+    #[test]
+    fn confusions_count_places_and_placeholders_apart() {
+        let mut g = SemanticGraph::new(2);
+        g.add_node(0, NodeKind::Place, Some(0), Some(vec![0.0, -1.0]))
+            .unwrap();
+        g.add_node(1, NodeKind::Place, Some(1), Some(vec![0.0, -1.0]))
+            .unwrap();
+        g.add_node(2, NodeKind::Placeholder, Some(1), None).unwrap();
+        g.add_node(3, NodeKind::Placeholder, None, None).unwrap();
+        let c = Confusions::of(&g, &[0, 0, 0, 0], &[0, 1, 0, 1], &[1, 1, 1, 1]);
+        assert_eq!(c.local.counts, vec![vec![1, 0], vec![1, 0]]);
+        assert_eq!(c.mrf.counts, vec![vec![1, 0], vec![0, 1]]);
+        assert_eq!(c.toponet.counts, vec![vec![0, 1], vec![0, 1]]);
+        // Node 3 has no known class and counts nowhere.
+        assert_eq!(c.ph_mrf.counts, vec![vec![0, 0], vec![1, 0]]);
+        assert_eq!(c.ph_toponet.counts, vec![vec![0, 0], vec![0, 1]]);
+        let mut all = Confusions::new(2);
+        all.merge(&c);
+        all.merge(&c);
+        assert_eq!(all.toponet.counts, vec![vec![0, 2], vec![0, 2]]);
+        let j = all.json(&["A", "B"]);
+        assert_eq!(j["placeholders"]["toponet"][1][1], 2);
     }
 }

@@ -660,7 +660,7 @@ pub fn write_json(p: &Path, doc: &serde_json::Value) -> anyhow::Result<()> {
         .with_context(|| format!("writing {}", p.display()))
 }
 
-fn print_confusion(setup: ClassSetup, c: &Confusion) {
+pub fn print_confusion(setup: ClassSetup, c: &Confusion) {
     let names = setup.classes();
     print!("{:>10}", "truth\\pred");
     for n in names {

@@ -81,6 +81,15 @@ impl Confusion {
         }
     }
 
+    /// Adds the counts of `other` (a matrix of the same size).
+    pub fn merge(&mut self, other: &Confusion) {
+        for (row, o) in self.counts.iter_mut().zip(&other.counts) {
+            for (a, b) in row.iter_mut().zip(o) {
+                *a += b;
+            }
+        }
+    }
+
     /// Share of the diagonal.
     pub fn accuracy(&self) -> f64 {
         let total: usize = self.counts.iter().flatten().sum();
@@ -103,5 +112,13 @@ mod tests {
         c.add(&[0, 1, 1], &[Some(0), Some(2), None]);
         assert_eq!(c.counts[2][1], 1);
         assert!((c.accuracy() - 0.5).abs() < 1e-12);
+        let mut d = Confusion::new(3);
+        d.add(&[2, 2], &[Some(2), Some(0)]);
+        d.merge(&c);
+        assert_eq!(d.counts[2][1], 1);
+        assert_eq!(d.counts[2][2], 1);
+        assert_eq!(d.counts[0][2], 1);
+        assert_eq!(d.counts[0][0], 1);
+        assert_eq!(d.counts.iter().flatten().sum::<usize>(), 4);
     }
 }
