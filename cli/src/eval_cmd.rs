@@ -177,7 +177,7 @@ pub struct EvalArgs {
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
-    /// Directory for pictures (semantic maps, ROC curves).
+    /// Directory for pictures (semantic maps, ROC curves, TopoNet confusion matrices).
     #[arg(long, value_name = "DIR", default_value = "out/eval")]
     pub out: PathBuf,
     #[command(flatten)]
