@@ -17,7 +17,7 @@ use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
-use toponet_model::metrics::{Confusion, MeanStd, argmax};
+use toponet_model::metrics::{Confusion, MeanStd, accuracy, argmax};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::novelty::{
     Roc, paper_swap_count, per_node_score, roc, structure_score, swap_pairs,
@@ -373,16 +373,7 @@ pub fn cached_toponet(
 
 /// Accuracy over the nodes of `kind` with a known class, if there are any.
 pub fn node_accuracy(g: &SemanticGraph, pred: &[usize], kind: NodeKind) -> Option<f64> {
-    let (mut right, mut total) = (0usize, 0usize);
-    for (n, p) in g.nodes().iter().zip(pred) {
-        if n.kind == kind
-            && let Some(c) = n.class
-        {
-            total += 1;
-            right += (c as usize == *p) as usize;
-        }
-    }
-    (total > 0).then(|| right as f64 / total as f64)
+    accuracy(pred, &truth_of(g, kind))
 }
 
 /// The known classes of the nodes of `kind` (`None` elsewhere).
@@ -621,7 +612,6 @@ pub(crate) fn calibrate(
             }
         }
     }
-    let rounds: Vec<usize> = c.rounds_grid.iter().map(|&r| usize::from(r)).collect();
     let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
@@ -648,31 +638,38 @@ pub(crate) fn calibrate(
                 let g = sequence_graph(data, sp, &place, setup)?;
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
-                let mut t_scores = Vec::with_capacity(points.len());
-                let mut m_scores = Vec::with_capacity(ns);
                 let ask = InferenceRequest::MARGINALS;
-                for &scale in &c.scale_grid {
-                    let gs = g.scaled(scale)?;
-                    // In the order of `points`; every round count of the
-                    // grid from one propagation run.
-                    for &temp in &c.temperature_grid {
-                        for &pooling in &c.pooling_grid {
-                            let answers = match pooling {
-                                Pooling::Linear => {
-                                    vec![toponet.infer_pooled(&gs, &inst, ask, temp, pooling)?]
-                                }
-                                Pooling::LogLinear => toponet
-                                    .propagated_at(&gs, &inst, ask, temp, a.damping, &rounds)?,
-                            };
-                            t_scores.extend(
-                                answers
-                                    .iter()
-                                    .map(|r| objective(&gs, &r.argmax()).unwrap_or(0.0)),
-                            );
+                let scaled: Vec<SemanticGraph> = c
+                    .scale_grid
+                    .iter()
+                    .map(|&s| g.scaled(s))
+                    .collect::<Result<_, _>>()?;
+                let mut m_scores = Vec::with_capacity(ns);
+                for gs in &scaled {
+                    let b = mrf.infer(gs, &BpConfig { seed, ..*bp })?;
+                    m_scores.push(objective(gs, &b.argmax(nc)).unwrap_or(0.0));
+                }
+                // The points of one (scale, temperature, pooling) differ in
+                // their round counts alone: one propagation run answers them.
+                let mut t_scores = Vec::with_capacity(points.len());
+                for group in points.chunk_by(|x, y| (x.0, x.1, x.2) == (y.0, y.1, y.2)) {
+                    let (scale, temp, pooling, _) = group[0];
+                    let si = c.scale_grid.iter().position(|&x| x == scale).unwrap_or(0);
+                    let gs = &scaled[si];
+                    let answers = match pooling {
+                        Pooling::Linear => {
+                            vec![toponet.infer_pooled(gs, &inst, ask, temp, pooling)?; group.len()]
                         }
-                    }
-                    let b = mrf.infer(&gs, &BpConfig { seed, ..*bp })?;
-                    m_scores.push(objective(&gs, &b.argmax(nc)).unwrap_or(0.0));
+                        Pooling::LogLinear => {
+                            let rounds: Vec<usize> = group.iter().map(|p| p.3).collect();
+                            toponet.propagated_at(gs, &inst, ask, temp, a.damping, &rounds)?
+                        }
+                    };
+                    t_scores.extend(
+                        answers
+                            .iter()
+                            .map(|r| objective(gs, &r.argmax()).unwrap_or(0.0)),
+                    );
                 }
                 Ok((t_scores, m_scores))
             })
@@ -1241,8 +1238,9 @@ mod tests {
         assert_eq!(best_point(&[0.1, 0.1, 0.1, 0.9, 0.9], key), 4);
     }
 
-    #[test]
-    fn the_objective_averages_place_and_placeholder_accuracy() {
+    /// Places of classes 0 and 1, a placeholder of class 1 and one of
+    /// unknown class.
+    fn two_places_two_placeholders() -> SemanticGraph {
         let mut g = SemanticGraph::new(2);
         g.add_node(0, NodeKind::Place, Some(0), Some(vec![0.0, -1.0]))
             .unwrap();
@@ -1250,6 +1248,12 @@ mod tests {
             .unwrap();
         g.add_node(2, NodeKind::Placeholder, Some(1), None).unwrap();
         g.add_node(3, NodeKind::Placeholder, None, None).unwrap();
+        g
+    }
+
+    #[test]
+    fn the_objective_averages_place_and_placeholder_accuracy() {
+        let g = two_places_two_placeholders();
         // Places 1/2 right, the labelled placeholder right: (0.5 + 1) / 2.
         assert_eq!(objective(&g, &[0, 0, 1, 0]), Some(0.75));
         let mut h = SemanticGraph::new(2);
@@ -1259,13 +1263,7 @@ mod tests {
 
     #[test]
     fn confusions_count_places_and_placeholders_apart() {
-        let mut g = SemanticGraph::new(2);
-        g.add_node(0, NodeKind::Place, Some(0), Some(vec![0.0, -1.0]))
-            .unwrap();
-        g.add_node(1, NodeKind::Place, Some(1), Some(vec![0.0, -1.0]))
-            .unwrap();
-        g.add_node(2, NodeKind::Placeholder, Some(1), None).unwrap();
-        g.add_node(3, NodeKind::Placeholder, None, None).unwrap();
+        let g = two_places_two_placeholders();
         let c = Confusions::of(&g, &[0, 0, 0, 0], &[0, 1, 0, 1], &[1, 1, 1, 1]);
         assert_eq!(c.local.counts, vec![vec![1, 0], vec![1, 0]]);
         assert_eq!(c.mrf.counts, vec![vec![1, 0], vec![0, 1]]);
