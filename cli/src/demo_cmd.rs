@@ -123,7 +123,7 @@ pub struct DemoArgs {
     #[arg(long)]
     pub linger: bool,
     /// Replay only up to the first N places of the sequence.
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = at_least_one)]
     pub max_places: Option<usize>,
     /// Write every node's published semantics (the JSON of
     /// `semantic/<robot>/places|placeholders/<id>`, sorted by id) to PATH.
@@ -159,8 +159,28 @@ pub(crate) struct Prepared {
     pub(crate) knobs: Calibration,
 }
 
+/// A count of at least one (`--max-places`: a replay of no place never settles).
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
+    // Every option is checked before minutes of grids and training.
+    let cfg = a.toponet.config()?;
+    if a.calibrate {
+        let (train, _) = crate::places::parse_split(&a.split)?;
+        if train.len() < 2 {
+            bail!(
+                "--calibrate holds out one training floor at a time, so split '{}' needs at least two training floors",
+                a.split
+            );
+        }
+    }
     let data: Dataset = a.data.open()?;
     let Protocol {
         mut splits,
@@ -184,7 +204,6 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
     report_model("place model", &place, t);
     let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.model, setup)?;
-    let cfg = a.toponet.config()?;
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);

@@ -96,7 +96,7 @@ pub struct TopoNetArgs {
     /// Templates, comma-separated, matched largest first and stars before paths
     /// of one size (singletons always added): singleton, pair, three, four
     /// (a path of four), five (a path of five), star3, star4.
-    #[arg(long, value_delimiter = ',', default_values_t = ["star4".to_string(), "star3".to_string(), "three".to_string(), "pair".to_string()])]
+    #[arg(long, value_delimiter = ',', default_value = "star4,star3,three,pair")]
     pub templates: Vec<String>,
     /// Multiplies every place value log P(x | y) of a test map (a tempering of
     /// the discriminatively trained place model's evidence; 1 = as trained).
@@ -128,19 +128,42 @@ pub struct TopoNetArgs {
     /// Damping of the context messages between rounds: each round keeps this
     /// share of the previous round's message (in log space), against the
     /// oscillations of loopy message passing.
-    #[arg(long, default_value_t = 0.5, value_name = "D")]
+    #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping)]
     pub context_damping: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
     pub seed: u64,
 }
 
+/// A context damping in [0, 1) (`--context-damping`).
+fn damping(s: &str) -> Result<f64, String> {
+    let d: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..1.0).contains(&d) {
+        Ok(d)
+    } else {
+        Err(format!(
+            "{d} is outside [0, 1): a message keeps a share of the last one below all of it"
+        ))
+    }
+}
+
 impl TopoNetArgs {
     pub fn config(&self) -> anyhow::Result<TopoNetConfig> {
+        // Commas separate them; spaces are taken as well, as a shell user
+        // who quotes "star4 star3" means the same.
         let templates = self
             .templates
             .iter()
-            .map(|t| Template::from_name(t).with_context(|| format!("unknown template '{t}'")))
+            .flat_map(|t| t.split_whitespace())
+            .map(|t| {
+                Template::from_name(t).with_context(|| {
+                    let known: Vec<&str> = Template::ALL.iter().map(|t| t.name()).collect();
+                    format!(
+                        "--templates: unknown template '{t}' (known: {})",
+                        known.join(", ")
+                    )
+                })
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
         Ok(TopoNetConfig {
             templates,

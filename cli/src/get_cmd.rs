@@ -22,7 +22,7 @@ pub struct GetArgs {
     #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
     pub connect: String,
     /// Zenoh mode of this session: client (through a router or peer) or peer.
-    #[arg(long, default_value = "client")]
+    #[arg(long, default_value = "client", value_parser = ["client", "peer"])]
     pub mode: String,
     /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
     /// --connect replaces its endpoints.
@@ -47,7 +47,7 @@ pub struct PutArgs {
     #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
     pub connect: String,
     /// Zenoh mode of this session: client or peer.
-    #[arg(long, default_value = "client")]
+    #[arg(long, default_value = "client", value_parser = ["client", "peer"])]
     pub mode: String,
     /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS).
     #[arg(long, value_name = "FILE")]

@@ -79,8 +79,44 @@ fn main() -> ExitCode {
     match run() {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
+    }
+}
+
+/// The error and its causes, joined by ": ", each cause left out where the
+/// text so far already ends with it (errors that print their source in
+/// their own message, as `thiserror`'s `#[from]` variants here do).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.ends_with(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cause_its_error_already_prints_is_not_repeated() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let cold = toponet_mapping::cold::ColdError::Io {
+            path: "d/floors".into(),
+            source: io,
+        };
+        let e = anyhow::Error::new(cold).context("opening the dataset at d");
+        assert_eq!(
+            error_chain(&e),
+            "opening the dataset at d: d/floors: no such file"
+        );
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_chain(&plain), "outer: inner");
     }
 }

@@ -43,7 +43,7 @@ pub enum UnknownArg {
 /// Where the data is.
 #[derive(Args, Clone, Debug)]
 pub struct DataArgs {
-    /// A directory in the COLD format (floors/, topomaps/); default: the vendored COLD-Stockholm copy.
+    /// A directory in the COLD format (floors/, topomaps/); default: $TOPONET_DATA, else the vendored COLD-Stockholm copy (data/cold-stockholm) of the checkout the current directory is in, else of the source tree this binary was built from.
     #[arg(long, value_name = "DIR")]
     pub data: Option<PathBuf>,
 }
@@ -54,8 +54,15 @@ impl DataArgs {
             Some(d) => {
                 Dataset::open(d).with_context(|| format!("opening the dataset at {}", d.display()))
             }
-            None => Dataset::open_default()
-                .context("opening the vendored dataset (pass --data DIR to use another)"),
+            None => {
+                let d = toponet_mapping::cold::default_data_dir();
+                Dataset::open(&d).with_context(|| {
+                    format!(
+                        "opening the default dataset at {} (pass --data DIR or set TOPONET_DATA)",
+                        d.display()
+                    )
+                })
+            }
         }
     }
 }
@@ -474,6 +481,11 @@ pub fn cached_place_model(
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let floors = parse_floors(&a.floors)?;
+    // The output's directory is made before training, not found missing after it.
+    if let Some(dir) = a.output.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating {} for the model", dir.display()))?;
+    }
     let data = a.data.open()?;
     let t0 = Instant::now();
     // Training alone never reads the view ring: no need to raytrace it.

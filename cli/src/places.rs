@@ -183,15 +183,15 @@ pub fn load(
     views: Views,
     view_floors: &[u8],
 ) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
+    if let Some(f) = floors.iter().find(|f| !data.floors().contains(f)) {
+        bail!(
+            "floor {f} is not in the dataset at {} (it has {:?})",
+            data.root().display(),
+            data.floors()
+        );
+    }
     let mut out = BTreeMap::new();
     for &f in floors {
-        if !data.floors().contains(&f) {
-            bail!(
-                "floor {f} is not in the dataset at {} (it has {:?})",
-                data.root().display(),
-                data.floors()
-            );
-        }
         let map = data
             .floor_map(f)
             .with_context(|| format!("loading the map of floor {f}"))?;
@@ -212,6 +212,25 @@ pub fn load(
             _ => None,
         };
         let seqs: Vec<_> = data.sequences_of_floor(f).collect();
+        // A place off the map would be all unknown cells: a map that does
+        // not cover its topological maps is the wrong map, not data.
+        for s in &seqs {
+            let (outside, total) = s.topo.places().fold((0, 0), |(o, t), (_, n)| {
+                (o + usize::from(map.cell_at(n.x, n.y).is_none()), t + 1)
+            });
+            if outside > 0 {
+                let [ox, oy, _] = map.origin();
+                bail!(
+                    "{outside} of the {total} places of {} lie outside the map of floor {f} \
+                     ({} x {} cells of {} m from ({ox}, {oy})): the floor map does not cover \
+                     its topological maps",
+                    s.name,
+                    map.width(),
+                    map.height(),
+                    map.resolution()
+                );
+            }
+        }
         let done: Vec<SequencePlaces> = seqs
             .par_iter()
             .map(|s| -> anyhow::Result<SequencePlaces> {

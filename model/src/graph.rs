@@ -278,6 +278,11 @@ fn check_values(lv: &[f64], c: usize, id: i64) -> Result<(), ModelError> {
             "node {id}: place values must be finite or -inf"
         )));
     }
+    if lv.iter().all(|&v| v == f64::NEG_INFINITY) {
+        return Err(ModelError::Mismatch(format!(
+            "node {id}: every place value is -inf (an observation no class can make)"
+        )));
+    }
     Ok(())
 }
 
@@ -412,6 +417,31 @@ mod tests {
         assert!(SemanticGraph::from_json(&serde_json::json!({"classes": 3})).is_err());
         let bad_edge = serde_json::json!({"classes": 2, "nodes": [], "edges": [[0, 1]]});
         assert!(SemanticGraph::from_json(&bad_edge).is_err());
+    }
+
+    #[test]
+    fn place_values_no_class_can_explain_are_refused() {
+        let mut g = SemanticGraph::new(2);
+        for bad in [
+            vec![f64::NEG_INFINITY; 2],
+            vec![f64::NAN, -1.0],
+            vec![f64::INFINITY, -1.0],
+            vec![-1.0],
+        ] {
+            assert!(
+                g.add_node(0, NodeKind::Place, None, Some(bad.clone()))
+                    .is_err(),
+                "{bad:?}"
+            );
+        }
+        assert!(g.nodes().is_empty(), "nothing added");
+        g.add_node(
+            0,
+            NodeKind::Place,
+            None,
+            Some(vec![f64::NEG_INFINITY, -1.0]),
+        )
+        .unwrap();
     }
 
     #[test]

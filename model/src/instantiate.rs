@@ -471,7 +471,13 @@ impl Instantiation {
             log_likelihood,
             marginals,
             mpe,
-            log_decomposition_weights: l.iter().map(|x| x - lse).collect(),
+            // No decomposition explains the map (every `L_d` is `-inf`): no
+            // weight, rather than `-inf - -inf`.
+            log_decomposition_weights: if lse == f64::NEG_INFINITY {
+                vec![f64::NEG_INFINITY; l.len()]
+            } else {
+                l.iter().map(|x| x - lse).collect()
+            },
         })
     }
 

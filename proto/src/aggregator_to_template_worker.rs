@@ -148,6 +148,42 @@ impl PartResults {
     }
 }
 
+impl PartResults {
+    /// Whether these results answer `batch` in full: its id, its shape,
+    /// one value per part, and the clamped values and MPE it asked for. A
+    /// reply can be a valid message and still answer another question (a
+    /// worker with another class setup, or one that left something out);
+    /// the receiver must not take it as the answer.
+    pub fn check_answers(&self, batch: &PartBatch) -> Result<(), String> {
+        if self.batch != batch.batch {
+            return Err(format!(
+                "results of batch {} for batch {}",
+                self.batch, batch.batch
+            ));
+        }
+        if (self.classes, self.nodes_per_part) != (batch.classes, batch.nodes_per_part) {
+            return Err(format!(
+                "results for {} classes and {} nodes per part, asked {} and {}",
+                self.classes, self.nodes_per_part, batch.classes, batch.nodes_per_part
+            ));
+        }
+        let parts = batch.len();
+        if self.log_value.len() != parts {
+            return Err(format!(
+                "{} results for {parts} parts",
+                self.log_value.len()
+            ));
+        }
+        if batch.want_clamped && parts > 0 && self.log_clamped.is_empty() {
+            return Err("clamped values asked for and missing".into());
+        }
+        if batch.want_mpe && parts > 0 && self.mpe_log_value.is_empty() {
+            return Err("MPE asked for and missing".into());
+        }
+        Ok(())
+    }
+}
+
 impl Internal for PartResults {
     const KIND: MessageKind = MessageKind::PartResults;
     fn validate(&self) -> Result<(), String> {

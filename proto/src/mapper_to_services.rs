@@ -139,7 +139,8 @@ impl GraphDelta {
     /// `known` to the receiver: a delta that cannot follow the graph the
     /// receiver has.
     pub fn missing_endpoint(&self, known: impl Fn(u64) -> bool) -> Option<(u64, u64)> {
-        let here = |id: u64| self.nodes.iter().any(|n| n.id == id);
+        let ids: BTreeSet<u64> = self.nodes.iter().map(|n| n.id).collect();
+        let here = |id: u64| ids.contains(&id);
         self.edges
             .iter()
             .copied()

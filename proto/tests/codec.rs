@@ -42,6 +42,40 @@ fn results() -> PartResults {
     )
 }
 
+#[test]
+fn results_answer_only_the_batch_they_were_asked() {
+    let (b, r) = (batch(), results());
+    assert_eq!(r.check_answers(&b), Ok(()));
+    let mut other = r.clone();
+    other.batch = 10;
+    assert!(other.check_answers(&b).unwrap_err().contains("batch 10"));
+    // A valid message from a worker with another class setup.
+    let three = PartResults::new(9, 3, 2, vec![-1.0], vec![-1.0; 6], vec![], vec![]);
+    assert!(decode::<PartResults>(&encode(&three)).is_ok());
+    assert!(three.check_answers(&b).unwrap_err().contains("3 classes"));
+    let mut short = r.clone();
+    short.log_value.push(-2.0);
+    assert!(short.check_answers(&b).is_err());
+    let mut no_clamped = r.clone();
+    no_clamped.log_clamped.clear();
+    assert!(
+        no_clamped
+            .check_answers(&b)
+            .unwrap_err()
+            .contains("clamped")
+    );
+    let mut no_mpe = r.clone();
+    no_mpe.mpe_log_value.clear();
+    no_mpe.mpe_assignment.clear();
+    assert!(no_mpe.check_answers(&b).unwrap_err().contains("MPE"));
+    // What was not asked for need not come.
+    let mut lean = b.clone();
+    lean.want_clamped = false;
+    lean.want_mpe = false;
+    no_mpe.log_clamped.clear();
+    assert_eq!(no_mpe.check_answers(&lean), Ok(()));
+}
+
 fn reply() -> PolarReply {
     PolarReply::new(
         0.8,

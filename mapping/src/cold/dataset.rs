@@ -6,9 +6,28 @@ use std::path::{Path, PathBuf};
 use super::floor_map::yaml_of;
 use super::{ColdError, FloorMap, RoomOutlines, TopoMap};
 
-/// The vendored COLD-Stockholm directory of this repository
-/// (`data/cold-stockholm`, resolved at compile time).
+/// Where the dataset is when nobody says: `$TOPONET_DATA` if set; else the
+/// vendored `data/cold-stockholm` of the first ancestor of the current
+/// directory that has one (a checkout, wherever it is); else the one of the
+/// source tree this crate was built from.
+///
+/// The path fixed at compile time comes last because it can name the wrong
+/// tree: cargo reuses a workspace member's build across checkouts that share
+/// a target directory, so a fresh clone's tests would read (or miss) the
+/// data of whichever clone was built first.
 pub fn default_data_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("TOPONET_DATA").filter(|d| !d.is_empty()) {
+        return PathBuf::from(d);
+    }
+    let vendored = Path::new("data").join("cold-stockholm");
+    if let Ok(cwd) = std::env::current_dir()
+        && let Some(d) = cwd
+            .ancestors()
+            .map(|a| a.join(&vendored))
+            .find(|d| d.join("floors").is_dir() && d.join("topomaps").is_dir())
+    {
+        return d;
+    }
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../data/cold-stockholm"

@@ -19,6 +19,10 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
 use zenoh::sample::SampleKind;
 
+/// Whole rounds over a family's live workers without an answer before a
+/// shard is given up.
+const MAX_FAILED_ROUNDS: u32 = 4;
+
 /// Live workers per family, and a counter bumped on every change.
 #[derive(Debug, Default)]
 struct Live {
@@ -94,7 +98,7 @@ impl Dispatcher {
             live,
             changes: rx,
             timeout,
-            max_parts: max_parts.max(1),
+            max_parts: max_parts.clamp(1, toponet_proto::aggregator_to_template_worker::MAX_PARTS),
             next_batch: AtomicU64::new(1),
             health,
             _watcher: watcher,
@@ -119,9 +123,10 @@ impl Dispatcher {
         let c = batch.num_classes as usize;
         let per = n * c;
         let parts = batch.len();
+        let mut changes = self.changes();
         let mut workers = self.workers(family);
         while workers.is_empty() {
-            self.wait_for_change().await?;
+            wait_for_change(&mut changes).await?;
             workers = self.workers(family);
         }
         let shards = workers
@@ -157,11 +162,16 @@ impl Dispatcher {
         Ok(out)
     }
 
-    async fn wait_for_change(&self) -> Result<(), RuntimeError> {
+    /// A receiver of worker changes that waits for the next one. Take it
+    /// before reading [`Dispatcher::workers`], so no change between the
+    /// read and the wait is missed. (A clone carries the version of the
+    /// receiver it was cloned from, which never reads: without marking it,
+    /// every `changed()` after the first token would return at once and
+    /// the waits would spin.)
+    fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
         let mut rx = self.changes.clone();
-        rx.changed()
-            .await
-            .map_err(|_| RuntimeError::Zenoh("worker liveliness ended".into()))
+        rx.mark_unchanged();
+        rx
     }
 
     /// Sends one shard until some worker answers it.
@@ -173,15 +183,16 @@ impl Dispatcher {
         let family = batch.template.as_str().to_string();
         let payload = toponet_proto::encode(&batch);
         let mut attempt = 0usize;
+        let mut failed_rounds = 0u32;
         loop {
+            let mut changes = self.changes();
             let workers = self.workers(&family);
             if workers.is_empty() {
-                self.wait_for_change().await?;
+                wait_for_change(&mut changes).await?;
                 continue;
             }
             let worker = workers[(index + attempt) % workers.len()].clone();
             attempt += 1;
-            let mut changes = self.changes.clone();
             let ask = self.ask(&batch, &worker, payload.clone());
             tokio::pin!(ask);
             let outcome = loop {
@@ -203,6 +214,23 @@ impl Dispatcher {
                     return Ok(r);
                 }
                 Err(e) => {
+                    // Another worker at once; after a whole round of them
+                    // failed, wait (50 ms, doubling), and after
+                    // `MAX_FAILED_ROUNDS` give the batch up to the caller,
+                    // which retries the update later: a worker that answers
+                    // every batch with an error (another class setup, say)
+                    // is not flooded.
+                    if attempt % workers.len() == 0 {
+                        failed_rounds += 1;
+                        if failed_rounds >= MAX_FAILED_ROUNDS {
+                            self.health.incr("shards_failed");
+                            return Err(RuntimeError::Zenoh(format!(
+                                "no {family} worker answered shard {} in {attempt} attempts; last: {e}",
+                                batch.batch
+                            )));
+                        }
+                        tokio::time::sleep(Duration::from_millis(50 << failed_rounds)).await;
+                    }
                     self.health.incr("shards_resent");
                     tracing::warn!(%family, %worker, "re-sending shard {}: {e}", batch.batch);
                 }
@@ -231,22 +259,14 @@ impl Dispatcher {
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {
                 Ok(s) => match read_binary::<toponet_proto::PartResults>(s.payload()) {
-                    Ok(r) if r.batch == batch.batch && r.log_value.len() == batch.len() => {
-                        return Ok(r);
-                    }
-                    Ok(r) => {
-                        self.health.reject(
-                            "results_mismatch",
-                            format!(
-                                "{} results of batch {} for batch {} of {} parts",
-                                r.log_value.len(),
-                                r.batch,
-                                batch.batch,
-                                batch.len()
-                            ),
-                        );
-                        last = "results of another batch".into();
-                    }
+                    Ok(r) => match r.check_answers(batch) {
+                        Ok(()) => return Ok(r),
+                        Err(e) => {
+                            self.health
+                                .reject("results_mismatch", format!("from {worker}: {e}"));
+                            last = e;
+                        }
+                    },
                     Err(e) => {
                         self.health.reject("results_decode", &e);
                         last = e.to_string();
@@ -256,7 +276,9 @@ impl Dispatcher {
                     last = format!(
                         "error reply: {}",
                         String::from_utf8_lossy(&e.payload().to_bytes())
-                    )
+                    );
+                    self.health
+                        .reject("results_error", format!("from {worker}: {last}"));
                 }
             }
         }
@@ -288,4 +310,11 @@ async fn join_all<F: std::future::Future>(futures: Vec<F>) -> Vec<F::Output> {
     out.into_iter()
         .map(|o| o.expect("every future finished"))
         .collect()
+}
+
+/// Waits for the next change of the live workers.
+async fn wait_for_change(rx: &mut tokio::sync::watch::Receiver<u64>) -> Result<(), RuntimeError> {
+    rx.changed()
+        .await
+        .map_err(|_| RuntimeError::Zenoh("worker liveliness ended".into()))
 }

@@ -132,6 +132,13 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
     let robot = toponet_runtime::config_name(config.robot.clone())?;
+    let most = toponet_proto::aggregator_to_template_worker::MAX_PARTS;
+    if !(1..=most).contains(&config.max_parts_per_shard) {
+        return Err(RuntimeError::Config(format!(
+            "max_parts_per_shard {} is outside 1..={most} (the most parts a worker accepts in one batch)",
+            config.max_parts_per_shard
+        )));
+    }
     let model = TopoNet::load(&config.model).map_err(|e| {
         RuntimeError::Config(format!("TopoNet model {}: {e}", config.model.display()))
     })?;
@@ -247,6 +254,7 @@ pub async fn run(
             let results = match results {
                 Ok(r) => r,
                 Err(e) => {
+                    health.incr("evaluations_failed");
                     tracing::error!("evaluation failed: {e}; retrying in 1 s");
                     break Err(true);
                 }
@@ -257,6 +265,7 @@ pub async fn run(
                 Ok(Step::Done(i)) => break Ok(i),
                 Ok(Step::Next(next)) => plan = *next,
                 Err(e) => {
+                    health.incr("aggregations_failed");
                     tracing::error!("aggregation failed: {e}");
                     break Err(false);
                 }
@@ -359,7 +368,7 @@ async fn on_delta(
         health.incr("deltas_duplicate");
         return false;
     }
-    if delta.seq == state.seq() + 1 && delta.removed.is_empty() {
+    if Some(delta.seq) == state.seq().checked_add(1) && delta.removed.is_empty() {
         // The next delta applies to the graph as it is, or it is not the
         // mapper's (whose next delta is still to come): a reset here would
         // only throw the decompositions away.
@@ -374,7 +383,7 @@ async fn on_delta(
     // A gap: replay the deltas missed, so the decompositions grow as they
     // would have; failing that, or for a removal, start again from a
     // snapshot, if the mapper's graph has this delta at all.
-    let gap = delta.seq > state.seq() + 1;
+    let gap = delta.seq > state.seq().saturating_add(1);
     if gap && delta.removed.is_empty() {
         let before = state.seq();
         catch_up(session, robot, state, health).await;
@@ -406,9 +415,7 @@ async fn on_delta(
                 if gap {
                     health.incr("delta_gaps");
                 }
-                for l in toponet_runtime::wire::fetch_likelihoods(session, robot).await {
-                    let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
-                }
+                absorb_served_likelihoods(session, robot, state, health).await;
                 true
             }
             Err(e) => {
@@ -431,14 +438,16 @@ async fn catch_up(
     state: &mut MapState,
     health: &Health,
 ) -> bool {
-    let history = match toponet_runtime::wire::fetch_history(session, robot, state.seq() + 1).await
-    {
-        Ok(h) => h,
-        Err(e) => {
-            health.reject("history_invalid", e);
-            return false;
-        }
-    };
+    let history =
+        match toponet_runtime::wire::fetch_history(session, robot, state.seq().saturating_add(1))
+            .await
+        {
+            Ok(h) => h,
+            Err(e) => {
+                health.reject("history_invalid", e);
+                return false;
+            }
+        };
     let mut applied = 0u64;
     for d in &history {
         if let Err(e) = state.apply_delta(d) {
@@ -451,10 +460,21 @@ async fn catch_up(
     if applied == 0 {
         return false;
     }
-    for l in toponet_runtime::wire::fetch_likelihoods(session, robot).await {
-        let _ = state.set_likelihoods(l.place, l.log_likelihoods, l.stamp);
-    }
+    absorb_served_likelihoods(session, robot, state, health).await;
     true
+}
+
+/// Takes every place's likelihoods the place-worker serves, each checked
+/// and counted as a live sample is.
+async fn absorb_served_likelihoods(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+) {
+    for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
+        on_likelihood(state, health, s.key_expr().as_str(), s.payload());
+    }
 }
 
 fn on_likelihood(

@@ -260,7 +260,7 @@ impl MapState {
     /// nodes and edges, promotes placeholders, and extends every
     /// decomposition over the new nodes.
     pub fn apply_delta(&mut self, delta: &GraphDelta) -> Result<(), String> {
-        if delta.seq != self.seq + 1 {
+        if Some(delta.seq) != self.seq.checked_add(1) {
             return Err(format!("delta {} after {}", delta.seq, self.seq));
         }
         if !delta.removed.is_empty() {
@@ -273,22 +273,27 @@ impl MapState {
     }
 
     /// Replaces everything by a snapshot (after a gap); decompositions are
-    /// made afresh. Known likelihoods are kept.
+    /// made afresh. Known likelihoods are kept, and so is every setting
+    /// (calibration, context propagation), so a reset state answers as a
+    /// state that saw the same map delta by delta would. A snapshot that
+    /// does not apply leaves the state as it was.
     pub fn reset(&mut self, snapshot: &GraphSnapshot) -> Result<(), String> {
-        let mut known: HashMap<u64, (Vec<f64>, f64)> = std::mem::take(&mut self.pending);
+        let mut known: HashMap<u64, (Vec<f64>, f64)> = self.pending.clone();
         for n in &self.nodes {
             if let Some(l) = &n.likelihoods {
                 known.insert(n.id, (l.clone(), n.stamp));
             }
         }
         // Fresh graph and decompositions; settings, part cache and counters kept.
-        *self = MapState {
+        let mut fresh = MapState {
             cache: std::mem::take(&mut self.cache),
             stats: self.stats,
             pending: known,
             scale: self.scale,
             temperature: self.temperature,
             pooling: self.pooling,
+            context_rounds: self.context_rounds,
+            context_damping: self.context_damping,
             ..MapState::new(
                 self.setup,
                 &self.templates,
@@ -296,16 +301,21 @@ impl MapState {
                 self.seed,
             )
         };
-        self.apply(&snapshot.nodes, &snapshot.edges)?;
-        self.seq = snapshot.seq;
-        self.stamp = snapshot.stamp;
+        if let Err(e) = fresh.apply(&snapshot.nodes, &snapshot.edges) {
+            self.cache = fresh.cache;
+            return Err(e);
+        }
+        fresh.seq = snapshot.seq;
+        fresh.stamp = snapshot.stamp;
+        *self = fresh;
         Ok(())
     }
 
     fn apply(&mut self, nodes: &[NodeRecord], edges: &[(u64, u64)]) -> Result<(), String> {
         // Check before changing anything, so a bad message leaves no trace.
+        let incoming: HashSet<u64> = nodes.iter().map(|n| n.id).collect();
         for &(a, b) in edges {
-            let known = |id: u64| self.index.contains_key(&id) || nodes.iter().any(|n| n.id == id);
+            let known = |id: u64| self.index.contains_key(&id) || incoming.contains(&id);
             if !(known(a) && known(b)) || a == b {
                 return Err(format!("edge ({a}, {b}) names an unknown node"));
             }
@@ -1065,6 +1075,47 @@ mod tests {
         let (again, seen) = run(&mut state);
         assert!(seen.iter().all(|s| s.1 == 0), "{seen:?}");
         assert_eq!(again.marginals, online.marginals);
+        // A snapshot that does not apply changes nothing; one that does
+        // keeps the propagation settings: all rounds, as offline.
+        let (nodes, edges): (Vec<NodeRecord>, Vec<(u64, u64)>) =
+            (1..=6).fold((Vec::new(), Vec::new()), |(mut n, mut e), seq| {
+                let d = delta(seq);
+                n.extend(d.nodes);
+                e.extend(d.edges);
+                (n, e)
+            });
+        let mut bad_edges = edges.clone();
+        bad_edges.push((1, 99));
+        let before = state.nodes().len();
+        assert!(
+            state
+                .reset(&GraphSnapshot::new(6, 6.0, nodes.clone(), bad_edges))
+                .is_err()
+        );
+        assert_eq!((state.seq(), state.nodes().len()), (6, before));
+        state
+            .reset(&GraphSnapshot::new(6, 6.0, nodes, edges))
+            .unwrap();
+        let (reset, seen) = run(&mut state);
+        assert_eq!(
+            seen.iter().map(|s| s.0).collect::<Vec<_>>(),
+            (1..=rounds).collect::<Vec<_>>()
+        );
+        let inst = Instantiation::new(state.decompositions()).unwrap();
+        let offline = model
+            .infer_propagated(
+                state.graph(),
+                &inst,
+                InferenceRequest::ALL,
+                0.0,
+                Pooling::LogLinear,
+                rounds,
+                damping,
+            )
+            .unwrap();
+        for (a, b) in reset.marginals.iter().zip(&offline.marginals) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
         assert!(
             MapState::new(setup, model.templates(), 8, 11)
                 .with_propagation(0, 0.5)

@@ -110,7 +110,7 @@ pub async fn run(
                         continue;
                     }
                 };
-                let (nodes, at) = if delta.seq == seq + 1 {
+                let (nodes, at) = if Some(delta.seq) == seq.checked_add(1) {
                     if let Some((a, b)) = delta.missing_endpoint(|id| known.contains(&id)) {
                         // Not the mapper's next delta, which is still to come.
                         health.reject(
@@ -147,9 +147,14 @@ pub async fn run(
                             (s.nodes, s.seq)
                         }
                         Err(e) => {
+                            // Evaluate what the delta brings, but stay at
+                            // `seq`: the places of the missed deltas are still
+                            // owed, so the next delta asks for a snapshot again.
                             health.incr("delta_gaps");
-                            tracing::warn!("snapshot after a gap failed: {e}; using the delta alone");
-                            (delta.nodes, delta.seq)
+                            tracing::warn!("snapshot after a gap failed: {e}; evaluating the delta alone");
+                            known.extend(delta.nodes.iter().map(|n| n.id));
+                            evaluate(&session, &robot, &model, &health, &mut done, delta.nodes, delta.seq).await;
+                            continue;
                         }
                     }
                 };

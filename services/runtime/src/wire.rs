@@ -181,20 +181,21 @@ pub async fn fetch_history(
     if out
         .iter()
         .enumerate()
-        .any(|(k, d)| d.seq != from + k as u64)
+        .any(|(k, d)| from.checked_add(k as u64) != Some(d.seq))
     {
         return Err(format!("history from {from} has holes"));
     }
     Ok(out)
 }
 
-/// Reads every place's likelihoods as the place-worker serves them
-/// (`toponet/<robot>/likelihood/**`); empty if nobody answers in 5 s.
-/// Undecodable replies are skipped.
-pub async fn fetch_likelihoods(
+/// Every place's likelihoods as the place-worker serves them
+/// (`toponet/<robot>/likelihood/**`), as the samples arrived (key and
+/// payload), for the receiver to decode, check and count like a live
+/// sample; empty if nobody answers in 5 s. Error replies are skipped.
+pub async fn fetch_likelihood_samples(
     session: &zenoh::Session,
     robot: &toponet_proto::Name,
-) -> Vec<toponet_proto::PlaceLikelihoods> {
+) -> Vec<zenoh::sample::Sample> {
     let Ok(replies) = session
         .get(toponet_proto::keys::likelihood_all(robot))
         .consolidation(zenoh::query::ConsolidationMode::None)
@@ -205,13 +206,25 @@ pub async fn fetch_likelihoods(
     };
     let mut out = Vec::new();
     while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Ok(l) = read_binary::<toponet_proto::PlaceLikelihoods>(s.payload())
-        {
-            out.push(l);
+        if let Ok(s) = r.into_result() {
+            out.push(s);
         }
     }
     out
+}
+
+/// Every place's likelihoods the place-worker serves, decoded; replies that
+/// do not decode are skipped (a service checks and counts them through
+/// [`fetch_likelihood_samples`] instead).
+pub async fn fetch_likelihoods(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+) -> Vec<toponet_proto::PlaceLikelihoods> {
+    fetch_likelihood_samples(session, robot)
+        .await
+        .iter()
+        .filter_map(|s| read_binary::<toponet_proto::PlaceLikelihoods>(s.payload()).ok())
+        .collect()
 }
 
 /// A future that resolves once `rx` sees `true` (or its sender is gone):

@@ -271,6 +271,22 @@ impl Integrator {
         fates
     }
 
+    /// Whether `r` can be answered at this grid's resolution: its patch
+    /// must fit the wire's [`MAX_PATCH_SIDE`] (a valid request at a fine
+    /// resolution may not), or the mapper would refuse every reply.
+    fn check(&self, r: &PolarRequest) -> Result<(), String> {
+        let res = self.grid.config().resolution;
+        let side = (2.0 * r.patch_half_extent / res).ceil();
+        if side > f64::from(toponet_proto::mapper_to_integrator::MAX_PATCH_SIDE) {
+            return Err(format!(
+                "a patch of half extent {} m at {res} m per cell is {side} cells a side, more than {}; ask for a smaller patch",
+                r.patch_half_extent,
+                toponet_proto::mapper_to_integrator::MAX_PATCH_SIDE
+            ));
+        }
+        Ok(())
+    }
+
     fn answer(&self, r: &PolarRequest) -> PolarReply {
         let polar = self.grid.polar_grid(r.x, r.y).to_u8_vec();
         let patch = GridPatch::from_map(&self.grid, r.x, r.y, r.patch_half_extent);
@@ -380,10 +396,16 @@ pub async fn run(
                 let Ok(q) = q else { break };
                 let request = q.payload().map(read_binary::<PolarRequest>);
                 match request {
-                    Some(Ok(r)) => {
-                        health.incr("polar_queries");
-                        waiting.push((q, r, Instant::now()));
-                    }
+                    Some(Ok(r)) => match integrator.check(&r) {
+                        Ok(()) => {
+                            health.incr("polar_queries");
+                            waiting.push((q, r, Instant::now()));
+                        }
+                        Err(e) => {
+                            health.reject("polar_request_invalid", &e);
+                            let _ = q.reply_err(e).await;
+                        }
+                    },
                     Some(Err(e)) => {
                         health.reject("polar_request_decode", &e);
                         let _ = q.reply_err(e.to_string()).await;
@@ -509,6 +531,16 @@ mod tests {
         let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0));
         assert_eq!(reply.polar.len(), toponet_proto::POLAR_CELLS);
         assert_eq!(reply.patch.side, 100);
+        // A patch the wire cannot carry is refused, not answered.
+        assert!(it.check(&PolarRequest::new(0.0, 0.0, 10.0, 2.0)).is_ok());
+        let mut fine = Config::default();
+        fine.grid.resolution = 0.005;
+        let fine = Integrator::new(&fine).unwrap();
+        assert!(fine.check(&PolarRequest::new(0.0, 0.0, 2.0, 2.0)).is_ok());
+        let e = fine
+            .check(&PolarRequest::new(0.0, 0.0, 3.0, 2.0))
+            .unwrap_err();
+        assert!(e.contains("1200 cells a side"), "{e}");
         // The ring of returns at 2 m: free inside, occupied on it.
         let p = GridPatch::from_map(&it.grid, 0.0, 0.0, 2.5);
         let at = |x: f64, y: f64| {
