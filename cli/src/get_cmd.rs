@@ -134,6 +134,12 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
                     println!("{k} {}", String::from_utf8_lossy(v));
                 }
                 eprintln!("{} values", values.len());
+                if values.is_empty() {
+                    eprintln!(
+                        "nothing answered {} in {} s: is a TopoNet session reachable at {} ({} mode), and does the key match (e.g. 'semantic/r1/**')?",
+                        a.key, a.timeout, a.connect, a.mode
+                    );
+                }
             }
             Some(p) => {
                 let mut nodes: BTreeMap<u64, NodeSemantics> = BTreeMap::new();

@@ -393,7 +393,16 @@ async fn ask_polar(
     while let Ok(reply) = replies.recv_async().await {
         match reply.result() {
             Ok(sample) => match read_binary::<PolarReply>(sample.payload()) {
-                Ok(r) => return Ok(r),
+                // The integrator echoes the point it raytraced from; a reply
+                // for another point (another integrator's, a stale one) is
+                // not this place's grid.
+                Ok(r) if (r.x, r.y) == (request.x, request.y) => return Ok(r),
+                Ok(r) => {
+                    last = format!(
+                        "a reply for ({}, {}), asked ({}, {})",
+                        r.x, r.y, request.x, request.y
+                    )
+                }
                 Err(e) => last = e.to_string(),
             },
             Err(e) => last = format!("error reply: {:?}", e.payload().to_bytes()),
