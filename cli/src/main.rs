@@ -79,44 +79,32 @@ fn main() -> ExitCode {
     match run() {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", error_chain(&e));
+            eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
     }
 }
 
-/// The error and its causes, joined by ": ", each cause left out where the
-/// text so far already ends with it (errors that print their source in
-/// their own message, as `thiserror`'s `#[from]` variants here do).
-fn error_chain(e: &anyhow::Error) -> String {
-    let mut out = e.to_string();
-    for cause in e.chain().skip(1) {
-        let c = cause.to_string();
-        if !out.ends_with(&c) {
-            out.push_str(": ");
-            out.push_str(&c);
-        }
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
-    use super::*;
-
+    /// What `main` prints: every cause once, though the errors print
+    /// their causes in their own messages.
     #[test]
     fn a_cause_its_error_already_prints_is_not_repeated() {
         let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
         let cold = toponet_mapping::cold::ColdError::Io {
             path: "d/floors".into(),
-            source: io,
+            error: io,
         };
         let e = anyhow::Error::new(cold).context("opening the dataset at d");
         assert_eq!(
-            error_chain(&e),
+            format!("{e:#}"),
             "opening the dataset at d: d/floors: no such file"
         );
         let plain = anyhow::anyhow!("inner").context("outer");
-        assert_eq!(error_chain(&plain), "outer: inner");
+        assert_eq!(format!("{plain:#}"), "outer: inner");
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "gone");
+        let m = toponet_model::error::ModelError::from(toponet_spn::Error::from(io));
+        assert_eq!(format!("{:#}", anyhow::Error::new(m)), "spn: i/o: gone");
     }
 }

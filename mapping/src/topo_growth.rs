@@ -332,11 +332,17 @@ pub struct GridPatch {
 }
 
 impl GridPatch {
+    /// Cells a side of the patch covering `± half_extent` at `resolution`
+    /// (what [`GridPatch::from_map`] makes, up to its cap of 4096).
+    pub fn side_for(half_extent: f64, resolution: f64) -> usize {
+        (2.0 * half_extent.max(0.0) / resolution).ceil() as usize
+    }
+
     /// The patch of `map` covering `(cx, cy) ± half_extent` at the map's
     /// resolution (the map must be axis-aligned: yaw 0).
     pub fn from_map<M: OccupancyMap + ?Sized>(map: &M, cx: f64, cy: f64, half_extent: f64) -> Self {
         let res = map.resolution();
-        let side = ((2.0 * half_extent.max(0.0) / res).ceil() as usize).min(4096);
+        let side = Self::side_for(half_extent, res).min(4096);
         let (gx, gy) = map.world_to_grid(cx - half_extent, cy - half_extent);
         let (i0, j0) = (gx.floor() as i64, gy.floor() as i64);
         // The patch's corner is the corner of map cell (i0, j0).

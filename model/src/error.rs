@@ -16,8 +16,22 @@ pub enum ModelError {
     Corrupt(String),
     /// An error of the SPN engine.
     #[error("spn: {0}")]
-    Spn(#[from] toponet_spn::Error),
+    Spn(toponet_spn::Error),
     /// An I/O error while saving or loading.
     #[error("i/o: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
+}
+
+// By hand rather than `#[from]`, which would also make the wrapped error a
+// `source()`: the message already prints it.
+impl From<toponet_spn::Error> for ModelError {
+    fn from(e: toponet_spn::Error) -> Self {
+        ModelError::Spn(e)
+    }
+}
+
+impl From<std::io::Error> for ModelError {
+    fn from(e: std::io::Error) -> Self {
+        ModelError::Io(e)
+    }
 }

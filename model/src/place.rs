@@ -183,9 +183,15 @@ pub enum PlaceModelError {
     /// A model file that cannot be read.
     #[error("corrupt place model file: {0}")]
     Corrupt(String),
-    /// I/O.
+    /// I/O (in the message, not a `source()`, as in `ModelError`).
     #[error("i/o: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
+}
+
+impl From<std::io::Error> for PlaceModelError {
+    fn from(e: std::io::Error) -> Self {
+        PlaceModelError::Io(e)
+    }
 }
 
 /// A trained (or untrained) local place model.

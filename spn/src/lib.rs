@@ -77,7 +77,14 @@ pub enum Error {
     /// A network file that cannot be read back.
     #[error("corrupt network file: {0}")]
     Corrupt(String),
-    /// An I/O error while saving or loading.
+    /// An I/O error while saving or loading (in the message, not a
+    /// `source()`, so a chain printer does not say it twice).
     #[error("i/o: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
+}
+
+impl From<std::io::Error> for Error {
+    fn from(e: std::io::Error) -> Self {
+        Error::Io(e)
+    }
 }

@@ -17,18 +17,20 @@ pub use floor_map::{FloorMap, MapMetadata};
 pub use rooms::{Room, RoomOutlines};
 pub use topo::{TopoMap, TopoMapStats, TopoNode};
 
-/// Why a COLD file could not be loaded.
+/// Why a COLD file could not be loaded. Like every error type of the
+/// project, it prints its cause in its own message and does not also return
+/// it as `source()`, so one `{e}` says everything and a chain printer
+/// (`{e:#}` of anyhow) says it once.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum ColdError {
     /// The file could not be read.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (in the message, not a `source()`).
+        error: std::io::Error,
     },
     /// A line of the file is malformed.
     #[error("{}:{line}: {message}", path.display())]
@@ -52,10 +54,10 @@ pub enum ColdError {
 }
 
 impl ColdError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: &Path, error: std::io::Error) -> Self {
         ColdError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         }
     }
 

@@ -98,7 +98,7 @@ impl Dispatcher {
             live,
             changes: rx,
             timeout,
-            max_parts: max_parts.clamp(1, toponet_proto::aggregator_to_template_worker::MAX_PARTS),
+            max_parts: max_parts.max(1),
             next_batch: AtomicU64::new(1),
             health,
             _watcher: watcher,

@@ -1023,6 +1023,22 @@ mod tests {
                 }
             }
         };
+        // The offline answer on the state's own graph and decompositions.
+        let offline_of = |state: &MapState| {
+            let inst = Instantiation::new(state.decompositions()).unwrap();
+            let offline = model
+                .infer_propagated(
+                    state.graph(),
+                    &inst,
+                    InferenceRequest::ALL,
+                    0.0,
+                    Pooling::LogLinear,
+                    rounds,
+                    damping,
+                )
+                .unwrap();
+            (inst, offline)
+        };
         let (online, seen) = run(&mut state);
         assert_eq!(
             seen.iter().map(|s| s.0).collect::<Vec<_>>(),
@@ -1032,18 +1048,7 @@ mod tests {
             seen.iter().all(|s| s.1 > 0),
             "every round evaluates parts: {seen:?}"
         );
-        let inst = Instantiation::new(state.decompositions()).unwrap();
-        let offline = model
-            .infer_propagated(
-                state.graph(),
-                &inst,
-                InferenceRequest::ALL,
-                0.0,
-                Pooling::LogLinear,
-                rounds,
-                damping,
-            )
-            .unwrap();
+        let (inst, offline) = offline_of(&state);
         assert!((online.log_likelihood - offline.log_likelihood).abs() < 1e-9);
         assert_eq!(
             online.mpe.as_ref().map(|m| &m.assignment),
@@ -1101,18 +1106,7 @@ mod tests {
             seen.iter().map(|s| s.0).collect::<Vec<_>>(),
             (1..=rounds).collect::<Vec<_>>()
         );
-        let inst = Instantiation::new(state.decompositions()).unwrap();
-        let offline = model
-            .infer_propagated(
-                state.graph(),
-                &inst,
-                InferenceRequest::ALL,
-                0.0,
-                Pooling::LogLinear,
-                rounds,
-                damping,
-            )
-            .unwrap();
+        let (_, offline) = offline_of(&state);
         for (a, b) in reset.marginals.iter().zip(&offline.marginals) {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
         }

@@ -110,7 +110,9 @@ pub async fn run(
                         continue;
                     }
                 };
-                let (nodes, at) = if Some(delta.seq) == seq.checked_add(1) {
+                // The nodes to evaluate, as of which delta, and whether the
+                // worker has then seen the graph up to that delta.
+                let (nodes, at, caught_up) = if Some(delta.seq) == seq.checked_add(1) {
                     if let Some((a, b)) = delta.missing_endpoint(|id| known.contains(&id)) {
                         // Not the mapper's next delta, which is still to come.
                         health.reject(
@@ -122,7 +124,7 @@ pub async fn run(
                         );
                         continue;
                     }
-                    (delta.nodes, delta.seq)
+                    (delta.nodes, delta.seq, true)
                 } else if delta.seq <= seq {
                     health.incr("deltas_duplicate");
                     continue;
@@ -140,11 +142,11 @@ pub async fn run(
                                 continue;
                             }
                             health.incr("delta_gaps");
-                            (s.nodes, s.seq)
+                            (s.nodes, s.seq, true)
                         }
                         Ok(s) => {
                             health.incr("delta_gaps");
-                            (s.nodes, s.seq)
+                            (s.nodes, s.seq, true)
                         }
                         Err(e) => {
                             // Evaluate what the delta brings, but stay at
@@ -152,15 +154,15 @@ pub async fn run(
                             // owed, so the next delta asks for a snapshot again.
                             health.incr("delta_gaps");
                             tracing::warn!("snapshot after a gap failed: {e}; evaluating the delta alone");
-                            known.extend(delta.nodes.iter().map(|n| n.id));
-                            evaluate(&session, &robot, &model, &health, &mut done, delta.nodes, delta.seq).await;
-                            continue;
+                            (delta.nodes, delta.seq, false)
                         }
                     }
                 };
-                seq = at;
+                if caught_up {
+                    seq = at;
+                }
                 known.extend(nodes.iter().map(|n| n.id));
-                evaluate(&session, &robot, &model, &health, &mut done, nodes, seq).await;
+                evaluate(&session, &robot, &model, &health, &mut done, nodes, at).await;
             }
             q = served.recv_async() => {
                 let Ok(q) = q else { break };

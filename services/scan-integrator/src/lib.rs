@@ -276,8 +276,8 @@ impl Integrator {
     /// resolution may not), or the mapper would refuse every reply.
     fn check(&self, r: &PolarRequest) -> Result<(), String> {
         let res = self.grid.config().resolution;
-        let side = (2.0 * r.patch_half_extent / res).ceil();
-        if side > f64::from(toponet_proto::mapper_to_integrator::MAX_PATCH_SIDE) {
+        let side = GridPatch::side_for(r.patch_half_extent, res);
+        if side > toponet_proto::mapper_to_integrator::MAX_PATCH_SIDE as usize {
             return Err(format!(
                 "a patch of half extent {} m at {res} m per cell is {side} cells a side, more than {}; ask for a smaller patch",
                 r.patch_half_extent,
