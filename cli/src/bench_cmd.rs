@@ -202,7 +202,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         eprintln!("{name}: {nodes} nodes, split {split}");
         let mut floors = train.clone();
         floors.push(floor);
-        let all = places::load(&data, &floors, a.model.views(), &train)?;
+        let all = places::load(&data, &floors, a.model.views(), &train, &a.cache)?;
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
         let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;

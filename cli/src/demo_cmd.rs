@@ -191,6 +191,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         std::slice::from_ref(&a.split),
         &[a.classes],
         a.model.views(),
+        &a.cache,
     )?;
     let split = splits.remove(0);
     let Split { name, train, .. } = &split;

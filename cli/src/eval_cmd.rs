@@ -622,8 +622,9 @@ pub(crate) fn calibrate(
     let ns = c.scale_grid.len();
     // The TopoNet grid: every scale, temperature and pooling, and with
     // log-linear pooling every round count (linear pooling has one round).
-    let mut points: Vec<(f64, f64, Pooling, usize)> = Vec::new();
-    for &s in &c.scale_grid {
+    // Each point holds its scale as an index into the scale grid.
+    let mut points: Vec<(usize, f64, Pooling, usize)> = Vec::new();
+    for s in 0..ns {
         for &t in &c.temperature_grid {
             for &p in &c.pooling_grid {
                 match p {
@@ -676,8 +677,7 @@ pub(crate) fn calibrate(
                 // their round counts alone: one propagation run answers them.
                 let mut t_scores = Vec::with_capacity(points.len());
                 for group in points.chunk_by(|x, y| (x.0, x.1, x.2) == (y.0, y.1, y.2)) {
-                    let (scale, temp, pooling, _) = group[0];
-                    let si = c.scale_grid.iter().position(|&x| x == scale).unwrap_or(0);
+                    let (si, temp, pooling, _) = group[0];
                     let gs = &scaled[si];
                     let answers = match pooling {
                         Pooling::Linear => {
@@ -709,12 +709,17 @@ pub(crate) fn calibrate(
     // Ties go to linear pooling, the exact mixture, then to fewer rounds.
     let bt = best_point(&sum_t, |i| {
         let (s, t, p, r) = points[i];
-        (s, t, u8::from(p == Pooling::Linear), u16::MAX - r as u16)
+        (
+            c.scale_grid[s],
+            t,
+            u8::from(p == Pooling::Linear),
+            u16::MAX - r as u16,
+        )
     });
     let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0, 0, 0));
-    let (toponet_scale, temperature, pooling, rounds) = points[bt];
+    let (si, temperature, pooling, rounds) = points[bt];
     Ok(Calibration {
-        toponet_scale,
+        toponet_scale: c.scale_grid[si],
         temperature,
         pooling,
         rounds,
@@ -773,7 +778,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views())?;
+    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views(), &a.cache)?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,
@@ -1066,7 +1071,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         render::confusion_png(
             &png,
             &format!(
-                "TOPONET PLACES {nc} CLASSES  ACC {:.1}%",
+                "TOPONET PLACES {nc} CLASSES  POOLED ACC {:.1}%",
                 100.0 * conf.toponet.accuracy()
             ),
             setup.classes(),

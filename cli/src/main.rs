@@ -5,6 +5,7 @@ mod bench_cmd;
 mod demo_cmd;
 mod eval_cmd;
 mod get_cmd;
+mod grid_cache;
 mod load_cmd;
 mod place_cmd;
 mod places;

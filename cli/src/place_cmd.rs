@@ -230,10 +230,12 @@ impl PlaceModelArgs {
 /// Where trained models are cached.
 #[derive(Args, Clone, Debug)]
 pub struct CacheArgs {
-    /// Cache directory for trained models (default: $TOPONET_CACHE or ~/.cache/toponet).
+    /// Cache directory for trained models and the floors' polar grids
+    /// (default: $TOPONET_CACHE or ~/.cache/toponet).
     #[arg(long, value_name = "DIR")]
     pub cache: Option<PathBuf>,
-    /// Train again even if a cached model exists.
+    /// Train again (and raytrace the polar grids again) even if the cache
+    /// has them.
     #[arg(long)]
     pub no_cache: bool,
 }
@@ -266,6 +268,10 @@ pub struct PlaceTrainArgs {
     /// Where to write the trained model.
     #[arg(long, short, value_name = "PATH")]
     pub output: PathBuf,
+    // Where the floors' polar grids are cached (the model itself goes to
+    // --output and is never cached).
+    #[command(flatten)]
+    pub cache: CacheArgs,
 }
 
 #[derive(Args, Debug)]
@@ -493,7 +499,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
         ring: ViewRing::NONE,
         ..a.model.views()
     };
-    let all = places::load(&data, &floors, views, &floors)?;
+    let all = places::load(&data, &floors, views, &floors, &a.cache)?;
     let (views, labels) = training_set(&all, &floors, setup);
     let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
     if grids.is_empty() {
@@ -536,7 +542,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views())?;
+    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views(), &a.cache)?;
 
     let mut json_setups = Vec::new();
     println!();
@@ -618,7 +624,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         render::confusion_png(
             &png,
             &format!(
-                "{} CLASSES  ACC {:.1}%",
+                "{} CLASSES  POOLED ACC {:.1}%",
                 setup.num_classes(),
                 100.0 * confusion.accuracy()
             ),

@@ -7,9 +7,13 @@ use anyhow::{Context, bail};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use toponet_mapping::cold::Sequence;
 use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::trajectory::{PathPlanner, TrajectoryConfig, plan_trajectory_on};
 use toponet_mapping::{ClassSetup, Dataset, ViewRing};
+
+use crate::grid_cache;
+use crate::place_cmd::CacheArgs;
 
 /// The places (not placeholders) of one sequence.
 pub struct SequencePlaces {
@@ -176,12 +180,15 @@ pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
 
 /// Extracts the places of every sequence on `floors`, keyed by sequence
 /// name, with the extra training views of `views` of each place on the floors in
-/// `view_floors`.
+/// `view_floors`. A floor's grids are taken from the cache when they are
+/// there under the same key (see [`crate::grid_cache`]) and stored there
+/// otherwise; `--no-cache` extracts afresh (and stores).
 pub fn load(
     data: &Dataset,
     floors: &[u8],
     views: Views,
     view_floors: &[u8],
+    cache: &CacheArgs,
 ) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
     if let Some(f) = floors.iter().find(|f| !data.floors().contains(f)) {
         bail!(
@@ -203,15 +210,7 @@ pub fn load(
         } else {
             None
         };
-        // One planner for every sequence of the floor.
-        let planner = match &rooms {
-            Some(_) if views.path_spacing > 0.0 => Some(
-                PathPlanner::new(&map, &TrajectoryConfig::default())
-                    .with_context(|| format!("planning paths on floor {f}"))?,
-            ),
-            _ => None,
-        };
-        let seqs: Vec<_> = data.sequences_of_floor(f).collect();
+        let seqs: Vec<&Sequence> = data.sequences_of_floor(f).collect();
         // A place off the map would be all unknown cells: a map that does
         // not cover its topological maps is the wrong map, not data.
         for s in &seqs {
@@ -231,51 +230,147 @@ pub fn load(
                 );
             }
         }
-        let done: Vec<SequencePlaces> = seqs
-            .par_iter()
-            .map(|s| -> anyhow::Result<SequencePlaces> {
-                let mut sp = SequencePlaces {
-                    name: s.name.clone(),
-                    floor: f,
-                    node_ids: Vec::new(),
-                    codes: Vec::new(),
-                    grids: Vec::new(),
-                    views: Vec::new(),
-                    path_views: Vec::new(),
-                    ring: Vec::new(),
-                };
-                if let (Some(rooms), Some(planner)) = (&rooms, &planner) {
-                    sp.path_views = path_views(&map, planner, rooms, &s.topo, views.path_spacing)
-                        .with_context(|| format!("the trajectory of {}", s.name))?;
+        let key = grid_cache::key(f, &map, rooms.as_ref(), &seqs, views);
+        let path = grid_cache::path(&cache.dir(), key);
+        let cached = if cache.no_cache || !path.exists() {
+            None
+        } else {
+            match grid_cache::load(&path, key)
+                .and_then(|st| from_stored(st, f, &seqs, &map, views, rooms.is_some()))
+            {
+                Ok(done) => Some(done),
+                Err(e) => {
+                    eprintln!(
+                        "warning: cached grids {} not used ({e:#}); extracting afresh",
+                        path.display()
+                    );
+                    None
                 }
-                for (_, n) in s.topo.places() {
-                    sp.node_ids.push(n.id);
-                    sp.codes.push(n.class_code.clone());
-                    let own = PolarGrid::from_floor_map(&map, n.x, n.y);
-                    if views.count > 0
-                        && let Some(rooms) = &rooms
-                    {
-                        let mut v = vec![own.clone()];
-                        let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
-                        if let Some(room) = room {
-                            let mut rng = ChaCha8Rng::seed_from_u64(view_seed(&s.name, n.id));
-                            for (px, py) in nearby_points(&map, room, (n.x, n.y), views, &mut rng) {
-                                v.push(PolarGrid::from_floor_map(&map, px, py));
-                            }
-                        }
-                        sp.views.push(v);
-                    }
-                    sp.ring.push(views.ring.views(&map, n.x, n.y));
-                    sp.grids.push(own);
+            }
+        };
+        let done = match cached {
+            Some(done) => done,
+            None => {
+                let done = extract_floor(f, &map, rooms.as_ref(), &seqs, views)?;
+                if let Err(e) = grid_cache::save(&path, key, &done) {
+                    eprintln!("warning: grids of floor {f} not cached: {e:#}");
                 }
-                Ok(sp)
-            })
-            .collect::<anyhow::Result<_>>()?;
+                done
+            }
+        };
         for sp in done {
             out.insert(sp.name.clone(), sp);
         }
     }
     Ok(out)
+}
+
+/// The places of `seqs` (all on floor `f`) from their stored grids, after
+/// checking that the stored sequences are these and that the first place
+/// of each raytraces to its stored grid.
+fn from_stored(
+    st: grid_cache::Stored,
+    f: u8,
+    seqs: &[&Sequence],
+    map: &toponet_mapping::cold::FloorMap,
+    views: Views,
+    view_floor: bool,
+) -> anyhow::Result<Vec<SequencePlaces>> {
+    if st.sequences.len() != seqs.len() {
+        bail!(
+            "{} sequences stored, {} on the floor",
+            st.sequences.len(),
+            seqs.len()
+        );
+    }
+    let mut out = Vec::with_capacity(seqs.len());
+    for (s, stored) in seqs.iter().zip(st.sequences) {
+        let places: Vec<_> = s.topo.places().map(|(_, n)| n).collect();
+        if stored.name != s.name || stored.places.len() != places.len() {
+            bail!("the stored {} is not the floor's {}", stored.name, s.name);
+        }
+        if let (Some(n), Some((own, _, _))) = (places.first(), stored.places.first())
+            && PolarGrid::from_floor_map(map, n.x, n.y) != *own
+        {
+            bail!("the first place of {} raytraces to another grid", s.name);
+        }
+        let mut sp = SequencePlaces {
+            name: s.name.clone(),
+            floor: f,
+            node_ids: places.iter().map(|n| n.id).collect(),
+            codes: places.iter().map(|n| n.class_code.clone()).collect(),
+            grids: Vec::with_capacity(places.len()),
+            views: Vec::new(),
+            path_views: stored.path_views,
+            ring: Vec::with_capacity(places.len()),
+        };
+        for (own, v, ring) in stored.places {
+            if views.count > 0 && view_floor {
+                sp.views.push(v);
+            }
+            sp.ring.push(ring);
+            sp.grids.push(own);
+        }
+        out.push(sp);
+    }
+    Ok(out)
+}
+
+/// Raytraces the places of `seqs` (all on floor `f`), in parallel.
+fn extract_floor(
+    f: u8,
+    map: &toponet_mapping::cold::FloorMap,
+    rooms: Option<&toponet_mapping::cold::RoomOutlines>,
+    seqs: &[&Sequence],
+    views: Views,
+) -> anyhow::Result<Vec<SequencePlaces>> {
+    // One planner for every sequence of the floor.
+    let planner = match rooms {
+        Some(_) if views.path_spacing > 0.0 => Some(
+            PathPlanner::new(map, &TrajectoryConfig::default())
+                .with_context(|| format!("planning paths on floor {f}"))?,
+        ),
+        _ => None,
+    };
+    seqs.par_iter()
+        .map(|s| -> anyhow::Result<SequencePlaces> {
+            let mut sp = SequencePlaces {
+                name: s.name.clone(),
+                floor: f,
+                node_ids: Vec::new(),
+                codes: Vec::new(),
+                grids: Vec::new(),
+                views: Vec::new(),
+                path_views: Vec::new(),
+                ring: Vec::new(),
+            };
+            if let (Some(rooms), Some(planner)) = (rooms, &planner) {
+                sp.path_views = path_views(map, planner, rooms, &s.topo, views.path_spacing)
+                    .with_context(|| format!("the trajectory of {}", s.name))?;
+            }
+            for (_, n) in s.topo.places() {
+                sp.node_ids.push(n.id);
+                sp.codes.push(n.class_code.clone());
+                let own = PolarGrid::from_floor_map(map, n.x, n.y);
+                if views.count > 0
+                    && let Some(rooms) = rooms
+                {
+                    let mut v = vec![own.clone()];
+                    let room = n.room_id.as_deref().and_then(|r| rooms.get(r));
+                    if let Some(room) = room {
+                        let mut rng = ChaCha8Rng::seed_from_u64(view_seed(&s.name, n.id));
+                        for (px, py) in nearby_points(map, room, (n.x, n.y), views, &mut rng) {
+                            v.push(PolarGrid::from_floor_map(map, px, py));
+                        }
+                    }
+                    sp.views.push(v);
+                }
+                sp.ring.push(views.ring.views(map, n.x, n.y));
+                sp.grids.push(own);
+            }
+            Ok(sp)
+        })
+        .collect()
 }
 
 /// The seed of a place's nearby views: FNV-1a of the sequence name and node id.
@@ -312,6 +407,7 @@ impl Protocol {
         splits: &[String],
         classes: &[usize],
         views: Views,
+        cache: &CacheArgs,
     ) -> anyhow::Result<Protocol> {
         let t0 = std::time::Instant::now();
         let splits: Vec<Split> = splits
@@ -338,7 +434,7 @@ impl Protocol {
         train.sort_unstable();
         train.dedup();
         eprintln!("extracting polar grids of the places of floors {floors:?} ...");
-        let places = load(data, &floors, views, &train)?;
+        let places = load(data, &floors, views, &train, cache)?;
         let views: usize = places.values().flat_map(|s| &s.views).map(Vec::len).sum();
         let path: usize = places.values().map(|s| s.path_views.len()).sum();
         eprintln!(

@@ -64,7 +64,12 @@ pub struct Config {
     /// Paired scans wait this long (s, in scan time) behind the newest one
     /// before being integrated without a query asking for them. A query
     /// that arrives later than this after its stamp sees newer scans too
-    /// (counted as `polar_after_lag`).
+    /// (counted as `polar_after_lag`), and its grid then depends on timing.
+    /// 5 s by default: about 50 scans held at 10 Hz, and a replay at ten
+    /// times real time still gives the topo-mapper half a second of wall
+    /// time to ask. With 0.5 s, a replay on a machine whose two cores were
+    /// busy with other work once gave a place a grid one cell off the
+    /// undisturbed run's (the end-to-end fault test caught it).
     pub integration_lag_s: f64,
     /// Which poses to believe (the topo-mapper's gate should be the same).
     pub pose_gate: PoseGateConfig,
@@ -83,7 +88,7 @@ impl Default for Config {
             pose_tolerance_s: 0.05,
             max_pending_scans: 64,
             query_deadline_ms: 1000,
-            integration_lag_s: 0.5,
+            integration_lag_s: 5.0,
             pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
         }
