@@ -2,27 +2,28 @@
 //!
 //! Raytracing every place, its view ring and its training views takes
 //! minutes (over two on this machine for the four COLD floors), and every
-//! leave-one-floor-out command needs the same grids. A floor's grids are
-//! stored under a key that hashes everything they are made from: the
-//! extraction version, the view settings, the floor map's cells and
-//! geometry, the room outlines when training views use them, and every
-//! node of the floor's sequences. A cached file is also checked against a
-//! fresh raytrace of the first place of every sequence before it is used,
-//! so a change to the extraction that forgot to bump [`VERSION`] shows up
-//! as a miss, not as stale grids.
+//! leave-one-floor-out command needs the same grids. A floor's places are
+//! stored under a key that hashes everything they are made from, like the
+//! keys of cached models: the extraction version, the view settings, the
+//! floor map's cells and geometry, the room outlines when training views use
+//! them, and every node of the floor's sequences. The caller also checks a
+//! loaded file against the data and against a fresh raytrace of the first
+//! place of every sequence, so a change to the extraction that forgot to
+//! bump [`VERSION`] shows up as a miss, not as stale grids.
 //!
-//! File layout (little-endian): `TPGC`, u32 format, u64 key, u32 sequences;
-//! per sequence its name, u32 places and per place its own grid, its
-//! training views and its ring's grids (each list a u32 count and grids),
-//! then u32 path views, each a grid and a class code; then the FNV-1a
-//! checksum of everything before it. Grids are packed four cells a byte.
+//! File: the payload in `toponet_spn::io::frame` (magic, version, length,
+//! checksum). Payload, little-endian: the key, u32 sequences, and per
+//! sequence the fields of [`SequencePlaces`] in order, each list a u32
+//! count; grids are packed four cells a byte.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use sha2::{Digest, Sha256};
 use toponet_mapping::cold::{FloorMap, RoomOutlines, Sequence};
 use toponet_mapping::polar::{NUM_CELLS, PolarGrid};
 use toponet_mapping::trajectory::TrajectoryConfig;
+use toponet_spn::io::Reader;
 
 use crate::places::{SequencePlaces, Views};
 
@@ -30,41 +31,47 @@ use crate::places::{SequencePlaces, Views};
 /// nearby views or path views are computed differently.
 pub const VERSION: &str = "grids-v1";
 
-const MAGIC: &[u8; 4] = b"TPGC";
+const MAGIC: &[u8; 8] = b"TPGRIDS\0";
 const FORMAT: u32 = 1;
 const PACKED: usize = NUM_CELLS.div_ceil(4);
 
-/// The cache key of floor `floor`'s grids.
+/// The cache key of floor `floor`'s places.
 pub fn key(
     floor: u8,
     map: &FloorMap,
     rooms: Option<&RoomOutlines>,
     sequences: &[&Sequence],
     views: Views,
-) -> u64 {
-    let mut b: Vec<u8> = Vec::with_capacity(map.cells().len() + 4096);
-    let text = format!(
-        "{VERSION}|floor {floor}|{views:?}|{:?}|{} x {} res {:?} origin {:?}",
-        TrajectoryConfig::default(),
-        map.width(),
-        map.height(),
-        map.resolution().to_bits(),
-        map.origin().map(f64::to_bits),
+) -> String {
+    let mut h = Sha256::new();
+    h.update(
+        format!(
+            "{VERSION}|floor {floor}|{views:?}|{:?}|{} x {} res {:?} origin {:?}",
+            TrajectoryConfig::default(),
+            map.width(),
+            map.height(),
+            map.resolution().to_bits(),
+            map.origin().map(f64::to_bits),
+        )
+        .as_bytes(),
     );
-    b.extend_from_slice(text.as_bytes());
-    b.extend_from_slice(map.cells());
+    h.update(map.cells());
     if let Some(r) = rooms {
-        b.extend_from_slice(format!("{:?}", r.rooms()).as_bytes());
+        h.update(format!("|rooms {:?}", r.rooms()).as_bytes());
     }
     for s in sequences {
-        b.extend_from_slice(format!("|{}|{:?}", s.name, s.topo.nodes()).as_bytes());
+        h.update(format!("|{}|{:?}", s.name, s.topo.nodes()).as_bytes());
     }
-    toponet_spn::io::fnv1a(&b)
+    h.finalize()
+        .iter()
+        .take(10)
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
-/// Where the grids of `key` live under `dir`.
-pub fn path(dir: &Path, key: u64) -> PathBuf {
-    dir.join(format!("grids-{key:016x}.tpgc"))
+/// Where the places of `key` live under `dir`.
+pub fn path(dir: &Path, key: &str) -> PathBuf {
+    dir.join(format!("grids-{key}.tpgc"))
 }
 
 fn put_u32(out: &mut Vec<u8>, n: usize) -> anyhow::Result<()> {
@@ -74,12 +81,11 @@ fn put_u32(out: &mut Vec<u8>, n: usize) -> anyhow::Result<()> {
 }
 
 fn put_grid(out: &mut Vec<u8>, g: &PolarGrid) {
-    let cells = g.to_u8_vec();
-    for chunk in cells.chunks(4) {
-        let mut byte = 0u8;
-        for (k, &c) in chunk.iter().enumerate() {
-            byte |= (c & 3) << (2 * k);
-        }
+    for chunk in g.to_u8_vec().chunks(4) {
+        let byte = chunk
+            .iter()
+            .enumerate()
+            .fold(0u8, |b, (k, &c)| b | ((c & 3) << (2 * k)));
         out.push(byte);
     }
 }
@@ -96,162 +102,118 @@ fn put_str(out: &mut Vec<u8>, s: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Writes the grids of one floor's sequences (atomically: a temporary
-/// file renamed into place).
-pub fn save(path: &Path, key: u64, seqs: &[SequencePlaces]) -> anyhow::Result<()> {
+/// Writes one floor's places (atomically: a temporary file renamed into
+/// place).
+pub fn save(path: &Path, key: &str, seqs: &[SequencePlaces]) -> anyhow::Result<()> {
     let mut out = Vec::new();
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&FORMAT.to_le_bytes());
-    out.extend_from_slice(&key.to_le_bytes());
+    put_str(&mut out, key)?;
     put_u32(&mut out, seqs.len())?;
     for s in seqs {
         put_str(&mut out, &s.name)?;
-        put_u32(&mut out, s.grids.len())?;
-        for i in 0..s.grids.len() {
-            put_grid(&mut out, &s.grids[i]);
-            put_grids(&mut out, s.views.get(i).map_or(&[], Vec::as_slice))?;
-            put_grids(&mut out, s.ring.get(i).map_or(&[], Vec::as_slice))?;
+        out.push(s.floor);
+        put_u32(&mut out, s.node_ids.len())?;
+        s.node_ids
+            .iter()
+            .for_each(|id| out.extend_from_slice(&id.to_le_bytes()));
+        put_u32(&mut out, s.codes.len())?;
+        for c in &s.codes {
+            put_str(&mut out, c)?;
+        }
+        put_grids(&mut out, &s.grids)?;
+        put_u32(&mut out, s.views.len())?;
+        for v in &s.views {
+            put_grids(&mut out, v)?;
         }
         put_u32(&mut out, s.path_views.len())?;
         for (g, code) in &s.path_views {
             put_grid(&mut out, g);
             put_str(&mut out, code)?;
         }
+        put_u32(&mut out, s.ring.len())?;
+        for r in &s.ring {
+            put_grids(&mut out, r)?;
+        }
     }
-    let sum = toponet_spn::io::fnv1a(&out);
-    out.extend_from_slice(&sum.to_le_bytes());
+    let bytes = toponet_spn::io::frame(MAGIC, FORMAT, &out);
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating cache directory {}", dir.display()))?;
     }
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, &out).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
 }
 
-/// The grids of one floor as [`save`] wrote them: per sequence its name,
-/// per place (own grid, training views, ring grids), and its path views.
-pub struct Stored {
-    pub sequences: Vec<StoredSequence>,
+fn grid(r: &mut Reader<'_>) -> anyhow::Result<PolarGrid> {
+    let packed = r.take(PACKED)?;
+    let cells: Vec<u8> = (0..NUM_CELLS)
+        .map(|i| (packed[i / 4] >> (2 * (i % 4))) & 3)
+        .collect();
+    if cells.contains(&3) {
+        bail!("a cell of value 3");
+    }
+    PolarGrid::from_u8_slice(&cells).context("grid of the wrong size")
 }
 
-pub struct StoredSequence {
-    pub name: String,
-    pub places: Vec<(PolarGrid, Vec<PolarGrid>, Vec<PolarGrid>)>,
-    pub path_views: Vec<(PolarGrid, String)>,
+fn grids(r: &mut Reader<'_>) -> anyhow::Result<Vec<PolarGrid>> {
+    let n = r.count(PACKED)?;
+    (0..n).map(|_| grid(r)).collect()
 }
 
-struct Reader<'a> {
-    b: &'a [u8],
-    at: usize,
+fn string(r: &mut Reader<'_>) -> anyhow::Result<String> {
+    let n = r.count(1)?;
+    String::from_utf8(r.take(n)?.to_vec()).context("a name that is not UTF-8")
 }
 
-impl Reader<'_> {
-    fn take(&mut self, n: usize) -> anyhow::Result<&[u8]> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.b.len());
-        let Some(end) = end else {
-            bail!("truncated at byte {}", self.at);
-        };
-        let s = &self.b[self.at..end];
-        self.at = end;
-        Ok(s)
-    }
-
-    fn u32(&mut self) -> anyhow::Result<usize> {
-        let b = self.take(4)?;
-        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
-    }
-
-    fn u64(&mut self) -> anyhow::Result<u64> {
-        let mut a = [0u8; 8];
-        a.copy_from_slice(self.take(8)?);
-        Ok(u64::from_le_bytes(a))
-    }
-
-    fn grid(&mut self) -> anyhow::Result<PolarGrid> {
-        let packed = self.take(PACKED)?;
-        let mut cells = Vec::with_capacity(NUM_CELLS);
-        for i in 0..NUM_CELLS {
-            let c = (packed[i / 4] >> (2 * (i % 4))) & 3;
-            if c > 2 {
-                bail!("cell value {c} at byte {}", self.at);
-            }
-            cells.push(c);
-        }
-        PolarGrid::from_u8_slice(&cells).context("grid of the wrong size")
-    }
-
-    fn grids(&mut self) -> anyhow::Result<Vec<PolarGrid>> {
-        let n = self.u32()?;
-        // Every grid takes PACKED bytes: a count the rest cannot hold is corrupt.
-        if n > (self.b.len() - self.at) / PACKED {
-            bail!(
-                "{n} grids announced at byte {} do not fit the file",
-                self.at
-            );
-        }
-        (0..n).map(|_| self.grid()).collect()
-    }
-
-    fn string(&mut self) -> anyhow::Result<String> {
-        let n = self.u32()?;
-        String::from_utf8(self.take(n)?.to_vec()).context("a name that is not UTF-8")
-    }
-}
-
-/// Reads the grids stored under `key`; an error says what is wrong with
-/// the file (the caller extracts afresh).
-pub fn load(path: &Path, key: u64) -> anyhow::Result<Stored> {
+/// Reads the places [`save`] wrote under `key`; an error says what is wrong
+/// with the file (the caller extracts afresh).
+pub fn load(path: &Path, key: &str) -> anyhow::Result<Vec<SequencePlaces>> {
     let b = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    if b.len() < 8 + MAGIC.len() + 4 || &b[..4] != MAGIC {
-        bail!("not a grid cache file");
-    }
-    let (payload, sum) = b.split_at(b.len() - 8);
-    let mut s = [0u8; 8];
-    s.copy_from_slice(sum);
-    if toponet_spn::io::fnv1a(payload) != u64::from_le_bytes(s) {
-        bail!("checksum mismatch");
-    }
-    let mut r = Reader {
-        b: payload,
-        at: MAGIC.len(),
-    };
-    let format = r.u32()?;
-    if format != FORMAT as usize {
-        bail!("format {format}, expected {FORMAT}");
-    }
-    if r.u64()? != key {
+    let mut r = Reader::new(toponet_spn::io::unframe(
+        MAGIC,
+        FORMAT,
+        &b,
+        "a grid cache file",
+    )?);
+    if string(&mut r)? != key {
         bail!("stored under another key");
     }
-    let n = r.u32()?;
-    let mut sequences = Vec::new();
+    let n = r.count(1)?;
+    let mut out = Vec::with_capacity(n);
     for _ in 0..n {
-        let name = r.string()?;
-        let places = r.u32()?;
-        let mut ps = Vec::new();
-        for _ in 0..places {
-            let own = r.grid()?;
-            let views = r.grids()?;
-            let ring = r.grids()?;
-            ps.push((own, views, ring));
-        }
-        let npath = r.u32()?;
-        let mut path_views = Vec::new();
-        for _ in 0..npath {
-            let g = r.grid()?;
-            path_views.push((g, r.string()?));
-        }
-        sequences.push(StoredSequence {
+        let name = string(&mut r)?;
+        let floor = r.u8()?;
+        let ids = r.count(8)?;
+        let node_ids = (0..ids)
+            .map(|_| r.u64().map(|x| x as i64))
+            .collect::<Result<_, _>>()?;
+        let nc = r.count(4)?;
+        let codes = (0..nc).map(|_| string(&mut r)).collect::<Result<_, _>>()?;
+        let grids_ = grids(&mut r)?;
+        let nv = r.count(4)?;
+        let views = (0..nv).map(|_| grids(&mut r)).collect::<Result<_, _>>()?;
+        let np = r.count(PACKED + 4)?;
+        let path_views = (0..np)
+            .map(|_| Ok((grid(&mut r)?, string(&mut r)?)))
+            .collect::<anyhow::Result<_>>()?;
+        let nr = r.count(4)?;
+        let ring = (0..nr).map(|_| grids(&mut r)).collect::<Result<_, _>>()?;
+        out.push(SequencePlaces {
             name,
-            places: ps,
+            floor,
+            node_ids,
+            codes,
+            grids: grids_,
+            views,
             path_views,
+            ring,
         });
     }
-    if r.at != payload.len() {
-        bail!("{} bytes after the last sequence", payload.len() - r.at);
+    if r.remaining() != 0 {
+        bail!("{} bytes after the last sequence", r.remaining());
     }
-    Ok(Stored { sequences })
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -301,44 +263,38 @@ mod tests {
     fn grids_come_back_cell_for_cell() {
         let p = tmp("roundtrip");
         let seqs = floor();
-        save(&p, 42, &seqs).unwrap();
-        let st = load(&p, 42).unwrap();
-        assert_eq!(st.sequences.len(), 2);
-        for (s, back) in seqs.iter().zip(&st.sequences) {
-            assert_eq!(back.name, s.name);
-            assert_eq!(back.places.len(), s.grids.len());
-            for (i, (own, views, ring)) in back.places.iter().enumerate() {
-                assert_eq!(*own, s.grids[i]);
-                assert_eq!(
-                    views.as_slice(),
-                    s.views.get(i).map_or(&[][..], |v| v.as_slice())
-                );
-                assert_eq!(*ring, s.ring[i]);
-            }
-            assert_eq!(back.path_views, s.path_views);
+        save(&p, "k42", &seqs).unwrap();
+        let back = load(&p, "k42").unwrap();
+        assert_eq!(back.len(), 2);
+        for (s, b) in seqs.iter().zip(&back) {
+            assert_eq!(
+                (&b.name, b.floor, &b.node_ids, &b.codes),
+                (&s.name, s.floor, &s.node_ids, &s.codes)
+            );
+            assert_eq!(b.grids, s.grids);
+            assert_eq!(b.views, s.views);
+            assert_eq!(b.ring, s.ring);
+            assert_eq!(b.path_views, s.path_views);
         }
-        assert_eq!(
-            st.sequences[1].places[0].0.count(CellState::Unknown),
-            NUM_CELLS
-        );
+        assert_eq!(back[1].grids[0].count(CellState::Unknown), NUM_CELLS);
         let _ = std::fs::remove_dir_all(p.parent().unwrap());
     }
 
     #[test]
     fn another_key_or_a_damaged_file_is_refused() {
         let p = tmp("damaged");
-        save(&p, 7, &floor()).unwrap();
-        let e = load(&p, 8).err().unwrap();
+        save(&p, "k7", &floor()).unwrap();
+        let e = load(&p, "k8").err().unwrap();
         assert!(e.to_string().contains("another key"), "{e}");
         let mut b = std::fs::read(&p).unwrap();
         b[40] ^= 1;
         std::fs::write(&p, &b).unwrap();
-        let e = load(&p, 7).err().unwrap();
+        let e = load(&p, "k7").err().unwrap();
         assert!(e.to_string().contains("checksum"), "{e}");
         std::fs::write(&p, &b[..20]).unwrap();
-        assert!(load(&p, 7).is_err());
+        assert!(load(&p, "k7").is_err());
         std::fs::write(&p, b"not a cache").unwrap();
-        let e = load(&p, 7).err().unwrap();
+        let e = load(&p, "k7").err().unwrap();
         assert!(e.to_string().contains("not a grid cache"), "{e}");
         let _ = std::fs::remove_dir_all(p.parent().unwrap());
     }

@@ -231,13 +231,11 @@ pub fn load(
             }
         }
         let key = grid_cache::key(f, &map, rooms.as_ref(), &seqs, views);
-        let path = grid_cache::path(&cache.dir(), key);
+        let path = grid_cache::path(&cache.dir(), &key);
         let cached = if cache.no_cache || !path.exists() {
             None
         } else {
-            match grid_cache::load(&path, key)
-                .and_then(|st| from_stored(st, f, &seqs, &map, views, rooms.is_some()))
-            {
+            match grid_cache::load(&path, &key).and_then(|st| check_stored(st, f, &seqs, &map)) {
                 Ok(done) => Some(done),
                 Err(e) => {
                     eprintln!(
@@ -252,7 +250,7 @@ pub fn load(
             Some(done) => done,
             None => {
                 let done = extract_floor(f, &map, rooms.as_ref(), &seqs, views)?;
-                if let Err(e) = grid_cache::save(&path, key, &done) {
+                if let Err(e) = grid_cache::save(&path, &key, &done) {
                     eprintln!("warning: grids of floor {f} not cached: {e:#}");
                 }
                 done
@@ -265,55 +263,34 @@ pub fn load(
     Ok(out)
 }
 
-/// The places of `seqs` (all on floor `f`) from their stored grids, after
-/// checking that the stored sequences are these and that the first place
-/// of each raytraces to its stored grid.
-fn from_stored(
-    st: grid_cache::Stored,
+/// The stored places of `seqs` (all on floor `f`), after checking that
+/// they are these sequences' places and that the first place of each
+/// raytraces to its stored grid.
+fn check_stored(
+    stored: Vec<SequencePlaces>,
     f: u8,
     seqs: &[&Sequence],
     map: &toponet_mapping::cold::FloorMap,
-    views: Views,
-    view_floor: bool,
 ) -> anyhow::Result<Vec<SequencePlaces>> {
-    if st.sequences.len() != seqs.len() {
+    if stored.len() != seqs.len() {
         bail!(
             "{} sequences stored, {} on the floor",
-            st.sequences.len(),
+            stored.len(),
             seqs.len()
         );
     }
-    let mut out = Vec::with_capacity(seqs.len());
-    for (s, stored) in seqs.iter().zip(st.sequences) {
-        let places: Vec<_> = s.topo.places().map(|(_, n)| n).collect();
-        if stored.name != s.name || stored.places.len() != places.len() {
-            bail!("the stored {} is not the floor's {}", stored.name, s.name);
+    for (s, sp) in seqs.iter().zip(&stored) {
+        let ids: Vec<i64> = s.topo.places().map(|(_, n)| n.id).collect();
+        if sp.name != s.name || sp.floor != f || sp.node_ids != ids || sp.grids.len() != ids.len() {
+            bail!("the stored {} is not the floor's {}", sp.name, s.name);
         }
-        if let (Some(n), Some((own, _, _))) = (places.first(), stored.places.first())
+        if let (Some((_, n)), Some(own)) = (s.topo.places().next(), sp.grids.first())
             && PolarGrid::from_floor_map(map, n.x, n.y) != *own
         {
             bail!("the first place of {} raytraces to another grid", s.name);
         }
-        let mut sp = SequencePlaces {
-            name: s.name.clone(),
-            floor: f,
-            node_ids: places.iter().map(|n| n.id).collect(),
-            codes: places.iter().map(|n| n.class_code.clone()).collect(),
-            grids: Vec::with_capacity(places.len()),
-            views: Vec::new(),
-            path_views: stored.path_views,
-            ring: Vec::with_capacity(places.len()),
-        };
-        for (own, v, ring) in stored.places {
-            if views.count > 0 && view_floor {
-                sp.views.push(v);
-            }
-            sp.ring.push(ring);
-            sp.grids.push(own);
-        }
-        out.push(sp);
     }
-    Ok(out)
+    Ok(stored)
 }
 
 /// Raytraces the places of `seqs` (all on floor `f`), in parallel.

@@ -146,9 +146,7 @@ impl PartResults {
             mpe_assignment,
         }
     }
-}
 
-impl PartResults {
     /// Whether these results answer `batch` in full: its id, its shape,
     /// one value per part, and the clamped values and MPE it asked for. A
     /// reply can be a valid message and still answer another question (a

@@ -66,22 +66,73 @@ pub fn to_bytes(net: &Network) -> Vec<u8> {
     for w in &net.params {
         p.extend_from_slice(&w.to_le_bytes());
     }
-    let mut out = Vec::with_capacity(p.len() + 28);
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    out.extend_from_slice(&(p.len() as u64).to_le_bytes());
-    out.extend_from_slice(&p);
-    out.extend_from_slice(&fnv1a(&p).to_le_bytes());
+    frame(MAGIC, FORMAT_VERSION, &p)
+}
+
+/// A checked file of `payload`: `magic`, `version` (`u32`), the payload's
+/// length (`u64`), the payload, and its FNV-1a checksum, little-endian.
+/// [`unframe`] reads it back.
+pub fn frame(magic: &[u8; 8], version: u32, payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(payload.len() + 28);
+    out.extend_from_slice(magic);
+    out.extend_from_slice(&version.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(payload);
+    out.extend_from_slice(&fnv1a(payload).to_le_bytes());
     out
 }
 
-struct Reader<'a> {
+/// The payload of a file [`frame`] wrote with `magic` and `version`;
+/// another magic or version, a wrong length, trailing bytes or a checksum
+/// mismatch is [`Error::Corrupt`] (`what` names the kind of file).
+pub fn unframe<'a>(
+    magic: &[u8; 8],
+    version: u32,
+    bytes: &'a [u8],
+    what: &str,
+) -> Result<&'a [u8], Error> {
+    let mut r = Reader::new(bytes);
+    if r.take(8)? != magic {
+        return Err(Error::Corrupt(format!("not {what} (bad magic)")));
+    }
+    let v = r.u32()?;
+    if v != version {
+        return Err(Error::Corrupt(format!(
+            "format version {v}, this build reads {version}"
+        )));
+    }
+    let len = r.u64()? as usize;
+    let payload = r.take(len)?;
+    let sum = r.u64()?;
+    if r.remaining() != 0 {
+        return Err(Error::Corrupt(format!("{} trailing bytes", r.remaining())));
+    }
+    if fnv1a(payload) != sum {
+        return Err(Error::Corrupt("checksum mismatch".into()));
+    }
+    Ok(payload)
+}
+
+/// Strict little-endian reading of a byte slice: every read past the end,
+/// and every count the rest cannot hold, is [`Error::Corrupt`].
+pub struct Reader<'a> {
     b: &'a [u8],
     pos: usize,
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], Error> {
+    /// Reads `b` from its start.
+    pub fn new(b: &'a [u8]) -> Self {
+        Reader { b, pos: 0 }
+    }
+
+    /// Bytes not read yet.
+    pub fn remaining(&self) -> usize {
+        self.b.len() - self.pos
+    }
+
+    /// The next `n` bytes.
+    pub fn take(&mut self, n: usize) -> Result<&'a [u8], Error> {
         let end = self
             .pos
             .checked_add(n)
@@ -96,21 +147,24 @@ impl<'a> Reader<'a> {
         self.pos = end;
         Ok(s)
     }
-    fn u8(&mut self) -> Result<u8, Error> {
+    /// One byte.
+    pub fn u8(&mut self) -> Result<u8, Error> {
         Ok(self.take(1)?[0])
     }
-    fn u32(&mut self) -> Result<u32, Error> {
+    /// A `u32`.
+    pub fn u32(&mut self) -> Result<u32, Error> {
         Ok(u32::from_le_bytes(
             self.take(4)?.try_into().expect("4 bytes"),
         ))
     }
-    fn u64(&mut self) -> Result<u64, Error> {
+    /// A `u64`.
+    pub fn u64(&mut self) -> Result<u64, Error> {
         Ok(u64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
-    /// A count that must fit in what is left, `min_size` bytes per item.
-    fn count(&mut self, min_size: usize) -> Result<usize, Error> {
+    /// A `u32` count that must fit in what is left, `min_size` bytes per item.
+    pub fn count(&mut self, min_size: usize) -> Result<usize, Error> {
         let n = self.u32()? as usize;
         if n.saturating_mul(min_size) > self.b.len() - self.pos {
             return Err(Error::Corrupt(format!("count {n} exceeds the data left")));
@@ -121,29 +175,8 @@ impl<'a> Reader<'a> {
 
 /// Reads a network written by [`to_bytes`], strictly.
 pub fn from_bytes(bytes: &[u8]) -> Result<Network, Error> {
-    let mut r = Reader { b: bytes, pos: 0 };
-    if r.take(8)? != MAGIC {
-        return Err(Error::Corrupt("not a TopoNet SPN file (bad magic)".into()));
-    }
-    let version = r.u32()?;
-    if version != FORMAT_VERSION {
-        return Err(Error::Corrupt(format!(
-            "format version {version}, this build reads {FORMAT_VERSION}"
-        )));
-    }
-    let len = r.u64()? as usize;
-    let payload = r.take(len)?;
-    let sum = r.u64()?;
-    if r.pos != bytes.len() {
-        return Err(Error::Corrupt(format!(
-            "{} trailing bytes",
-            bytes.len() - r.pos
-        )));
-    }
-    if fnv1a(payload) != sum {
-        return Err(Error::Corrupt("checksum mismatch".into()));
-    }
-    let mut r = Reader { b: payload, pos: 0 };
+    let payload = unframe(MAGIC, FORMAT_VERSION, bytes, "a TopoNet SPN file")?;
+    let mut r = Reader::new(payload);
     let nv = r.count(5)?;
     let mut vars = Vec::with_capacity(nv);
     for _ in 0..nv {
