@@ -61,6 +61,8 @@ enum PlaceCommand {
 }
 
 fn run() -> anyhow::Result<ExitCode> {
+    // Before any thread starts; every command evaluates or trains SPNs.
+    toponet_runtime::heap::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,

@@ -115,7 +115,8 @@ macro_rules! service_config {
     };
 }
 
-/// The whole body of a service binary: logging, the TOML file, the common
+/// The whole body of a service binary: the heap policy
+/// ([`crate::heap::keep_freed_memory`]), logging, the TOML file, the common
 /// flags and then the service's own (`overrides`), the session, `run` until
 /// Ctrl-C or SIGTERM, and closing the session.
 pub async fn serve<C, F, Fut>(
@@ -128,6 +129,7 @@ where
     F: FnOnce(zenoh::Session, C, std::pin::Pin<Box<dyn Future<Output = ()> + Send>>) -> Fut,
     Fut: Future<Output = Result<(), RuntimeError>>,
 {
+    crate::heap::keep_freed_memory();
     init_tracing();
     let mut config: C = crate::load_toml(common.config.as_deref())?;
     common.apply(config.session_mut());

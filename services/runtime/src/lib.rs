@@ -16,12 +16,15 @@
 //! - [`wire`]: putting and reading proto messages on Zenoh, waiting for
 //!   matching subscribers or queryables before the first put.
 //! - [`cli`]: flags every binary has, and logging set-up.
+//! - [`heap`]: the allocator policy every binary sets first: freed memory
+//!   is kept for the next evaluation.
 
 #![deny(missing_docs)]
 
 pub mod cli;
 pub mod config;
 pub mod health;
+pub mod heap;
 pub mod session;
 pub mod wire;
 
