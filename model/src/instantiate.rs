@@ -24,6 +24,8 @@
 
 use std::collections::HashMap;
 
+use rayon::prelude::*;
+
 use toponet_spn::MISSING;
 
 use crate::decompose::Decomposition;
@@ -509,17 +511,22 @@ impl Instantiation {
                 omega[k as usize] += wd;
             }
         }
+        // Every slot's context and next leaf depend on its own part alone,
+        // so the slots are done in parallel (the same bits in any order);
+        // only the beliefs sum over parts, in part order.
+        let slot_part = self.slot_parts();
         let mut contexts = vec![0.0; ns * c];
-        for (k, p) in self.parts.iter().enumerate() {
-            let ls = col.log_value[k];
-            let o = self.slot_offset[k];
-            for s in 0..p.nodes.len() {
-                let q = (o + s) * c;
-                let out = &mut contexts[q..q + c];
+        contexts
+            .par_chunks_mut(c)
+            .with_min_len(SLOTS_PER_TASK)
+            .enumerate()
+            .for_each(|(slot, out)| {
+                let ls = col.log_value[slot_part[slot] as usize];
                 if ls == f64::NEG_INFINITY {
                     // A part of probability 0 says nothing.
-                    continue;
+                    return;
                 }
+                let q = slot * c;
                 for (j, x) in out.iter_mut().enumerate() {
                     let leaf = slot_values[q + j];
                     *x = if leaf == f64::NEG_INFINITY {
@@ -531,7 +538,7 @@ impl Instantiation {
                 let z = log_sum_exp(out);
                 if !z.is_finite() {
                     out.fill(0.0);
-                    continue;
+                    return;
                 }
                 out.iter_mut().for_each(|x| *x -= z);
                 if let Some(prev) = previous {
@@ -541,8 +548,7 @@ impl Instantiation {
                         }
                     }
                 }
-            }
-        }
+            });
         let mut belief = Vec::with_capacity(self.num_nodes * c);
         for i in 0..self.num_nodes {
             belief.extend_from_slice(g.log_values(i));
@@ -557,11 +563,13 @@ impl Instantiation {
             }
         }
         let mut next = vec![0.0; ns * c];
-        for (k, p) in self.parts.iter().enumerate() {
-            let o = self.slot_offset[k];
-            for (s, &i) in p.nodes.iter().enumerate() {
-                let q = (o + s) * c;
-                let out = &mut next[q..q + c];
+        next.par_chunks_mut(c)
+            .with_min_len(SLOTS_PER_TASK)
+            .enumerate()
+            .for_each(|(slot, out)| {
+                let k = slot_part[slot] as usize;
+                let i = self.parts[k].nodes[slot - self.slot_offset[k]];
+                let q = slot * c;
                 for (j, x) in out.iter_mut().enumerate() {
                     let own = contexts[q + j];
                     let b = belief[i * c + j];
@@ -576,8 +584,7 @@ impl Instantiation {
                 if z.is_finite() {
                     out.iter_mut().for_each(|x| *x -= z);
                 }
-            }
-        }
+            });
         let mut marginals = vec![0.0; self.num_nodes * c];
         for (m, b) in marginals.chunks_mut(c).zip(belief.chunks(c)) {
             let z = log_sum_exp(b);
@@ -590,6 +597,15 @@ impl Instantiation {
             contexts,
             slot_values: next,
         })
+    }
+
+    /// `[slot]`: the part each slot belongs to.
+    fn slot_parts(&self) -> Vec<u32> {
+        let mut out = Vec::with_capacity(self.num_slots());
+        for (k, p) in self.parts.iter().enumerate() {
+            out.extend(std::iter::repeat_n(k as u32, p.nodes.len()));
+        }
+        out
     }
 
     /// Gathers the results of every job into per-part `log S` and per-slot
@@ -896,6 +912,10 @@ struct Collected {
     mpe_value: Vec<f64>,
     mpe_assign: Vec<u32>,
 }
+
+/// Slots of one parallel task in a propagation round (about 2 us of work
+/// each; fewer would cost more in scheduling than they save).
+pub(crate) const SLOTS_PER_TASK: usize = 128;
 
 fn log_sum_exp(xs: &[f64]) -> f64 {
     toponet_spn::logspace::log_sum_exp(xs).unwrap_or(f64::NAN)

@@ -756,6 +756,36 @@ mod tests {
         p
     }
 
+    /// A propagation round does its slots in parallel: one thread and
+    /// three give the same bits, on a map with slots enough for several
+    /// tasks.
+    #[test]
+    fn propagation_gives_the_same_bits_on_any_number_of_threads() {
+        let model = trained_model(3, 4);
+        let g = random_map(90, 3, 21, true);
+        let inst = model.instantiate(&g, 12, 3).unwrap();
+        assert!(inst.num_slots() > 2 * crate::instantiate::SLOTS_PER_TASK);
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                model
+                    .propagated_at(&g, &inst, InferenceRequest::ALL, 0.0, 0.3, &[2, 5])
+                    .unwrap()
+            })
+        };
+        let bits = |r: &[MapInference]| -> Vec<u64> {
+            r.iter()
+                .flat_map(|m| m.marginals.iter().map(|x| x.to_bits()))
+                .collect()
+        };
+        let (one, three) = (on(1), on(3));
+        assert_eq!(bits(&one), bits(&three));
+        assert_ne!(one[0].marginals, one[1].marginals, "rounds change them");
+    }
+
     /// One round of propagation is log-linear pooling; further rounds keep
     /// log P(x) and the MPE, give marginals that sum to 1, and carry a
     /// node's evidence further than its parts reach: on a path decomposed
