@@ -687,21 +687,33 @@ impl Instantiation {
         log_value: &[f64],
         marginals: &mut [f64],
     ) {
-        // The posteriors once per distinct part slot.
-        let mut post = vec![0.0; clamped.len()];
-        for (id, p) in self.parts.iter().enumerate() {
-            let ls = log_value[id];
-            if ls == f64::NEG_INFINITY {
-                continue;
-            }
-            let o = self.slot_offset[id];
-            for s in 0..p.nodes.len() {
-                for k in 0..c {
-                    let i = (o + s) * c + k;
-                    post[i] = (clamped[i] - ls).exp();
+        // The posteriors once per distinct part slot, of the parts of
+        // decompositions with weight (at temperature 1 most have none), in
+        // parallel: each slot's are its own, so the bits do not change.
+        let mut weighed = vec![false; self.parts.len()];
+        for (d, &wd) in w.iter().enumerate() {
+            if wd != 0.0 {
+                for &k in &self.decompositions[d] {
+                    weighed[k as usize] = true;
                 }
             }
         }
+        let slot_part = self.slot_parts();
+        let mut post = vec![0.0; clamped.len()];
+        post.par_chunks_mut(c)
+            .with_min_len(SLOTS_PER_TASK)
+            .enumerate()
+            .for_each(|(slot, out)| {
+                let k = slot_part[slot] as usize;
+                let ls = log_value[k];
+                if !weighed[k] || ls == f64::NEG_INFINITY {
+                    return;
+                }
+                let q = slot * c;
+                for (o, &x) in out.iter_mut().zip(&clamped[q..q + c]) {
+                    *o = (x - ls).exp();
+                }
+            });
         for (d, &wd) in w.iter().enumerate() {
             if wd == 0.0 {
                 continue;

@@ -756,11 +756,11 @@ mod tests {
         p
     }
 
-    /// A propagation round does its slots in parallel: one thread and
-    /// three give the same bits, on a map with slots enough for several
-    /// tasks.
+    /// A propagation round and the linear pool do their slots in parallel:
+    /// one thread and three give the same bits, on a map with slots enough
+    /// for several tasks.
     #[test]
-    fn propagation_gives_the_same_bits_on_any_number_of_threads() {
+    fn pooling_and_propagation_give_the_same_bits_on_any_number_of_threads() {
         let model = trained_model(3, 4);
         let g = random_map(90, 3, 21, true);
         let inst = model.instantiate(&g, 12, 3).unwrap();
@@ -771,9 +771,17 @@ mod tests {
                 .build()
                 .unwrap();
             pool.install(|| {
-                model
+                let mut out = model
                     .propagated_at(&g, &inst, InferenceRequest::ALL, 0.0, 0.3, &[2, 5])
-                    .unwrap()
+                    .unwrap();
+                for t in [1.0, 0.3] {
+                    out.push(
+                        model
+                            .infer_tempered(&g, &inst, InferenceRequest::ALL, t)
+                            .unwrap(),
+                    );
+                }
+                out
             })
         };
         let bits = |r: &[MapInference]| -> Vec<u64> {
