@@ -409,6 +409,9 @@ impl Instantiation {
                 "decomposition temperature {temperature} is not a finite number >= 0"
             )));
         }
+        if num_classes == 0 {
+            return Err(ModelError::Mismatch("a map over no classes".into()));
+        }
         let c = num_classes;
         let Collected {
             log_value,
@@ -497,6 +500,9 @@ impl Instantiation {
     ) -> Result<Propagated, ModelError> {
         self.check_graph(g)?;
         let c = g.num_classes();
+        if c == 0 {
+            return Err(ModelError::Mismatch("a map over no classes".into()));
+        }
         let ns = self.num_slots();
         if slot_values.len() != ns * c || weights.len() != self.decompositions.len() {
             return Err(ModelError::Mismatch(format!(
@@ -925,8 +931,9 @@ struct Collected {
     mpe_assign: Vec<u32>,
 }
 
-/// Slots of one parallel task in a propagation round (about 2 us of work
-/// each; fewer would cost more in scheduling than they save).
+/// The fewest slots a parallel task takes in a propagation round and in
+/// the linear pool: a slot is a few `exp`s, about 0.2 us, so a task of
+/// 128 is some 25 us, well above what rayon spends to hand it out.
 pub(crate) const SLOTS_PER_TASK: usize = 128;
 
 fn log_sum_exp(xs: &[f64]) -> f64 {

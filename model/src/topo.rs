@@ -758,7 +758,11 @@ mod tests {
 
     /// A propagation round and the linear pool do their slots in parallel:
     /// one thread and three give the same bits, on a map with slots enough
-    /// for several tasks.
+    /// for several tasks. This guards against order-dependent arithmetic
+    /// (a reduction split across tasks), not against wrong indexing, which
+    /// both runs would share: that the parallel loops give the serial ones'
+    /// bits was checked when they were made (ARCHITECTURE), and what the
+    /// values are is checked by the exactness and propagation tests.
     #[test]
     fn pooling_and_propagation_give_the_same_bits_on_any_number_of_threads() {
         let model = trained_model(3, 4);

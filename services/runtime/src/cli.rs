@@ -129,8 +129,9 @@ where
     F: FnOnce(zenoh::Session, C, std::pin::Pin<Box<dyn Future<Output = ()> + Send>>) -> Fut,
     Fut: Future<Output = Result<(), RuntimeError>>,
 {
-    crate::heap::keep_freed_memory();
+    let heap = crate::heap::keep_freed_memory();
     init_tracing();
+    tracing::debug!("heap policy: {heap:?}");
     let mut config: C = crate::load_toml(common.config.as_deref())?;
     common.apply(config.session_mut());
     if let Some(r) = &common.robot {

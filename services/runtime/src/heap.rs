@@ -10,51 +10,68 @@
 //! 160-node benchmark map that was a third of the time of all marginals.
 //!
 //! [`keep_freed_memory`] therefore tells glibc to serve blocks up to 32 MiB
-//! from the heap and to keep up to 1 GiB of freed memory: a process then
-//! holds the pages of its largest evaluation (a few MB more resident) and
-//! reuses them. It changes where memory comes from, never a value computed
-//! in it. See ARCHITECTURE ("The heap keeps freed memory") for the figures.
+//! from the heap and to keep up to 1 GiB of freed memory per arena (glibc
+//! has one arena per thread that allocates concurrently, up to eight per
+//! core): a process then holds the pages of its largest evaluation, a few
+//! MB more resident on this project's maps and two cores, and reuses them.
+//! Where memory is scarce and threads many, `MALLOC_ARENA_MAX` bounds the
+//! arenas. It changes where memory comes from, never a value computed in
+//! it. See ARCHITECTURE ("The heap keeps freed memory") for the figures.
 
-/// Largest block glibc serves from the heap rather than from its own `mmap`.
+/// Largest block glibc serves from the heap rather than from its own `mmap`
+/// (glibc's own limit on 64-bit targets, which are the only ones set).
 pub const MMAP_THRESHOLD: usize = 32 << 20;
-/// Free memory at the top of the heap that glibc keeps rather than returns.
+/// Free memory at the top of an arena that glibc keeps rather than returns.
 pub const TRIM_THRESHOLD: usize = 1 << 30;
+
+/// Set to `system` to leave glibc's malloc as it comes (how the policy was
+/// measured against the default).
+pub const ENV_SWITCH: &str = "TOPONET_HEAP";
 
 /// What [`keep_freed_memory`] did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum HeapPolicy {
     /// The thresholds are set.
     Set,
-    /// The environment sets glibc's malloc itself (`GLIBC_TUNABLES` or a
-    /// `MALLOC_*_` variable), so it was left alone: that is how to measure
-    /// or undo the policy.
+    /// Left alone: `TOPONET_HEAP=system`, or the environment tunes these
+    /// thresholds itself (a `glibc.malloc.` entry in `GLIBC_TUNABLES`, or
+    /// `MALLOC_MMAP_THRESHOLD_`, `MALLOC_TRIM_THRESHOLD_`,
+    /// `MALLOC_TOP_PAD_`), and the user's choice wins.
     LeftToEnvironment,
-    /// Not glibc: the allocator keeps its own policy.
+    /// Not glibc on a 64-bit target: the allocator keeps its own policy.
     Unsupported,
     /// glibc refused a value.
     Refused,
 }
 
-/// Variables through which a user sets glibc's malloc; any of them set
-/// means the user decides.
-const ENVIRONMENT: [&str; 4] = [
-    "GLIBC_TUNABLES",
-    "MALLOC_MMAP_THRESHOLD_",
-    "MALLOC_TRIM_THRESHOLD_",
-    "MALLOC_TOP_PAD_",
-];
+/// Whether the environment decides the heap (see
+/// [`HeapPolicy::LeftToEnvironment`]).
+fn environment_decides() -> bool {
+    let var = |v: &str| std::env::var(v).ok();
+    var(ENV_SWITCH).is_some_and(|v| v == "system")
+        || var("GLIBC_TUNABLES").is_some_and(|t| t.contains("glibc.malloc."))
+        || [
+            "MALLOC_MMAP_THRESHOLD_",
+            "MALLOC_TRIM_THRESHOLD_",
+            "MALLOC_TOP_PAD_",
+        ]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some())
+}
 
 /// Sets the heap policy above. Call it early in `main`, before the heavy
-/// work (every TopoNet binary does; the services in [`crate::cli::serve`]).
-/// Idempotent.
+/// work: the CLI does before anything else, the services first thing in
+/// [`crate::cli::serve`] (tokio's threads exist by then, and see the
+/// values from their next allocation on). The router does no evaluation
+/// and leaves the heap alone. Idempotent.
 pub fn keep_freed_memory() -> HeapPolicy {
-    if ENVIRONMENT.iter().any(|v| std::env::var_os(v).is_some()) {
+    if environment_decides() {
         return HeapPolicy::LeftToEnvironment;
     }
     set_thresholds()
 }
 
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[cfg(all(target_os = "linux", target_env = "gnu", target_pointer_width = "64"))]
 #[allow(unsafe_code)]
 fn set_thresholds() -> HeapPolicy {
     use std::ffi::c_int;
@@ -66,9 +83,11 @@ fn set_thresholds() -> HeapPolicy {
     const M_MMAP_THRESHOLD: c_int = -3;
     let set = |param, value: usize| {
         let value = c_int::try_from(value).unwrap_or(c_int::MAX);
-        // SAFETY: mallopt only changes two of glibc malloc's tuning
-        // parameters, under malloc's own lock; it is defined for these
+        // SAFETY: `int mallopt(int, int)` is glibc's, defined for these
         // parameters and any non-negative value (it returns 0 to refuse).
+        // It only stores two tuning values; a thread allocating meanwhile
+        // reads either the old or the new one, which affects no memory's
+        // validity, only where a later block comes from.
         unsafe { mallopt(param, value) == 1 }
     };
     if set(M_MMAP_THRESHOLD, MMAP_THRESHOLD) && set(M_TRIM_THRESHOLD, TRIM_THRESHOLD) {
@@ -78,26 +97,31 @@ fn set_thresholds() -> HeapPolicy {
     }
 }
 
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+#[cfg(not(all(target_os = "linux", target_env = "gnu", target_pointer_width = "64")))]
 fn set_thresholds() -> HeapPolicy {
     HeapPolicy::Unsupported
 }
 
-#[cfg(test)]
+#[cfg(all(
+    test,
+    target_os = "linux",
+    target_env = "gnu",
+    target_pointer_width = "64"
+))]
 mod tests {
     use super::*;
 
-    /// Resident memory of this process, from `/proc/self/statm`.
+    /// Resident memory of this process, from `VmRSS` in `/proc/self/status`.
     fn resident_bytes() -> usize {
-        let statm = std::fs::read_to_string("/proc/self/statm").unwrap();
-        let pages: usize = statm.split_whitespace().nth(1).unwrap().parse().unwrap();
-        pages * 4096
+        let status = std::fs::read_to_string("/proc/self/status").unwrap();
+        let line = status.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
+        let kb: usize = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+        kb * 1024
     }
 
     #[test]
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
     fn freed_blocks_stay_resident_for_the_next_evaluation() {
-        if ENVIRONMENT.iter().any(|v| std::env::var_os(v).is_some()) {
+        if environment_decides() {
             assert_eq!(keep_freed_memory(), HeapPolicy::LeftToEnvironment);
             return;
         }
@@ -108,7 +132,7 @@ mod tests {
         // would have unmapped it (and the next write would fault again).
         let len = 24 << 20;
         let before = resident_bytes();
-        let block = vec![7u8; len];
+        let block = std::hint::black_box(vec![7u8; len]);
         assert!(block.iter().step_by(4096).all(|&b| b == 7));
         drop(block);
         let after = resident_bytes();
