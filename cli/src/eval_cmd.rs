@@ -360,12 +360,7 @@ pub fn cached_toponet(
     for g in graphs {
         graph_hash(&mut h, g);
     }
-    let key: String = h
-        .finalize()
-        .iter()
-        .take(10)
-        .map(|b| format!("{b:02x}"))
-        .collect();
+    let key = crate::place_cmd::key_of(h);
     let dir = cache.dir();
     let path = dir.join(format!("toponet-{key}.tpnt"));
     if !cache.no_cache && path.exists() {

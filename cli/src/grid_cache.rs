@@ -62,11 +62,7 @@ pub fn key(
     for s in sequences {
         h.update(format!("|{}|{:?}", s.name, s.topo.nodes()).as_bytes());
     }
-    h.finalize()
-        .iter()
-        .take(10)
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    crate::place_cmd::key_of(h)
 }
 
 /// Where the places of `key` live under `dir`.

@@ -61,7 +61,7 @@ enum PlaceCommand {
 }
 
 fn run() -> anyhow::Result<ExitCode> {
-    // Before any thread starts; every command evaluates or trains SPNs.
+    // Before any thread starts (most commands train or evaluate SPNs).
     toponet_runtime::heap::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {

@@ -372,8 +372,17 @@ pub fn cache_key(
         }
         h.update((*l as u32).to_le_bytes());
     }
-    let d = h.finalize();
-    d.iter().take(10).map(|b| format!("{b:02x}")).collect()
+    key_of(h)
+}
+
+/// A cache key: the first 80 bits of a SHA-256 digest, in hex (every
+/// cache file is named by one).
+pub fn key_of(h: Sha256) -> String {
+    h.finalize()
+        .iter()
+        .take(10)
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 fn progress_bar(total: usize, what: &str) -> ProgressBar {

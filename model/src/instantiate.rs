@@ -46,6 +46,9 @@ pub struct Instantiation {
     slots: Vec<(u32, u32)>,
     /// Offset of each part's `(slot, class)` block, in slots.
     slot_offset: Vec<usize>,
+    /// `[slot]`: the part each slot belongs to (the inverse of
+    /// `slot_offset`, for loops over slots).
+    slot_part: Vec<u32>,
 }
 
 /// One map-level query's answers.
@@ -229,18 +232,19 @@ impl Instantiation {
             decs.push(list);
         }
         let mut slot_offset = Vec::with_capacity(parts.len() + 1);
-        let mut off = 0;
-        for p in &parts {
-            slot_offset.push(off);
-            off += p.nodes.len();
+        let mut slot_part = Vec::new();
+        for (k, p) in parts.iter().enumerate() {
+            slot_offset.push(slot_part.len());
+            slot_part.extend(std::iter::repeat_n(k as u32, p.nodes.len()));
         }
-        slot_offset.push(off);
+        slot_offset.push(slot_part.len());
         Ok(Instantiation {
             num_nodes,
             parts,
             decompositions: decs,
             slots,
             slot_offset,
+            slot_part,
         })
     }
 
@@ -409,9 +413,6 @@ impl Instantiation {
                 "decomposition temperature {temperature} is not a finite number >= 0"
             )));
         }
-        if num_classes == 0 {
-            return Err(ModelError::Mismatch("a map over no classes".into()));
-        }
         let c = num_classes;
         let Collected {
             log_value,
@@ -500,9 +501,6 @@ impl Instantiation {
     ) -> Result<Propagated, ModelError> {
         self.check_graph(g)?;
         let c = g.num_classes();
-        if c == 0 {
-            return Err(ModelError::Mismatch("a map over no classes".into()));
-        }
         let ns = self.num_slots();
         if slot_values.len() != ns * c || weights.len() != self.decompositions.len() {
             return Err(ModelError::Mismatch(format!(
@@ -520,7 +518,7 @@ impl Instantiation {
         // Every slot's context and next leaf depend on its own part alone,
         // so the slots are done in parallel (the same bits in any order);
         // only the beliefs sum over parts, in part order.
-        let slot_part = self.slot_parts();
+        let slot_part = &self.slot_part;
         let mut contexts = vec![0.0; ns * c];
         contexts
             .par_chunks_mut(c)
@@ -605,15 +603,6 @@ impl Instantiation {
         })
     }
 
-    /// `[slot]`: the part each slot belongs to.
-    fn slot_parts(&self) -> Vec<u32> {
-        let mut out = Vec::with_capacity(self.num_slots());
-        for (k, p) in self.parts.iter().enumerate() {
-            out.extend(std::iter::repeat_n(k as u32, p.nodes.len()));
-        }
-        out
-    }
-
     /// Gathers the results of every job into per-part `log S` and per-slot
     /// clamped values (and part MPEs if asked), checking that they fit.
     fn collect(
@@ -622,6 +611,10 @@ impl Instantiation {
         jobs: &[(&PartJob, &PartResults)],
         request: InferenceRequest,
     ) -> Result<Collected, ModelError> {
+        // Every loop over slots goes by chunks of `c`.
+        if c == 0 {
+            return Err(ModelError::Mismatch("a map over no classes".into()));
+        }
         let np = self.parts.len();
         let mut log_value = vec![f64::NAN; np];
         let mut clamped = if request.marginals {
@@ -704,7 +697,7 @@ impl Instantiation {
                 }
             }
         }
-        let slot_part = self.slot_parts();
+        let slot_part = &self.slot_part;
         let mut post = vec![0.0; clamped.len()];
         post.par_chunks_mut(c)
             .with_min_len(SLOTS_PER_TASK)
