@@ -221,7 +221,7 @@ pub struct CalibrationArgs {
     /// TopoNet places 97.29% / 77.42%, placeholders 96.68% / 72.73%, Table A
     /// 4/8, Table B 5/8; 2 folds (the default) 97.42% / 77.37%, 96.80% /
     /// 72.92%, Table A 6/8, Table B 5/8, for two more place models per
-    /// split to train.
+    /// split to train (both without --calibration-smoothing).
     #[arg(long, default_value_t = CALIBRATION_FOLDS, value_name = "N")]
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own).
@@ -241,13 +241,28 @@ pub struct CalibrationArgs {
     /// 97.29% / 77.42% and 96.68% / 72.73%. With two folds the default grid
     /// gives 97.42% / 77.37% and 96.80% / 72.92%; adding 32 rounds, chosen
     /// in two cells, gives 97.42% / 77.33% and the same placeholders, so the
-    /// messages have settled by 16.
+    /// messages have settled by 16 (all without --calibration-smoothing).
     #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
     pub rounds_grid: Vec<u16>,
+    /// How far the calibration looks around each grid point: a point's
+    /// score is the mean of the scores of the points at most this many grid
+    /// steps away in scale and in round count (same temperature and
+    /// pooling), so the choice falls on a broad optimum rather than on a
+    /// lucky spike of two held-out floors (0: each point's own score).
+    /// Measured over TopoNet seeds 0, 1 and 2 on the same place models (6 /
+    /// 10 classes): 0 gives TopoNet places 97.21% / 76.99% in the mean
+    /// (range 97.02-97.42% / 75.80-77.81%) and placeholders 96.71% /
+    /// 70.54%; 1 (the default) 97.23% / 77.40% (range 97.14-97.36% /
+    /// 77.26-77.48%) and 96.65% / 72.30%.
+    #[arg(long, default_value_t = CALIBRATION_SMOOTHING, value_name = "STEPS")]
+    pub calibration_smoothing: usize,
 }
 
 /// Inner folds of the calibration by default.
 pub const CALIBRATION_FOLDS: usize = 2;
+
+/// Grid steps the calibration averages over by default.
+pub const CALIBRATION_SMOOTHING: usize = 1;
 
 /// The calibration's default grids.
 pub const SCALE_GRID: [f64; 8] = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0];
@@ -263,6 +278,7 @@ impl CalibrationArgs {
             temperature_grid: TEMPERATURE_GRID.to_vec(),
             pooling_grid: Pooling::ALL.to_vec(),
             rounds_grid: ROUNDS_GRID.to_vec(),
+            calibration_smoothing: CALIBRATION_SMOOTHING,
         }
     }
 }
@@ -701,6 +717,28 @@ pub(crate) fn calibrate(
     if maps == 0 {
         bail!("calibration: no held-out maps");
     }
+    // Each point's score becomes the mean over its neighbourhood in scale
+    // and round count, by rank in the grids (which may come in any order).
+    let steps = c.calibration_smoothing;
+    let scale_rank = ranks(&c.scale_grid);
+    let rounds: Vec<f64> = c.rounds_grid.iter().map(|&r| f64::from(r)).collect();
+    let rounds_rank = ranks(&rounds);
+    let round_rank = |r: usize| {
+        c.rounds_grid
+            .iter()
+            .position(|&x| usize::from(x) == r)
+            .map_or(0, |i| rounds_rank[i])
+    };
+    let sum_t = smoothed(&sum_t, steps, |i, j| {
+        let ((si, ti, pi, ri), (sj, tj, pj, rj)) = (points[i], points[j]);
+        (ti == tj && pi == pj).then(|| {
+            let ds = scale_rank[si].abs_diff(scale_rank[sj]);
+            ds.max(round_rank(ri).abs_diff(round_rank(rj)))
+        })
+    });
+    let sum_m = smoothed(&sum_m, steps, |i, j| {
+        Some(scale_rank[i].abs_diff(scale_rank[j]))
+    });
     // Ties go to linear pooling, the exact mixture, then to fewer rounds.
     let bt = best_point(&sum_t, |i| {
         let (s, t, p, r) = points[i];
@@ -722,6 +760,40 @@ pub(crate) fn calibrate(
         toponet_objective: sum_t[bt] / maps as f64,
         mrf_objective: sum_m[bm] / maps as f64,
     })
+}
+
+/// The rank of each of `values` in ascending order (ties by position).
+fn ranks(values: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..values.len()).collect();
+    order.sort_by(|&a, &b| values[a].total_cmp(&values[b]).then(a.cmp(&b)));
+    let mut rank = vec![0; values.len()];
+    for (r, &i) in order.iter().enumerate() {
+        rank[i] = r;
+    }
+    rank
+}
+
+/// Each score replaced by the mean of the scores within `steps` of it,
+/// where `distance(i, j)` is the grid distance of points `i` and `j` (None:
+/// not comparable). A point is always its own neighbour, so 0 steps leaves
+/// the scores as they are.
+fn smoothed(
+    scores: &[f64],
+    steps: usize,
+    distance: impl Fn(usize, usize) -> Option<usize>,
+) -> Vec<f64> {
+    if steps == 0 {
+        return scores.to_vec();
+    }
+    (0..scores.len())
+        .map(|i| {
+            let near: Vec<f64> = (0..scores.len())
+                .filter(|&j| distance(i, j).is_some_and(|d| d <= steps))
+                .map(|j| scores[j])
+                .collect();
+            near.iter().sum::<f64>() / near.len() as f64
+        })
+        .collect()
 }
 
 /// The index of the best of `scores` (not empty): the highest, and among
@@ -1242,6 +1314,29 @@ fn diagnose(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn smoothing_prefers_a_broad_optimum_to_a_lone_spike() {
+        // Scales 0.05..1: a spike at the first, a plateau around the fifth.
+        let scores = [0.95, 0.80, 0.80, 0.90, 0.92, 0.91, 0.80, 0.70];
+        let scales = [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0];
+        let rank = ranks(&scales);
+        let d = |i: usize, j: usize| Some(rank[i].abs_diff(rank[j]));
+        let key = |i: usize| (scales[i], 0.0, 0, 0);
+        assert_eq!(best_point(&smoothed(&scores, 0, d), key), 0);
+        let s = smoothed(&scores, 1, d);
+        assert_eq!(best_point(&s, key), 4);
+        assert!((s[0] - (0.95 + 0.80) / 2.0).abs() < 1e-12);
+        assert!((s[4] - (0.90 + 0.92 + 0.91) / 3.0).abs() < 1e-12);
+        // The grid's order does not matter, only the values' ranks.
+        let rev: Vec<f64> = scales.iter().rev().copied().collect();
+        let rs: Vec<f64> = scores.iter().rev().copied().collect();
+        let rank = ranks(&rev);
+        let s = smoothed(&rs, 1, |i, j| Some(rank[i].abs_diff(rank[j])));
+        assert_eq!(best_point(&s, |i| (rev[i], 0.0, 0, 0)), 3);
+        // Points that are not comparable are never averaged.
+        assert_eq!(smoothed(&scores, 1, |i, j| (i == j).then_some(0)), scores);
+    }
 
     #[test]
     fn the_best_point_wins_and_ties_go_to_the_larger_knobs() {
