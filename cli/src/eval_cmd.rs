@@ -594,8 +594,10 @@ pub(crate) struct CalibrationInputs<'a> {
 /// temperature on held-out training floors: for each inner fold, trains a
 /// place model, TopoNet and MRF on the other training floors (cached like
 /// the outer models) and scores every grid point on the held-out floor's
-/// maps by [`objective`], averaged over maps and folds. Ties go to the
-/// larger scale and temperature (closer to the models as trained).
+/// maps by [`objective`], averaged over maps and folds. A point is chosen
+/// by the mean score of its neighbours within `--calibration-smoothing`
+/// grid steps, and reports its own score. Ties go to the larger scale and
+/// temperature (closer to the models as trained).
 pub(crate) fn calibrate(
     data: &Dataset,
     all: &BTreeMap<String, SequencePlaces>,
@@ -633,15 +635,27 @@ pub(crate) fn calibrate(
     let ns = c.scale_grid.len();
     // The TopoNet grid: every scale, temperature and pooling, and with
     // log-linear pooling every round count (linear pooling has one round).
-    // Each point holds its scale as an index into the scale grid.
+    // Each point holds its scale as an index into the scale grid, and
+    // `steps_of` its place in the grids for the smoothing: the ranks of its
+    // scale and round count (the grids may come in any order).
+    let scale_rank = ranks(&c.scale_grid);
+    let rounds: Vec<f64> = c.rounds_grid.iter().map(|&r| f64::from(r)).collect();
+    let rounds_rank = ranks(&rounds);
     let mut points: Vec<(usize, f64, Pooling, usize)> = Vec::new();
-    for s in 0..ns {
+    let mut steps_of: Vec<(usize, usize)> = Vec::new();
+    for (s, &sr) in scale_rank.iter().enumerate() {
         for &t in &c.temperature_grid {
             for &p in &c.pooling_grid {
                 match p {
-                    Pooling::Linear => points.push((s, t, p, 1)),
+                    Pooling::Linear => {
+                        points.push((s, t, p, 1));
+                        steps_of.push((sr, 0));
+                    }
                     Pooling::LogLinear => {
-                        points.extend(c.rounds_grid.iter().map(|&r| (s, t, p, usize::from(r))))
+                        for (ri, &r) in c.rounds_grid.iter().enumerate() {
+                            points.push((s, t, p, usize::from(r)));
+                            steps_of.push((sr, rounds_rank[ri]));
+                        }
                     }
                 }
             }
@@ -717,30 +731,19 @@ pub(crate) fn calibrate(
     if maps == 0 {
         bail!("calibration: no held-out maps");
     }
-    // Each point's score becomes the mean over its neighbourhood in scale
-    // and round count, by rank in the grids (which may come in any order).
+    // A point is chosen by the mean score of its neighbourhood in scale and
+    // round count, at its own temperature and pooling.
     let steps = c.calibration_smoothing;
-    let scale_rank = ranks(&c.scale_grid);
-    let rounds: Vec<f64> = c.rounds_grid.iter().map(|&r| f64::from(r)).collect();
-    let rounds_rank = ranks(&rounds);
-    let round_rank = |r: usize| {
-        c.rounds_grid
-            .iter()
-            .position(|&x| usize::from(x) == r)
-            .map_or(0, |i| rounds_rank[i])
-    };
-    let sum_t = smoothed(&sum_t, steps, |i, j| {
-        let ((si, ti, pi, ri), (sj, tj, pj, rj)) = (points[i], points[j]);
-        (ti == tj && pi == pj).then(|| {
-            let ds = scale_rank[si].abs_diff(scale_rank[sj]);
-            ds.max(round_rank(ri).abs_diff(round_rank(rj)))
-        })
+    let near_t = smoothed(&sum_t, steps, |i, j| {
+        let ((_, ti, pi, _), (_, tj, pj, _)) = (points[i], points[j]);
+        let ((si, ri), (sj, rj)) = (steps_of[i], steps_of[j]);
+        (ti == tj && pi == pj).then(|| si.abs_diff(sj).max(ri.abs_diff(rj)))
     });
-    let sum_m = smoothed(&sum_m, steps, |i, j| {
+    let near_m = smoothed(&sum_m, steps, |i, j| {
         Some(scale_rank[i].abs_diff(scale_rank[j]))
     });
     // Ties go to linear pooling, the exact mixture, then to fewer rounds.
-    let bt = best_point(&sum_t, |i| {
+    let bt = best_point(&near_t, |i| {
         let (s, t, p, r) = points[i];
         (
             c.scale_grid[s],
@@ -749,7 +752,7 @@ pub(crate) fn calibrate(
             u16::MAX - r as u16,
         )
     });
-    let bm = best_point(&sum_m, |i| (c.scale_grid[i], 0.0, 0, 0));
+    let bm = best_point(&near_m, |i| (c.scale_grid[i], 0.0, 0, 0));
     let (si, temperature, pooling, rounds) = points[bt];
     Ok(Calibration {
         toponet_scale: c.scale_grid[si],
