@@ -22,7 +22,8 @@ use toponet_model::topo::TopoNet;
 
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, floor_graphs, name_seed, sequence_graph};
 use crate::place_cmd::{
-    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set, write_json,
+    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set,
+    with_coarse_expert, write_json,
 };
 use crate::places::{self, parse_split};
 
@@ -206,6 +207,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
         let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
+        let place = with_coarse_expert(place, &all, &train, &a.model, &a.cache, &what)?;
         let train_graphs = floor_graphs(&data, &all, &train, &place, setup)?;
         let cached = cached_toponet(&train_graphs, &cfg, &a.cache)?;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;

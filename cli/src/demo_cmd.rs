@@ -36,7 +36,8 @@ use toponet_runtime::{SessionConfig, open_session};
 
 use crate::eval_cmd::{self, CalibrationArgs, TopoNetArgs, cached_toponet, semantic_graph};
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set, write_json,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set,
+    with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
@@ -202,7 +203,8 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     }
     let what = format!("{nc}cls {name} place");
     let t = Instant::now();
-    let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+    let mut place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+    place.model = with_coarse_expert(place.model, &all, train, &a.model, &a.cache, &what)?;
     report_model("place model", &place, t);
     let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.model, setup)?;
     let t = Instant::now();

@@ -29,7 +29,7 @@ use toponet_spn::learn::EmConfig;
 
 use crate::place_cmd::{
     CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, print_confusion,
-    training_set, write_json,
+    training_set, with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render;
@@ -676,6 +676,7 @@ pub(crate) fn calibrate(
         }
         let what = format!("{nc}cls calibration {name} place");
         let place = cached_place_model(setup, a.model, a.cache, &grids, &labels, &what)?.model;
+        let place = with_coarse_expert(place, all, &inner, a.model, a.cache, &what)?;
         let train_graphs = floor_graphs(data, all, &inner, &place, setup)?;
         let toponet = cached_toponet(&train_graphs, cfg, a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
@@ -874,6 +875,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             if cached {
                 eprintln!("{what}: using the cached place model");
             }
+            let place = with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
             let train_graphs = floor_graphs(&data, &all, train, &place, setup)?;
             let t_train = Instant::now();
             let Cached {

@@ -161,6 +161,24 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = ViewRing::DEFAULT.radius, value_name = "M",
           value_parser = parse_view_radius)]
     pub place_view_radius: f64,
+    /// Weight of a 10-class model's coarse expert: the 6-class model
+    /// trained on the same places (cached like any), whose posterior of
+    /// the six-class group of each class is added to the place values,
+    /// so the coarse decisions (doorway, corridor, office, printer area)
+    /// come from the model trained for them (0: none; 6-class models have
+    /// none). Measured over the four splits (10 classes): 0 gives 72.59%,
+    /// 0.5 73.43%, 1 (the default: an equal product of experts, not tuned
+    /// on the test floors) 73.77%, 2 73.91%, 4 74.12%, 8 74.32%.
+    #[arg(long, default_value_t = 1.0, value_name = "W", value_parser = parse_coarse_weight)]
+    pub coarse_weight: f64,
+}
+
+fn parse_coarse_weight(s: &str) -> Result<f64, String> {
+    let w: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if !(w.is_finite() && w >= 0.0) {
+        return Err(format!("{w} is not a weight (0 or more)"));
+    }
+    Ok(w)
 }
 
 fn parse_view_radius(s: &str) -> Result<f64, String> {
@@ -493,6 +511,44 @@ pub fn cached_place_model(
     })
 }
 
+/// The coarser setup whose model a `setup` model takes as its coarse
+/// expert ([`PlaceModel::with_coarse`]): six under ten.
+pub fn coarser(setup: ClassSetup) -> Option<ClassSetup> {
+    match setup {
+        ClassSetup::Ten => Some(ClassSetup::Six),
+        ClassSetup::Six => None,
+    }
+}
+
+/// `model`, trained for `setup` on the labelled places of `floors`, with
+/// its coarse expert: the model of the coarser setup trained on the same
+/// floors (from the cache, or trained and cached now), at
+/// `--coarse-weight`. Unchanged where the setup has no coarser one, the
+/// weight is 0, or the floors have no place of a coarse class.
+pub fn with_coarse_expert(
+    model: PlaceModel,
+    all: &BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    args: &PlaceModelArgs,
+    cache: &CacheArgs,
+    what: &str,
+) -> anyhow::Result<PlaceModel> {
+    let Some(coarse) = coarser(model.setup()).filter(|_| args.coarse_weight > 0.0) else {
+        return Ok(model);
+    };
+    let (views, labels) = training_set(all, floors, coarse);
+    if views.is_empty() {
+        eprintln!("{what}: no {coarse}-class places to train a coarse expert on; none used");
+        return Ok(model);
+    }
+    let what = format!("{what} (coarse)");
+    let c = cached_place_model(coarse, args, cache, &views, &labels, &what)?;
+    if c.hit {
+        eprintln!("{what}: using the cached model");
+    }
+    Ok(model.with_coarse(c.model, args.coarse_weight)?)
+}
+
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let floors = parse_floors(&a.floors)?;
@@ -522,6 +578,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
         all.len()
     );
     let model = train_place_model(setup, &a.model, &views, &labels, "training")?;
+    let model = with_coarse_expert(model, &all, &floors, &a.model, &a.cache, "training")?;
     let pred = model.classify(&grids)?;
     let truth: Vec<Option<usize>> = labels.iter().map(|&l| Some(l)).collect();
     model
@@ -577,6 +634,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             if cached {
                 eprintln!("{what}: using the cached model");
             }
+            let model = with_coarse_expert(model, &all, train, &a.model, &a.cache, &what)?;
             let prior: Vec<f64> = PlaceModel::log_prior_of(setup, &labels)
                 .iter()
                 .map(|p| a.prior_weight * p)

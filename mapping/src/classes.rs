@@ -107,6 +107,32 @@ impl ClassSetup {
     pub fn index_of_name(&self, name: &str) -> Option<usize> {
         self.classes().iter().position(|c| *c == name)
     }
+
+    /// The class of `coarse` that holds class `class` of this setup: the
+    /// one class that every room code of `class` with a class in `coarse`
+    /// maps to. `None` where no code of `class` has a class there (ten's
+    /// LAB, KT and MR in six), where its codes fall into two classes
+    /// there, and for a class index past the last. Ten into six: DW, CR,
+    /// OF -> OFFICE, LO -> OFFICE (its MPO; LO is unknown in six), BA, AT,
+    /// UT -> PT (its PT; WS and UT are unknown in six).
+    pub fn coarse_class(&self, class: usize, coarse: ClassSetup) -> Option<usize> {
+        if class >= self.num_classes() {
+            return None;
+        }
+        let mut found = None;
+        for (code, _, _) in CODE_TABLE.iter() {
+            if self.class_of_code(code) != Some(class) {
+                continue;
+            }
+            match (found, coarse.class_of_code(code)) {
+                (_, None) => {}
+                (None, Some(k)) => found = Some(k),
+                (Some(f), Some(k)) if f == k => {}
+                (Some(_), Some(_)) => return None,
+            }
+        }
+        found
+    }
 }
 
 /// Every room code the data defines, in table order.
@@ -156,6 +182,40 @@ mod tests {
         );
         assert_eq!(ClassSetup::Six.num_classes(), 6);
         assert_eq!(ClassSetup::Ten.num_classes(), 10);
+    }
+
+    #[test]
+    fn ten_classes_fall_into_six_by_their_codes() {
+        let ten = ClassSetup::Ten;
+        let six = ClassSetup::Six;
+        let groups: Vec<Option<&str>> = (0..10)
+            .map(|c| ten.coarse_class(c, six).and_then(|k| six.name(k)))
+            .collect();
+        assert_eq!(
+            groups,
+            [
+                Some("DW"),
+                Some("CR"),
+                Some("OFFICE"),
+                Some("OFFICE"),
+                None,
+                Some("BA"),
+                Some("AT"),
+                None,
+                None,
+                Some("PT"),
+            ]
+        );
+        // Every setup is its own coarsening, and a class past the last has none.
+        for s in ClassSetup::ALL {
+            for c in 0..s.num_classes() {
+                assert_eq!(s.coarse_class(c, s), Some(c));
+            }
+            assert_eq!(s.coarse_class(s.num_classes(), six), None);
+        }
+        // Six into ten: OFFICE's codes fall into OF and LO, so it has none.
+        assert_eq!(six.coarse_class(2, ten), None);
+        assert_eq!(six.name(3).and(six.coarse_class(3, ten)), Some(9));
     }
 
     #[test]

@@ -202,6 +202,18 @@ pub struct PlaceModel {
     /// One network per ensemble member, each with one output per class.
     nets: Vec<Network>,
     vars: Vec<VarId>,
+    /// A model of a coarser class setup whose posterior weighs in on the
+    /// place values (see [`PlaceModel::with_coarse`]).
+    coarse: Option<Coarse>,
+}
+
+/// The coarse expert of a place model: a model of a coarser setup, its
+/// weight, and the coarse class of every class of the fine setup.
+#[derive(Clone, Debug)]
+struct Coarse {
+    model: Box<PlaceModel>,
+    weight: f64,
+    groups: Vec<Option<usize>>,
 }
 
 impl PlaceModel {
@@ -224,7 +236,94 @@ impl PlaceModel {
             config,
             nets,
             vars,
+            coarse: None,
         })
+    }
+
+    /// The model with a coarse expert: a place model of a coarser class
+    /// setup (six classes under ten), trained on the same places with
+    /// their coarse labels, whose class posterior weighs in on every place
+    /// value. The value of class `c` becomes
+    ///
+    /// `log P(x | c) + weight * log P'(g(c) | x)`,
+    ///
+    /// where `g(c)` is the coarse class holding `c`
+    /// ([`ClassSetup::coarse_class`]) and `P'` the coarse model's posterior
+    /// under a uniform prior. A class with no coarse class (ten's LAB, KT,
+    /// MR) gets the coarse model's best class's `log P'`, so the coarse
+    /// model never counts against it: it only lets the classes it knows
+    /// lose where it is sure they are not its best. It is a product of
+    /// experts like the ensemble's, one of which decides the coarse
+    /// question alone. The coarse model draws each of its boundaries from
+    /// more places of each class (six's OFFICE takes in ten's OF and the
+    /// MPO of LO) and none of the rare rooms that ten must tell apart, and
+    /// it draws them more sharply. Measured over the four splits with
+    /// the default models (`toponet place eval`, 10 classes): 72.59%
+    /// alone; weight 0.5, 1, 2, 4 and 8 give 73.43%, 73.77%, 73.91%,
+    /// 74.12% and 74.32%, every split gaining.
+    ///
+    /// Errors: a weight that is not positive and finite, a coarse model
+    /// that has a coarse model of its own, of the same setup, or that
+    /// holds none of this setup's classes.
+    pub fn with_coarse(mut self, coarse: PlaceModel, weight: f64) -> Result<Self, PlaceModelError> {
+        if !(weight.is_finite() && weight > 0.0) {
+            return Err(PlaceModelError::Input(format!(
+                "coarse-model weight {weight} (must be positive and finite)"
+            )));
+        }
+        if coarse.coarse.is_some() {
+            return Err(PlaceModelError::Input(
+                "a coarse model cannot have a coarse model of its own".into(),
+            ));
+        }
+        if coarse.setup == self.setup {
+            return Err(PlaceModelError::Input(format!(
+                "a coarse model needs another class setup than {}",
+                self.setup
+            )));
+        }
+        let groups: Vec<Option<usize>> = (0..self.setup.num_classes())
+            .map(|c| self.setup.coarse_class(c, coarse.setup))
+            .collect();
+        if groups.iter().all(Option::is_none) {
+            return Err(PlaceModelError::Input(format!(
+                "the {} setup holds none of the {} setup's classes",
+                coarse.setup, self.setup
+            )));
+        }
+        self.coarse = Some(Coarse {
+            model: Box::new(coarse),
+            weight,
+            groups,
+        });
+        Ok(self)
+    }
+
+    /// The coarse expert and its weight, if the model has one.
+    pub fn coarse(&self) -> Option<(&PlaceModel, f64)> {
+        self.coarse.as_ref().map(|c| (&*c.model, c.weight))
+    }
+
+    /// Adds the coarse expert's term to place values `rows` of the fine
+    /// setup, given the coarse model's values `coarse_rows` of the same
+    /// places. A row whose coarse values are all `-inf` or not finite is
+    /// left as it is.
+    fn add_coarse(&self, rows: &mut [Vec<f64>], coarse_rows: &[Vec<f64>]) {
+        let Some(c) = &self.coarse else { return };
+        for (row, cv) in rows.iter_mut().zip(coarse_rows) {
+            let m = cv.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            if !m.is_finite() {
+                continue;
+            }
+            let z = m + cv.iter().map(|x| (x - m).exp()).sum::<f64>().ln();
+            for (x, g) in row.iter_mut().zip(&c.groups) {
+                let lp = match g {
+                    Some(k) => cv.get(*k).copied().unwrap_or(m) - z,
+                    None => m - z,
+                };
+                *x += c.weight * lp;
+            }
+        }
     }
 
     /// The class setup.
@@ -242,9 +341,10 @@ impl PlaceModel {
         &self.nets
     }
 
-    /// Weights over all members.
+    /// Weights over all members, and over the coarse model's if there is one.
     pub fn num_weights(&self) -> usize {
-        self.nets.iter().map(Network::num_weights).sum()
+        self.nets.iter().map(Network::num_weights).sum::<usize>()
+            + self.coarse().map_or(0, |(m, _)| m.num_weights())
     }
 
     /// Refuses use with another class setup.
@@ -303,8 +403,19 @@ impl PlaceModel {
 
     /// `log P(x | y = c)` for every grid (rows) and class (columns).
     /// For an ensemble, the mean over members (in a fixed order, so the
-    /// result is deterministic).
+    /// result is deterministic); with a coarse expert, its term added
+    /// ([`PlaceModel::with_coarse`]).
     pub fn log_likelihoods(&self, grids: &[&PolarGrid]) -> Result<Vec<Vec<f64>>, PlaceModelError> {
+        let mut out = self.member_mean(grids)?;
+        if let Some(c) = &self.coarse {
+            self.add_coarse(&mut out, &c.model.member_mean(grids)?);
+        }
+        Ok(out)
+    }
+
+    /// The mean over the members of `log P(x | y = c)`, without the coarse
+    /// expert.
+    fn member_mean(&self, grids: &[&PolarGrid]) -> Result<Vec<Vec<f64>>, PlaceModelError> {
         let ev = self.evidence(grids, &[])?;
         let c = self.setup.num_classes();
         let mut out = vec![vec![0.0; c]; grids.len()];
@@ -329,7 +440,8 @@ impl PlaceModel {
     /// place (row), the mean over its grids of `log P(x | y = c)`, a product
     /// of experts like the ensemble's (a class must be likely from every
     /// point). A place with one grid gets exactly [`PlaceModel::log_likelihoods`]
-    /// of it. Every place needs at least one grid.
+    /// of it. Every place needs at least one grid. A coarse expert's term
+    /// is taken from its own mean over the same grids.
     pub fn log_likelihoods_of_views(
         &self,
         places: &[Vec<&PolarGrid>],
@@ -337,14 +449,27 @@ impl PlaceModel {
         if let Some(i) = places.iter().position(|v| v.is_empty()) {
             return Err(PlaceModelError::Input(format!("place {i} has no grid")));
         }
+        let mut out = self.member_mean_of_views(places)?;
+        if let Some(c) = &self.coarse {
+            self.add_coarse(&mut out, &c.model.member_mean_of_views(places)?);
+        }
+        Ok(out)
+    }
+
+    /// [`PlaceModel::log_likelihoods_of_views`] without the coarse expert;
+    /// every place has at least one grid.
+    fn member_mean_of_views(
+        &self,
+        places: &[Vec<&PolarGrid>],
+    ) -> Result<Vec<Vec<f64>>, PlaceModelError> {
         let refs: Vec<&PolarGrid> = places.iter().flatten().copied().collect();
-        let all = self.log_likelihoods(&refs)?;
+        let all = self.member_mean(&refs)?;
         let mut rows = all.into_iter();
         Ok(places
             .iter()
             .map(|v| {
                 let mut acc = rows.next().unwrap_or_default();
-                for row in rows.by_ref().take(v.len() - 1) {
+                for row in rows.by_ref().take(v.len().saturating_sub(1)) {
                     for (a, b) in acc.iter_mut().zip(row) {
                         *a += b;
                     }
@@ -693,11 +818,28 @@ impl PlaceModel {
             out.extend_from_slice(&(net.len() as u64).to_le_bytes());
             out.extend_from_slice(&net);
         }
+        // Version 3: the coarse expert, a flag then its weight and model.
+        match &self.coarse {
+            None => out.push(0),
+            Some(c) => {
+                out.push(1);
+                out.extend_from_slice(&c.weight.to_le_bytes());
+                let m = c.model.to_bytes();
+                out.extend_from_slice(&(m.len() as u64).to_le_bytes());
+                out.extend_from_slice(&m);
+            }
+        }
         out
     }
 
     /// Reads a model written by [`PlaceModel::to_bytes`], strictly.
     pub fn from_bytes(b: &[u8]) -> Result<Self, PlaceModelError> {
+        Self::parse(b, true)
+    }
+
+    /// [`PlaceModel::from_bytes`]; a coarse model is read only where
+    /// `coarse_allowed` (at the top), so nesting cannot recurse.
+    fn parse(b: &[u8], coarse_allowed: bool) -> Result<Self, PlaceModelError> {
         let corrupt = |m: &str| PlaceModelError::Corrupt(m.to_string());
         let mut pos = 0usize;
         let mut take = |n: usize| -> Result<&[u8], PlaceModelError> {
@@ -714,8 +856,9 @@ impl PlaceModel {
         }
         let u32_of = |s: &[u8]| u32::from_le_bytes(s.try_into().expect("4 bytes"));
         let version = u32_of(take(4)?);
-        // Version 1 is version 2 without the member count (one member).
-        if version != FORMAT_VERSION && version != 1 {
+        // Version 1 is version 2 without the member count (one member);
+        // version 2 is version 3 without the coarse expert.
+        if !(1..=FORMAT_VERSION).contains(&version) {
             return Err(PlaceModelError::Corrupt(format!(
                 "format version {version}, expected {FORMAT_VERSION}"
             )));
@@ -751,6 +894,23 @@ impl PlaceModel {
             let n = usize::try_from(n).map_err(|_| corrupt("truncated"))?;
             net_bytes.push(take(n)?);
         }
+        let coarse = if version >= 3 {
+            match take(1)?[0] {
+                0 => None,
+                1 if !coarse_allowed => {
+                    return Err(corrupt("a coarse model with a coarse model of its own"));
+                }
+                1 => {
+                    let w = f64::from_le_bytes(take(8)?.try_into().expect("8 bytes"));
+                    let n = u64::from_le_bytes(take(8)?.try_into().expect("8 bytes"));
+                    let n = usize::try_from(n).map_err(|_| corrupt("truncated"))?;
+                    Some((w, take(n)?))
+                }
+                f => return Err(PlaceModelError::Corrupt(format!("coarse-model flag {f}"))),
+            }
+        } else {
+            None
+        };
         if pos != b.len() {
             return Err(corrupt("trailing bytes"));
         }
@@ -789,17 +949,28 @@ impl PlaceModel {
             nets.push(net);
         }
         let vars = (0..NUM_CELLS as u32).map(VarId).collect();
-        Ok(PlaceModel {
+        let model = PlaceModel {
             setup,
             config,
             nets,
             vars,
-        })
+            coarse: None,
+        };
+        match coarse {
+            None => Ok(model),
+            Some((w, bytes)) => {
+                let c = PlaceModel::parse(bytes, false)
+                    .map_err(|e| PlaceModelError::Corrupt(format!("its coarse model: {e}")))?;
+                model
+                    .with_coarse(c, w)
+                    .map_err(|e| PlaceModelError::Corrupt(e.to_string()))
+            }
+        }
     }
 }
 
 const MAGIC: &[u8; 8] = b"TOPOPLC\0";
-const FORMAT_VERSION: u32 = 2;
+const FORMAT_VERSION: u32 = 3;
 /// Most ensemble members a model file may declare.
 const MAX_MEMBERS: usize = 64;
 
@@ -965,6 +1136,96 @@ mod tests {
         assert!(m.log_likelihoods_of_views(&[vec![&g[0]], vec![]]).is_err());
     }
 
+    /// A coarse expert adds `weight * log P'(g(c) | x)` to each class's
+    /// value (its best class's for a class it has none for), over views
+    /// as over single grids, and survives a round trip.
+    #[test]
+    fn a_coarse_expert_adds_its_posterior_of_each_class_group() {
+        let g: Vec<PolarGrid> = (0..4)
+            .map(|s| {
+                grid(move |a, r| {
+                    if (a * 5 + r * (s + 2)) % 7 == 0 {
+                        CellState::Occupied
+                    } else if r < 9 + s {
+                        CellState::Free
+                    } else {
+                        CellState::Unknown
+                    }
+                })
+            })
+            .collect();
+        let refs: Vec<&PolarGrid> = g.iter().collect();
+        let fine = PlaceModel::new(ClassSetup::Ten, small()).unwrap();
+        let six =
+            PlaceModel::new(ClassSetup::Six, PlaceModelConfig { seed: 9, ..small() }).unwrap();
+        let w = 1.5;
+        let m = fine.clone().with_coarse(six.clone(), w).unwrap();
+        assert_eq!(m.num_weights(), fine.num_weights() + six.num_weights());
+        let f = fine.log_likelihoods(&refs).unwrap();
+        let c = six.log_likelihoods(&refs).unwrap();
+        let got = m.log_likelihoods(&refs).unwrap();
+        // DW CR OF LO LAB BA AT KT MR UT into six's classes (None: the best).
+        let groups = [
+            Some(0),
+            Some(1),
+            Some(2),
+            Some(2),
+            None,
+            Some(4),
+            Some(5),
+            None,
+            None,
+            Some(3),
+        ];
+        for s in 0..refs.len() {
+            let z = c[s].iter().map(|x| x.exp()).sum::<f64>().ln();
+            let best = c[s].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            for (k, grp) in groups.iter().enumerate() {
+                let lp = grp.map_or(best, |j| c[s][j]) - z;
+                assert!(
+                    (got[s][k] - (f[s][k] + w * lp)).abs() < 1e-9,
+                    "grid {s} class {k}"
+                );
+            }
+        }
+        // Over views: the coarse term comes from the coarse model's own mean.
+        let places = vec![vec![&g[0], &g[1]], vec![&g[2]]];
+        let fv = fine.log_likelihoods_of_views(&places).unwrap();
+        let cv = six.log_likelihoods_of_views(&places).unwrap();
+        let gv = m.log_likelihoods_of_views(&places).unwrap();
+        assert_eq!(gv[1], got[2], "one grid: its own value");
+        let z = cv[0].iter().map(|x| x.exp()).sum::<f64>().ln();
+        assert!((gv[0][2] - (fv[0][2] + w * (cv[0][2] - z))).abs() < 1e-9);
+        // A round trip keeps it bit for bit; version 2 files still load.
+        let back = PlaceModel::from_bytes(&m.to_bytes()).unwrap();
+        assert_eq!(back.log_likelihoods(&refs).unwrap(), got);
+        assert_eq!(
+            back.coarse().map(|(c, w)| (c.setup(), w)),
+            Some((ClassSetup::Six, w))
+        );
+        let mut v2 = fine.to_bytes();
+        assert_eq!(v2.pop(), Some(0), "no coarse expert: flag 0 at the end");
+        v2[8..12].copy_from_slice(&2u32.to_le_bytes());
+        assert_eq!(
+            PlaceModel::from_bytes(&v2)
+                .unwrap()
+                .log_likelihoods(&refs)
+                .unwrap(),
+            f
+        );
+        // Refused: bad weights, the same setup, nesting, a damaged coarse part.
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(fine.clone().with_coarse(six.clone(), bad).is_err(), "{bad}");
+        }
+        assert!(fine.clone().with_coarse(fine.clone(), 1.0).is_err());
+        assert!(six.clone().with_coarse(m.clone(), 1.0).is_err());
+        let b = m.to_bytes();
+        assert!(PlaceModel::from_bytes(&b[..b.len() - 3]).is_err());
+        let mut flag = fine.to_bytes();
+        *flag.last_mut().unwrap() = 2;
+        assert!(PlaceModel::from_bytes(&flag).is_err());
+    }
+
     #[test]
     fn corrupt_files_and_bad_cells_are_errors() {
         let m = PlaceModel::new(ClassSetup::Six, small()).unwrap();
@@ -1082,7 +1343,8 @@ mod tests {
         let at = 8 + 4 + 1 + 1 + 4 + 8 + 9 * 4;
         let mut v1 = b[..at].to_vec();
         v1[8..12].copy_from_slice(&1u32.to_le_bytes());
-        v1.extend_from_slice(&b[at + 4..]);
+        // Version 1 also lacks version 3's coarse-expert flag (0, last).
+        v1.extend_from_slice(&b[at + 4..b.len() - 1]);
         let back = PlaceModel::from_bytes(&v1).unwrap();
         let g = grid(|a, r| {
             if a == r {
