@@ -81,8 +81,8 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
     /// How unknown cells enter the model. Measured over the four splits
-    /// (6 / 10 classes, other options default): marginalise 94.72% /
-    /// 72.59%, third-value 92.34% / 72.77%.
+    /// (6 / 10 classes, other options default, --coarse-weight 0):
+    /// marginalise 94.72% / 72.59%, third-value 92.34% / 72.77%.
     #[arg(long, value_enum, default_value_t = UnknownArg::Marginalise)]
     pub unknown: UnknownArg,
     /// Also train on every grid rotated by 90, 180 and 270 degrees.
@@ -99,7 +99,8 @@ pub struct PlaceModelArgs {
     pub label_smoothing: f64,
     /// Rounds of generative EM per class before the discriminative epochs.
     /// Measured over the four splits (6 / 10 classes, other options
-    /// default): 0 gives 94.72% / 72.59%, 5 gives 94.08% / 72.27%.
+    /// default, --coarse-weight 0): 0 gives 94.72% / 72.59%, 5 gives
+    /// 94.08% / 72.27%.
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
     /// Sums at the root of each 45-degree view's sub-SPN: the channels the
@@ -149,13 +150,13 @@ pub struct PlaceModelArgs {
     /// and kept where the place sees them through free space; the place
     /// value is the mean over these grids and its own (0: its own grid
     /// alone). Not part of training: cached models serve any value.
-    /// Measured over the four splits (6 / 10 classes): 0 gives 92.87% /
-    /// 70.55%, 8 at 0.2 m 94.72% / 72.59%.
+    /// Measured over the four splits (6 / 10 classes, --coarse-weight 0):
+    /// 0 gives 92.87% / 70.55%, 8 at 0.2 m 94.72% / 72.59%.
     #[arg(long, default_value_t = ViewRing::DEFAULT.count as u16, value_name = "N",
           value_parser = clap::value_parser!(u16).range(0..=ViewRing::MAX_COUNT as i64))]
     pub place_views: u16,
     /// Radius (m) of the circle of --place-views. Measured (8 views, 6 /
-    /// 10 classes): 0.1 m 93.85% / 71.53%, 0.15 m 94.39% / 72.71%, 0.2 m
+    /// 10 classes, --coarse-weight 0): 0.1 m 93.85% / 71.53%, 0.15 m 94.39% / 72.71%, 0.2 m
     /// 94.72% / 72.59%, 0.3 m 94.44% / 72.46%, 0.4 m 94.29% / 72.10%,
     /// 0.8 m 87.09% / 67.71% (the views leave the room).
     #[arg(long, default_value_t = ViewRing::DEFAULT.radius, value_name = "M",
