@@ -36,8 +36,8 @@ use toponet_runtime::{SessionConfig, open_session};
 
 use crate::eval_cmd::{self, CalibrationArgs, TopoNetArgs, cached_toponet, semantic_graph};
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set,
-    with_coarse_expert, write_json,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, cached_with_coarse_expert,
+    training_set, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
@@ -203,8 +203,9 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     }
     let what = format!("{nc}cls {name} place");
     let t = Instant::now();
-    let mut place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
-    place.model = with_coarse_expert(place.model, &all, train, &a.model, &a.cache, &what)?;
+    let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+    // The services load the file: it must hold the coarse expert too.
+    let place = cached_with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
     report_model("place model", &place, t);
     let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.model, setup)?;
     let t = Instant::now();

@@ -550,6 +550,37 @@ pub fn with_coarse_expert(
     Ok(model.with_coarse(c.model, args.coarse_weight)?)
 }
 
+/// [`with_coarse_expert`] for a model whose file is used, not only the
+/// model: where an expert is attached, the whole model (the version 3
+/// file with the expert inside) is also written to the cache, named by
+/// a digest of its bytes, and `path` names it, so services that load
+/// `path` get the place values the model was evaluated with.
+pub fn cached_with_coarse_expert(
+    mut place: Cached<PlaceModel>,
+    all: &BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    args: &PlaceModelArgs,
+    cache: &CacheArgs,
+    what: &str,
+) -> anyhow::Result<Cached<PlaceModel>> {
+    place.model = with_coarse_expert(place.model, all, floors, args, cache, what)?;
+    if place.model.coarse().is_some() {
+        let bytes = place.model.to_bytes();
+        let mut h = Sha256::new();
+        h.update(b"place-with-coarse-expert");
+        h.update(&bytes);
+        let path = cache.dir().join(format!("place-{}.tplc", key_of(h)));
+        if !path.exists() {
+            let tmp = path.with_extension("tmp");
+            std::fs::write(&tmp, &bytes)
+                .and_then(|()| std::fs::rename(&tmp, &path))
+                .with_context(|| format!("caching the model at {}", path.display()))?;
+        }
+        place.path = path;
+    }
+    Ok(place)
+}
+
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let floors = parse_floors(&a.floors)?;
