@@ -512,20 +512,37 @@ pub fn cached_place_model(
     })
 }
 
-/// The coarser setup whose model a `setup` model takes as its coarse
-/// expert ([`PlaceModel::with_coarse`]): six under ten.
-pub fn coarser(setup: ClassSetup) -> Option<ClassSetup> {
-    match setup {
-        ClassSetup::Ten => Some(ClassSetup::Six),
-        ClassSetup::Six => None,
+/// The coarse expert of a model of `setup` trained on `floors`: the
+/// model of the coarser setup trained on the same floors (from the cache,
+/// or trained and cached now). `None` where the setup has no coarser one,
+/// `--coarse-weight` is 0, or the floors have no place of a coarse class.
+fn coarse_expert(
+    setup: ClassSetup,
+    all: &BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    args: &PlaceModelArgs,
+    cache: &CacheArgs,
+    what: &str,
+) -> anyhow::Result<Option<Cached<PlaceModel>>> {
+    let Some(coarse) = setup.coarser().filter(|_| args.coarse_weight > 0.0) else {
+        return Ok(None);
+    };
+    let (views, labels) = training_set(all, floors, coarse);
+    if views.is_empty() {
+        eprintln!("{what}: no {coarse}-class places to train a coarse expert on; none used");
+        return Ok(None);
     }
+    let what = format!("{what} (coarse)");
+    let c = cached_place_model(coarse, args, cache, &views, &labels, &what)?;
+    if c.hit {
+        eprintln!("{what}: using the cached model");
+    }
+    Ok(Some(c))
 }
 
-/// `model`, trained for `setup` on the labelled places of `floors`, with
-/// its coarse expert: the model of the coarser setup trained on the same
-/// floors (from the cache, or trained and cached now), at
-/// `--coarse-weight`. Unchanged where the setup has no coarser one, the
-/// weight is 0, or the floors have no place of a coarse class.
+/// `model`, trained for its setup on the labelled places of `floors`,
+/// with its coarse expert ([`PlaceModel::with_coarse`]) at
+/// `--coarse-weight`, where it has one.
 pub fn with_coarse_expert(
     model: PlaceModel,
     all: &BTreeMap<String, SequencePlaces>,
@@ -534,27 +551,20 @@ pub fn with_coarse_expert(
     cache: &CacheArgs,
     what: &str,
 ) -> anyhow::Result<PlaceModel> {
-    let Some(coarse) = coarser(model.setup()).filter(|_| args.coarse_weight > 0.0) else {
-        return Ok(model);
-    };
-    let (views, labels) = training_set(all, floors, coarse);
-    if views.is_empty() {
-        eprintln!("{what}: no {coarse}-class places to train a coarse expert on; none used");
-        return Ok(model);
-    }
-    let what = format!("{what} (coarse)");
-    let c = cached_place_model(coarse, args, cache, &views, &labels, &what)?;
-    if c.hit {
-        eprintln!("{what}: using the cached model");
-    }
-    Ok(model.with_coarse(c.model, args.coarse_weight)?)
+    Ok(
+        match coarse_expert(model.setup(), all, floors, args, cache, what)? {
+            Some(c) => model.with_coarse(c.model, args.coarse_weight)?,
+            None => model,
+        },
+    )
 }
 
 /// [`with_coarse_expert`] for a model whose file is used, not only the
 /// model: where an expert is attached, the whole model (the version 3
 /// file with the expert inside) is also written to the cache, named by
-/// a digest of its bytes, and `path` names it, so services that load
-/// `path` get the place values the model was evaluated with.
+/// the cache files of the two models and the weight, and `path` names
+/// it, so services that load `path` get the place values the model was
+/// evaluated with.
 pub fn cached_with_coarse_expert(
     mut place: Cached<PlaceModel>,
     all: &BTreeMap<String, SequencePlaces>,
@@ -563,21 +573,32 @@ pub fn cached_with_coarse_expert(
     cache: &CacheArgs,
     what: &str,
 ) -> anyhow::Result<Cached<PlaceModel>> {
-    place.model = with_coarse_expert(place.model, all, floors, args, cache, what)?;
-    if place.model.coarse().is_some() {
-        let bytes = place.model.to_bytes();
-        let mut h = Sha256::new();
-        h.update(b"place-with-coarse-expert");
-        h.update(&bytes);
-        let path = cache.dir().join(format!("place-{}.tplc", key_of(h)));
-        if !path.exists() {
-            let tmp = path.with_extension("tmp");
-            std::fs::write(&tmp, &bytes)
-                .and_then(|()| std::fs::rename(&tmp, &path))
-                .with_context(|| format!("caching the model at {}", path.display()))?;
-        }
-        place.path = path;
+    let Some(c) = coarse_expert(place.model.setup(), all, floors, args, cache, what)? else {
+        return Ok(place);
+    };
+    // Each cache file is named by a key of everything its model comes
+    // from, so the two names and the weight name the whole model.
+    let mut h = Sha256::new();
+    h.update(b"place-with-coarse-expert");
+    for p in [&place.path, &c.path] {
+        h.update(
+            p.file_name()
+                .map(|n| n.as_encoded_bytes())
+                .unwrap_or_default(),
+        );
+        h.update([0]);
     }
+    h.update(args.coarse_weight.to_le_bytes());
+    let path = cache.dir().join(format!("place-{}.tplc", key_of(h)));
+    place.model = place.model.with_coarse(c.model, args.coarse_weight)?;
+    if !path.exists() {
+        place
+            .model
+            .save(&path)
+            .with_context(|| format!("caching the model at {}", path.display()))?;
+    }
+    place.path = path;
+    place.hit &= c.hit;
     Ok(place)
 }
 

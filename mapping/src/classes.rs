@@ -108,6 +108,15 @@ impl ClassSetup {
         self.classes().iter().position(|c| *c == name)
     }
 
+    /// The setup whose classes group this one's: six under ten, none
+    /// under six.
+    pub fn coarser(&self) -> Option<ClassSetup> {
+        match self {
+            ClassSetup::Ten => Some(ClassSetup::Six),
+            ClassSetup::Six => None,
+        }
+    }
+
     /// The class of `coarse` that holds class `class` of this setup: the
     /// one class that every room code of `class` with a class in `coarse`
     /// maps to. `None` where no code of `class` has a class there (ten's
@@ -213,6 +222,8 @@ mod tests {
             }
             assert_eq!(s.coarse_class(s.num_classes(), six), None);
         }
+        assert_eq!(ten.coarser(), Some(six));
+        assert_eq!(six.coarser(), None);
         // Six into ten: OFFICE's codes fall into OF and LO, so it has none.
         assert_eq!(six.coarse_class(2, ten), None);
         assert_eq!(six.name(3).and(six.coarse_class(3, ten)), Some(9));

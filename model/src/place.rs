@@ -217,6 +217,29 @@ struct Coarse {
     groups: Vec<Option<usize>>,
 }
 
+impl Coarse {
+    /// Adds the expert's term to place values `rows` of the fine setup,
+    /// given the coarse model's values `coarse_rows` of the same places.
+    /// A row whose coarse values are all `-inf`, or hold a NaN or `+inf`,
+    /// is left as it is.
+    fn add_to(&self, rows: &mut [Vec<f64>], coarse_rows: &[Vec<f64>]) {
+        for (row, cv) in rows.iter_mut().zip(coarse_rows) {
+            let m = cv.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let Ok(z) = toponet_spn::logspace::log_sum_exp(cv) else {
+                continue;
+            };
+            if !(m.is_finite() && z.is_finite()) {
+                continue;
+            }
+            for (x, g) in row.iter_mut().zip(&self.groups) {
+                // A class with no coarse class gets the coarse model's best.
+                let v = g.and_then(|k| cv.get(k).copied()).unwrap_or(m);
+                *x += self.weight * (v - z);
+            }
+        }
+    }
+}
+
 impl PlaceModel {
     /// A new model with random weights drawn from `config.seed`.
     pub fn new(setup: ClassSetup, config: PlaceModelConfig) -> Result<Self, PlaceModelError> {
@@ -305,28 +328,6 @@ impl PlaceModel {
         self.coarse.as_ref().map(|c| (&*c.model, c.weight))
     }
 
-    /// Adds the coarse expert's term to place values `rows` of the fine
-    /// setup, given the coarse model's values `coarse_rows` of the same
-    /// places. A row whose coarse values are all `-inf` or not finite is
-    /// left as it is.
-    fn add_coarse(&self, rows: &mut [Vec<f64>], coarse_rows: &[Vec<f64>]) {
-        let Some(c) = &self.coarse else { return };
-        for (row, cv) in rows.iter_mut().zip(coarse_rows) {
-            let m = cv.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            if !m.is_finite() {
-                continue;
-            }
-            let z = m + cv.iter().map(|x| (x - m).exp()).sum::<f64>().ln();
-            for (x, g) in row.iter_mut().zip(&c.groups) {
-                let lp = match g {
-                    Some(k) => cv.get(*k).copied().unwrap_or(m) - z,
-                    None => m - z,
-                };
-                *x += c.weight * lp;
-            }
-        }
-    }
-
     /// The class setup.
     pub fn setup(&self) -> ClassSetup {
         self.setup
@@ -409,7 +410,7 @@ impl PlaceModel {
     pub fn log_likelihoods(&self, grids: &[&PolarGrid]) -> Result<Vec<Vec<f64>>, PlaceModelError> {
         let mut out = self.member_mean(grids)?;
         if let Some(c) = &self.coarse {
-            self.add_coarse(&mut out, &c.model.member_mean(grids)?);
+            c.add_to(&mut out, &c.model.member_mean(grids)?);
         }
         Ok(out)
     }
@@ -452,7 +453,7 @@ impl PlaceModel {
         }
         let mut out = self.member_mean_of_views(places)?;
         if let Some(c) = &self.coarse {
-            self.add_coarse(&mut out, &c.model.member_mean_of_views(places)?);
+            c.add_to(&mut out, &c.model.member_mean_of_views(places)?);
         }
         Ok(out)
     }
