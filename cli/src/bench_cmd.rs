@@ -206,17 +206,19 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let all = places::load(&data, &floors, a.model.views(), &train, &a.cache)?;
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
-        let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?.model;
+        let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
         let place = with_coarse_expert(place, &all, &train, &a.model, &a.cache, &what)?;
-        let train_graphs = floor_graphs(&data, &all, &train, &place, setup)?;
+        let values = place.values(&a.cache);
+        let train_graphs = floor_graphs(&data, &all, &train, &values, setup)?;
         let cached = cached_toponet(&train_graphs, &cfg, &a.cache)?;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
         let sp = all
             .get(&name)
             .with_context(|| format!("no places of {name}"))?;
-        let g = sequence_graph(&data, sp, &place, setup)?;
+        let g = sequence_graph(&data, sp, &values, setup)?;
         drop(train_graphs);
         drop(all);
+        drop(values);
         drop(place);
         let seed = a.toponet.seed ^ name_seed(&name);
 

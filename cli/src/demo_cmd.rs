@@ -41,6 +41,7 @@ use crate::place_cmd::{
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
+use crate::values::PlaceValues;
 
 /// Which models the demo runs: data, class setup, split and training settings.
 #[derive(Args, Debug)]
@@ -207,7 +208,8 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     // The services load the file: it must hold the coarse expert too.
     let place = cached_with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
     report_model("place model", &place, t);
-    let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.model, setup)?;
+    let values = PlaceValues::cached(&place.model, &place.path, None, &a.cache);
+    let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &values, setup)?;
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);
@@ -328,7 +330,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
 
     // The offline reference: the same models on the sequence's COLD map.
     let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
-    let g = semantic_graph(seq, sp, &place.model, setup)?;
+    let g = semantic_graph(seq, sp, &PlaceValues::uncached(&place.model), setup)?;
     let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed, knobs)?;
 
     let map = data.floor_map(seq.floor)?;

@@ -13,7 +13,6 @@ use rayon::prelude::*;
 use serde_json::json;
 use sha2::{Digest, Sha256};
 use toponet_mapping::{ClassSetup, Dataset, Sequence};
-use toponet_model::PlaceModel;
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
@@ -34,6 +33,7 @@ use crate::place_cmd::{
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render;
 use crate::render_map::{self, DrawNode};
+use crate::values::PlaceValues;
 
 /// The paper's figures (DESIGN.md section 6), as fractions.
 struct Paper {
@@ -294,10 +294,10 @@ pub fn name_seed(name: &str) -> u64 {
 pub fn semantic_graph(
     seq: &Sequence,
     sp: &SequencePlaces,
-    model: &PlaceModel,
+    values: &PlaceValues<'_>,
     setup: ClassSetup,
 ) -> anyhow::Result<SemanticGraph> {
-    let ll = model.log_likelihoods_of_views(&sp.seen())?;
+    let ll = values.of_views(&sp.seen())?;
     let mut lv: Vec<Option<Vec<f64>>> = vec![None; seq.topo.len()];
     for (n, ((idx, node), v)) in seq.topo.places().zip(ll).enumerate() {
         if sp.node_ids.get(n) != Some(&node.id) {
@@ -312,13 +312,13 @@ pub fn semantic_graph(
 pub fn sequence_graph(
     data: &Dataset,
     sp: &SequencePlaces,
-    model: &PlaceModel,
+    values: &PlaceValues<'_>,
     setup: ClassSetup,
 ) -> anyhow::Result<SemanticGraph> {
     let seq = data
         .sequence(&sp.name)
         .with_context(|| format!("no sequence {}", sp.name))?;
-    semantic_graph(seq, sp, model, setup)
+    semantic_graph(seq, sp, values, setup)
 }
 
 /// The semantic graphs of every sequence of `all` on `floors` (the training
@@ -327,12 +327,12 @@ pub fn floor_graphs(
     data: &Dataset,
     all: &BTreeMap<String, SequencePlaces>,
     floors: &[u8],
-    model: &PlaceModel,
+    values: &PlaceValues<'_>,
     setup: ClassSetup,
 ) -> anyhow::Result<Vec<SemanticGraph>> {
     all.values()
         .filter(|s| floors.contains(&s.floor))
-        .map(|sp| sequence_graph(data, sp, model, setup))
+        .map(|sp| sequence_graph(data, sp, values, setup))
         .collect()
 }
 
@@ -675,8 +675,9 @@ pub(crate) fn calibrate(
             bail!("calibration fold {name}: no labelled training places");
         }
         let what = format!("{nc}cls calibration {name} place");
-        let place = cached_place_model(setup, a.model, a.cache, &grids, &labels, &what)?.model;
+        let place = cached_place_model(setup, a.model, a.cache, &grids, &labels, &what)?;
         let place = with_coarse_expert(place, all, &inner, a.model, a.cache, &what)?;
+        let place = place.values(a.cache);
         let train_graphs = floor_graphs(data, all, &inner, &place, setup)?;
         let toponet = cached_toponet(&train_graphs, cfg, a.cache)?.model;
         let mrf = CooccurrenceMrf::train(&train_graphs)?;
@@ -867,15 +868,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 bail!("split {name}: no labelled training places");
             }
             let what = format!("{nc}cls {name} place");
-            let Cached {
-                model: place,
-                hit: cached,
-                ..
-            } = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
-            if cached {
+            let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+            if place.hit {
                 eprintln!("{what}: using the cached place model");
             }
             let place = with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
+            let place = place.values(&a.cache);
             let train_graphs = floor_graphs(&data, &all, train, &place, setup)?;
             let t_train = Instant::now();
             let Cached {

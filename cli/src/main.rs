@@ -11,6 +11,7 @@ mod place_cmd;
 mod places;
 mod render;
 mod render_map;
+mod values;
 
 use std::process::ExitCode;
 

@@ -19,6 +19,7 @@ use toponet_spn::learn::AdamConfig;
 
 use crate::places::{self, Protocol, SequencePlaces, Split, Views};
 use crate::render::{self, Canvas};
+use crate::values::Keyed;
 
 /// The splits of the paper: train on three floors, test on the fourth.
 pub const PAPER_SPLITS: [&str; 4] = ["456-7", "457-6", "467-5", "567-4"];
@@ -130,7 +131,8 @@ pub struct PlaceModelArgs {
     /// near it in the same room; each epoch trains on one view per place
     /// (0: only the place's own grid). Measured (--place-views 0) over the four splits with
     /// 6 classes, one member and 4 view outputs: 0 gives 88.33%, 2 gives
-    /// 88.32%, 4 gives 89.67%.
+    /// 88.32%, 4 gives 89.67%. With every other default (6 / 10 classes):
+    /// 4 gives 94.72% / 73.77%, 8 gives 93.87% / 73.59%.
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub nearby: usize,
     /// Radius of the disc the nearby views are drawn from, metres.
@@ -249,12 +251,12 @@ impl PlaceModelArgs {
 /// Where trained models are cached.
 #[derive(Args, Clone, Debug)]
 pub struct CacheArgs {
-    /// Cache directory for trained models and the floors' polar grids
-    /// (default: $TOPONET_CACHE or ~/.cache/toponet).
+    /// Cache directory for trained models, the floors' polar grids and the
+    /// models' place values (default: $TOPONET_CACHE or ~/.cache/toponet).
     #[arg(long, value_name = "DIR")]
     pub cache: Option<PathBuf>,
-    /// Train again (and raytrace the polar grids again) even if the cache
-    /// has them.
+    /// Train again (and raytrace the polar grids and compute the place
+    /// values again) even if the cache has them.
     #[arg(long)]
     pub no_cache: bool,
 }
@@ -543,7 +545,7 @@ fn coarse_expert(
 /// `model`, trained for its setup on the labelled places of `floors`,
 /// with its coarse expert ([`PlaceModel::with_coarse`]) at
 /// `--coarse-weight`, where it has one.
-pub fn with_coarse_expert(
+pub fn attach_coarse_expert(
     model: PlaceModel,
     all: &BTreeMap<String, SequencePlaces>,
     floors: &[u8],
@@ -555,6 +557,33 @@ pub fn with_coarse_expert(
         match coarse_expert(model.setup(), all, floors, args, cache, what)? {
             Some(c) => model.with_coarse(c.model, args.coarse_weight)?,
             None => model,
+        },
+    )
+}
+
+/// [`attach_coarse_expert`] for a cached model, keeping the cache files
+/// of the model and of its expert, by which their place values are
+/// cached ([`Keyed::values`]).
+pub fn with_coarse_expert(
+    place: Cached<PlaceModel>,
+    all: &BTreeMap<String, SequencePlaces>,
+    floors: &[u8],
+    args: &PlaceModelArgs,
+    cache: &CacheArgs,
+    what: &str,
+) -> anyhow::Result<Keyed> {
+    Ok(
+        match coarse_expert(place.model.setup(), all, floors, args, cache, what)? {
+            Some(c) => Keyed {
+                model: place.model.with_coarse(c.model, args.coarse_weight)?,
+                own: place.path,
+                coarse: Some(c.path),
+            },
+            None => Keyed {
+                model: place.model,
+                own: place.path,
+                coarse: None,
+            },
         },
     )
 }
@@ -631,7 +660,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
         all.len()
     );
     let model = train_place_model(setup, &a.model, &views, &labels, "training")?;
-    let model = with_coarse_expert(model, &all, &floors, &a.model, &a.cache, "training")?;
+    let model = attach_coarse_expert(model, &all, &floors, &a.model, &a.cache, "training")?;
     let pred = model.classify(&grids)?;
     let truth: Vec<Option<usize>> = labels.iter().map(|&l| Some(l)).collect();
     model
@@ -681,13 +710,12 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
                 bail!("split {name}: no labelled training places");
             }
             let what = format!("{}cls {name} train", setup.num_classes());
-            let Cached {
-                model, hit: cached, ..
-            } = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
-            if cached {
+            let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+            if place.hit {
                 eprintln!("{what}: using the cached model");
             }
-            let model = with_coarse_expert(model, &all, train, &a.model, &a.cache, &what)?;
+            let model = with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
+            let values = model.values(&a.cache);
             let prior: Vec<f64> = PlaceModel::log_prior_of(setup, &labels)
                 .iter()
                 .map(|p| a.prior_weight * p)
@@ -696,7 +724,14 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
                 // A zero prior (the default) leaves the argmax of the place values.
-                let pred = model.classify_with_prior(&sp.seen(), &prior)?;
+                let pred: Vec<usize> = values
+                    .of_views(&sp.seen())?
+                    .iter()
+                    .map(|row| {
+                        let post: Vec<f64> = row.iter().zip(&prior).map(|(l, p)| l + p).collect();
+                        toponet_model::metrics::argmax(&post)
+                    })
+                    .collect();
                 let truth = sp.labels(setup);
                 confusion.add(&pred, &truth);
                 tested += truth.iter().filter(|t| t.is_some()).count();

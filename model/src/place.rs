@@ -448,14 +448,56 @@ impl PlaceModel {
         &self,
         places: &[Vec<&PolarGrid>],
     ) -> Result<Vec<Vec<f64>>, PlaceModelError> {
+        let mut out = self.own_log_likelihoods_of_views(places)?;
+        if let Some(c) = &self.coarse {
+            c.add_to(&mut out, &c.model.own_log_likelihoods_of_views(places)?);
+        }
+        Ok(out)
+    }
+
+    /// [`PlaceModel::log_likelihoods_of_views`] without the coarse expert's
+    /// term: the model's own values. With [`PlaceModel::add_coarse_term`]
+    /// on the coarse model's own values of the same places it gives
+    /// [`PlaceModel::log_likelihoods_of_views`] to the bit, so a caller can
+    /// keep the two apart (the CLI caches each model's values on its own,
+    /// and a 10-class model's expert is the 6-class model of the same
+    /// floors, whose values the 6-class evaluation has already made).
+    pub fn own_log_likelihoods_of_views(
+        &self,
+        places: &[Vec<&PolarGrid>],
+    ) -> Result<Vec<Vec<f64>>, PlaceModelError> {
         if let Some(i) = places.iter().position(|v| v.is_empty()) {
             return Err(PlaceModelError::Input(format!("place {i} has no grid")));
         }
-        let mut out = self.member_mean_of_views(places)?;
-        if let Some(c) = &self.coarse {
-            c.add_to(&mut out, &c.model.member_mean_of_views(places)?);
+        self.member_mean_of_views(places)
+    }
+
+    /// Adds the coarse expert's term to `own`, this model's own values of
+    /// some places, given `coarse`, the expert's own values of the same
+    /// places (both as [`PlaceModel::own_log_likelihoods_of_views`] gives
+    /// them). Without an expert, `own` is left as it is.
+    pub fn add_coarse_term(
+        &self,
+        own: &mut [Vec<f64>],
+        coarse: &[Vec<f64>],
+    ) -> Result<(), PlaceModelError> {
+        let Some(c) = &self.coarse else {
+            return Ok(());
+        };
+        let (nf, nc) = (self.setup.num_classes(), c.model.setup.num_classes());
+        if own.len() != coarse.len()
+            || own.iter().any(|r| r.len() != nf)
+            || coarse.iter().any(|r| r.len() != nc)
+        {
+            return Err(PlaceModelError::Input(format!(
+                "the coarse term needs one row of {nc} coarse values per row of {nf} \
+                 values; got {} rows and {} rows",
+                own.len(),
+                coarse.len()
+            )));
         }
-        Ok(out)
+        c.add_to(own, coarse);
+        Ok(())
     }
 
     /// [`PlaceModel::log_likelihoods_of_views`] without the coarse expert;
@@ -1198,6 +1240,20 @@ mod tests {
         assert_eq!(gv[1], got[2], "one grid: its own value");
         let z = cv[0].iter().map(|x| x.exp()).sum::<f64>().ln();
         assert!((gv[0][2] - (fv[0][2] + w * (cv[0][2] - z))).abs() < 1e-9);
+        // The values kept apart and joined are the same bits.
+        let mut own = m.own_log_likelihoods_of_views(&places).unwrap();
+        assert_eq!(own, fv, "its own values are the fine model's");
+        let coarse_own = six.own_log_likelihoods_of_views(&places).unwrap();
+        m.add_coarse_term(&mut own, &coarse_own).unwrap();
+        assert_eq!(own, gv);
+        let mut plain = fv.clone();
+        fine.add_coarse_term(&mut plain, &coarse_own).unwrap();
+        assert_eq!(plain, fv, "no expert, no term");
+        assert!(m.add_coarse_term(&mut own, &coarse_own[..1]).is_err());
+        assert!(
+            m.add_coarse_term(&mut own, &fv).is_err(),
+            "ten values as six"
+        );
         // A round trip keeps it bit for bit; version 2 files still load.
         let back = PlaceModel::from_bytes(&m.to_bytes()).unwrap();
         assert_eq!(back.log_likelihoods(&refs).unwrap(), got);
