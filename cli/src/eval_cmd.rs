@@ -90,8 +90,15 @@ pub struct TopoNetArgs {
     /// EM rounds of the template SPNs.
     #[arg(long, default_value_t = 40)]
     pub em_iterations: usize,
-    /// Dirichlet smoothing of the EM counts.
-    #[arg(long, default_value_t = 0.5)]
+    /// Dirichlet smoothing of the EM counts: a pseudo-count added to every
+    /// weight of a sum that some training part reached. Small, so the
+    /// templates keep the class combinations they never saw unlikely.
+    /// Measured (`toponet eval`, TopoNet seed 0; 6 / 10 classes): TopoNet
+    /// places 97.36% / 77.99% at 0.5, 97.55% / 78.76% at 0.1, 97.55% /
+    /// 78.33% at 0.05, 97.45% / 78.85% at 0.01, 97.51% / 78.81% at 0.001,
+    /// 95.27% / 74.09% at 40; the default is chosen by the held-out floors
+    /// of the calibration, never the test floor (see ARCHITECTURE.md).
+    #[arg(long, default_value_t = toponet_model::template_spn::EM_PRIOR)]
     pub em_prior: f64,
     /// Templates, comma-separated, matched largest first and stars before paths
     /// of one size (singletons always added): singleton, pair, three, four

@@ -98,12 +98,19 @@ pub struct TemplateTrainConfig {
     pub seed: u64,
 }
 
+/// The default Dirichlet smoothing of the template SPNs' EM counts. It was
+/// 0.5 until measured: on the COLD splits every value from 0.1 down to
+/// 0.001 beat it on the calibration's held-out floors, and 0.01 is in the
+/// middle of that plateau (ARCHITECTURE.md, "Template SPNs keep their
+/// tables sharp").
+pub const EM_PRIOR: f64 = 0.01;
+
 impl Default for TemplateTrainConfig {
     fn default() -> Self {
         TemplateTrainConfig {
             em: EmConfig {
                 iterations: 40,
-                prior: 0.5,
+                prior: EM_PRIOR,
             },
             seed: 0,
         }
