@@ -36,8 +36,8 @@ use toponet_runtime::{SessionConfig, open_session};
 
 use crate::eval_cmd::{self, CalibrationArgs, TopoNetArgs, cached_toponet, semantic_graph};
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, cached_with_coarse_expert,
-    training_set, write_json,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set,
+    with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render_map::{self, DrawNode};
@@ -205,11 +205,11 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let what = format!("{nc}cls {name} place");
     let t = Instant::now();
     let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;
+    let place = with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
+    let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &place.values(&a.cache), setup)?;
     // The services load the file: it must hold the coarse expert too.
-    let place = cached_with_coarse_expert(place, &all, train, &a.model, &a.cache, &what)?;
+    let place = place.into_file(&a.cache)?;
     report_model("place model", &place, t);
-    let values = PlaceValues::cached(&place.model, &place.path, None, &a.cache);
-    let train_graphs = eval_cmd::floor_graphs(&data, &all, train, &values, setup)?;
     let t = Instant::now();
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);

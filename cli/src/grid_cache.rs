@@ -17,6 +17,7 @@
 //! count; grids are packed four cells a byte.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, bail};
 use sha2::{Digest, Sha256};
@@ -130,13 +131,21 @@ pub fn save(path: &Path, key: &str, seqs: &[SequencePlaces]) -> anyhow::Result<(
             put_grids(&mut out, r)?;
         }
     }
-    let bytes = toponet_spn::io::frame(MAGIC, FORMAT, &out);
+    write_atomically(path, &toponet_spn::io::frame(MAGIC, FORMAT, &out))
+}
+
+/// Writes a cache file whole or not at all: into a temporary file of this
+/// process and call (so no two writers share one), then renamed into
+/// place; makes the directory first.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    static WRITES: AtomicU64 = AtomicU64::new(0);
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating cache directory {}", dir.display()))?;
     }
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    let n = WRITES.fetch_add(1, Ordering::Relaxed);
+    let tmp = path.with_extension(format!("tmp{}-{n}", std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
 }

@@ -572,63 +572,21 @@ pub fn with_coarse_expert(
     cache: &CacheArgs,
     what: &str,
 ) -> anyhow::Result<Keyed> {
-    Ok(
+    let (model, coarse, hit) =
         match coarse_expert(place.model.setup(), all, floors, args, cache, what)? {
-            Some(c) => Keyed {
-                model: place.model.with_coarse(c.model, args.coarse_weight)?,
-                own: place.path,
-                coarse: Some(c.path),
-            },
-            None => Keyed {
-                model: place.model,
-                own: place.path,
-                coarse: None,
-            },
-        },
-    )
-}
-
-/// [`with_coarse_expert`] for a model whose file is used, not only the
-/// model: where an expert is attached, the whole model (the version 3
-/// file with the expert inside) is also written to the cache, named by
-/// the cache files of the two models and the weight, and `path` names
-/// it, so services that load `path` get the place values the model was
-/// evaluated with.
-pub fn cached_with_coarse_expert(
-    mut place: Cached<PlaceModel>,
-    all: &BTreeMap<String, SequencePlaces>,
-    floors: &[u8],
-    args: &PlaceModelArgs,
-    cache: &CacheArgs,
-    what: &str,
-) -> anyhow::Result<Cached<PlaceModel>> {
-    let Some(c) = coarse_expert(place.model.setup(), all, floors, args, cache, what)? else {
-        return Ok(place);
-    };
-    // Each cache file is named by a key of everything its model comes
-    // from, so the two names and the weight name the whole model.
-    let mut h = Sha256::new();
-    h.update(b"place-with-coarse-expert");
-    for p in [&place.path, &c.path] {
-        h.update(
-            p.file_name()
-                .map(|n| n.as_encoded_bytes())
-                .unwrap_or_default(),
-        );
-        h.update([0]);
-    }
-    h.update(args.coarse_weight.to_le_bytes());
-    let path = cache.dir().join(format!("place-{}.tplc", key_of(h)));
-    place.model = place.model.with_coarse(c.model, args.coarse_weight)?;
-    if !path.exists() {
-        place
-            .model
-            .save(&path)
-            .with_context(|| format!("caching the model at {}", path.display()))?;
-    }
-    place.path = path;
-    place.hit &= c.hit;
-    Ok(place)
+            Some(c) => (
+                place.model.with_coarse(c.model, args.coarse_weight)?,
+                Some(c.path),
+                place.hit && c.hit,
+            ),
+            None => (place.model, None, place.hit),
+        };
+    Ok(Keyed {
+        model,
+        own: place.path,
+        coarse,
+        hit,
+    })
 }
 
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
@@ -724,14 +682,9 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
             let mut tested = 0usize;
             for sp in all.values().filter(|s| s.floor == *test) {
                 // A zero prior (the default) leaves the argmax of the place values.
-                let pred: Vec<usize> = values
-                    .of_views(&sp.seen())?
-                    .iter()
-                    .map(|row| {
-                        let post: Vec<f64> = row.iter().zip(&prior).map(|(l, p)| l + p).collect();
-                        toponet_model::metrics::argmax(&post)
-                    })
-                    .collect();
+                let pred = model
+                    .model
+                    .classify_values_with_prior(&values.of_views(&sp.seen())?, &prior)?;
                 let truth = sp.labels(setup);
                 confusion.add(&pred, &truth);
                 tested += truth.iter().filter(|t| t.is_some()).count();

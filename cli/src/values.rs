@@ -23,7 +23,6 @@
 //! back is reported and computed again.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, bail};
 use sha2::{Digest, Sha256};
@@ -31,7 +30,8 @@ use toponet_mapping::polar::PolarGrid;
 use toponet_model::PlaceModel;
 use toponet_spn::io::Reader;
 
-use crate::place_cmd::{CacheArgs, key_of};
+use crate::grid_cache::write_atomically;
+use crate::place_cmd::{CacheArgs, Cached, key_of};
 
 const MAGIC: &[u8; 8] = b"TPVALUES";
 const FORMAT: u32 = 1;
@@ -44,12 +44,53 @@ pub struct Keyed {
     pub own: PathBuf,
     /// The cache file of its coarse expert, if it has one.
     pub coarse: Option<PathBuf>,
+    /// Whether the model and its expert were both read from the cache.
+    pub hit: bool,
 }
 
 impl Keyed {
     /// The model's place values, cached in `cache`'s directory.
     pub fn values<'m>(&'m self, cache: &CacheArgs) -> PlaceValues<'m> {
         PlaceValues::cached(&self.model, &self.own, self.coarse.as_deref(), cache)
+    }
+
+    /// The model as one file, for services that load it: its own cache
+    /// file where it has no expert; else the whole model (the version 3
+    /// file with the expert inside), written to the cache once, named by
+    /// the cache files of the two models and the weight. So a service that
+    /// loads it gets the place values the model was evaluated with.
+    pub fn into_file(self, cache: &CacheArgs) -> anyhow::Result<Cached<PlaceModel>> {
+        let (Some(coarse), Some((_, weight))) = (&self.coarse, self.model.coarse()) else {
+            return Ok(Cached {
+                model: self.model,
+                hit: self.hit,
+                path: self.own,
+            });
+        };
+        // Each cache file is named by a key of everything its model comes
+        // from, so the two names and the weight name the whole model.
+        let mut h = Sha256::new();
+        h.update(b"place-with-coarse-expert");
+        for p in [&self.own, coarse] {
+            h.update(
+                p.file_name()
+                    .map(|n| n.as_encoded_bytes())
+                    .unwrap_or_default(),
+            );
+            h.update([0]);
+        }
+        h.update(weight.to_le_bytes());
+        let path = cache.dir().join(format!("place-{}.tplc", key_of(h)));
+        if !path.exists() {
+            self.model
+                .save(&path)
+                .with_context(|| format!("caching the model at {}", path.display()))?;
+        }
+        Ok(Cached {
+            model: self.model,
+            hit: self.hit,
+            path,
+        })
     }
 }
 
@@ -91,15 +132,14 @@ impl<'m> PlaceValues<'m> {
         let Some(own) = name(file) else {
             return Self::uncached(model);
         };
-        let coarse = match (coarse, model.coarse()) {
-            (Some(c), Some(_)) => match name(c) {
+        // A model without an expert has only its own values; without
+        // `coarse`, the file holds the expert and names the whole values.
+        let coarse = match coarse.filter(|_| model.coarse().is_some()) {
+            Some(c) => match name(c) {
                 Some(n) => Some(n),
                 None => return Self::uncached(model),
             },
-            // A model without an expert has only its own values.
-            (_, None) => None,
-            // The file holds the expert: the values are the whole model's.
-            (None, Some(_)) => None,
+            None => None,
         };
         PlaceValues {
             model,
@@ -206,17 +246,7 @@ fn save(path: &Path, key: &str, values: &[Vec<f64>]) -> anyhow::Result<()> {
     for x in values.iter().flatten() {
         out.extend_from_slice(&x.to_bits().to_le_bytes());
     }
-    let bytes = toponet_spn::io::frame(MAGIC, FORMAT, &out);
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    // A temporary file of this process and call: no two writers share one.
-    static WRITES: AtomicU64 = AtomicU64::new(0);
-    let n = WRITES.fetch_add(1, Ordering::Relaxed);
-    let tmp = path.with_extension(format!("tmp{}-{n}", std::process::id()));
-    std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
+    write_atomically(path, &toponet_spn::io::frame(MAGIC, FORMAT, &out))
 }
 
 fn load(path: &Path, key: &str, rows: usize, cols: usize) -> anyhow::Result<Vec<Vec<f64>>> {

@@ -572,15 +572,31 @@ impl PlaceModel {
         places: &[Vec<&PolarGrid>],
         log_prior: &[f64],
     ) -> Result<Vec<usize>, PlaceModelError> {
-        if log_prior.len() != self.setup.num_classes() {
+        self.classify_values_with_prior(&self.log_likelihoods_of_views(places)?, log_prior)
+    }
+
+    /// [`PlaceModel::classify_with_prior`] of place values already computed
+    /// (one row of this model's classes per place, as
+    /// [`PlaceModel::log_likelihoods_of_views`] gives them).
+    pub fn classify_values_with_prior(
+        &self,
+        values: &[Vec<f64>],
+        log_prior: &[f64],
+    ) -> Result<Vec<usize>, PlaceModelError> {
+        let c = self.setup.num_classes();
+        if log_prior.len() != c {
             return Err(PlaceModelError::Input(format!(
-                "a prior over {} classes for a {}-class model",
-                log_prior.len(),
-                self.setup.num_classes()
+                "a prior over {} classes for a {c}-class model",
+                log_prior.len()
             )));
         }
-        Ok(self
-            .log_likelihoods_of_views(places)?
+        if let Some(i) = values.iter().position(|r| r.len() != c) {
+            return Err(PlaceModelError::Input(format!(
+                "place {i} has {} values for a {c}-class model",
+                values[i].len()
+            )));
+        }
+        Ok(values
             .iter()
             .map(|row| {
                 let post: Vec<f64> = row.iter().zip(log_prior).map(|(l, p)| l + p).collect();
