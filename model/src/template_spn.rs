@@ -10,10 +10,12 @@
 //! worker computes for a batch of parts so the aggregator can finish exact
 //! inference without seeing any SPN. Its input and output are plain data.
 
+use std::collections::HashMap;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use toponet_spn::generate::Dense;
-use toponet_spn::learn::{EmConfig, soft_em};
+use toponet_spn::learn::{EmConfig, soft_em_weighted};
 use toponet_spn::{Evidence, MISSING, Network, NetworkBuilder, SoftLeaf, VarId};
 
 use crate::error::ModelError;
@@ -171,7 +173,9 @@ impl TemplateSpn {
 
     /// Trains the weights generatively by soft EM (after a seeded random
     /// start) on `samples`; returns the mean training log-likelihood before
-    /// each round and after the last.
+    /// each round and after the last, of the parts' classes and of the place
+    /// values of their latent slots (see [`distinct_parts`] for why the
+    /// values of known classes are left out).
     pub fn train(
         &mut self,
         samples: &[PartSample],
@@ -183,22 +187,26 @@ impl TemplateSpn {
                 self.template
             )));
         }
-        let mut ev = Evidence::new(&self.net, samples.len());
-        for (i, s) in samples.iter().enumerate() {
-            self.fill(&mut ev, i, &s.log_values, &s.classes)?;
+        for s in samples {
+            self.check(&s.log_values, &s.classes)?;
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7e3a_11c5);
-        self.net.randomize(&mut rng);
-        Ok(soft_em(&mut self.net, &ev, 0, &cfg.em)?)
+        let (parts, weights) = distinct_parts(samples, self.num_classes);
+        let mut ev = Evidence::new(&self.net, parts.len());
+        for (i, p) in parts.iter().enumerate() {
+            self.fill(&mut ev, i, &p.log_values, &p.classes)?;
+        }
+        self.random_start(cfg.seed);
+        Ok(soft_em_weighted(&mut self.net, &ev, 0, &weights, &cfg.em)?)
     }
 
-    fn fill(
-        &self,
-        ev: &mut Evidence,
-        sample: usize,
-        log_values: &[f64],
-        classes: &[u32],
-    ) -> Result<(), ModelError> {
+    /// The seeded random weights EM starts from.
+    fn random_start(&mut self, seed: u64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e3a_11c5);
+        self.net.randomize(&mut rng);
+    }
+
+    /// A part's place values and clamps fit this template.
+    fn check(&self, log_values: &[f64], classes: &[u32]) -> Result<(), ModelError> {
         let (n, c) = (self.template.size(), self.num_classes);
         if log_values.len() != n * c || (!classes.is_empty() && classes.len() != n) {
             return Err(ModelError::Mismatch(format!(
@@ -210,6 +218,19 @@ impl TemplateSpn {
                 classes.len()
             )));
         }
+        Ok(())
+    }
+
+    fn fill(
+        &self,
+        ev: &mut Evidence,
+        sample: usize,
+        log_values: &[f64],
+        classes: &[u32],
+    ) -> Result<(), ModelError> {
+        self.check(log_values, classes)?;
+        let n = self.template.size();
+        let c = self.num_classes;
         for s in 0..n {
             let v = VarId(s as u32);
             ev.set_soft(sample, v, &log_values[s * c..(s + 1) * c])?;
@@ -460,6 +481,45 @@ fn evaluate_parts_impl<'a>(
     Ok(out)
 }
 
+/// The training parts EM needs to see, each once, with how often it occurs.
+///
+/// Where every class of a part is known, each slot's leaf is the indicator
+/// of that class times its place value, so the part's value is the product
+/// of those values times the SPN on the classes alone, and the constant
+/// factor drops out of EM's normalised counts: the part counts exactly as
+/// every other part with the same classes does, whatever its values. Such
+/// parts become one sample per distinct class tuple (place values 0, in
+/// the order first seen), weighted by its count; a part with a latent slot
+/// (an unknown class) depends on its values and stays as it is. On the COLD
+/// maps this turns tens of thousands of star parts into a few hundred
+/// samples, so EM can run to convergence (ARCHITECTURE.md, "Template SPNs
+/// keep their tables sharp").
+fn distinct_parts(samples: &[PartSample], num_classes: usize) -> (Vec<PartSample>, Vec<f64>) {
+    let mut parts: Vec<PartSample> = Vec::new();
+    let mut weights: Vec<f64> = Vec::new();
+    let mut seen: HashMap<&[u32], usize> = HashMap::new();
+    for s in samples {
+        let known = !s.classes.is_empty() && s.classes.iter().all(|&y| y != MISSING);
+        if !known {
+            parts.push(s.clone());
+            weights.push(1.0);
+            continue;
+        }
+        match seen.get(s.classes.as_slice()) {
+            Some(&i) => weights[i] += 1.0,
+            None => {
+                seen.insert(&s.classes, parts.len());
+                parts.push(PartSample {
+                    log_values: vec![0.0; s.classes.len() * num_classes],
+                    classes: s.classes.clone(),
+                });
+                weights.push(1.0);
+            }
+        }
+    }
+    (parts, weights)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -653,6 +713,67 @@ mod tests {
         bytes[5] = 99;
         assert!(TemplateSpn::from_bytes(&bytes).is_err());
         assert!(TemplateSpn::from_bytes(b"nope").is_err());
+    }
+
+    /// EM on the distinct parts, weighted by their counts, gives the
+    /// weights EM on every part gives.
+    #[test]
+    fn training_on_distinct_parts_is_training_on_every_part() {
+        use rand::Rng;
+        let (t, c) = (Template::Three, 3);
+        let mut r = ChaCha8Rng::seed_from_u64(5);
+        let samples: Vec<PartSample> = (0..400)
+            .map(|i| PartSample {
+                // Every seventh part has a latent middle slot.
+                classes: (0..3)
+                    .map(|s| {
+                        if i % 7 == 0 && s == 1 {
+                            MISSING
+                        } else {
+                            r.random_range(0..c) as u32
+                        }
+                    })
+                    .collect(),
+                log_values: (0..3 * c).map(|_| -5.0 * r.random::<f64>()).collect(),
+            })
+            .collect();
+        let (parts, weights) = distinct_parts(&samples, c);
+        let latent = samples
+            .iter()
+            .filter(|s| s.classes.contains(&MISSING))
+            .count();
+        assert!(
+            parts.len() <= latent + c * c * c,
+            "{} distinct parts",
+            parts.len()
+        );
+        assert_eq!(weights.iter().sum::<f64>(), samples.len() as f64);
+        let cfg = TemplateTrainConfig {
+            em: EmConfig {
+                iterations: 15,
+                prior: 0.01,
+            },
+            seed: 4,
+        };
+        let mut a = TemplateSpn::new(t, c, default_structure(t), 4).unwrap();
+        let mut b = a.clone();
+        a.train(&samples, &cfg).unwrap();
+        let mut ev = Evidence::new(&b.net, samples.len());
+        for (i, s) in samples.iter().enumerate() {
+            b.fill(&mut ev, i, &s.log_values, &s.classes).unwrap();
+        }
+        b.random_start(cfg.seed);
+        toponet_spn::learn::soft_em(&mut b.net, &ev, 0, &cfg.em).unwrap();
+        let moved = a.net.params().iter().zip(b.net.params());
+        let mut largest = 0.0f64;
+        for (x, y) in moved {
+            largest = largest.max((x - y).abs());
+        }
+        assert!(largest < 1e-9, "weights differ by {largest}");
+        // Not the start: EM moved the weights.
+        let mut start = a.clone();
+        start.random_start(cfg.seed);
+        assert_ne!(start.net.params(), a.net.params());
     }
 
     #[test]

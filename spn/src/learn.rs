@@ -26,6 +26,14 @@ pub enum Objective {
         /// The output (root) modelled.
         output: usize,
     },
+    /// `sum_b w_b log R_o(x_b)`: [`Objective::Generative`] with sample `b`
+    /// counted `w_b` times, so identical samples can be evaluated once.
+    WeightedGenerative {
+        /// The output (root) modelled.
+        output: usize,
+        /// One finite, non-negative weight per sample.
+        weights: Vec<f64>,
+    },
     /// `sum_b sum_c q_b(c) log P(c | x_b)` with `P(c | x)` proportional to
     /// `R_c(x)` (uniform class prior), the classes being the outputs
     /// `classes`, and the target `q_b` the label `y_b` smoothed:
@@ -48,6 +56,22 @@ pub fn gradient(net: &Network, ev: &Evidence, obj: &Objective) -> Result<(f64, V
     gradient_fused(net, ev, obj, true)
 }
 
+/// One finite, non-negative weight per sample.
+fn check_weights(weights: &[f64], samples: usize) -> Result<(), Error> {
+    if weights.len() != samples {
+        return Err(Error::Mismatch(format!(
+            "{} weights for {samples} samples",
+            weights.len()
+        )));
+    }
+    match weights.iter().find(|w| !(w.is_finite() && **w >= 0.0)) {
+        Some(w) => Err(Error::Mismatch(format!(
+            "sample weight {w} is not finite and non-negative"
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// [`gradient`] with products fused into their sums (see
 /// `LiveLayout::stored`) or every block stored; both give the same bits.
 fn gradient_fused(
@@ -62,9 +86,12 @@ fn gradient_fused(
         ));
     }
     match obj {
-        Objective::Generative { output } if *output >= net.outputs.len() => {
+        Objective::Generative { output } | Objective::WeightedGenerative { output, .. }
+            if *output >= net.outputs.len() =>
+        {
             return Err(Error::Mismatch(format!("no output {output}")));
         }
+        Objective::WeightedGenerative { weights, .. } => check_weights(weights, ev.len())?,
         Objective::Discriminative {
             classes,
             labels,
@@ -130,6 +157,25 @@ fn gradient_fused(
                         ev,
                         &pass,
                         &|oo, _| if oo == o { 1.0 } else { 0.0 },
+                        Some(g),
+                        false,
+                    );
+                    f
+                }
+                Objective::WeightedGenerative { output, weights } => {
+                    let w = &weights[start..start + n];
+                    // A zero weight must not turn a zero-probability
+                    // sample's -inf into NaN.
+                    let f: f64 = (0..n)
+                        .filter(|&i| w[i] > 0.0)
+                        .map(|i| w[i] * lv(*output, i))
+                        .sum();
+                    let o = *output;
+                    eval::backward(
+                        net,
+                        ev,
+                        &pass,
+                        &|oo, i| if oo == o { w[i] } else { 0.0 },
                         Some(g),
                         false,
                     );
@@ -227,18 +273,74 @@ pub fn soft_em(
     output: usize,
     cfg: &EmConfig,
 ) -> Result<Vec<f64>, Error> {
-    let obj = Objective::Generative { output };
+    em_rounds(
+        net,
+        ev,
+        &Objective::Generative { output },
+        output,
+        None,
+        cfg,
+    )
+}
+
+/// [`soft_em`] with sample `b` counted `weights[b]` times
+/// ([`Objective::WeightedGenerative`]): the same rounds as on the samples
+/// repeated, in one evaluation of each. The history is the weighted mean.
+pub fn soft_em_weighted(
+    net: &mut Network,
+    ev: &Evidence,
+    output: usize,
+    weights: &[f64],
+    cfg: &EmConfig,
+) -> Result<Vec<f64>, Error> {
+    let obj = Objective::WeightedGenerative {
+        output,
+        weights: weights.to_vec(),
+    };
+    em_rounds(net, ev, &obj, output, Some(weights), cfg)
+}
+
+/// The rounds of [`soft_em`] and [`soft_em_weighted`] (`weights` as in
+/// `obj`).
+fn em_rounds(
+    net: &mut Network,
+    ev: &Evidence,
+    obj: &Objective,
+    output: usize,
+    weights: Option<&[f64]>,
+    cfg: &EmConfig,
+) -> Result<Vec<f64>, Error> {
+    if output >= net.outputs.len() {
+        return Err(Error::Mismatch(format!("no output {output}")));
+    }
+    if let Some(w) = weights {
+        check_weights(w, ev.len())?;
+    }
     let mut history = Vec::with_capacity(cfg.iterations + 1);
-    let n = ev.len().max(1) as f64;
+    let n = match weights {
+        Some(w) => w.iter().sum::<f64>(),
+        None => ev.len() as f64,
+    };
+    let n = if n > 0.0 { n } else { 1.0 };
     for _ in 0..cfg.iterations {
-        let (f, g) = gradient(net, ev, &obj)?;
+        let (f, g) = gradient(net, ev, obj)?;
         history.push(f / n);
         // Expected counts: W * dF/dW.
         let counts: Vec<f64> = net.params.iter().zip(&g).map(|(w, d)| w * d).collect();
         m_step(net, &counts, cfg.prior);
     }
     let ll = net.log_values(ev)?;
-    history.push(ll.output(output).iter().sum::<f64>() / n);
+    let f: f64 = match weights {
+        Some(w) => ll
+            .output(output)
+            .iter()
+            .zip(w)
+            .filter(|(_, w)| **w > 0.0)
+            .map(|(l, w)| w * l)
+            .sum(),
+        None => ll.output(output).iter().sum(),
+    };
+    history.push(f / n);
     Ok(history)
 }
 
@@ -441,6 +543,12 @@ impl Adam {
                 let sub = subset(net, ev, batch)?;
                 let sub_obj = match obj {
                     Objective::Generative { output } => Objective::Generative { output: *output },
+                    Objective::WeightedGenerative { output, weights } => {
+                        Objective::WeightedGenerative {
+                            output: *output,
+                            weights: batch.iter().map(|&i| weights[i]).collect(),
+                        }
+                    }
                     Objective::Discriminative {
                         classes,
                         labels,

@@ -1,4 +1,5 @@
-//! Learning: soft EM never lowers the training log-likelihood, hard EM never
+//! Learning: soft EM never lowers the training log-likelihood (and weighted
+//! soft EM is soft EM on repeated samples), hard EM never
 //! lowers the max-product objective and keeps weights normalised, and Adam
 //! on the discriminative objective learns a separable toy problem.
 
@@ -6,7 +7,9 @@ mod common;
 
 use common::*;
 use rand::Rng;
-use toponet_spn::learn::{Adam, AdamConfig, EmConfig, Objective, hard_em, soft_em};
+use toponet_spn::learn::{
+    Adam, AdamConfig, EmConfig, Objective, hard_em, soft_em, soft_em_weighted,
+};
 use toponet_spn::{Evidence, MISSING, Network};
 
 /// `len` samples drawn from `teacher`'s output 0 by enumeration, with each
@@ -112,6 +115,70 @@ fn soft_em_is_monotone_on_hand_built_networks() {
         };
         check_soft_em(student, &teacher, 20 + seed);
     }
+}
+
+/// Counting a sample `w` times is training on it repeated `w` times: the
+/// same weights and the same history, in one evaluation per distinct sample.
+#[test]
+fn weighted_soft_em_is_soft_em_on_the_samples_repeated() {
+    let teacher = dense_case(500, 8, 2, 1);
+    let start = dense_case(7, 8, 2, 1);
+    let compact = sample_data(&teacher, &start, 40, 0.2, 9);
+    let mut r = rng(11);
+    // Zero drops a sample.
+    let weights: Vec<f64> = (0..compact.len())
+        .map(|_| r.random_range(0..4) as f64)
+        .collect();
+    let total = weights.iter().sum::<f64>() as usize;
+    let mut repeated = Evidence::new(&start.net, total);
+    let mut to = 0;
+    for (b, &w) in weights.iter().enumerate() {
+        for _ in 0..w as usize {
+            repeated.copy_sample(to, &compact, b).unwrap();
+            to += 1;
+        }
+    }
+    let cfg = EmConfig {
+        iterations: 12,
+        prior: 0.1,
+    };
+    let (mut a, mut b) = (start.net.clone(), start.net.clone());
+    let ha = soft_em(&mut a, &repeated, 0, &cfg).unwrap();
+    let hb = soft_em_weighted(&mut b, &compact, 0, &weights, &cfg).unwrap();
+    assert_eq!(ha.len(), hb.len());
+    for (x, y) in ha.iter().zip(&hb) {
+        assert!(
+            (x - y).abs() < 1e-9 * x.abs().max(1.0),
+            "{ha:?} against {hb:?}"
+        );
+    }
+    assert!(
+        ha[ha.len() - 1] > ha[0] + 1e-3,
+        "EM did not improve: {ha:?}"
+    );
+    for (x, y) in a.params().iter().zip(b.params()) {
+        assert!((x - y).abs() < 1e-9, "weights differ: {x} against {y}");
+    }
+    assert_normalised(&b);
+    // Weights that do not fit the samples are refused, and nothing moves.
+    let before = b.params().to_vec();
+    for bad in [
+        vec![1.0; 3],
+        {
+            let mut w = weights.clone();
+            w[5] = -1.0;
+            w
+        },
+        {
+            let mut w = weights.clone();
+            w[0] = f64::NAN;
+            w
+        },
+    ] {
+        assert!(soft_em_weighted(&mut b, &compact, 0, &bad, &cfg).is_err());
+    }
+    assert!(soft_em_weighted(&mut b, &compact, 3, &weights, &cfg).is_err());
+    assert_eq!(b.params(), &before[..]);
 }
 
 /// Viterbi EM with no prior: re-fitting to the current MPE trees and then
