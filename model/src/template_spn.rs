@@ -483,34 +483,46 @@ fn evaluate_parts_impl<'a>(
 
 /// The training parts EM needs to see, each once, with how often it occurs.
 ///
-/// Where every class of a part is known, each slot's leaf is the indicator
-/// of that class times its place value, so the part's value is the product
-/// of those values times the SPN on the classes alone, and the constant
-/// factor drops out of EM's normalised counts: the part counts exactly as
-/// every other part with the same classes does, whatever its values. Such
-/// parts become one sample per distinct class tuple (place values 0, in
-/// the order first seen), weighted by its count; a part with a latent slot
-/// (an unknown class) depends on its values and stays as it is. On the COLD
-/// maps this turns tens of thousands of star parts into a few hundred
-/// samples, so EM can run to convergence (ARCHITECTURE.md, "Template SPNs
-/// keep their tables sharp").
+/// A slot whose class is known has for its leaf the indicator of that class
+/// times that class's place value, so the value is a constant factor of the
+/// part's SPN value, and a constant factor drops out of EM's normalised
+/// counts. So every known slot's values are set to 0 here, and parts that
+/// are then equal (the same classes, and the same values on their latent
+/// slots, those of unknown class) become one sample, weighted by how often
+/// it occurs, in the order first seen. Equal parts are common: a part with
+/// every class known is equal to every other with the same classes, and a
+/// part with a latent slot recurs in several training decompositions. On
+/// the COLD maps this turns tens of thousands of star parts into a few
+/// hundred or thousand samples, so EM can run to convergence
+/// (ARCHITECTURE.md, "Template SPNs keep their tables sharp").
 fn distinct_parts(samples: &[PartSample], num_classes: usize) -> (Vec<PartSample>, Vec<f64>) {
     let mut parts: Vec<PartSample> = Vec::new();
     let mut weights: Vec<f64> = Vec::new();
-    let mut seen: HashMap<&[u32], usize> = HashMap::new();
+    let mut seen: HashMap<(Vec<u32>, Vec<u64>), usize> = HashMap::new();
     for s in samples {
-        let known = !s.classes.is_empty() && s.classes.iter().all(|&y| y != MISSING);
-        if !known {
-            parts.push(s.clone());
-            weights.push(1.0);
-            continue;
+        let mut log_values = s.log_values.clone();
+        for (slot, &y) in s.classes.iter().enumerate() {
+            if y != MISSING {
+                for v in log_values
+                    .iter_mut()
+                    .skip(slot * num_classes)
+                    .take(num_classes)
+                {
+                    *v = 0.0;
+                }
+            }
         }
-        match seen.get(s.classes.as_slice()) {
+        // Keyed by the bits: equal parts come from the same nodes' values.
+        let key = (
+            s.classes.clone(),
+            log_values.iter().map(|v| v.to_bits()).collect(),
+        );
+        match seen.get(&key) {
             Some(&i) => weights[i] += 1.0,
             None => {
-                seen.insert(&s.classes, parts.len());
+                seen.insert(key, parts.len());
                 parts.push(PartSample {
-                    log_values: vec![0.0; s.classes.len() * num_classes],
+                    log_values,
                     classes: s.classes.clone(),
                 });
                 weights.push(1.0);
@@ -737,13 +749,17 @@ mod tests {
                 log_values: (0..3 * c).map(|_| -5.0 * r.random::<f64>()).collect(),
             })
             .collect();
-        let (parts, weights) = distinct_parts(&samples, c);
-        let latent = samples
+        // A part with a latent slot recurs, as in several decompositions.
+        let latent: Vec<PartSample> = samples
             .iter()
             .filter(|s| s.classes.contains(&MISSING))
-            .count();
+            .cloned()
+            .collect();
+        let mut samples = samples;
+        samples.extend(latent.iter().cloned());
+        let (parts, weights) = distinct_parts(&samples, c);
         assert!(
-            parts.len() <= latent + c * c * c,
+            parts.len() <= latent.len() + c * c * c,
             "{} distinct parts",
             parts.len()
         );
