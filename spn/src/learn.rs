@@ -273,14 +273,7 @@ pub fn soft_em(
     output: usize,
     cfg: &EmConfig,
 ) -> Result<Vec<f64>, Error> {
-    em_rounds(
-        net,
-        ev,
-        &Objective::Generative { output },
-        output,
-        None,
-        cfg,
-    )
+    em_rounds(net, ev, output, None, cfg)
 }
 
 /// [`soft_em`] with sample `b` counted `weights[b]` times
@@ -293,23 +286,24 @@ pub fn soft_em_weighted(
     weights: &[f64],
     cfg: &EmConfig,
 ) -> Result<Vec<f64>, Error> {
-    let obj = Objective::WeightedGenerative {
-        output,
-        weights: weights.to_vec(),
-    };
-    em_rounds(net, ev, &obj, output, Some(weights), cfg)
+    em_rounds(net, ev, output, Some(weights), cfg)
 }
 
-/// The rounds of [`soft_em`] and [`soft_em_weighted`] (`weights` as in
-/// `obj`).
+/// The rounds of [`soft_em`] (no weights) and [`soft_em_weighted`].
 fn em_rounds(
     net: &mut Network,
     ev: &Evidence,
-    obj: &Objective,
     output: usize,
     weights: Option<&[f64]>,
     cfg: &EmConfig,
 ) -> Result<Vec<f64>, Error> {
+    let obj = match weights {
+        Some(w) => Objective::WeightedGenerative {
+            output,
+            weights: w.to_vec(),
+        },
+        None => Objective::Generative { output },
+    };
     if output >= net.outputs.len() {
         return Err(Error::Mismatch(format!("no output {output}")));
     }
@@ -323,7 +317,7 @@ fn em_rounds(
     };
     let n = if n > 0.0 { n } else { 1.0 };
     for _ in 0..cfg.iterations {
-        let (f, g) = gradient(net, ev, obj)?;
+        let (f, g) = gradient(net, ev, &obj)?;
         history.push(f / n);
         // Expected counts: W * dF/dW.
         let counts: Vec<f64> = net.params.iter().zip(&g).map(|(w, d)| w * d).collect();
