@@ -87,8 +87,12 @@ pub struct TopoNetArgs {
     /// five).
     #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES)]
     pub star_mixtures: usize,
-    /// EM rounds of the template SPNs.
-    #[arg(long, default_value_t = 40)]
+    /// EM rounds of the template SPNs. Measured on the calibration's
+    /// held-out floors (training floors only; mean of place and placeholder
+    /// accuracy over the splits and TopoNet seeds 0, 1, 2; 6 / 10 classes):
+    /// 94.82% / 66.95% at 40, 95.40% / 67.28% at 100, 95.50% / 67.32% at
+    /// 200, 95.55% / 67.24% at 1000 (see ARCHITECTURE.md).
+    #[arg(long, default_value_t = toponet_model::template_spn::EM_ROUNDS)]
     pub em_iterations: usize,
     /// Dirichlet smoothing of the EM counts: a pseudo-count added to every
     /// weight of a sum that some training part reached. Small, so the

@@ -107,11 +107,19 @@ pub struct TemplateTrainConfig {
 /// tables sharp").
 pub const EM_PRIOR: f64 = 0.01;
 
+/// The default number of EM rounds of the template SPNs. It was 40 until
+/// EM ran on distinct parts ([`TemplateSpn::train`]) and rounds became
+/// cheap: the pairs, threes and singletons converge within 20, the stars
+/// go on gaining, and on the calibration's held-out floors 100, 200 and
+/// 1000 rounds all beat 40, with 200 and 1000 tied (ARCHITECTURE.md,
+/// "Template SPNs keep their tables sharp").
+pub const EM_ROUNDS: usize = 200;
+
 impl Default for TemplateTrainConfig {
     fn default() -> Self {
         TemplateTrainConfig {
             em: EmConfig {
-                iterations: 40,
+                iterations: EM_ROUNDS,
                 prior: EM_PRIOR,
             },
             seed: 0,
@@ -174,8 +182,9 @@ impl TemplateSpn {
     /// Trains the weights generatively by soft EM (after a seeded random
     /// start) on `samples`; returns the mean training log-likelihood before
     /// each round and after the last, of the parts' classes and of the place
-    /// values of their latent slots (see [`distinct_parts`] for why the
-    /// values of known classes are left out).
+    /// values of their latent slots. The values of known classes are a
+    /// constant factor of a part's value and are left out: EM runs on the
+    /// distinct parts, each weighted by its count (`distinct_parts`).
     pub fn train(
         &mut self,
         samples: &[PartSample],
