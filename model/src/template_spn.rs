@@ -500,10 +500,11 @@ fn evaluate_parts_impl<'a>(
 /// slots, those of unknown class) become one sample, weighted by how often
 /// it occurs, in the order first seen. Equal parts are common: a part with
 /// every class known is equal to every other with the same classes, and a
-/// part with a latent slot recurs in several training decompositions. On
-/// the COLD maps this turns tens of thousands of star parts into a few
-/// hundred or thousand samples, so EM can run to convergence
-/// (ARCHITECTURE.md, "Template SPNs keep their tables sharp").
+/// part with a latent slot recurs in several training decompositions (and
+/// a latent placeholder's values are all 0). On split 456-7 the 33,068
+/// star4 parts become 5,614 samples with six classes and 349 with ten, so
+/// EM can run to convergence (ARCHITECTURE.md, "Template SPNs keep their
+/// tables sharp").
 fn distinct_parts(samples: &[PartSample], num_classes: usize) -> (Vec<PartSample>, Vec<f64>) {
     let mut parts: Vec<PartSample> = Vec::new();
     let mut weights: Vec<f64> = Vec::new();
