@@ -196,9 +196,7 @@ impl TemplateSpn {
                 self.template
             )));
         }
-        for s in samples {
-            self.check(&s.log_values, &s.classes)?;
-        }
+        // A malformed part stays a part of its own there, so `fill` refuses it.
         let (parts, weights) = distinct_parts(samples, self.num_classes);
         let mut ev = Evidence::new(&self.net, parts.len());
         for (i, p) in parts.iter().enumerate() {
@@ -214,8 +212,13 @@ impl TemplateSpn {
         self.net.randomize(&mut rng);
     }
 
-    /// A part's place values and clamps fit this template.
-    fn check(&self, log_values: &[f64], classes: &[u32]) -> Result<(), ModelError> {
+    fn fill(
+        &self,
+        ev: &mut Evidence,
+        sample: usize,
+        log_values: &[f64],
+        classes: &[u32],
+    ) -> Result<(), ModelError> {
         let (n, c) = (self.template.size(), self.num_classes);
         if log_values.len() != n * c || (!classes.is_empty() && classes.len() != n) {
             return Err(ModelError::Mismatch(format!(
@@ -227,19 +230,6 @@ impl TemplateSpn {
                 classes.len()
             )));
         }
-        Ok(())
-    }
-
-    fn fill(
-        &self,
-        ev: &mut Evidence,
-        sample: usize,
-        log_values: &[f64],
-        classes: &[u32],
-    ) -> Result<(), ModelError> {
-        self.check(log_values, classes)?;
-        let n = self.template.size();
-        let c = self.num_classes;
         for s in 0..n {
             let v = VarId(s as u32);
             ev.set_soft(sample, v, &log_values[s * c..(s + 1) * c])?;
@@ -796,6 +786,13 @@ mod tests {
             largest = largest.max((x - y).abs());
         }
         assert!(largest < 1e-9, "weights differ by {largest}");
+        // A malformed part is refused, even beside well-formed ones.
+        let mut bad = samples.clone();
+        bad[3].log_values.pop();
+        assert!(b.clone().train(&bad, &cfg).is_err());
+        bad[3] = samples[3].clone();
+        bad[5].classes.pop();
+        assert!(b.clone().train(&bad, &cfg).is_err());
         // Not the start: EM moved the weights.
         let mut start = a.clone();
         start.random_start(cfg.seed);
