@@ -456,6 +456,8 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             tokio::time::sleep(Duration::from_secs(1)).await;
         }
         let mut laser = LaserSimulator::new(LaserConfig::default())?;
+        // deploy/multi-host/netns-test.sh times its router restart from this line.
+        eprintln!("services up; replaying {} scans ...", trajectory.samples.len());
 
         let pb = ProgressBar::new(trajectory.samples.len() as u64);
         pb.set_style(
@@ -497,6 +499,12 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                 Duration::from_secs(a.settle_timeout),
             )
             .await?;
+        if collected.refreshed > 0 {
+            eprintln!(
+                "{} node values the subscription missed were read from the aggregator's queryable",
+                collected.refreshed
+            );
+        }
         let latencies = latencies_ms(&collected, &replayer.sent);
         if a.linger {
             let r = &a.robot;

@@ -23,8 +23,8 @@
 # equal the single-process run, and the scan-integrator must have seen
 # exactly the robot's poses.
 #
-# With --restart-router SECONDS the router is stopped that long into the
-# replay and started again a second later: every session must reconnect
+# With --restart-router SECONDS the router is stopped that long after the
+# replay's first scan and started again a second later: every session must reconnect
 # (Zenoh clients retry their router), the services must repair what they
 # missed (deltas replayed from the mapper's history), and the replay must
 # finish with every node answered. Scans sent while the router is down are
@@ -187,6 +187,13 @@ in_dir robot-r1 ip netns exec tn-robot "$bin/toponet" demo --connect "$router" "
     >"$out/replay.log" 2>&1 &
 replay_pid=$!
 if [[ -n "$restart" ]]; then
+    # Counted from the replay's first scan, not from its start: on a busy
+    # machine loading the models can take longer than the delay, and a
+    # robot that finds no router at all is not this test.
+    until grep -q "services up; replaying" "$out/replay.log" 2>/dev/null; do
+        kill -0 "$replay_pid" 2>/dev/null || break
+        sleep 0.1
+    done
     sleep "$restart"
     kill -TERM "${role_pids[0]}"
     wait "${role_pids[0]}" 2>/dev/null || true
@@ -210,10 +217,19 @@ get_args=(--connect "$router")
 ((tls)) && get_args+=(--zenoh-config "$zdir/client-tls.json5")
 in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" 'semantic/r1/**' \
     --nodes-out "$out/client-view.json" 2>>"$out/replay.log"
+# The counters that say how the run went: late polar queries (answered
+# from a checkpoint, or beyond the replay window: then the map may differ)
+# and values repaired after being lost in transit.
+for service in scan-integrator aggregator; do
+    in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" \
+        "semantic/r1/health/$service" >"$out/health-$service.txt" 2>>"$out/replay.log" || true
+done
+counters=$(grep -ohE '"(polar_[a-z_]*|likelihood[a-z_]*repair[a-z_]*|history_replayed)": *[0-9]+' \
+    "$out"/health-scan-integrator.txt "$out"/health-aggregator.txt | tr -d '" ' | sort -u | tr '\n' ' ' || true)
+echo "netns-test.sh: counters: ${counters:-none}"
 if ((tls)); then
     # The scan-integrator counted exactly the robot's poses (one per trajectory sample).
-    in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" \
-        'semantic/r1/health/scan-integrator' >"$out/health.txt" 2>>"$out/replay.log"
+    cp "$out/health-scan-integrator.txt" "$out/health.txt"
     sent=$(grep -o '"scans_published": *[0-9]*' "$out/multi-host.json" | grep -o '[0-9]*$' || true)
     seen=$(grep -o '"poses":[0-9]*' "$out/health.txt" | head -1 | grep -o '[0-9]*$' || true)
     # Any accepted intruder pose would push the count above the robot's.

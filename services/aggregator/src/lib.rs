@@ -76,6 +76,11 @@ pub struct Config {
     pub context_rounds: usize,
     /// Share of the previous round's context messages each round keeps.
     pub context_damping: f64,
+    /// A place still without likelihoods this long (ms) after it joined
+    /// the graph is asked of the place-worker's queryable, which serves
+    /// every place it evaluated: its one published sample was lost (a
+    /// link or the router down). 0: never.
+    pub likelihood_repair_ms: u64,
     /// Health report period (ms).
     pub health_interval_ms: u64,
 }
@@ -98,6 +103,7 @@ impl Default for Config {
             decomposition_pooling: Pooling::Linear,
             context_rounds: 1,
             context_damping: 0.5,
+            likelihood_repair_ms: 2000,
             health_interval_ms: 1000,
         }
     }
@@ -184,6 +190,10 @@ pub async fn run(
     let mut last: BTreeMap<u64, toponet_proto::NodeSemantics> = BTreeMap::new();
     tokio::pin!(shutdown);
     let mut dirty = state.seq() > 0;
+    let repair_after = Duration::from_millis(config.likelihood_repair_ms);
+    let mut repair_tick = tokio::time::interval(repair_after.max(Duration::from_millis(1)));
+    repair_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut owed = BTreeMap::new();
     'outer: loop {
         // Take one message (or wait, unless there is work already: a
         // catch-up at start, an evaluation to retry), then whatever else is
@@ -202,6 +212,9 @@ pub async fn run(
                     let Ok(q) = q else { break };
                     health.incr("queries");
                     published.answer(q).await;
+                }
+                _ = repair_tick.tick(), if !repair_after.is_zero() => {
+                    dirty |= repair_likelihoods(&session, &robot, &mut state, &health, &mut owed, repair_after).await;
                 }
                 () = &mut shutdown => break,
             }
@@ -475,6 +488,57 @@ async fn absorb_served_likelihoods(
     for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
         on_likelihood(state, health, s.key_expr().as_str(), s.payload());
     }
+}
+
+/// Asks the place-worker again for the likelihoods of the places that
+/// have waited for them `after` or longer (`owed`: since when each place
+/// without them has been seen waiting), and takes those of such places;
+/// `true` if any arrived.
+async fn repair_likelihoods(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    owed: &mut BTreeMap<u64, std::time::Instant>,
+    after: Duration,
+) -> bool {
+    let now = std::time::Instant::now();
+    let waiting: Vec<u64> = state
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Place && n.likelihoods.is_none())
+        .map(|n| n.id)
+        .collect();
+    owed.retain(|id, _| waiting.contains(id));
+    for id in waiting {
+        owed.entry(id).or_insert(now);
+    }
+    let overdue: Vec<u64> = owed
+        .iter()
+        .filter(|&(_, since)| now.duration_since(*since) >= after)
+        .map(|(&id, _)| id)
+        .collect();
+    if overdue.is_empty() {
+        return false;
+    }
+    health.incr("likelihood_repairs");
+    let mut changed = false;
+    for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
+        let key = s.key_expr().as_str();
+        let place = key.rsplit('/').next().and_then(|p| p.parse::<u64>().ok());
+        if place.is_some_and(|p| overdue.contains(&p))
+            && on_likelihood(state, health, key, s.payload())
+        {
+            health.incr("likelihoods_repaired");
+            changed = true;
+        }
+    }
+    if changed {
+        tracing::warn!(
+            "likelihoods of places missed by the subscription taken from the place-worker's queryable"
+        );
+    }
+    changed
 }
 
 fn on_likelihood(

@@ -410,6 +410,49 @@ pub struct Collected {
     pub novelty: Option<Novelty>,
     /// Samples received.
     pub samples: u64,
+    /// Node values the subscription missed, taken from the aggregator's
+    /// queryable instead ([`Collector::refresh`]).
+    pub refreshed: u64,
+}
+
+impl Collected {
+    /// Takes one sample of `semantic/<robot>/**`; with `only_missing`, a
+    /// node's value only if the node has none with its local likelihoods
+    /// yet (and never the novelty). Returns whether a node's value was taken.
+    fn take(&mut self, novelty_key: &str, s: &zenoh::sample::Sample, only_missing: bool) -> bool {
+        let key = s.key_expr().as_str();
+        if key == novelty_key {
+            if let Ok(n) = toponet_proto::decode_json::<Novelty>(&s.payload().to_bytes())
+                && !only_missing
+            {
+                self.novelty = Some(n);
+            }
+            return false;
+        }
+        if !(key.contains("/places/") || key.contains("/placeholders/")) {
+            return false;
+        }
+        let Ok(n) = toponet_proto::decode_json::<NodeSemantics>(&s.payload().to_bytes()) else {
+            self.samples += 1;
+            return false;
+        };
+        let complete = |v: &NodeSemantics| v.kind != NodeKind::Place || v.local.is_some();
+        if only_missing
+            && self
+                .nodes
+                .get(&n.id)
+                .is_some_and(|m| m.kind == n.kind && complete(m))
+        {
+            return false;
+        }
+        self.samples += 1;
+        if n.local.is_some() && !self.first_complete.contains_key(&n.id) {
+            self.first_complete.insert(n.id, (n.stamp, Instant::now()));
+        }
+        self.updated.insert(n.id, Instant::now());
+        self.nodes.insert(n.id, n);
+        true
+    }
 }
 
 impl Collector {
@@ -422,32 +465,40 @@ impl Collector {
         let inner = Arc::clone(&c.inner);
         let novelty_key = keys::semantic_novelty(robot);
         let sub = session
-            .declare_subscriber(format!("semantic/{robot}/**"))
+            .declare_subscriber(keys::semantic_all(robot))
             .callback(move |s| {
-                let key = s.key_expr().as_str();
                 let mut g = inner.lock().unwrap_or_else(|e| e.into_inner());
-                if key == novelty_key {
-                    if let Ok(n) = toponet_proto::decode_json::<Novelty>(&s.payload().to_bytes()) {
-                        g.novelty = Some(n);
-                    }
-                    return;
-                }
-                if !(key.contains("/places/") || key.contains("/placeholders/")) {
-                    return;
-                }
-                g.samples += 1;
-                if let Ok(n) = toponet_proto::decode_json::<NodeSemantics>(&s.payload().to_bytes())
-                {
-                    if n.local.is_some() && !g.first_complete.contains_key(&n.id) {
-                        g.first_complete.insert(n.id, (n.stamp, Instant::now()));
-                    }
-                    g.updated.insert(n.id, Instant::now());
-                    g.nodes.insert(n.id, n);
-                }
+                g.take(&novelty_key, &s, false);
             })
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok((c, sub))
+    }
+
+    /// Asks the aggregator's queryable for the latest values and takes
+    /// those of nodes still without a complete one: a value published
+    /// while a link or the router was down never reaches the subscriber,
+    /// and the aggregator publishes a node again only when it changes.
+    /// Returns how many nodes it completed.
+    pub async fn refresh(&self, session: &zenoh::Session, robot: &Name) -> anyhow::Result<usize> {
+        let replies = session
+            .get(keys::semantic_all(robot))
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(5))
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let novelty_key = keys::semantic_novelty(robot);
+        let mut taken = 0;
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(s) = r.into_result() {
+                let mut g = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+                if g.take(&novelty_key, &s, true) {
+                    g.refreshed += 1;
+                    taken += 1;
+                }
+            }
+        }
+        Ok(taken)
     }
 
     /// A copy of what has been collected.
@@ -456,9 +507,15 @@ impl Collector {
     }
 }
 
+/// How long [`settle`] waits, with nodes missing and nothing arriving,
+/// before asking the aggregator's queryable for what the subscription missed.
+const STUCK_REFRESH: Duration = Duration::from_secs(2);
+
 /// Waits until the published map is whole and quiet: every node of the
 /// topo-mapper's graph has a published value of its kind, every place
 /// with its local likelihoods, and no new value arrived for `quiet`.
+/// While nodes are missing and nothing arrives for 2 s, the aggregator's
+/// queryable is asked for them ([`Collector::refresh`]).
 /// Returns the graph and what was collected; an error after `timeout`
 /// says how far the map got.
 pub async fn settle(
@@ -470,12 +527,42 @@ pub async fn settle(
 ) -> anyhow::Result<(GraphSnapshot, Collected)> {
     let give_up = Instant::now() + timeout;
     let mut last: Option<(u64, Instant)> = None;
+    // Since when the collected values have not changed while some node
+    // still lacks its value.
+    let mut stuck: Option<(u64, Instant)> = None;
     loop {
-        let graph = fetch_snapshot(session, robot)
-            .await
-            .map_err(|e| anyhow::anyhow!("reading the graph snapshot: {e}"))?;
-        let c = collector.snapshot();
-        let missing = missing_nodes(&graph, &c);
+        // The mapper can be out of reach for a moment (its link or the
+        // router restarting): ask again until the timeout.
+        let graph = match fetch_snapshot(session, robot).await {
+            Ok(g) => g,
+            Err(e) => {
+                anyhow::ensure!(
+                    Instant::now() < give_up,
+                    "the published map did not settle in {:.0} s: reading the graph snapshot: {e}",
+                    timeout.as_secs_f64()
+                );
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                continue;
+            }
+        };
+        let mut c = collector.snapshot();
+        let mut missing = missing_nodes(&graph, &c);
+        if missing == 0 {
+            stuck = None;
+        } else {
+            match stuck {
+                Some((n, since)) if n == c.samples => {
+                    if since.elapsed() >= STUCK_REFRESH {
+                        // A failed query is retried after the next wait.
+                        let _ = collector.refresh(session, robot).await;
+                        c = collector.snapshot();
+                        missing = missing_nodes(&graph, &c);
+                        stuck = None;
+                    }
+                }
+                _ => stuck = Some((c.samples, Instant::now())),
+            }
+        }
         if missing == 0 && !graph.nodes.is_empty() {
             match last {
                 Some((n, since)) if n == c.samples => {

@@ -13,6 +13,15 @@
 //! of the scan and pose streams alone, not of how fast messages travel:
 //! the same replay gives the same map in one process or across hosts.
 //!
+//! A query can also come after its stamp's scans were integrated together
+//! with newer ones (the mapper fell behind: a busy machine, a slow link).
+//! The integrator keeps a copy of the grid every `checkpoint_period_s` of
+//! scan time and the scans integrated since, over `replay_window_s`; such a
+//! query is answered from the newest copy before its stamp, brought up to
+//! the stamp with the kept scans, which is the grid an on-time query would
+//! have got (counted as `polar_replayed`). Only a query older than the
+//! window gets the newer grid (counted as `polar_after_window`, logged).
+//!
 //! Poses pass a [`PoseGate`] first (stamps in order, no jump faster than
 //! the robot drives), and scans must come in stamp order and not far
 //! ahead of the newest pose; whatever fails is counted in the health
@@ -62,15 +71,21 @@ pub struct Config {
     /// Longest a polar query waits for its stamp (ms) before being answered anyway.
     pub query_deadline_ms: u64,
     /// Paired scans wait this long (s, in scan time) behind the newest one
-    /// before being integrated without a query asking for them. A query
-    /// that arrives later than this after its stamp sees newer scans too
-    /// (counted as `polar_after_lag`), and its grid then depends on timing.
-    /// 5 s by default: about 50 scans held at 10 Hz, and a replay at ten
-    /// times real time still gives the topo-mapper half a second of wall
-    /// time to ask. With 0.5 s, a replay on a machine whose two cores were
-    /// busy with other work once gave a place a grid one cell off the
-    /// undisturbed run's (the end-to-end fault test caught it).
+    /// before being integrated without a query asking for them, so that an
+    /// on-time query is answered from the live grid. 5 s by default: about
+    /// 50 scans held at 10 Hz.
     pub integration_lag_s: f64,
+    /// A copy of the grid is kept every this many seconds of scan time
+    /// (10 s by default); a late query replays at most this much.
+    pub checkpoint_period_s: f64,
+    /// How far back (s, in scan time, behind the newest integrated scan) a
+    /// late query still gets exactly the grid of the scans up to its stamp.
+    /// 60 s by default: six seconds of wall time at a replay's ten times
+    /// speed, where the multi-host test's p99 place latency was 1.4 s, for
+    /// about 10 MB (seven copies of the default 10.8 m grid, 600 scans).
+    /// With the copies kept only 5 s back, that test once gave a place a
+    /// grid that differed from the single-process run's.
+    pub replay_window_s: f64,
     /// Which poses to believe (the topo-mapper's gate should be the same).
     pub pose_gate: PoseGateConfig,
     /// Health report period (ms).
@@ -89,6 +104,8 @@ impl Default for Config {
             max_pending_scans: 64,
             query_deadline_ms: 1000,
             integration_lag_s: 5.0,
+            checkpoint_period_s: 10.0,
+            replay_window_s: 60.0,
             pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
         }
@@ -143,6 +160,29 @@ struct Integrator {
     evicted: u64,
     /// Stamp of the newest scan integrated.
     integrated: f64,
+    /// Copies of the grid, oldest first (the first may be the empty grid,
+    /// stamped -inf), and the scans integrated after the oldest.
+    checkpoints: VecDeque<Checkpoint>,
+    replayable: VecDeque<(LaserScan, Pose2)>,
+    checkpoint_period: f64,
+    replay_window: f64,
+}
+
+/// The grid as it stood with the scans up to `stamp` integrated.
+struct Checkpoint {
+    stamp: f64,
+    grid: RollingGrid,
+}
+
+/// Which grid a polar query was answered from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Answered {
+    /// The live grid, integrated exactly up to the query's stamp.
+    Live,
+    /// A checkpoint brought up to the query's stamp: the same grid.
+    Replayed,
+    /// The live grid, already past the stamp, the checkpoints too new.
+    PastWindow,
 }
 
 /// What became of a scan.
@@ -161,8 +201,28 @@ enum ScanFate {
 
 impl Integrator {
     fn new(cfg: &Config) -> Result<Self, RuntimeError> {
+        if !(cfg.checkpoint_period_s.is_finite() && cfg.checkpoint_period_s > 0.0) {
+            return Err(RuntimeError::Config(format!(
+                "checkpoint_period_s must be a positive number of seconds, not {}",
+                cfg.checkpoint_period_s
+            )));
+        }
+        if !(cfg.replay_window_s.is_finite() && cfg.replay_window_s >= 0.0) {
+            return Err(RuntimeError::Config(format!(
+                "replay_window_s must be a non-negative number of seconds, not {}",
+                cfg.replay_window_s
+            )));
+        }
+        let grid = RollingGrid::new(cfg.grid).map_err(|e| RuntimeError::Config(e.to_string()))?;
         Ok(Integrator {
-            grid: RollingGrid::new(cfg.grid).map_err(|e| RuntimeError::Config(e.to_string()))?,
+            checkpoints: VecDeque::from([Checkpoint {
+                stamp: f64::NEG_INFINITY,
+                grid: grid.clone(),
+            }]),
+            replayable: VecDeque::new(),
+            checkpoint_period: cfg.checkpoint_period_s,
+            replay_window: cfg.replay_window_s,
+            grid,
             poses: VecDeque::new(),
             pending: VecDeque::new(),
             ready: VecDeque::new(),
@@ -268,12 +328,46 @@ impl Integrator {
             fates.push(match self.grid.integrate(&scan, pose) {
                 Ok(_) => {
                     self.integrated = self.integrated.max(scan.stamp);
+                    self.keep(scan, pose);
                     ScanFate::Integrated
                 }
                 Err(e) => ScanFate::Bad(e.to_string()),
             });
         }
         fates
+    }
+
+    /// Keeps a scan just integrated for replay, copies the grid when a
+    /// period has passed since the last copy, and forgets what no query
+    /// within the window can need: the copies before the newest one at
+    /// least a window old, and the scans before the oldest copy kept.
+    fn keep(&mut self, scan: LaserScan, pose: Pose2) {
+        self.replayable.push_back((scan, pose));
+        let last = self
+            .checkpoints
+            .back()
+            .map_or(f64::NEG_INFINITY, |c| c.stamp);
+        if self.integrated - last >= self.checkpoint_period {
+            self.checkpoints.push_back(Checkpoint {
+                stamp: self.integrated,
+                grid: self.grid.clone(),
+            });
+        }
+        let horizon = self.integrated - self.replay_window;
+        while self.checkpoints.len() > 1 && self.checkpoints[1].stamp <= horizon {
+            self.checkpoints.pop_front();
+        }
+        let oldest = self
+            .checkpoints
+            .front()
+            .map_or(f64::NEG_INFINITY, |c| c.stamp);
+        while self
+            .replayable
+            .front()
+            .is_some_and(|(s, _)| s.stamp <= oldest)
+        {
+            self.replayable.pop_front();
+        }
     }
 
     /// Whether `r` can be answered at this grid's resolution: its patch
@@ -292,41 +386,72 @@ impl Integrator {
         Ok(())
     }
 
-    fn answer(&self, r: &PolarRequest) -> PolarReply {
-        let polar = self.grid.polar_grid(r.x, r.y).to_u8_vec();
-        let patch = GridPatch::from_map(&self.grid, r.x, r.y, r.patch_half_extent);
-        let (ox, oy) = patch.origin();
-        let cells = patch.cells().iter().map(|&c| c as u8).collect();
-        let stamp = if self.integrated.is_finite() {
-            self.integrated
-        } else {
-            0.0
-        };
-        // The request was validated, so the ring is within bounds.
-        let ring = ViewRing {
-            count: r.view_count as usize,
-            radius: r.view_radius,
-        };
-        let views = ring
-            .views(&self.grid, r.x, r.y)
+    /// Answers `r` from the grid of the scans up to its stamp: the live
+    /// grid when it has not passed the stamp (flush up to it first), else
+    /// a checkpoint brought up to it, else (older than the replay window)
+    /// the live grid anyway.
+    fn answer(&self, r: &PolarRequest) -> (PolarReply, Answered) {
+        if self.integrated <= r.min_stamp {
+            return (reply_from(&self.grid, self.integrated, r), Answered::Live);
+        }
+        let Some(c) = self
+            .checkpoints
             .iter()
-            .map(PolarGrid::to_u8_vec)
-            .collect();
-        PolarReply::new(
-            r.x,
-            r.y,
-            stamp,
-            polar,
-            OccupancyPatch::new(
-                ox,
-                oy,
-                self.grid.config().resolution,
-                patch.side() as u32,
-                cells,
-            ),
-        )
-        .with_views(views)
+            .rev()
+            .find(|c| c.stamp <= r.min_stamp)
+        else {
+            return (
+                reply_from(&self.grid, self.integrated, r),
+                Answered::PastWindow,
+            );
+        };
+        let mut grid = c.grid.clone();
+        let mut stamp = c.stamp;
+        let scans = self
+            .replayable
+            .iter()
+            .skip_while(|(s, _)| s.stamp <= c.stamp)
+            .take_while(|(s, _)| s.stamp <= r.min_stamp);
+        for (scan, pose) in scans {
+            // Each was integrated into the live grid without error; the
+            // same state gives the same result.
+            if grid.integrate(scan, *pose).is_ok() {
+                stamp = scan.stamp;
+            }
+        }
+        (reply_from(&grid, stamp, r), Answered::Replayed)
     }
+}
+
+/// The reply to `r` from `grid`, whose newest scan is stamped `integrated`.
+fn reply_from(grid: &RollingGrid, integrated: f64, r: &PolarRequest) -> PolarReply {
+    let polar = grid.polar_grid(r.x, r.y).to_u8_vec();
+    let patch = GridPatch::from_map(grid, r.x, r.y, r.patch_half_extent);
+    let (ox, oy) = patch.origin();
+    let cells = patch.cells().iter().map(|&c| c as u8).collect();
+    let stamp = if integrated.is_finite() {
+        integrated
+    } else {
+        0.0
+    };
+    // The request was validated, so the ring is within bounds.
+    let ring = ViewRing {
+        count: r.view_count as usize,
+        radius: r.view_radius,
+    };
+    let views = ring
+        .views(grid, r.x, r.y)
+        .iter()
+        .map(PolarGrid::to_u8_vec)
+        .collect();
+    PolarReply::new(
+        r.x,
+        r.y,
+        stamp,
+        polar,
+        OccupancyPatch::new(ox, oy, grid.config().resolution, patch.side() as u32, cells),
+    )
+    .with_views(views)
 }
 
 /// Runs the scan-integrator on `session` until `shutdown` resolves.
@@ -438,13 +563,24 @@ pub async fn run(
             if !due {
                 health.incr("polar_answered_late");
             }
-            if integrator.integrated > r.min_stamp {
-                health.incr("polar_after_lag");
-            }
             for f in integrator.flush(r.min_stamp) {
                 note(&health, f);
             }
-            let reply = toponet_proto::encode(&integrator.answer(&r));
+            let (reply, answered) = integrator.answer(&r);
+            match answered {
+                Answered::Live => {}
+                Answered::Replayed => health.incr("polar_replayed"),
+                Answered::PastWindow => {
+                    health.incr("polar_after_window");
+                    tracing::warn!(
+                        "a polar query for stamp {} came after the grid integrated {}, beyond the {} s replay window: answered from the newer grid",
+                        r.min_stamp,
+                        integrator.integrated,
+                        integrator.replay_window
+                    );
+                }
+            }
+            let reply = toponet_proto::encode(&reply);
             if let Err(e) = q
                 .reply(polar_key.clone(), reply)
                 .encoding(Encoding::APPLICATION_OCTET_STREAM)
@@ -506,6 +642,61 @@ mod tests {
         )
     }
 
+    /// A robot driving along x, a scan and a pose every 0.1 s up to `end`
+    /// tenths, each scan a ring of returns at 2 m (so every scan moves
+    /// the grid); integrated up to `upto`.
+    fn drive(cfg: &Config, end: u32, upto: f64) -> Integrator {
+        let mut it = Integrator::new(cfg).unwrap();
+        for k in 0..=end {
+            let t = f64::from(k) / 10.0;
+            it.pose(PoseMessage::new(t, 0.05 * f64::from(k), 0.0, 0.0));
+            assert_eq!(it.scan(scan(t)), ScanFate::Paired);
+        }
+        it.flush(upto);
+        it
+    }
+
+    #[test]
+    fn a_late_query_gets_the_grid_an_on_time_one_gets() {
+        let cfg = Config {
+            checkpoint_period_s: 1.0,
+            replay_window_s: 3.0,
+            ..Config::default()
+        };
+        let ask = |stamp: f64| PolarRequest::new(1.0, 0.0, 1.5, stamp).with_views(4, 0.3);
+        let late = drive(&cfg, 50, 5.0);
+        assert_eq!(late.integrated, 5.0);
+        // Copies at 2, 3, 4, 5 s (the one at 2 s covers the window's start)
+        // and the scans after the oldest: nothing older is kept.
+        let stamps: Vec<f64> = late.checkpoints.iter().map(|c| c.stamp).collect();
+        assert_eq!(stamps, [2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(late.replayable.len(), 30);
+        for stamp in [2.0, 2.05, 3.7, 4.9] {
+            // On time: nothing past the stamp was integrated.
+            let on_time = drive(&cfg, 50, stamp);
+            let (want, answered) = on_time.answer(&ask(stamp));
+            assert_eq!(answered, Answered::Live);
+            let (got, answered) = late.answer(&ask(stamp));
+            assert_eq!(answered, Answered::Replayed, "stamp {stamp}");
+            assert_eq!(got, want, "stamp {stamp}");
+            let live = reply_from(&late.grid, late.integrated, &ask(stamp));
+            assert_ne!(got.polar, live.polar, "the newer scans change the grid");
+        }
+        // Older than the window: the live grid, and said so.
+        let (got, answered) = late.answer(&ask(1.5));
+        assert_eq!(answered, Answered::PastWindow);
+        assert_eq!(got, reply_from(&late.grid, 5.0, &ask(1.5)));
+        // A bad window or period is refused.
+        for (period, window) in [(0.0, 60.0), (f64::NAN, 60.0), (10.0, -1.0)] {
+            let bad = Config {
+                checkpoint_period_s: period,
+                replay_window_s: window,
+                ..Config::default()
+            };
+            assert!(Integrator::new(&bad).is_err(), "{period} {window}");
+        }
+    }
+
     #[test]
     fn scans_pair_with_their_poses_and_wait_for_late_ones() {
         let mut it = Integrator::new(&Config::default()).unwrap();
@@ -533,7 +724,8 @@ mod tests {
             matches!(it.scan(scan(2.0)), ScanFate::OutOfOrder(_)),
             "older than what is integrated"
         );
-        let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0));
+        let (reply, answered) = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.5));
+        assert_eq!(answered, Answered::Live);
         assert_eq!(reply.polar.len(), toponet_proto::POLAR_CELLS);
         assert_eq!(reply.patch.side, 100);
         // A patch the wire cannot carry is refused, not answered.
@@ -571,12 +763,12 @@ mod tests {
         assert!(reply.views.is_empty(), "no views asked for");
         // Eight views 0.2 m around the centre: all in the free disc, each
         // the grid seen from its point of the circle.
-        let reply = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0).with_views(8, 0.2));
+        let (reply, _) = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.5).with_views(8, 0.2));
         assert_eq!(reply.views.len(), 8);
         assert_eq!(reply.views[0], it.grid.polar_grid(0.2, 0.0).to_u8_vec());
         assert_ne!(reply.views[0], reply.polar);
         // Views from 2.1 m out would look from behind the wall: none kept.
-        let far = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.0).with_views(8, 2.0));
+        let (far, _) = it.answer(&PolarRequest::new(0.0, 0.0, 1.0, 2.5).with_views(8, 2.0));
         assert!(
             far.views.len() < 8,
             "{} views through the wall",
