@@ -82,8 +82,9 @@ pub struct Config {
     /// late query still gets exactly the grid of the scans up to its stamp.
     /// 60 s by default: six seconds of wall time at a replay's ten times
     /// speed, where the multi-host test's p99 place latency was 1.4 s, for
-    /// about 10 MB (seven copies of the default 10.8 m grid, 600 scans).
-    /// With the copies kept only 5 s back, that test once gave a place a
+    /// about 12 MB: seven copies of the default 10.8 m grid at 2 cm (1.5 MB
+    /// each) and 600 scans of 720 ranges.
+    /// With nothing but the 5 s lag to go on, that test once gave a place a
     /// grid that differed from the single-process run's.
     pub replay_window_s: f64,
     /// Which poses to believe (the topo-mapper's gate should be the same).
