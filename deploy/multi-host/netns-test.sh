@@ -218,14 +218,16 @@ get_args=(--connect "$router")
 in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" 'semantic/r1/**' \
     --nodes-out "$out/client-view.json" 2>>"$out/replay.log"
 # The counters that say how the run went: late polar queries (answered
-# from a checkpoint, or beyond the replay window: then the map may differ)
+# from a checkpoint, or beyond the replay window: then the map may differ),
+# polar queries the mapper got no reply to (their places are not made),
 # and values repaired after being lost in transit.
-for service in scan-integrator aggregator; do
+for service in scan-integrator topo-mapper aggregator; do
     in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" \
         "semantic/r1/health/$service" >"$out/health-$service.txt" 2>>"$out/replay.log" || true
 done
 counters=$(grep -ohE '"(polar_[a-z_]*|likelihood[a-z_]*repair[a-z_]*|history_replayed)": *[0-9]+' \
-    "$out"/health-scan-integrator.txt "$out"/health-aggregator.txt | tr -d '" ' | sort -u | tr '\n' ' ' || true)
+    "$out"/health-scan-integrator.txt "$out"/health-topo-mapper.txt "$out"/health-aggregator.txt \
+    | tr -d '" ' | sort -u | tr '\n' ' ' || true)
 echo "netns-test.sh: counters: ${counters:-none}"
 if ((tls)); then
     # The scan-integrator counted exactly the robot's poses (one per trajectory sample).
