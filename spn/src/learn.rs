@@ -473,7 +473,8 @@ impl Adam {
     }
 
     /// One ascent step on `obj` over the batch `ev`; returns the objective
-    /// (before the step) per sample.
+    /// (before the step) per sample, a weighted objective's per unit of
+    /// weight (so a sample of weight 2 counts as that sample twice).
     pub fn step(
         &mut self,
         net: &mut Network,
@@ -483,7 +484,10 @@ impl Adam {
         let (f, g) = gradient(net, ev, obj)?;
         self.step += 1;
         let c = self.cfg;
-        let scale = 1.0 / ev.len().max(1) as f64;
+        let scale = match batch_mass(obj, ev) {
+            m if m > 0.0 => 1.0 / m,
+            _ => 1.0,
+        };
         let bc1 = 1.0 - c.beta1.powi(self.step as i32);
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
         // Disjoint field borrows: no copy of the structure per step.
@@ -532,7 +536,7 @@ impl Adam {
         for epoch in 0..self.cfg.epochs {
             order.shuffle(&mut rng);
             let mut total = 0.0;
-            let mut count = 0usize;
+            let mut count = 0.0;
             for batch in order.chunks(self.cfg.batch_size.max(1)) {
                 let sub = subset(net, ev, batch)?;
                 let sub_obj = match obj {
@@ -554,14 +558,24 @@ impl Adam {
                     },
                 };
                 let f = self.step(net, &sub, &sub_obj)?;
-                total += f * batch.len() as f64;
-                count += batch.len();
+                let mass = batch_mass(&sub_obj, &sub);
+                total += f * mass;
+                count += mass;
             }
-            let mean = total / count.max(1) as f64;
+            let mean = if count > 0.0 { total / count } else { 0.0 };
             history.push(mean);
             on_epoch(epoch, mean);
         }
         Ok(history)
+    }
+}
+
+/// How much a batch counts: its total weight under a weighted objective,
+/// else its number of samples.
+fn batch_mass(obj: &Objective, ev: &Evidence) -> f64 {
+    match obj {
+        Objective::WeightedGenerative { weights, .. } => weights.iter().sum(),
+        _ => ev.len() as f64,
     }
 }
 

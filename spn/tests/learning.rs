@@ -181,6 +181,50 @@ fn weighted_soft_em_is_soft_em_on_the_samples_repeated() {
     assert_eq!(b.params(), &before[..]);
 }
 
+/// An Adam step on weighted samples is the step on the samples repeated:
+/// the same objective per unit of weight and the same new weights (the
+/// gradient is scaled by the total weight, not by the sample count).
+#[test]
+fn a_weighted_adam_step_is_the_step_on_the_samples_repeated() {
+    let teacher = dense_case(500, 8, 2, 1);
+    let start = dense_case(7, 8, 2, 1);
+    let compact = sample_data(&teacher, &start, 12, 0.2, 9);
+    let weights: Vec<f64> = (0..compact.len()).map(|b| (b % 3) as f64 + 1.0).collect();
+    let total = weights.iter().sum::<f64>() as usize;
+    let mut repeated = Evidence::new(&start.net, total);
+    let mut to = 0;
+    for (b, &w) in weights.iter().enumerate() {
+        for _ in 0..w as usize {
+            repeated.copy_sample(to, &compact, b).unwrap();
+            to += 1;
+        }
+    }
+    let cfg = AdamConfig {
+        learning_rate: 0.05,
+        ..AdamConfig::default()
+    };
+    let (mut a, mut b) = (start.net.clone(), start.net.clone());
+    let (mut adam_a, mut adam_b) = (Adam::new(&a, cfg), Adam::new(&b, cfg));
+    for _ in 0..3 {
+        let fa = adam_a
+            .step(&mut a, &repeated, &Objective::Generative { output: 0 })
+            .unwrap();
+        let weighted = Objective::WeightedGenerative {
+            output: 0,
+            weights: weights.clone(),
+        };
+        let fb = adam_b.step(&mut b, &compact, &weighted).unwrap();
+        assert!(
+            (fa - fb).abs() < 1e-9 * fa.abs().max(1.0),
+            "{fa} against {fb}"
+        );
+    }
+    for (x, y) in a.params().iter().zip(b.params()) {
+        assert!((x - y).abs() < 1e-9, "weights differ: {x} against {y}");
+    }
+    assert_ne!(a.params(), start.net.params(), "Adam moved nothing");
+}
+
 /// Viterbi EM with no prior: re-fitting to the current MPE trees and then
 /// re-choosing the trees can only raise the summed max-product value.
 #[test]
