@@ -17,7 +17,8 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, Replayer, Route, close, offline, test_pipeline, tiny_models,
+    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, test_pipeline,
+    tiny_models,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::template::Template;
@@ -171,26 +172,6 @@ async fn get(
             Ok(s) => Ok(s.payload().to_bytes().to_vec()),
             Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
         });
-    }
-    out
-}
-
-/// Every service's health report, by the last segment of its key.
-async fn health(hub: &zenoh::Session, robot: &Name) -> BTreeMap<String, Health> {
-    let replies = hub
-        .get(format!("semantic/{robot}/health/*"))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-        .expect("health get");
-    let mut out = BTreeMap::new();
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Some(name) = s.key_expr().as_str().rsplit('/').next()
-            && let Ok(h) = decode_json::<Health>(&s.payload().to_bytes())
-        {
-            out.insert(name.to_string(), h);
-        }
     }
     out
 }

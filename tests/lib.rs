@@ -4,7 +4,9 @@
 
 #![deny(missing_docs)]
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use toponet_aggregator::state::MapState;
 pub use toponet_embedded::*;
@@ -13,7 +15,28 @@ use toponet_mapping::{
 };
 use toponet_model::template_spn::evaluate_parts;
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphDelta, NodeSemantics, PlaceLikelihoods};
+use toponet_proto::{GraphDelta, Health, Name, NodeSemantics, PlaceLikelihoods, decode_json};
+use zenoh::query::ConsolidationMode;
+
+/// Every service's health report, by the last segment of its key.
+pub async fn health(hub: &zenoh::Session, robot: &Name) -> BTreeMap<String, Health> {
+    let replies = hub
+        .get(format!("semantic/{robot}/health/*"))
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+        .expect("health get");
+    let mut out = BTreeMap::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result()
+            && let Some(name) = s.key_expr().as_str().rsplit('/').next()
+            && let Ok(h) = decode_json::<Health>(&s.payload().to_bytes())
+        {
+            out.insert(name.to_string(), h);
+        }
+    }
+    out
+}
 
 /// Whether two nodes' semantics agree: kind, MPE label, and every
 /// posterior probability within 1e-9.

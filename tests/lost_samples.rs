@@ -8,17 +8,15 @@
 //! for real: the aggregator is down while the place-worker publishes, and
 //! the second client subscribes after every value went out.
 
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use toponet_e2e::{Collector, Pipeline, test_pipeline, tiny_models};
+use toponet_e2e::{Collector, Pipeline, health, test_pipeline, tiny_models};
 use toponet_model::topo::TopoNet;
-use toponet_proto::{
-    GraphDelta, Health, Name, NodeKind, NodeRecord, POLAR_CELLS, decode_json, encode, keys,
-};
+use toponet_proto::{GraphDelta, Health, Name, NodeKind, NodeRecord, POLAR_CELLS, encode, keys};
 use toponet_runtime::wire::fetch_likelihoods;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
-use zenoh::query::ConsolidationMode;
 
 const GIVE_UP: Duration = Duration::from_secs(60);
 
@@ -28,25 +26,6 @@ async fn put_delta(hub: &zenoh::Session, robot: &Name, delta: &GraphDelta) {
         .congestion_control(CongestionControl::Block)
         .await
         .expect("put");
-}
-
-/// The work counters of `service`'s latest health report.
-async fn counter(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) -> u64 {
-    let replies = hub
-        .get(format!("semantic/{robot}/health/{service}"))
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(5))
-        .await
-        .expect("health get");
-    let mut n = 0;
-    while let Ok(r) = replies.recv_async().await {
-        if let Ok(s) = r.result()
-            && let Ok(h) = decode_json::<Health>(&s.payload().to_bytes())
-        {
-            n = n.max(h.counters.get(name).copied().unwrap_or(0));
-        }
-    }
-    n
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -147,7 +126,11 @@ async fn lost_likelihoods_and_values_are_asked_for_again() {
         );
     }
     let since = Instant::now();
-    while counter(&hub, &robot, "aggregator", "likelihoods_repaired").await != 1 {
+    let repaired = |h: &BTreeMap<String, Health>| {
+        h.get("aggregator")
+            .and_then(|a| a.counters.get("likelihoods_repaired").copied())
+    };
+    while repaired(&health(&hub, &robot).await) != Some(1) {
         assert!(since.elapsed() < GIVE_UP, "the repair was not counted");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }

@@ -117,6 +117,20 @@ fn soft_em_is_monotone_on_hand_built_networks() {
     }
 }
 
+/// Sample `b` of `compact` copied `weights[b]` times (whole weights), in order.
+fn repeat_samples(net: &Network, compact: &Evidence, weights: &[f64]) -> Evidence {
+    let total = weights.iter().sum::<f64>() as usize;
+    let mut repeated = Evidence::new(net, total);
+    let mut to = 0;
+    for (b, &w) in weights.iter().enumerate() {
+        for _ in 0..w as usize {
+            repeated.copy_sample(to, compact, b).unwrap();
+            to += 1;
+        }
+    }
+    repeated
+}
+
 /// Counting a sample `w` times is training on it repeated `w` times: the
 /// same weights and the same history, in one evaluation per distinct sample.
 #[test]
@@ -129,15 +143,7 @@ fn weighted_soft_em_is_soft_em_on_the_samples_repeated() {
     let weights: Vec<f64> = (0..compact.len())
         .map(|_| r.random_range(0..4) as f64)
         .collect();
-    let total = weights.iter().sum::<f64>() as usize;
-    let mut repeated = Evidence::new(&start.net, total);
-    let mut to = 0;
-    for (b, &w) in weights.iter().enumerate() {
-        for _ in 0..w as usize {
-            repeated.copy_sample(to, &compact, b).unwrap();
-            to += 1;
-        }
-    }
+    let repeated = repeat_samples(&start.net, &compact, &weights);
     let cfg = EmConfig {
         iterations: 12,
         prior: 0.1,
@@ -190,15 +196,7 @@ fn a_weighted_adam_step_is_the_step_on_the_samples_repeated() {
     let start = dense_case(7, 8, 2, 1);
     let compact = sample_data(&teacher, &start, 12, 0.2, 9);
     let weights: Vec<f64> = (0..compact.len()).map(|b| (b % 3) as f64 + 1.0).collect();
-    let total = weights.iter().sum::<f64>() as usize;
-    let mut repeated = Evidence::new(&start.net, total);
-    let mut to = 0;
-    for (b, &w) in weights.iter().enumerate() {
-        for _ in 0..w as usize {
-            repeated.copy_sample(to, &compact, b).unwrap();
-            to += 1;
-        }
-    }
+    let repeated = repeat_samples(&start.net, &compact, &weights);
     let cfg = AdamConfig {
         learning_rate: 0.05,
         ..AdamConfig::default()

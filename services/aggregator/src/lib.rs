@@ -17,7 +17,7 @@
 pub mod dispatch;
 pub mod state;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::future::Future;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -428,7 +428,7 @@ async fn on_delta(
                 if gap {
                     health.incr("delta_gaps");
                 }
-                absorb_served_likelihoods(session, robot, state, health).await;
+                absorb_served_likelihoods(session, robot, state, health, None).await;
                 true
             }
             Err(e) => {
@@ -473,21 +473,34 @@ async fn catch_up(
     if applied == 0 {
         return false;
     }
-    absorb_served_likelihoods(session, robot, state, health).await;
+    absorb_served_likelihoods(session, robot, state, health, None).await;
     true
 }
 
-/// Takes every place's likelihoods the place-worker serves, each checked
-/// and counted as a live sample is.
+/// Takes the likelihoods the place-worker serves (of the places in `only`,
+/// or of every place), each checked and counted as a live sample is;
+/// returns how many changed the state.
 async fn absorb_served_likelihoods(
     session: &zenoh::Session,
     robot: &Name,
     state: &mut MapState,
     health: &Health,
-) {
+    only: Option<&BTreeSet<u64>>,
+) -> u64 {
+    let mut changed = 0;
     for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
-        on_likelihood(state, health, s.key_expr().as_str(), s.payload());
+        let key = s.key_expr().as_str();
+        let wanted = only.is_none_or(|o| {
+            key.rsplit('/')
+                .next()
+                .and_then(|p| p.parse::<u64>().ok())
+                .is_some_and(|p| o.contains(&p))
+        });
+        if wanted && on_likelihood(state, health, key, s.payload()) {
+            changed += 1;
+        }
     }
+    changed
 }
 
 /// Asks the place-worker again for the likelihoods of the places that
@@ -503,17 +516,17 @@ async fn repair_likelihoods(
     after: Duration,
 ) -> bool {
     let now = std::time::Instant::now();
-    let waiting: Vec<u64> = state
+    let waiting: BTreeSet<u64> = state
         .nodes()
         .iter()
         .filter(|n| n.kind == NodeKind::Place && n.likelihoods.is_none())
         .map(|n| n.id)
         .collect();
     owed.retain(|id, _| waiting.contains(id));
-    for id in waiting {
+    for &id in &waiting {
         owed.entry(id).or_insert(now);
     }
-    let overdue: Vec<u64> = owed
+    let overdue: BTreeSet<u64> = owed
         .iter()
         .filter(|&(_, since)| now.duration_since(*since) >= after)
         .map(|(&id, _)| id)
@@ -522,23 +535,14 @@ async fn repair_likelihoods(
         return false;
     }
     health.incr("likelihood_repairs");
-    let mut changed = false;
-    for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
-        let key = s.key_expr().as_str();
-        let place = key.rsplit('/').next().and_then(|p| p.parse::<u64>().ok());
-        if place.is_some_and(|p| overdue.contains(&p))
-            && on_likelihood(state, health, key, s.payload())
-        {
-            health.incr("likelihoods_repaired");
-            changed = true;
-        }
-    }
-    if changed {
+    let repaired = absorb_served_likelihoods(session, robot, state, health, Some(&overdue)).await;
+    if repaired > 0 {
+        health.add("likelihoods_repaired", repaired);
         tracing::warn!(
-            "likelihoods of places missed by the subscription taken from the place-worker's queryable"
+            "likelihoods of {repaired} places missed by the subscription taken from the place-worker's queryable"
         );
     }
-    changed
+    repaired > 0
 }
 
 fn on_likelihood(
