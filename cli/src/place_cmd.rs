@@ -479,6 +479,11 @@ pub fn cached_place_model(
     if label_smoothing != 0.0 {
         settings.push_str(&format!("label_smoothing={label_smoothing}"));
     }
+    // Third-value models trained before cell dropout hid cells as the third
+    // value (it marginalised them) are other models.
+    if mcfg.unknown == UnknownCells::ThirdValue && tcfg.cell_dropout > 0.0 {
+        settings.push_str("hidden=third-value");
+    }
     let key = cache_key("place-v1", setup, &settings, views, labels);
     let dir = cache.dir();
     let path = dir.join(format!("place-{key}.tplc"));

@@ -814,11 +814,13 @@ impl PlaceModel {
                 let rot: Vec<usize> = batch.iter().map(|&(_, r)| r).collect();
                 let mut ev = self.evidence_on(net, &g, &rot)?;
                 if cfg.cell_dropout > 0.0 {
-                    // Occlusion augmentation: hide random cells (marginalise them).
+                    // Occlusion augmentation: a hidden cell enters as an
+                    // unobserved one does (marginalised, or the third value).
+                    let hidden = self.cell_value(CellState::Unknown);
                     for i in 0..g.len() {
                         for &v in &self.vars {
                             if rng.random::<f64>() < cfg.cell_dropout {
-                                ev.set(i, v, MISSING)?;
+                                ev.set(i, v, hidden)?;
                             }
                         }
                     }
@@ -1405,6 +1407,53 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    /// Dropout hides a cell as the place model sees an unobserved one, in
+    /// either encoding: with every cell hidden, training on any grids is
+    /// training on unknown grids.
+    #[test]
+    fn hidden_cells_enter_training_as_unknown_cells_do() {
+        let grids: Vec<PolarGrid> = (0..6)
+            .map(|s| {
+                grid(move |a, r| {
+                    if (a + 3 * s + r) % 5 == 0 {
+                        CellState::Occupied
+                    } else {
+                        CellState::Free
+                    }
+                })
+            })
+            .collect();
+        let labels: Vec<usize> = (0..6).map(|i| i % 3).collect();
+        let blank = vec![PolarGrid::unknown(); grids.len()];
+        for unknown in [UnknownCells::Marginalise, UnknownCells::ThirdValue] {
+            let trained = |on: &[PolarGrid], cell_dropout: f64| {
+                let mut m =
+                    PlaceModel::new(ClassSetup::Six, PlaceModelConfig { unknown, ..small() })
+                        .unwrap();
+                let cfg = TrainConfig {
+                    adam: AdamConfig {
+                        epochs: 1,
+                        batch_size: 64,
+                        ..AdamConfig::default()
+                    },
+                    cell_dropout,
+                    ..TrainConfig::default()
+                };
+                let refs: Vec<&PolarGrid> = on.iter().collect();
+                m.train(&refs, &labels, &cfg, &mut |_| {}).unwrap();
+                m.log_likelihoods(&grids.iter().collect::<Vec<_>>())
+                    .unwrap()
+            };
+            let hidden = trained(&grids, 1.0);
+            assert_eq!(hidden, trained(&blank, 0.0), "{unknown:?}");
+            assert_ne!(
+                hidden,
+                trained(&grids, 0.0),
+                "{unknown:?}: training saw nothing"
+            );
+        }
     }
 
     /// Files of format 1 (one network, no member count) still load.
