@@ -81,9 +81,9 @@ pub struct PlaceModelArgs {
     /// Places per Adam step.
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
-    /// How unknown cells enter the model. Measured over the four splits
-    /// (6 / 10 classes, other options default, --coarse-weight 0):
-    /// marginalise 94.72% / 72.59%, third-value 92.34% / 72.77%.
+    /// How unknown cells enter the model (and the cells cell dropout hides).
+    /// Measured over the four splits (6 / 10 classes, other options
+    /// default): marginalise 94.72% / 73.77%, third-value 92.85% / 68.63%.
     #[arg(long, value_enum, default_value_t = UnknownArg::Marginalise)]
     pub unknown: UnknownArg,
     /// Also train on every grid rotated by 90, 180 and 270 degrees.
