@@ -124,8 +124,9 @@ pub struct TrainConfig {
     pub generative_iterations: usize,
     /// Dirichlet smoothing of the generative counts.
     pub generative_prior: f64,
-    /// Share of cells hidden (marginalised) at random in every training
-    /// sample: occlusion augmentation, a regulariser natural to SPNs.
+    /// Share of cells hidden at random in every training sample, each
+    /// entering as an unobserved cell does (marginalised, or the third
+    /// value): occlusion augmentation, a regulariser natural to SPNs.
     pub cell_dropout: f64,
     /// Label smoothing of the cross-entropy: the target puts this share of
     /// its mass evenly on all classes (0: plain cross-entropy).
