@@ -17,8 +17,8 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, test_pipeline,
-    tiny_models,
+    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, test_models,
+    test_pipeline,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::template::Template;
@@ -422,9 +422,7 @@ async fn expect_refused(
 #[tokio::test(flavor = "multi_thread")]
 async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     toponet_runtime::cli::init_tracing();
-    let dir = std::env::temp_dir().join(format!("toponet-e2e-bad-input-{}", std::process::id()));
-    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
-    let topo = TopoNet::load(&topo_model).unwrap();
+    let (_, place_model, topo_model, topo) = test_models("bad-input").unwrap();
     let templates: Vec<Template> = topo.templates().to_vec();
     let pipeline = Pipeline::start(test_pipeline(
         place_model,

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use toponet_e2e::{
     Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, offline, settle,
-    test_pipeline, tiny_models,
+    test_models, test_pipeline,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::topo::TopoNet;
@@ -236,9 +236,7 @@ fn same_map(what: &str, got: &Outcome, reference: &Outcome) {
 #[tokio::test(flavor = "multi_thread")]
 async fn killed_services_come_back_and_the_map_is_whole() {
     toponet_runtime::cli::init_tracing_or("warn");
-    let dir = std::env::temp_dir().join(format!("toponet-faults-models-{}", std::process::id()));
-    let (place, topo) = tiny_models(&dir, &[5, 6], 7).unwrap();
-    let net = TopoNet::load(&topo).unwrap();
+    let (dir, place, topo, net) = test_models("faults-models").unwrap();
     let templates = net.template_names();
     let models = Models {
         place,

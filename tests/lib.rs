@@ -110,6 +110,17 @@ pub fn offline_with(
     state.semantics(&inference)
 }
 
+/// The end-to-end tests' models: [`tiny_models`] of floors 5 and 6 (seed
+/// 7) in a temporary directory named by `tag` and the process, and the
+/// TopoNet read back from its file: (directory, place model file, TopoNet
+/// file, TopoNet).
+pub fn test_models(tag: &str) -> anyhow::Result<(PathBuf, PathBuf, PathBuf, TopoNet)> {
+    let dir = std::env::temp_dir().join(format!("toponet-e2e-{tag}-{}", std::process::id()));
+    let (place, topo) = tiny_models(&dir, &[5, 6], 7)?;
+    let net = TopoNet::load(&topo)?;
+    Ok((dir, place, topo, net))
+}
+
 /// Small models trained from `seed` on a few places of `floors`, written
 /// to `dir`: a place model and a TopoNet. For CI: seconds, not hours.
 pub fn tiny_models(dir: &Path, floors: &[u8], seed: u64) -> anyhow::Result<(PathBuf, PathBuf)> {

@@ -11,8 +11,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use toponet_e2e::{Collector, Pipeline, health, test_pipeline, tiny_models};
-use toponet_model::topo::TopoNet;
+use toponet_e2e::{Collector, Pipeline, health, test_models, test_pipeline};
 use toponet_proto::{GraphDelta, Health, Name, NodeKind, NodeRecord, POLAR_CELLS, encode, keys};
 use toponet_runtime::wire::fetch_likelihoods;
 use zenoh::bytes::Encoding;
@@ -31,9 +30,7 @@ async fn put_delta(hub: &zenoh::Session, robot: &Name, delta: &GraphDelta) {
 #[tokio::test(flavor = "multi_thread")]
 async fn lost_likelihoods_and_values_are_asked_for_again() {
     toponet_runtime::cli::init_tracing();
-    let dir = std::env::temp_dir().join(format!("toponet-e2e-lost-{}", std::process::id()));
-    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
-    let topo = TopoNet::load(&topo_model).unwrap();
+    let (dir, place_model, topo_model, topo) = test_models("lost").unwrap();
     let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
         topo_model,

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use toponet_e2e::score::{Calibration, offline_graph, score_offline, score_online};
 use toponet_e2e::{
     Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, offline_with, quantile,
-    test_pipeline, test_pipeline_with, tiny_models,
+    test_models, test_pipeline, test_pipeline_with,
 };
 use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator, ViewRing};
 use toponet_model::PlaceModel;
@@ -44,9 +44,7 @@ async fn replay(
     calibration: Calibration,
 ) -> anyhow::Result<(Run, Models)> {
     toponet_runtime::cli::init_tracing();
-    let dir = std::env::temp_dir().join(format!("toponet-e2e-{tag}-{}", std::process::id()));
-    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7)?;
-    let topo = TopoNet::load(&topo_model)?;
+    let (_, place_model, topo_model, topo) = test_models(tag)?;
     let place = PlaceModel::load(&place_model)?;
     let templates = topo.template_names();
     let mut pipeline = Pipeline::start(test_pipeline_with(
@@ -235,9 +233,7 @@ async fn a_worker_killed_half_way_changes_nothing() {
 #[tokio::test(flavor = "multi_thread")]
 async fn two_robots_share_the_template_workers() {
     toponet_runtime::cli::init_tracing();
-    let dir = std::env::temp_dir().join(format!("toponet-e2e-robots-{}", std::process::id()));
-    let (place_model, topo_model) = tiny_models(&dir, &[5, 6], 7).unwrap();
-    let topo = TopoNet::load(&topo_model).unwrap();
+    let (_, place_model, topo_model, topo) = test_models("robots").unwrap();
     let templates = topo.template_names();
     let mut pipeline = Pipeline::start(test_pipeline(
         place_model,
