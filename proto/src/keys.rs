@@ -98,6 +98,13 @@ pub fn likelihood(robot: &Name, place: u64) -> String {
     format!("toponet/{robot}/likelihood/{place}")
 }
 
+/// Reads the place back from a [`likelihood`] key (of any robot).
+pub fn parse_likelihood(key: &str) -> Option<u64> {
+    let rest = key.strip_prefix("toponet/")?;
+    let (_, place) = rest.split_once("/likelihood/")?;
+    place.parse().ok()
+}
+
 /// `toponet/<robot>/likelihood/*`: every place's class likelihoods.
 pub fn likelihood_all(robot: &Name) -> String {
     format!("toponet/{robot}/likelihood/*")
@@ -177,5 +184,14 @@ mod tests {
         );
         assert_eq!(parse_worker_token("toponet/workers/pair"), None);
         assert_eq!(parse_worker_token("toponet/eval/pair/w"), None);
+    }
+
+    #[test]
+    fn likelihood_keys_round_trip() {
+        let r = Name::new("r1").unwrap();
+        assert_eq!(parse_likelihood(&likelihood(&r, 42)), Some(42));
+        assert_eq!(parse_likelihood("toponet/r1/likelihood/x"), None);
+        assert_eq!(parse_likelihood("toponet/r1/graph/delta"), None);
+        assert_eq!(parse_likelihood("semantic/r1/likelihood/3"), None);
     }
 }

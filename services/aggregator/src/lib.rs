@@ -490,12 +490,8 @@ async fn absorb_served_likelihoods(
     let mut changed = 0;
     for s in toponet_runtime::wire::fetch_likelihood_samples(session, robot).await {
         let key = s.key_expr().as_str();
-        let wanted = only.is_none_or(|o| {
-            key.rsplit('/')
-                .next()
-                .and_then(|p| p.parse::<u64>().ok())
-                .is_some_and(|p| o.contains(&p))
-        });
+        let wanted =
+            only.is_none_or(|o| keys::parse_likelihood(key).is_some_and(|p| o.contains(&p)));
         if wanted && on_likelihood(state, health, key, s.payload()) {
             changed += 1;
         }
@@ -558,9 +554,8 @@ fn on_likelihood(
             return false;
         }
     };
-    // The key names the place (`toponet/<robot>/likelihood/<place>`).
-    let named = key.rsplit('/').next().and_then(|s| s.parse::<u64>().ok());
-    if named != Some(l.place) {
+    // The key names the place.
+    if keys::parse_likelihood(key) != Some(l.place) {
         health.reject(
             "likelihood_key",
             format!("likelihoods of place {} on {key}", l.place),
