@@ -124,7 +124,8 @@ pub struct PlaceModelArgs {
     /// the place values are the mean of their log-likelihoods. Measured (--place-views 0)
     /// over the four splits with 6 classes and 4 view outputs: 1 gives 89.67%,
     /// 3 gives 92.66%, 4 gives 92.98%, within the seed noise (5 members of
-    /// 8 epochs: 91.40%).
+    /// 8 epochs: 91.40%). With every other default (6 / 10 classes): 3
+    /// gives 94.72% / 73.77%, 5 gives 94.72% / 73.86%.
     #[arg(long, default_value_t = 3, value_name = "K")]
     pub members: usize,
     /// Extra training views per place: grids seen from random free points
