@@ -55,9 +55,9 @@ pub struct BenchArgs {
     /// Write the figures as JSON.
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
-    /// Keep the saved maps (with their place values) in DIR, e.g. to profile
-    /// `toponet bench --inference-map DIR/SEQ.json --inference-model M`;
-    /// by default they go to a temporary directory removed afterwards.
+    /// Keep the saved maps (with their place values) in DIR, e.g. to
+    /// profile the timed inference alone on one of them; by default they go
+    /// to a temporary directory removed afterwards.
     #[arg(long, value_name = "DIR")]
     pub maps_dir: Option<PathBuf>,
     /// Internal: time inference on this saved map (written by `toponet

@@ -57,7 +57,8 @@ pub struct DemoModelArgs {
     /// Class setup: 6 or 10 classes.
     #[arg(long, default_value_t = 6)]
     pub classes: usize,
-    /// Train on these floors, replay a sequence of the last one (TRAIN-TEST).
+    /// Train on the floors before the dash (TRAIN-TEST); `demo` replays a
+    /// sequence of the test floor.
     #[arg(long, default_value = "456-7")]
     pub split: String,
     /// Calibrate the aggregator's place-value scale, decomposition
@@ -65,7 +66,9 @@ pub struct DemoModelArgs {
     /// as `toponet eval` does. Off by default: the knobs are chosen on the
     /// COLD topological maps with floor-map grids, not on the online graph
     /// the topo-mapper builds from laser scans; there (floor7_cloudy_a1,
-    /// scale 0.2, log-linear, 16 rounds) they move TopoNet's online place
+    /// scale 0.2, log-linear, 16 rounds; measured before the two-fold
+    /// calibration and the template SPNs' present EM prior and rounds) they
+    /// move TopoNet's online place
     /// and placeholder accuracies from 88.8% and 79.3% to 87.9% and 82.8%,
     /// and on the sequence's COLD map from 97.0% and 95.2% to 99.0% and
     /// 100.0%; the latency p50 goes from 37 to 59 ms (16 rounds of part

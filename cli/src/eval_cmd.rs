@@ -77,10 +77,10 @@ pub struct TopoNetArgs {
     #[arg(long, default_value_t = 40)]
     pub decompositions: usize,
     /// Decompositions of each training map. The paper used 10; every one
-    /// adds parts to learn from, and on COLD 10 -> 40 raised the calibrated
-    /// TopoNet from 93.53% to 94.99% (6 classes) and its placeholders from
-    /// 91.27% to 94.71%, while 40 -> 80 added 0.1-0.3 points for twice the
-    /// training time.
+    /// adds parts to learn from, and on COLD (with the place model of the
+    /// time, one DGSM) 10 -> 40 raised the calibrated TopoNet from 93.53% to
+    /// 94.99% (6 classes) and its placeholders from 91.27% to 94.71%, while
+    /// 40 -> 80 added 0.1-0.3 points for twice the training time.
     #[arg(long, default_value_t = 40)]
     pub train_decompositions: usize,
     /// Sums per region of the SPNs of the stars and of the long paths (four,
@@ -97,11 +97,12 @@ pub struct TopoNetArgs {
     /// Dirichlet smoothing of the EM counts: a pseudo-count added to every
     /// weight of a sum that some training part reached. Small, so the
     /// templates keep the class combinations they never saw unlikely.
-    /// Measured (`toponet eval`, TopoNet seed 0; 6 / 10 classes): TopoNet
-    /// places 97.36% / 77.99% at 0.5, 97.55% / 78.76% at 0.1, 97.55% /
-    /// 78.33% at 0.05, 97.45% / 78.85% at 0.01, 97.51% / 78.81% at 0.001,
-    /// 95.27% / 74.09% at 40; the default is chosen by the held-out floors
-    /// of the calibration, never the test floor (see ARCHITECTURE.md).
+    /// Measured (`toponet eval --em-iterations 40`, TopoNet seed 0; 6 / 10
+    /// classes): TopoNet places 97.36% / 77.99% with a prior of 0.5, 97.55%
+    /// / 78.76% with 0.1, 97.55% / 78.33% with 0.05, 97.45% / 78.85% with
+    /// 0.01, 97.51% / 78.81% with 0.001, 95.27% / 74.09% with 40; the
+    /// default is chosen by the held-out floors of the calibration, never
+    /// the test floor (see ARCHITECTURE.md).
     #[arg(long, default_value_t = toponet_model::template_spn::EM_PRIOR)]
     pub em_prior: f64,
     /// Templates, comma-separated, matched largest first and stars before paths
@@ -113,27 +114,28 @@ pub struct TopoNetArgs {
     /// the discriminatively trained place model's evidence; 1 = as trained).
     /// Models are always trained on the values as the place model gives them.
     /// `toponet eval` chooses it per method on held-out floors unless
-    /// --calibration-folds is 0.
+    /// --calibration-folds is 0 (`demo`, `models` and `load` with
+    /// --calibrate; `bench` times the model as trained).
     #[arg(long, default_value_t = 1.0)]
     pub place_value_scale: f64,
     /// Mixes the node marginals over decompositions by P(x | d)^T: 1 is the
     /// exact posterior of the mixture, 0 averages the decompositions equally
-    /// (calibrated by `toponet eval` unless --calibration-folds is 0).
+    /// (calibrated like --place-value-scale).
     #[arg(long, default_value_t = 1.0, value_name = "T")]
     pub decomposition_temperature: f64,
     /// How a node's marginals in the decompositions are combined, under the
     /// weights P(x | d)^T: linear (their mixture, the exact marginal when T
     /// is 1) or log-linear (their weighted geometric mean, so the contexts of
-    /// all the node's parts bear on it). Calibrated by `toponet eval` unless
-    /// --calibration-folds is 0.
+    /// all the node's parts bear on it). Calibrated like
+    /// --place-value-scale.
     #[arg(long, default_value_t = Pooling::Linear, value_name = "POOLING")]
     pub decomposition_pooling: Pooling,
     /// Rounds of context propagation between the parts with log-linear
     /// pooling: 1 is the pooling itself (a node hears the nodes of its
     /// parts); each further round evaluates every part once more on what
     /// the rest of the map says about its nodes, so evidence travels one
-    /// part further (calibrated by `toponet eval` over --rounds-grid unless
-    /// --calibration-folds is 0).
+    /// part further (calibrated like --place-value-scale, `toponet eval`
+    /// over --rounds-grid).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=32), value_name = "N")]
     pub context_rounds: u16,
     /// Damping of the context messages between rounds: each round keeps this
@@ -142,7 +144,12 @@ pub struct TopoNetArgs {
     #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping)]
     pub context_damping: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
-    #[arg(long = "toponet-seed", id = "toponet_seed", default_value_t = 0)]
+    #[arg(
+        long = "toponet-seed",
+        id = "toponet_seed",
+        default_value_t = 0,
+        value_name = "SEED"
+    )]
     pub seed: u64,
 }
 
@@ -228,11 +235,15 @@ pub struct CalibrationArgs {
     /// held-out floor; the scores add up over the folds. 0 turns calibration
     /// off and uses --place-value-scale, --decomposition-temperature,
     /// --decomposition-pooling and --context-rounds as given. Measured over
-    /// the four splits on the same models (6 / 10 classes): 1 fold gives
-    /// TopoNet places 97.29% / 77.42%, placeholders 96.68% / 72.73%, Table A
-    /// 4/8, Table B 5/8; 2 folds (the default) 97.42% / 77.37%, 96.80% /
+    /// the four splits on the same models, before the coarse expert, the
+    /// EM prior 0.01 and 200 EM rounds, with --calibration-smoothing 0 (6 /
+    /// 10 classes): 1 fold gives TopoNet places 97.29% / 77.42%,
+    /// placeholders 96.68% / 72.73%, Table A 4/8, Table B 5/8 (Table A: the
+    /// split-setup cells where TopoNet is at least as good as both
+    /// baselines on places; Table B: where it beats the MRF on
+    /// placeholders); 2 folds (the default) 97.42% / 77.37%, 96.80% /
     /// 72.92%, Table A 6/8, Table B 5/8, for two more place models per
-    /// split to train (both without --calibration-smoothing).
+    /// split to train.
     #[arg(long, default_value_t = CALIBRATION_FOLDS, value_name = "N")]
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own).
@@ -247,12 +258,14 @@ pub struct CalibrationArgs {
     pub pooling_grid: Vec<Pooling>,
     /// Rounds of context propagation tried with log-linear pooling (see
     /// --context-rounds). Measured over the four splits on the same models
-    /// with one calibration fold (6 / 10 classes): 1 alone gives places
-    /// 96.95% / 76.99% and placeholders 96.28% / 70.98%, the default grid
-    /// 97.29% / 77.42% and 96.68% / 72.73%. With two folds the default grid
-    /// gives 97.42% / 77.37% and 96.80% / 72.92%; adding 32 rounds, chosen
-    /// in two cells, gives 97.42% / 77.33% and the same placeholders, so the
-    /// messages have settled by 16 (all without --calibration-smoothing).
+    /// with one calibration fold, before the coarse expert, the EM prior
+    /// 0.01 and 200 EM rounds, with --calibration-smoothing 0 (6 / 10
+    /// classes): 1 alone gives places 96.95% / 76.99% and placeholders
+    /// 96.28% / 70.98%, the default grid 97.29% / 77.42% and 96.68% /
+    /// 72.73%. With two folds the default grid gives 97.42% / 77.37% and
+    /// 96.80% / 72.92%; adding 32 rounds, chosen in two cells, gives 97.42%
+    /// / 77.33% and the same placeholders, so the messages have settled by
+    /// 16.
     #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
     pub rounds_grid: Vec<u16>,
     /// How far the calibration looks around each grid point: a point's
@@ -260,7 +273,8 @@ pub struct CalibrationArgs {
     /// steps away in scale and in round count (same temperature and
     /// pooling), so the choice falls on a broad optimum rather than on a
     /// lucky spike of two held-out floors (0: each point's own score).
-    /// Measured over TopoNet seeds 0, 1 and 2 on the same place models (6 /
+    /// Measured over TopoNet seeds 0, 1 and 2 on the same place models,
+    /// before the coarse expert, the EM prior 0.01 and 200 EM rounds (6 /
     /// 10 classes): 0 gives TopoNet places 97.21% / 76.99% in the mean
     /// (range 97.02-97.42% / 75.80-77.81%) and placeholders 96.71% /
     /// 70.54%; 1 (the default) 97.23% / 77.40% (range 97.14-97.36% /

@@ -18,14 +18,16 @@ pub struct GetArgs {
     /// Key expression to get.
     #[arg(default_value = "semantic/r1/**")]
     pub key: String,
-    /// Endpoint of a TopoNet session or router.
-    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
-    pub connect: String,
-    /// Zenoh mode of this session: client (through a router or peer) or peer.
-    #[arg(long, default_value = "client", value_parser = ["client", "peer"])]
+    /// Endpoint of a TopoNet session or router [default: tcp/127.0.0.1:7447,
+    /// or with --zenoh-config the file's own endpoints].
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
+    /// Zenoh mode of this session: client (through a router or peer) or
+    /// peer. A --zenoh-config file sets its own.
+    #[arg(long, default_value = "client", value_parser = ["client", "peer"], conflicts_with = "zenoh_config")]
     pub mode: String,
     /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
-    /// --connect replaces its endpoints.
+    /// --connect, where given, replaces its endpoints.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// Seconds to wait for replies.
@@ -43,13 +45,16 @@ pub struct PutArgs {
     pub key: String,
     /// The payload (e.g. a JSON pose); `@FILE` reads it from a file.
     pub payload: String,
-    /// Endpoint of a TopoNet session or router.
-    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
-    pub connect: String,
-    /// Zenoh mode of this session: client or peer.
-    #[arg(long, default_value = "client", value_parser = ["client", "peer"])]
+    /// Endpoint of a TopoNet session or router [default: tcp/127.0.0.1:7447,
+    /// or with --zenoh-config the file's own endpoints].
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
+    /// Zenoh mode of this session: client or peer. A --zenoh-config file
+    /// sets its own.
+    #[arg(long, default_value = "client", value_parser = ["client", "peer"], conflicts_with = "zenoh_config")]
     pub mode: String,
-    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS).
+    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
+    /// --connect, where given, replaces its endpoints.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// Put it this many times.
@@ -57,12 +62,35 @@ pub struct PutArgs {
     pub repeat: usize,
 }
 
-fn session_config(mode: &str, connect: &str, zenoh_config: &Option<PathBuf>) -> SessionConfig {
+/// Where `get` and `put` connect without --connect or a configuration file.
+const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// The session of `get` and `put`: --connect where given; otherwise a
+/// configuration file's own endpoints, or [`DEFAULT_ENDPOINT`] without one.
+fn session_config(
+    mode: &str,
+    connect: &Option<String>,
+    zenoh_config: &Option<PathBuf>,
+) -> SessionConfig {
+    let connect = match (connect, zenoh_config) {
+        (Some(c), _) => vec![c.clone()],
+        (None, Some(_)) => Vec::new(),
+        (None, None) => vec![DEFAULT_ENDPOINT.to_string()],
+    };
     SessionConfig {
         mode: mode.into(),
-        connect: vec![connect.into()],
+        connect,
         zenoh_config: zenoh_config.clone(),
         ..SessionConfig::default()
+    }
+}
+
+/// Where a session of `get` or `put` goes, for messages.
+fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> String {
+    match (connect, zenoh_config) {
+        (Some(c), _) => c.clone(),
+        (None, Some(f)) => format!("the endpoints of {}", f.display()),
+        (None, None) => DEFAULT_ENDPOINT.to_string(),
     }
 }
 
@@ -84,7 +112,9 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
         toponet_runtime::cli::init_tracing_or("warn");
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .with_context(|| format!("connecting to {}", a.connect))?;
+            .with_context(|| {
+                format!("connecting to {}", destination(&a.connect, &a.zenoh_config))
+            })?;
         for _ in 0..a.repeat {
             session
                 .put(&a.key, payload.clone())
@@ -105,7 +135,7 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
         toponet_runtime::cli::init_tracing_or("warn");
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .with_context(|| format!("connecting to {}", a.connect))?;
+            .with_context(|| format!("connecting to {}", destination(&a.connect, &a.zenoh_config)))?;
         let replies = session
             .get(&a.key)
             .consolidation(ConsolidationMode::None)
@@ -136,8 +166,14 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
                 eprintln!("{} values", values.len());
                 if values.is_empty() {
                     eprintln!(
-                        "nothing answered {} in {} s: is a TopoNet session reachable at {} ({} mode), and does the key match (e.g. 'semantic/r1/**')?",
-                        a.key, a.timeout, a.connect, a.mode
+                        "nothing answered {} in {} s: is a TopoNet session reachable at {} ({}), and does the key match (e.g. 'semantic/r1/**')?",
+                        a.key,
+                        a.timeout,
+                        destination(&a.connect, &a.zenoh_config),
+                        match &a.zenoh_config {
+                            Some(_) => "the file's mode".to_string(),
+                            None => format!("{} mode", a.mode),
+                        }
                     );
                 }
             }
@@ -165,4 +201,39 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use toponet_runtime::session::zenoh_config;
+
+    fn endpoints(connect: Option<&str>, file: &Option<PathBuf>) -> String {
+        let cfg = session_config("client", &connect.map(str::to_string), file);
+        let z = zenoh_config(&cfg).expect("a valid configuration");
+        z.get_json("connect/endpoints")
+            .expect("connect/endpoints is set")
+    }
+
+    #[test]
+    fn a_configuration_file_keeps_its_endpoints_unless_connect_is_given() {
+        let path = std::env::temp_dir().join(format!("toponet-get-{}.json5", std::process::id()));
+        std::fs::write(
+            &path,
+            r#"{ mode: "client", connect: { endpoints: ["tcp/10.7.7.7:7447"] } }"#,
+        )
+        .unwrap();
+        let file = Some(path.clone());
+        let kept = endpoints(None, &file);
+        let replaced = endpoints(Some("tcp/10.8.8.8:7447"), &file);
+        let plain = endpoints(None, &None);
+        std::fs::remove_file(&path).unwrap();
+        assert!(kept.contains("10.7.7.7"), "{kept}");
+        assert!(
+            replaced.contains("10.8.8.8") && !replaced.contains("10.7.7.7"),
+            "{replaced}"
+        );
+        assert!(plain.contains("127.0.0.1:7447"), "{plain}");
+        assert_eq!(destination(&None, &None), DEFAULT_ENDPOINT);
+    }
 }

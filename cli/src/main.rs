@@ -17,12 +17,17 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-/// TopoNet: semantic maps from a robot's laser, with sum-product networks.
-///
-/// Data defaults to the vendored COLD-Stockholm copy; pass --data DIR for any
-/// directory in the same format.
+/// The `toponet` command line.
 #[derive(Parser, Debug)]
-#[command(name = "toponet", version, about, long_about = None, propagate_version = true)]
+#[command(
+    name = "toponet",
+    version,
+    about,
+    long_about = "TopoNet: semantic maps from a robot's laser, with sum-product networks.\n\n\
+                  Data defaults to the vendored COLD-Stockholm copy; --data DIR points a \
+                  command that reads data at any directory in the same format.",
+    propagate_version = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -81,7 +81,8 @@ pub struct PlaceModelArgs {
     /// Places per Adam step.
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
-    /// How unknown cells enter the model (and the cells cell dropout hides).
+    /// How unknown cells enter the model (and how cells hidden by
+    /// --cell-dropout enter).
     /// Measured over the four splits (6 / 10 classes, other options
     /// default): marginalise 94.72% / 73.77%, third-value 92.85% / 68.63%.
     #[arg(long, value_enum, default_value_t = UnknownArg::Marginalise)]
@@ -94,7 +95,7 @@ pub struct PlaceModelArgs {
     pub cell_dropout: f64,
     /// Label smoothing of the training cross-entropy: this share of each
     /// target goes evenly to all classes (0: plain cross-entropy).
-    /// Measured (--place-views 0) with 6 classes on split 456-7: 0.1 gave 90.00% against
+    /// Measured (--place-views 0, 4 view outputs) with 6 classes on split 456-7: 0.1 gave 90.00% against
     /// 95.64% without.
     #[arg(long, default_value_t = 0.0, value_name = "EPS")]
     pub label_smoothing: f64,
@@ -105,8 +106,8 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0)]
     pub generative: usize,
     /// Sums at the root of each 45-degree view's sub-SPN: the channels the
-    /// top sub-SPN mixes over the eight views. Measured (--place-views 0) over the four
-    /// splits (6 / 10 classes): 4 gives 92.66% / 69.91%, 14 (the default,
+    /// top sub-SPN mixes over the eight views. Measured (--place-views 0,
+    /// --coarse-weight 0) over the four splits (6 / 10 classes): 4 gives 92.66% / 69.91%, 14 (the default,
     /// as in the original DGSM code) 92.87% / 70.55%.
     #[arg(long, default_value_t = PlaceModelConfig::default().view_outputs as u16, value_name = "N",
           value_parser = clap::value_parser!(u16).range(1..=64))]
@@ -142,17 +143,18 @@ pub struct PlaceModelArgs {
     /// Also train on a grid every this many metres along each training
     /// sequence's simulated trajectory (clearance-aware shortest paths
     /// between its places in timestamp order), labelled by the room outline
-    /// containing the pose; 0: none. Measured (--place-views 0) over the four splits with
+    /// containing the pose; 0: none. Measured (--place-views 0, --coarse-weight 0) over the four splits with
     /// 1 m (about 3,500 extra views per split, 1.7 times the training time):
     /// 92.62% against 92.87% (6 classes), 71.97% against 70.55% (10
     /// classes), both within the seed noise.
     #[arg(long, default_value_t = 0.0, value_name = "M")]
     pub path_views: f64,
-    /// Points around each place (training and test) that its grid is also
-    /// raytraced from, evenly spaced on a circle of --place-view-radius
-    /// and kept where the place sees them through free space; the place
-    /// value is the mean over these grids and its own (0: its own grid
-    /// alone). Not part of training: cached models serve any value.
+    /// Points around each place of the training and test maps that its
+    /// grid is also raytraced from, evenly spaced on a circle of
+    /// --place-view-radius and kept where the place sees them through free
+    /// space; the place value is the mean over these grids and its own (0:
+    /// its own grid alone). The place model is not trained on them (`place
+    /// train` ignores it): cached models serve any value.
     /// Measured over the four splits (6 / 10 classes, --coarse-weight 0):
     /// 0 gives 92.87% / 70.55%, 8 at 0.2 m 94.72% / 72.59%.
     #[arg(long, default_value_t = ViewRing::DEFAULT.count as u16, value_name = "N",

@@ -73,9 +73,8 @@ pub struct PlaceModelConfig {
     pub view_outputs: usize,
     /// Dense SPN over the eight views.
     pub top: Dense,
-    /// Unknown cells: marginalised (the default: 94.72% / 72.59% over the
-    /// four splits, 6 / 10 classes, no coarse expert) or a third value
-    /// (92.34% / 72.77%).
+    /// Unknown cells: marginalised (the default: 94.72% / 73.77% over the
+    /// four splits, 6 / 10 classes) or a third value (92.85% / 68.63%).
     pub unknown: UnknownCells,
     /// Seed of the random structure and initial weights (member `k` of
     /// an ensemble uses `seed + k`).

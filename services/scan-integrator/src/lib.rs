@@ -82,8 +82,8 @@ pub struct Config {
     /// late query still gets exactly the grid of the scans up to its stamp.
     /// 60 s by default: six seconds of wall time at a replay's ten times
     /// speed, where the multi-host test's p99 place latency was 1.4 s, for
-    /// about 12 MB: seven copies of the default 10.8 m grid at 2 cm (1.5 MB
-    /// each) and 600 scans of 720 ranges.
+    /// about 13 MB: seven copies of the default 11.2 m grid at 2 cm (1.25 MB
+    /// of log-odds each) and 600 scans of 720 ranges.
     /// With nothing but the 5 s lag to go on, that test once gave a place a
     /// grid that differed from the single-process run's.
     pub replay_window_s: f64,
