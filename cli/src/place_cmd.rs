@@ -146,7 +146,9 @@ pub struct PlaceModelArgs {
     /// containing the pose; 0: none. Measured (--place-views 0, --coarse-weight 0) over the four splits with
     /// 1 m (about 3,500 extra views per split, 1.7 times the training time):
     /// 92.62% against 92.87% (6 classes), 71.97% against 70.55% (10
-    /// classes), both within the seed noise.
+    /// classes), both within the seed noise. With every other default, 0.5
+    /// m (about 6,800 extra views per split; 23 min for `place eval`):
+    /// 94.11% / 72.91% against 94.72% / 73.77% without.
     #[arg(long, default_value_t = 0.0, value_name = "M")]
     pub path_views: f64,
     /// Points around each place of the training and test maps that its
