@@ -66,13 +66,11 @@ pub struct DemoModelArgs {
     /// as `toponet eval` does. Off by default: the knobs are chosen on the
     /// COLD topological maps with floor-map grids, not on the online graph
     /// the topo-mapper builds from laser scans; there (floor7_cloudy_a1,
-    /// scale 0.2, log-linear, 16 rounds; measured before the two-fold
-    /// calibration and the template SPNs' present EM prior and rounds) they
-    /// move TopoNet's online place
-    /// and placeholder accuracies from 88.8% and 79.3% to 87.9% and 82.8%,
+    /// scale 0.2, log-linear, 16 rounds) they move TopoNet's online place
+    /// and placeholder accuracies from 89.7% and 79.3% to 87.9% and 82.8%,
     /// and on the sequence's COLD map from 97.0% and 95.2% to 99.0% and
-    /// 100.0%; the latency p50 goes from 37 to 59 ms (16 rounds of part
-    /// evaluations). Without it the model runs exactly as trained, or with
+    /// 100.0%; the latency p50 goes from 58 to 88 ms (16 rounds of part
+    /// evaluations; 77 s of calibration before the replay). Without it the model runs exactly as trained, or with
     /// --place-value-scale, --decomposition-temperature,
     /// --decomposition-pooling and --context-rounds.
     #[arg(long)]
