@@ -138,6 +138,9 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub nearby: usize,
     /// Radius of the disc the nearby views are drawn from, metres.
+    /// With every other default (6 / 10 classes): 0.4 gives 94.72% /
+    /// 73.77%, 0.6 gives 92.65% / 72.15% (0.2, measured before the coarse
+    /// expert: 92.65% / 70.69% against 94.72% / 72.59%).
     #[arg(long, default_value_t = 0.4, value_name = "M")]
     pub nearby_radius: f64,
     /// Also train on a grid every this many metres along each training
