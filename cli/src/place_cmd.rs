@@ -71,7 +71,8 @@ impl DataArgs {
 /// How the place model is shaped and trained.
 #[derive(Args, Clone, Debug)]
 pub struct PlaceModelArgs {
-    /// Passes over the training places.
+    /// Passes over the training places. With every other default (6 / 10
+    /// classes): 12 gives 94.72% / 73.77%, 16 gives 93.87% / 73.44%.
     #[arg(long, default_value_t = 12)]
     pub epochs: usize,
     /// Adam step size. Measured (--place-views 0) over the four splits with 6 classes: 0.02
@@ -90,7 +91,9 @@ pub struct PlaceModelArgs {
     /// Also train on every grid rotated by 90, 180 and 270 degrees.
     #[arg(long)]
     pub augment_rotations: bool,
-    /// Share of cells hidden at random in each training sample (occlusion augmentation).
+    /// Share of cells hidden at random in each training sample (occlusion
+    /// augmentation). With every other default (6 / 10 classes): 0.3 gives
+    /// 94.72% / 73.77%, 0.15 gives 93.97% / 73.66%.
     #[arg(long, default_value_t = 0.3)]
     pub cell_dropout: f64,
     /// Label smoothing of the training cross-entropy: this share of each
