@@ -79,7 +79,8 @@ pub struct PlaceModelArgs {
     /// with --batch-size 32 gave 91.17% against 92.87% for the defaults.
     #[arg(long, default_value_t = 0.05)]
     pub learning_rate: f64,
-    /// Places per Adam step.
+    /// Places per Adam step. With every other default (6 / 10 classes): 64
+    /// gives 94.72% / 73.77%, 32 gives 93.61% / 73.99%.
     #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
     /// How unknown cells enter the model (and how cells hidden by
