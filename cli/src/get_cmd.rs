@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
+use clap::builder::ArgPredicate;
 use toponet_proto::NodeSemantics;
 use toponet_runtime::{SessionConfig, open_session};
 use zenoh::query::ConsolidationMode;
@@ -18,9 +19,10 @@ pub struct GetArgs {
     /// Key expression to get.
     #[arg(default_value = "semantic/r1/**")]
     pub key: String,
-    /// Endpoint of a TopoNet session or router [default: tcp/127.0.0.1:7447,
-    /// or with --zenoh-config the file's own endpoints].
-    #[arg(long, value_name = "ENDPOINT")]
+    /// Endpoint of a TopoNet session or router; with --zenoh-config the
+    /// file's own endpoints unless given.
+    #[arg(long, value_name = "ENDPOINT", default_value = DEFAULT_ENDPOINT,
+          default_value_if("zenoh_config", ArgPredicate::IsPresent, None))]
     pub connect: Option<String>,
     /// Zenoh mode of this session: client (through a router or peer) or
     /// peer. A --zenoh-config file sets its own.
@@ -45,9 +47,10 @@ pub struct PutArgs {
     pub key: String,
     /// The payload (e.g. a JSON pose); `@FILE` reads it from a file.
     pub payload: String,
-    /// Endpoint of a TopoNet session or router [default: tcp/127.0.0.1:7447,
-    /// or with --zenoh-config the file's own endpoints].
-    #[arg(long, value_name = "ENDPOINT")]
+    /// Endpoint of a TopoNet session or router; with --zenoh-config the
+    /// file's own endpoints unless given.
+    #[arg(long, value_name = "ENDPOINT", default_value = DEFAULT_ENDPOINT,
+          default_value_if("zenoh_config", ArgPredicate::IsPresent, None))]
     pub connect: Option<String>,
     /// Zenoh mode of this session: client or peer. A --zenoh-config file
     /// sets its own.
@@ -65,21 +68,17 @@ pub struct PutArgs {
 /// Where `get` and `put` connect without --connect or a configuration file.
 const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
-/// The session of `get` and `put`: --connect where given; otherwise a
-/// configuration file's own endpoints, or [`DEFAULT_ENDPOINT`] without one.
+/// The session of `get` and `put`. `connect` is `None` only beside a
+/// configuration file without --connect (clap's `default_value_if`), and
+/// then the file's own endpoints stand.
 fn session_config(
     mode: &str,
     connect: &Option<String>,
     zenoh_config: &Option<PathBuf>,
 ) -> SessionConfig {
-    let connect = match (connect, zenoh_config) {
-        (Some(c), _) => vec![c.clone()],
-        (None, Some(_)) => Vec::new(),
-        (None, None) => vec![DEFAULT_ENDPOINT.to_string()],
-    };
     SessionConfig {
         mode: mode.into(),
-        connect,
+        connect: connect.iter().cloned().collect(),
         zenoh_config: zenoh_config.clone(),
         ..SessionConfig::default()
     }
@@ -90,7 +89,7 @@ fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> Stri
     match (connect, zenoh_config) {
         (Some(c), _) => c.clone(),
         (None, Some(f)) => format!("the endpoints of {}", f.display()),
-        (None, None) => DEFAULT_ENDPOINT.to_string(),
+        (None, None) => "no endpoint".to_string(),
     }
 }
 
@@ -208,11 +207,25 @@ mod tests {
     use super::*;
     use toponet_runtime::session::zenoh_config;
 
-    fn endpoints(connect: Option<&str>, file: &Option<PathBuf>) -> String {
-        let cfg = session_config("client", &connect.map(str::to_string), file);
+    #[derive(clap::Parser)]
+    struct Get {
+        #[command(flatten)]
+        args: GetArgs,
+    }
+
+    /// The endpoints a `get` session gets from these command-line options,
+    /// and where its messages say it goes.
+    fn endpoints(options: &[&str]) -> (String, String) {
+        use clap::Parser;
+        let a = Get::try_parse_from(std::iter::once("get").chain(options.iter().copied()))
+            .expect("valid options")
+            .args;
+        let cfg = session_config(&a.mode, &a.connect, &a.zenoh_config);
         let z = zenoh_config(&cfg).expect("a valid configuration");
-        z.get_json("connect/endpoints")
-            .expect("connect/endpoints is set")
+        let endpoints = z
+            .get_json("connect/endpoints")
+            .expect("connect/endpoints is set");
+        (endpoints, destination(&a.connect, &a.zenoh_config))
     }
 
     #[test]
@@ -223,10 +236,10 @@ mod tests {
             r#"{ mode: "client", connect: { endpoints: ["tcp/10.7.7.7:7447"] } }"#,
         )
         .unwrap();
-        let file = Some(path.clone());
-        let kept = endpoints(None, &file);
-        let replaced = endpoints(Some("tcp/10.8.8.8:7447"), &file);
-        let plain = endpoints(None, &None);
+        let file = path.to_str().unwrap();
+        let (kept, kept_to) = endpoints(&["--zenoh-config", file]);
+        let (replaced, _) = endpoints(&["--zenoh-config", file, "--connect", "tcp/10.8.8.8:7447"]);
+        let (plain, plain_to) = endpoints(&[]);
         std::fs::remove_file(&path).unwrap();
         assert!(kept.contains("10.7.7.7"), "{kept}");
         assert!(
@@ -234,6 +247,7 @@ mod tests {
             "{replaced}"
         );
         assert!(plain.contains("127.0.0.1:7447"), "{plain}");
-        assert_eq!(destination(&None, &None), DEFAULT_ENDPOINT);
+        assert_eq!(plain_to, DEFAULT_ENDPOINT);
+        assert!(kept_to.contains("the endpoints of"), "{kept_to}");
     }
 }
