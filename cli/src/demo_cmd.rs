@@ -70,9 +70,10 @@ pub struct DemoModelArgs {
     /// and placeholder accuracies from 89.7% and 79.3% to 87.9% and 82.8%,
     /// and on the sequence's COLD map from 97.0% and 95.2% to 99.0% and
     /// 100.0%; the latency p50 goes from 58 to 88 ms (16 rounds of part
-    /// evaluations; 77 s of calibration before the replay). Without it the model runs exactly as trained, or with
-    /// --place-value-scale, --decomposition-temperature,
-    /// --decomposition-pooling and --context-rounds.
+    /// evaluations; 77 s of calibration before the replay). Without it the
+    /// model runs exactly as trained, or with --place-value-scale,
+    /// --decomposition-temperature, --decomposition-pooling and
+    /// --context-rounds.
     #[arg(long)]
     pub calibrate: bool,
 }
