@@ -73,7 +73,8 @@ fn paper(classes: usize) -> Option<Paper> {
 /// How the TopoNet is shaped and trained.
 #[derive(Args, Clone, Debug)]
 pub struct TopoNetArgs {
-    /// Decompositions of each test map.
+    /// Decompositions of each test map (and of the calibration's held-out
+    /// maps). Training does not read it, so a cached TopoNet serves any value.
     #[arg(long, default_value_t = 40)]
     pub decompositions: usize,
     /// Decompositions of each training map. The paper used 10; every one
@@ -378,12 +379,18 @@ fn graph_hash(h: &mut Sha256, g: &SemanticGraph) {
     }
 }
 
-/// Loads the cached TopoNet for these training maps and settings, or trains and caches it.
-pub fn cached_toponet(
-    graphs: &[SemanticGraph],
-    cfg: &TopoNetConfig,
-    cache: &CacheArgs,
-) -> anyhow::Result<Cached<TopoNet>> {
+/// The cache key of the TopoNet trained on these maps with these settings.
+///
+/// Only what training reads enters it: the number of decompositions of a
+/// test map (`cfg.decompositions`) is hashed as the default whatever it is,
+/// so `--decompositions 80` evaluates the model cached by a default run
+/// instead of training an identical one again, and the keys of models
+/// cached before this rule stay valid.
+fn toponet_key(graphs: &[SemanticGraph], cfg: &TopoNetConfig) -> String {
+    let trained = TopoNetConfig {
+        decompositions: decompose::DEFAULT_DECOMPOSITIONS,
+        ..cfg.clone()
+    };
     let mut h = Sha256::new();
     h.update(b"toponet-v1");
     // Version 1 of the decompositions predates this line: leaving it out
@@ -391,17 +398,26 @@ pub fn cached_toponet(
     if decompose::ALGORITHM_VERSION != 1 {
         h.update(format!("decompositions-v{}", decompose::ALGORITHM_VERSION).as_bytes());
     }
-    h.update(format!("{cfg:?}").as_bytes());
-    let structures: Vec<_> = cfg
+    h.update(format!("{trained:?}").as_bytes());
+    let structures: Vec<_> = trained
         .template_set()
         .iter()
-        .map(|&t| cfg.structure(t))
+        .map(|&t| trained.structure(t))
         .collect();
     h.update(format!("{structures:?}").as_bytes());
     for g in graphs {
         graph_hash(&mut h, g);
     }
-    let key = crate::place_cmd::key_of(h);
+    crate::place_cmd::key_of(h)
+}
+
+/// Loads the cached TopoNet for these training maps and settings, or trains and caches it.
+pub fn cached_toponet(
+    graphs: &[SemanticGraph],
+    cfg: &TopoNetConfig,
+    cache: &CacheArgs,
+) -> anyhow::Result<Cached<TopoNet>> {
+    let key = toponet_key(graphs, cfg);
     let dir = cache.dir();
     let path = dir.join(format!("toponet-{key}.tpnt"));
     if !cache.no_cache && path.exists() {
@@ -1423,5 +1439,30 @@ mod tests {
         assert_eq!(all.toponet.counts, vec![vec![0, 2], vec![0, 2]]);
         let j = all.json(&["A", "B"]);
         assert_eq!(j["placeholders"]["toponet"][1][1], 2);
+    }
+    #[test]
+    fn the_toponet_key_ignores_only_the_test_decompositions() {
+        let g = two_places_two_placeholders();
+        let cfg = TopoNetConfig::default();
+        let key = toponet_key(std::slice::from_ref(&g), &cfg);
+        let more_at_test = TopoNetConfig {
+            decompositions: 80,
+            ..cfg.clone()
+        };
+        assert_eq!(toponet_key(std::slice::from_ref(&g), &more_at_test), key);
+        let more_in_training = TopoNetConfig {
+            train_decompositions: cfg.train_decompositions + 1,
+            ..cfg.clone()
+        };
+        assert_ne!(
+            toponet_key(std::slice::from_ref(&g), &more_in_training),
+            key
+        );
+        let mut other_prior = cfg.clone();
+        other_prior.train.em.prior *= 2.0;
+        assert_ne!(toponet_key(std::slice::from_ref(&g), &other_prior), key);
+        let mut h = two_places_two_placeholders();
+        h.add_edge(0, 1).unwrap();
+        assert_ne!(toponet_key(&[h], &cfg), key);
     }
 }
