@@ -76,7 +76,11 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 12)]
     pub epochs: usize,
     /// Adam step size. Measured (--place-views 0) over the four splits with 6 classes: 0.02
-    /// with --batch-size 32 gave 91.17% against 92.87% for the defaults.
+    /// with --batch-size 32 gave 91.17% against 92.87% for the defaults. With every
+    /// other default (6 / 10 classes, against 94.72% / 73.77%): 0.03 gives 94.32% /
+    /// 72.49%, 0.08 95.40% / 73.84% (seed 3: 93.38% / 73.04% against 93.48% / 71.36%;
+    /// TopoNet's places in `toponet eval` 95.93% / 77.26% against 97.42% / 78.93%),
+    /// 0.12 94.25% / 73.73%.
     #[arg(long, default_value_t = 0.05)]
     pub learning_rate: f64,
     /// Places per Adam step. With every other default (6 / 10 classes): 64
