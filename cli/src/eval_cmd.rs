@@ -75,7 +75,10 @@ fn paper(classes: usize) -> Option<Paper> {
 pub struct TopoNetArgs {
     /// Decompositions of each test map (and of the calibration's held-out
     /// maps). Training does not read it, so a cached TopoNet serves any value.
-    #[arg(long, default_value_t = 40)]
+    /// Measured in `toponet eval` (mean over TopoNet seeds 0, 1, 2; 6 / 10
+    /// classes): TopoNet places 97.36% / 78.61% with 40, 97.52% / 78.46% with
+    /// 80, 97.41% / 78.34% with 160, within the seed noise.
+    #[arg(long, default_value_t = decompose::DEFAULT_DECOMPOSITIONS)]
     pub decompositions: usize,
     /// Decompositions of each training map. The paper used 10; every one
     /// adds parts to learn from, and on COLD (with the place model of the
