@@ -1443,6 +1443,7 @@ mod tests {
         let j = all.json(&["A", "B"]);
         assert_eq!(j["placeholders"]["toponet"][1][1], 2);
     }
+
     #[test]
     fn the_toponet_key_ignores_only_the_test_decompositions() {
         let g = two_places_two_placeholders();
