@@ -521,6 +521,62 @@ fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
     (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
 }
 
+/// The room id of every node of a sequence that `rooms.dat` lists.
+fn rooms_of(seq: &Sequence) -> BTreeMap<i64, &str> {
+    seq.topo
+        .nodes()
+        .iter()
+        .filter_map(|n| n.room_id.as_deref().map(|r| (n.id, r)))
+        .collect()
+}
+
+/// Two bounds on what reasoning over rooms could make of one map's place
+/// values, which only the true rooms give (`rooms.dat`; no method here
+/// reads them): the place accuracy when every room's places take the
+/// class of the product of their place values (the sum of their log
+/// values), and when they take TopoNet's most frequent answer among them
+/// (ties to the lower class). `room_of` maps node ids to room ids; a place
+/// with none is its own room.
+fn room_bounds(
+    g: &SemanticGraph,
+    room_of: &BTreeMap<i64, &str>,
+    toponet: &[usize],
+) -> (Option<f64>, Option<f64>) {
+    let nc = g.num_classes();
+    // Per room (its id, or the node's id where it has none): the summed
+    // log values and TopoNet's answer counts.
+    type Room = (Vec<f64>, Vec<usize>);
+    let mut rooms: BTreeMap<(&str, i64), Room> = BTreeMap::new();
+    let key = |i: usize| {
+        let id = g.nodes()[i].id;
+        room_of.get(&id).map_or(("", id), |&r| (r, 0))
+    };
+    let places: Vec<usize> = (0..g.len())
+        .filter(|&i| g.nodes()[i].kind == NodeKind::Place)
+        .collect();
+    for &i in &places {
+        let (sum, votes) = rooms
+            .entry(key(i))
+            .or_insert_with(|| (vec![0.0; nc], vec![0; nc]));
+        sum.iter_mut()
+            .zip(g.log_values(i))
+            .for_each(|(s, v)| *s += v);
+        votes[toponet[i]] += 1;
+    }
+    let mut product = vec![0; g.len()];
+    let mut majority = vec![0; g.len()];
+    for &i in &places {
+        let (sum, votes) = &rooms[&key(i)];
+        product[i] = argmax(sum);
+        // The first class with the most votes (`max_by_key` takes the last).
+        majority[i] = (0..nc).rev().max_by_key(|&c| votes[c]).unwrap_or(0);
+    }
+    (
+        node_accuracy(g, &product, NodeKind::Place),
+        node_accuracy(g, &majority, NodeKind::Place),
+    )
+}
+
 /// Everything measured on one test sequence.
 struct SeqResult {
     name: String,
@@ -535,6 +591,9 @@ struct SeqResult {
     nov: NoveltyScores,
     toponet_pred: Vec<usize>,
     confusion: Confusions,
+    /// [`room_bounds`]: place values multiplied over each true room, and
+    /// TopoNet's majority in it.
+    rooms_known: (Option<f64>, Option<f64>),
 }
 
 /// One method's novelty scores of a test map: the original map, then its
@@ -871,6 +930,12 @@ fn msj(m: MeanStd) -> serde_json::Value {
     json!({"mean": m.mean, "std": m.std})
 }
 
+/// The JSON of [`room_bounds`] over some test sequences.
+fn rooms_known_json<'r>(rs: impl Iterator<Item = &'r SeqResult> + Clone) -> serde_json::Value {
+    json!({"local_product": msj(ms(rs.clone().map(|r| r.rooms_known.0))),
+           "toponet_majority": msj(ms(rs.map(|r| r.rooms_known.1)))})
+}
+
 fn auc_of(
     results: &[&SeqResult],
     f: impl Fn(&SeqResult) -> &(f64, Vec<f64>),
@@ -974,6 +1039,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     if std::env::var_os("TOPONET_DIAG").is_some() {
                         diagnose(&sp.name, &gt, &inst, &r, &pred);
                     }
+                    let seq = data
+                        .sequence(&sp.name)
+                        .with_context(|| format!("no sequence {}", sp.name))?;
+                    let rooms = rooms_of(seq);
                     let nobs = g.num_observed();
                     let mut nov = NoveltyScores::default();
                     nov.toponet.push(r.log_likelihood, &gt, nobs);
@@ -997,6 +1066,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         bp_converged: bp_r.converged,
                         nov,
                         confusion: Confusions::of(&g, &local, &mrf_pred, &pred),
+                        rooms_known: room_bounds(&g, &rooms, &pred),
                         toponet_pred: pred,
                     })
                 })
@@ -1094,6 +1164,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                             "novelty_score": {"toponet": r.nov.toponet.structure.0, "mrf": r.nov.mrf.structure.0,
                                               "toponet_swapped": r.nov.toponet.structure.1, "mrf_swapped": r.nov.mrf.structure.1,
                                               "toponet_raw": r.nov.toponet.raw.0, "mrf_raw": r.nov.mrf.raw.0},
+                            "places_rooms_known": {"local_product": r.rooms_known.0, "toponet_majority": r.rooms_known.1},
                             "bp_iterations": r.bp_iterations,
                             "bp_converged": r.bp_converged,
                         }),
@@ -1104,6 +1175,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "split": name, "train": train, "test": test,
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
+                "places_rooms_known": rooms_known_json(rs.iter()),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "calibration": cal.json(),
                 "sequences": seqs,
@@ -1123,6 +1195,14 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             pct(&t),
             format!("{wins_a}/{}", split_results.len())
         );
+        println!(
+            "{:>8}  {}  {:>18}  {}  {:>6}",
+            "rooms",
+            pct(&ms(every.iter().map(|r| r.rooms_known.0))),
+            "",
+            pct(&ms(every.iter().map(|r| r.rooms_known.1))),
+            "bound",
+        );
         if let Some(p) = &p {
             println!(
                 "{:>8}  {:>18}  {:>18}  {:>18}",
@@ -1132,6 +1212,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 format!("{:.2}%", 100.0 * p.toponet)
             );
         }
+        println!(
+            "rooms: a bound that needs the true rooms, which no method reads: every room's places take \
+             the class of the product of their place values (local column) or TopoNet's most frequent \
+             answer among them (TopoNet column)"
+        );
         println!();
         println!("Table B: placeholder classification, {nc} classes");
         println!(
@@ -1267,6 +1352,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             "overall": {
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
+                "places_rooms_known": rooms_known_json(every.iter().copied()),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
@@ -1383,6 +1469,33 @@ mod tests {
         assert_eq!(best_point(&s, |i| (rev[i], 0.0, 0, 0)), 3);
         // Points that are not comparable are never averaged.
         assert_eq!(smoothed(&scores, 1, |i, j| (i == j).then_some(0)), scores);
+    }
+
+    #[test]
+    fn room_bounds_classify_each_true_room_as_one() {
+        // Rooms A (nodes 1, 2, 3) and B (4, 5); node 6 has no room, node 7
+        // is a placeholder in room B. Node 1 leans to class 1, and its
+        // room's product to class 0; TopoNet answers 1, 1, 0 in room A.
+        let mut g = SemanticGraph::new(2);
+        let v = |a: f64, b: f64| Some(vec![a, b]);
+        let place = NodeKind::Place;
+        g.add_node(1, place, Some(0), v(-1.0, -0.5)).unwrap();
+        g.add_node(2, place, Some(0), v(-0.1, -3.0)).unwrap();
+        g.add_node(3, place, Some(0), v(-0.2, -2.0)).unwrap();
+        g.add_node(4, place, Some(1), v(-1.0, -2.0)).unwrap();
+        g.add_node(5, place, None, v(-5.0, -0.1)).unwrap();
+        g.add_node(6, place, Some(1), v(-0.1, -1.0)).unwrap();
+        g.add_node(7, NodeKind::Placeholder, Some(0), None).unwrap();
+        let rooms: BTreeMap<i64, &str> =
+            [(1, "A"), (2, "A"), (3, "A"), (4, "B"), (5, "B"), (7, "B")].into();
+        let toponet = [1, 1, 0, 0, 1, 1, 0];
+        let (product, majority) = room_bounds(&g, &rooms, &toponet);
+        // Product: A -> 0 (3 right), B -> 1 (node 4 right; node 5 has no
+        // class), node 6 alone -> 0 (wrong): 4 of 5 labelled places.
+        assert!((product.unwrap() - 0.8).abs() < 1e-12, "{product:?}");
+        // Majority: A -> 1 (wrong thrice), B ties 1-1 -> 0 (node 4 wrong),
+        // node 6 keeps its answer 1 (right): 1 of 5.
+        assert!((majority.unwrap() - 0.2).abs() < 1e-12, "{majority:?}");
     }
 
     #[test]
