@@ -225,6 +225,13 @@ pub struct EvalArgs {
     /// Directory for pictures (semantic maps, ROC curves, TopoNet confusion matrices).
     #[arg(long, value_name = "DIR", default_value = "out/eval")]
     pub out: PathBuf,
+    /// Also write every test map's answers node by node, one JSON file per
+    /// setup and sequence (DIR/{classes}cls-{sequence}.json): each node's
+    /// id, kind, true class and room, its place values (log P(x | y) as the
+    /// place model gives them, before any scale) and the MRF's and
+    /// TopoNet's marginals, with the split and its calibrated knobs.
+    #[arg(long, value_name = "DIR")]
+    pub nodes: Option<PathBuf>,
     #[command(flatten)]
     pub calibration: CalibrationArgs,
 }
@@ -519,6 +526,32 @@ impl Confusions {
 /// The local model's answer: the argmax of each node's place values.
 fn local_argmax(g: &SemanticGraph) -> Vec<usize> {
     (0..g.len()).map(|i| argmax(g.log_values(i))).collect()
+}
+
+/// Every node of one test map with its truth and each method's answer
+/// (`--nodes`): `mrf` and `toponet` hold `[node * C + c]` marginals.
+fn node_answers(
+    g: &SemanticGraph,
+    room_of: &BTreeMap<i64, &str>,
+    setup: ClassSetup,
+    mrf: &[f64],
+    toponet: &[f64],
+) -> Vec<serde_json::Value> {
+    let nc = g.num_classes();
+    let row = |m: &[f64], i: usize| m.get(i * nc..(i + 1) * nc).map(<[f64]>::to_vec);
+    g.nodes()
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            json!({"id": n.id,
+                   "placeholder": n.kind == NodeKind::Placeholder,
+                   "truth": n.class.and_then(|c| setup.classes().get(c as usize)),
+                   "room": room_of.get(&n.id),
+                   "place_values": n.log_values,
+                   "mrf": row(mrf, i),
+                   "toponet": row(toponet, i)})
+        })
+        .collect()
 }
 
 /// The room id of every node of a sequence that `rooms.dat` lists.
@@ -954,6 +987,10 @@ fn pct(m: &MeanStd) -> String {
 
 pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    if let Some(dir) = &a.nodes {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating {} for --nodes", dir.display()))?;
+    }
     let data: Dataset = a.data.open()?;
     let Protocol {
         splits,
@@ -1043,6 +1080,15 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         .sequence(&sp.name)
                         .with_context(|| format!("no sequence {}", sp.name))?;
                     let rooms = rooms_of(seq);
+                    if let Some(dir) = &a.nodes {
+                        let doc = node_answers(&g, &rooms, setup, &bp_r.marginals, &r.marginals);
+                        let doc = json!({"sequence": sp.name, "split": name,
+                                         "calibration": cal.json(), "classes": setup.classes(),
+                                         "nodes": doc});
+                        let path = dir.join(format!("{nc}cls-{}.json", sp.name));
+                        std::fs::write(&path, serde_json::to_string(&doc)? + "\n")
+                            .with_context(|| format!("writing {}", path.display()))?;
+                    }
                     let nobs = g.num_observed();
                     let mut nov = NoveltyScores::default();
                     nov.toponet.push(r.log_likelihood, &gt, nobs);
@@ -1488,7 +1534,8 @@ mod tests {
         g.add_node(7, NodeKind::Placeholder, Some(0), None).unwrap();
         let rooms: BTreeMap<i64, &str> =
             [(1, "A"), (2, "A"), (3, "A"), (4, "B"), (5, "B"), (7, "B")].into();
-        let toponet = [1, 1, 0, 0, 1, 1, 0];
+        // The placeholder's answer 1 would break room B's tie if it counted.
+        let toponet = [1, 1, 0, 0, 1, 1, 1];
         let (product, majority) = room_bounds(&g, &rooms, &toponet);
         // Product: A -> 0 (3 right), B -> 1 (node 4 right; node 5 has no
         // class), node 6 alone -> 0 (wrong): 4 of 5 labelled places.
@@ -1496,6 +1543,28 @@ mod tests {
         // Majority: A -> 1 (wrong thrice), B ties 1-1 -> 0 (node 4 wrong),
         // node 6 keeps its answer 1 (right): 1 of 5.
         assert!((majority.unwrap() - 0.2).abs() < 1e-12, "{majority:?}");
+    }
+
+    #[test]
+    fn node_answers_name_each_node_with_its_rows() {
+        let mut g = SemanticGraph::new(6);
+        g.add_node(10, NodeKind::Place, Some(2), Some(vec![-1.0; 6]))
+            .unwrap();
+        g.add_node(11, NodeKind::Placeholder, None, None).unwrap();
+        let rooms: BTreeMap<i64, &str> = [(10, "4-2PO-1")].into();
+        let m: Vec<f64> = (0..12).map(f64::from).collect();
+        let t: Vec<f64> = (0..12).map(|x| f64::from(x) / 10.0).collect();
+        let v = node_answers(&g, &rooms, ClassSetup::Six, &m, &t);
+        assert_eq!(v[0]["id"], 10);
+        assert_eq!(v[0]["placeholder"], false);
+        assert_eq!(v[0]["truth"], ClassSetup::Six.classes()[2]);
+        assert_eq!(v[0]["room"], "4-2PO-1");
+        assert_eq!(v[0]["place_values"], json!(vec![-1.0; 6]));
+        assert_eq!(v[1]["placeholder"], true);
+        assert!(v[1]["truth"].is_null() && v[1]["room"].is_null());
+        assert!(v[1]["place_values"].is_null());
+        assert_eq!(v[1]["mrf"], json!([6.0, 7.0, 8.0, 9.0, 10.0, 11.0]));
+        assert_eq!(v[1]["toponet"], json!([0.6, 0.7, 0.8, 0.9, 1.0, 1.1]));
     }
 
     #[test]
