@@ -49,6 +49,16 @@ enum Command {
     #[command(subcommand)]
     Place(PlaceCommand),
     /// Leave-one-floor-out evaluation of TopoNet against local SPNs and SPNs + MRF.
+    ///
+    /// For each split and class setup: trains the place model, the TopoNet
+    /// and the MRF on the training floors (or reads them from the cache),
+    /// chooses the test-time knobs on held-out training floors, and tests on
+    /// the remaining floor. Prints Table A (places) and Table B
+    /// (placeholders) beside the paper's figures, under Table A a bound that
+    /// needs the true rooms (what classifying each room as one would give),
+    /// then the novelty AUC and TopoNet's confusion. --json writes every
+    /// figure, --nodes every test map's answers node by node, --out the
+    /// pictures.
     Eval(eval_cmd::EvalArgs),
     /// Full-map inference time and memory on real test maps.
     Bench(bench_cmd::BenchArgs),
