@@ -66,11 +66,12 @@ pub struct DemoModelArgs {
     /// as `toponet eval` does. Off by default: the knobs are chosen on the
     /// COLD topological maps with floor-map grids, not on the online graph
     /// the topo-mapper builds from laser scans; there (floor7_cloudy_a1,
-    /// scale 0.2, log-linear, 16 rounds) they move TopoNet's online place
-    /// and placeholder accuracies from 89.7% and 79.3% to 87.9% and 82.8%,
-    /// and on the sequence's COLD map from 97.0% and 95.2% to 99.0% and
-    /// 100.0%; the latency p50 goes from 58 to 88 ms (16 rounds of part
-    /// evaluations; 77 s of calibration before the replay). Without it the
+    /// scale 0.2, log-linear, 16 rounds) they leave TopoNet's online place
+    /// accuracy at 90.5% and move its placeholders from 82.8% to 86.2%,
+    /// and on the sequence's COLD map they move places and placeholders
+    /// from 97.0% and 95.2% to 99.0% and 100.0%; the latency p50 goes from
+    /// 71 to 235 ms (16 rounds of part evaluations; 77 s of calibration
+    /// before the replay). Without it the
     /// model runs exactly as trained, or with --place-value-scale,
     /// --decomposition-temperature, --decomposition-pooling and
     /// --context-rounds.

@@ -18,7 +18,7 @@
 //!
 //! A graph that grows (the robot explores) keeps its decompositions:
 //! [`Decomposition::extend`] covers the new nodes and re-matches only the
-//! singletons next to them, leaving every other part as it was.
+//! parts next to them, leaving every other part as it was.
 
 use std::collections::{HashSet, VecDeque};
 
@@ -103,10 +103,19 @@ impl Decomposition {
     /// This decomposition extended to `g`, a grown version of the graph it
     /// was made for (the same nodes first, possibly new nodes and edges).
     ///
-    /// Every existing part stays, except singletons adjacent to a new node,
-    /// which are freed so they can join larger parts with it; the new and
-    /// freed nodes are then decomposed greedily among themselves. Kept parts
-    /// keep their relative order; new parts come after them.
+    /// Every existing part stays, except those with a node adjacent to a
+    /// new node, which are freed so their nodes can join larger parts with
+    /// the new ones; the new and freed nodes are then decomposed greedily
+    /// among themselves. Kept parts keep their relative order; new parts
+    /// come after them.
+    ///
+    /// Freeing only the singletons next to new nodes (as this did first)
+    /// left a place that joined a part while it was a placeholder in that
+    /// part for good, so the frontier a robot keeps pushing grew into
+    /// singletons and pairs: on `floor7_cloudy_a1` the online TopoNet got
+    /// 87.9% of the places where fresh decompositions of the same final
+    /// graph and values get 92.2% (ARCHITECTURE.md, "Decompositions grow
+    /// with the map").
     pub fn extend(
         &self,
         g: &impl Adjacency,
@@ -130,10 +139,12 @@ impl Decomposition {
                     p.template, p.nodes
                 )));
             }
-            let near_new = p.template == Template::Singleton
-                && g.neighbours(p.nodes[0]).iter().any(|&m| m >= old);
+            let near_new = p
+                .nodes
+                .iter()
+                .any(|&n| g.neighbours(n).iter().any(|&m| m >= old));
             if near_new {
-                free[p.nodes[0]] = true;
+                p.nodes.iter().for_each(|&n| free[n] = true);
             } else {
                 parts.push(p.clone());
             }
@@ -516,12 +527,37 @@ mod tests {
             let d1 = d0.extend(&big, templates, &mut rng).unwrap();
             prop_assert!(Decomposition::from_parts(d1.parts().to_vec(), &big).is_ok());
             for p in d0.parts() {
-                let near = p.template == Template::Singleton && big[p.nodes[0]].iter().any(|&m| m >= n0);
+                let near = p.nodes.iter().any(|&n| big[n].iter().any(|&m| m >= n0));
                 if !near {
                     prop_assert!(d1.parts().contains(p), "part {:?} was changed", p);
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_part_next_to_a_new_node_is_matched_again() {
+        // A pair 0 - 1 grows a node 2 beside 1: the pair is freed and the
+        // three nodes become one path of three, not a pair and a singleton.
+        let small: Vec<Vec<usize>> = vec![vec![1], vec![0]];
+        let grown: Vec<Vec<usize>> = vec![vec![1], vec![0, 2], vec![1]];
+        for seed in 0..10 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d0 = decompose(&small, &Template::PAPER, &mut rng);
+            assert_eq!(d0.parts()[0].template, Template::Pair);
+            let d1 = d0.extend(&grown, &Template::PAPER, &mut rng).unwrap();
+            assert_eq!(d1.parts().len(), 1, "{:?}", d1.parts());
+            assert_eq!(d1.parts()[0].template, Template::Three);
+        }
+        // A part with no new neighbour stays: 0 - 1 and 2 - 3, node 4 joins 3.
+        let small: Vec<Vec<usize>> = vec![vec![1], vec![0], vec![3], vec![2]];
+        let grown: Vec<Vec<usize>> = vec![vec![1], vec![0], vec![3], vec![2, 4], vec![3]];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let d0 = decompose(&small, &Template::PAPER, &mut rng);
+        let d1 = d0.extend(&grown, &Template::PAPER, &mut rng).unwrap();
+        let kept = d0.parts().iter().find(|p| p.nodes.contains(&0)).unwrap();
+        assert!(d1.parts().contains(kept));
+        assert!(d1.parts().iter().any(|p| p.template == Template::Three));
     }
 
     #[test]
