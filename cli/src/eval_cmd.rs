@@ -578,11 +578,11 @@ fn room_bounds(
     let nc = g.num_classes();
     // Per room (its id, or the node's id where it has none): the summed
     // log values and TopoNet's answer counts.
-    type Room = (Vec<f64>, Vec<usize>);
-    let mut rooms: BTreeMap<(&str, i64), Room> = BTreeMap::new();
+    type Room = (Vec<f64>, Vec<f64>);
+    let mut rooms: BTreeMap<(Option<&str>, i64), Room> = BTreeMap::new();
     let key = |i: usize| {
         let id = g.nodes()[i].id;
-        room_of.get(&id).map_or(("", id), |&r| (r, 0))
+        room_of.get(&id).map_or((None, id), |&r| (Some(r), 0))
     };
     let places: Vec<usize> = (0..g.len())
         .filter(|&i| g.nodes()[i].kind == NodeKind::Place)
@@ -590,19 +590,18 @@ fn room_bounds(
     for &i in &places {
         let (sum, votes) = rooms
             .entry(key(i))
-            .or_insert_with(|| (vec![0.0; nc], vec![0; nc]));
+            .or_insert_with(|| (vec![0.0; nc], vec![0.0; nc]));
         sum.iter_mut()
             .zip(g.log_values(i))
             .for_each(|(s, v)| *s += v);
-        votes[toponet[i]] += 1;
+        votes[toponet[i]] += 1.0;
     }
     let mut product = vec![0; g.len()];
     let mut majority = vec![0; g.len()];
     for &i in &places {
         let (sum, votes) = &rooms[&key(i)];
         product[i] = argmax(sum);
-        // The first class with the most votes (`max_by_key` takes the last).
-        majority[i] = (0..nc).rev().max_by_key(|&c| votes[c]).unwrap_or(0);
+        majority[i] = argmax(votes);
     }
     (
         node_accuracy(g, &product, NodeKind::Place),
@@ -963,10 +962,17 @@ fn msj(m: MeanStd) -> serde_json::Value {
     json!({"mean": m.mean, "std": m.std})
 }
 
-/// The JSON of [`room_bounds`] over some test sequences.
-fn rooms_known_json<'r>(rs: impl Iterator<Item = &'r SeqResult> + Clone) -> serde_json::Value {
-    json!({"local_product": msj(ms(rs.clone().map(|r| r.rooms_known.0))),
-           "toponet_majority": msj(ms(rs.map(|r| r.rooms_known.1)))})
+/// [`room_bounds`] over some test sequences: the product bound, then
+/// TopoNet's majority.
+fn rooms_known<'r>(rs: impl Iterator<Item = &'r SeqResult> + Clone) -> (MeanStd, MeanStd) {
+    (
+        ms(rs.clone().map(|r| r.rooms_known.0)),
+        ms(rs.map(|r| r.rooms_known.1)),
+    )
+}
+
+fn rooms_known_json((product, majority): (MeanStd, MeanStd)) -> serde_json::Value {
+    json!({"local_product": msj(product), "toponet_majority": msj(majority)})
 }
 
 fn auc_of(
@@ -1221,7 +1227,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "split": name, "train": train, "test": test,
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
-                "places_rooms_known": rooms_known_json(rs.iter()),
+                "places_rooms_known": rooms_known_json(rooms_known(rs.iter())),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "calibration": cal.json(),
                 "sequences": seqs,
@@ -1241,12 +1247,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             pct(&t),
             format!("{wins_a}/{}", split_results.len())
         );
+        let rooms_all = rooms_known(every.iter().copied());
         println!(
             "{:>8}  {}  {:>18}  {}  {:>6}",
             "rooms",
-            pct(&ms(every.iter().map(|r| r.rooms_known.0))),
+            pct(&rooms_all.0),
             "",
-            pct(&ms(every.iter().map(|r| r.rooms_known.1))),
+            pct(&rooms_all.1),
             "bound",
         );
         if let Some(p) = &p {
@@ -1398,7 +1405,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             "overall": {
                 "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
                 "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
-                "places_rooms_known": rooms_known_json(every.iter().copied()),
+                "places_rooms_known": rooms_known_json(rooms_all),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},

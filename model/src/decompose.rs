@@ -112,10 +112,10 @@ impl Decomposition {
     /// Freeing only the singletons next to new nodes (as this did first)
     /// left a place that joined a part while it was a placeholder in that
     /// part for good, so the frontier a robot keeps pushing grew into
-    /// singletons and pairs: on `floor7_cloudy_a1` the online TopoNet got
-    /// 87.9% of the places where fresh decompositions of the same final
-    /// graph and values get 92.2% (ARCHITECTURE.md, "Decompositions grow
-    /// with the map").
+    /// singletons and pairs: on `floor7_cloudy_a1`, calibrated, the online
+    /// TopoNet got 87.9% of the places where fresh decompositions of the
+    /// same final graph and values get 92.2% (ARCHITECTURE.md,
+    /// "Decompositions grow with the map").
     pub fn extend(
         &self,
         g: &impl Adjacency,
