@@ -4,13 +4,16 @@
 
 use std::time::{Duration, Instant};
 
-use toponet_e2e::score::{Calibration, offline_graph, score_offline, score_online};
+use toponet_e2e::score::{
+    Calibration, offline_graph, online_values_graph, score_offline, score_online,
+};
 use toponet_e2e::{
     Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, offline_with, quantile,
     test_models, test_pipeline, test_pipeline_with,
 };
 use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator, ViewRing};
 use toponet_model::PlaceModel;
+use toponet_model::graph::NodeKind as GraphNodeKind;
 use toponet_model::instantiate::Pooling;
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, NodeKind, PlaceLikelihoods, keys};
@@ -193,6 +196,36 @@ async fn published_posteriors_equal_the_offline_model() {
     let offline = score_offline(&g, &models.topo, DECOMPOSITIONS, 0, Default::default()).unwrap();
     eprintln!("online {online:?}\noffline {offline:?}");
     assert!(online.scored_places > 34, "{online:?}");
+
+    // The published local values read back as place values: each place's
+    // equal its likelihoods as the place-worker sent them, up to one
+    // constant per place, so the local answers are the online ones.
+    let gv = online_values_graph(&run.graph, &run.collected, ClassSetup::Six, &rooms).unwrap();
+    let mut checked = 0;
+    for n in gv.nodes().iter().filter(|n| n.kind == GraphNodeKind::Place) {
+        let got = n.log_values.as_ref().unwrap();
+        let sent = run
+            .likelihoods
+            .iter()
+            .filter(|l| l.place as i64 == n.id)
+            .max_by_key(|l| l.graph_seq)
+            .unwrap_or_else(|| panic!("place {} was never evaluated", n.id));
+        // Classes the published distribution does not round to 0.
+        let live: Vec<usize> = (0..got.len()).filter(|&c| got[c] > -600.0).collect();
+        let shift = got[live[0]] - sent.log_likelihoods[live[0]];
+        for &c in &live {
+            let d = got[c] - sent.log_likelihoods[c] - shift;
+            assert!(d.abs() < 1e-6, "place {} class {c}: off by {d}", n.id);
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, online.num_places);
+    let with_values =
+        score_offline(&gv, &models.topo, DECOMPOSITIONS, 0, Default::default()).unwrap();
+    assert_eq!(
+        (with_values.local, with_values.scored_places),
+        (online.local, online.scored_places)
+    );
     for (what, on, off) in [
         ("local", online.local, offline.local),
         ("TopoNet places", online.places, offline.places),

@@ -17,7 +17,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use toponet_embedded::score::{
-    Calibration, Scores, offline_graph, score_offline, score_online, truth_at,
+    Calibration, Scores, offline_graph, online_values_graph, score_offline, score_online, truth_at,
 };
 use toponet_embedded::{
     Collected, Collector, Pipeline, PipelineConfig, Replayer, free_port, latencies_ms, quantile,
@@ -91,8 +91,14 @@ pub struct ModelsArgs {
 pub struct DemoArgs {
     #[command(flatten)]
     pub models: DemoModelArgs,
-    /// The sequence to replay (default: the first of the test floor by name).
-    #[arg(long, value_name = "NAME")]
+    /// The sequence to replay (default: the first of the test floor by
+    /// name), or `all`: every sequence of the test floor in turn, each
+    /// through fresh services, then the mean and standard deviation over
+    /// them (one sequence scores 114 to 128 places, so a single replay
+    /// moves by a place or two). With `all`, --dump names a directory
+    /// (one `<sequence>.json` each) and --json holds every run and the
+    /// means.
+    #[arg(long, value_name = "NAME|all")]
     pub sequence: Option<String>,
     /// Robot name (the `<robot>` of every key).
     #[arg(long, default_value = "r1")]
@@ -297,42 +303,131 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     if a.workers == 0 {
         bail!("--workers must be at least 1");
     }
+    let every = a.sequence.as_deref() == Some("all");
+    if every && a.connect.is_some() {
+        // Running services keep one robot's graph: a second sequence
+        // replayed into them would grow the first one's map.
+        bail!(
+            "--sequence all starts fresh services for every sequence, so it cannot use --connect"
+        );
+    }
+    if every && a.linger {
+        bail!("--sequence all cannot --linger (which sequence's map would stay up?)");
+    }
+    let prep = prepare(&a.models)?;
+    let test = prep.split.test;
+    let on_floor: Vec<&str> = prep
+        .places
+        .values()
+        .filter(|s| s.floor == test)
+        .map(|s| s.name.as_str())
+        .collect();
+    let names: Vec<String> = match a.sequence.as_deref() {
+        Some("all") => on_floor.iter().map(|s| s.to_string()).collect(),
+        Some(s) => vec![s.to_string()],
+        None => on_floor
+            .first()
+            .map(|s| vec![s.to_string()])
+            .unwrap_or_default(),
+    };
+    if names.is_empty() {
+        bail!("floor {test} has no sequence");
+    }
+    for n in &names {
+        if !on_floor.contains(&n.as_str()) {
+            bail!(
+                "no sequence '{n}' on test floor {test} of split {} (there are: {}, or all)",
+                prep.split.name,
+                on_floor.join(", ")
+            );
+        }
+    }
+    if every {
+        if let Some(d) = &a.dump {
+            std::fs::create_dir_all(d)
+                .with_context(|| format!("creating the --dump directory {}", d.display()))?;
+        }
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let mut runs = Vec::with_capacity(names.len());
+    for (k, name) in names.iter().enumerate() {
+        if names.len() > 1 {
+            eprintln!();
+            eprintln!("sequence {} of {}: {name}", k + 1, names.len());
+        }
+        let dump = match (&a.dump, every) {
+            (Some(d), true) => Some(d.join(format!("{name}.json"))),
+            (d, _) => d.clone(),
+        };
+        let run = run_sequence(a, &prep, name, &runtime, dump.as_deref())?;
+        print_run(&run, &prep);
+        runs.push(run);
+    }
+    if runs.len() > 1 {
+        print_summary(&runs, &prep);
+    }
+    println!("total time {:.1} s", t0.elapsed().as_secs_f64());
+    if let Some(p) = &a.json {
+        let v = if every {
+            summary_json(&runs, &prep)
+        } else {
+            run_json(&runs[0], &prep)
+        };
+        write_json(p, &v)?;
+    }
+    Ok(())
+}
+
+/// What one replayed sequence measured.
+struct SequenceRun {
+    name: String,
+    online: Scores,
+    same_graph: Scores,
+    /// The offline TopoNet (fresh decompositions) on the online graph with
+    /// the place values the services published.
+    online_values: Scores,
+    offline: Scores,
+    /// Scan-to-semantics latencies of its places, sorted, in ms.
+    latencies: Vec<f64>,
+    novelty: Option<toponet_proto::Novelty>,
+    scans: usize,
+    seconds: f64,
+}
+
+/// Replays one sequence of the test floor through fresh services (or the
+/// ones at --connect) and scores the map they publish, beside the offline
+/// models on the same graph and on the sequence's COLD map.
+fn run_sequence(
+    a: &DemoArgs,
+    prep: &Prepared,
+    seq_name: &str,
+    runtime: &tokio::runtime::Runtime,
+    dump: Option<&std::path::Path>,
+) -> anyhow::Result<SequenceRun> {
+    let t0 = Instant::now();
     let Prepared {
         data,
         setup,
-        split: Split { name, train, test },
         places: all,
         place,
         toponet,
         cfg,
         knobs,
-    } = prepare(&a.models)?;
-    let nc = setup.num_classes();
-    let seq_name = match &a.sequence {
-        Some(s) => s.clone(),
-        None => all
-            .values()
-            .find(|s| s.floor == test)
-            .map(|s| s.name.clone())
-            .with_context(|| format!("floor {test} has no sequence"))?,
-    };
-    let sp = all.get(&seq_name).with_context(|| {
-        let names: Vec<&str> = all
-            .values()
-            .filter(|s| s.floor == test)
-            .map(|s| s.name.as_str())
-            .collect();
-        format!(
-            "no sequence '{seq_name}' on test floor {test} of split {name} (there are: {})",
-            names.join(", ")
-        )
-    })?;
+        ..
+    } = prep;
+    let (setup, knobs) = (*setup, *knobs);
+    let sp = all
+        .get(seq_name)
+        .with_context(|| format!("no sequence {seq_name}"))?;
     let seq = data
-        .sequence(&seq_name)
+        .sequence(seq_name)
         .with_context(|| format!("no sequence {seq_name}"))?;
 
     // The offline reference: the same models on the sequence's COLD map.
-    let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(&seq_name);
+    let seed = a.models.toponet.seed ^ crate::eval_cmd::name_seed(seq_name);
     let g = semantic_graph(seq, sp, &PlaceValues::uncached(&place.model), setup)?;
     let offline = score_offline(&g, &toponet.model, cfg.decompositions, seed, knobs)?;
 
@@ -366,10 +461,6 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         a.speed
     );
 
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
     let online = runtime.block_on(async {
         // The progress bar owns the terminal; services log warnings only
         // unless RUST_LOG says otherwise.
@@ -545,46 +636,15 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         seed,
         knobs,
     )?;
+    let online_values = score_offline(
+        &online_values_graph(&graph, &collected, setup, &rooms)?,
+        &toponet.model,
+        cfg.decompositions,
+        seed,
+        knobs,
+    )?;
 
-    println!();
-    println!(
-        "TopoNet demo: {seq_name} ({nc} classes, models trained on floors {}), online vs offline",
-        train.iter().map(|f| f.to_string()).collect::<String>()
-    );
-    println!(
-        "{:>34}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
-        "", "places", "local", "TopoNet", "holders", "TopoNet"
-    );
-    for (label, s) in [
-        ("online (services, laser scans)", &scores),
-        ("offline, same graph, map grids", &same_graph),
-        ("offline, the sequence's COLD map", &offline),
-    ] {
-        println!(
-            "{:>34}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
-            label,
-            s.num_places,
-            pct(s.local),
-            pct(s.places),
-            s.num_placeholders,
-            pct(s.placeholders)
-        );
-    }
-    if let Some(n) = &collected.novelty {
-        println!(
-            "novelty: log P(map) = {:.1} over {} places ({:.2} per place; {:+.3} per place \
-             against independent places, the novelty score)",
-            n.log_likelihood, n.places, n.per_place, n.structure_per_place
-        );
-    }
-    println!(
-        "latency scan -> semantic/**: p50 {:.1} ms, p99 {:.1} ms over {} places",
-        quantile(&latencies, 0.5),
-        quantile(&latencies, 0.99),
-        latencies.len()
-    );
-
-    if let Some(p) = &a.dump {
+    if let Some(p) = dump {
         let nodes: Vec<serde_json::Value> = collected
             .nodes
             .values()
@@ -593,49 +653,216 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         write_json(p, &serde_json::Value::Array(nodes))?;
         println!("wrote {} ({} nodes)", p.display(), collected.nodes.len());
     }
-    let png = a.out.join(format!("demo-{nc}cls-{seq_name}.png"));
-    draw(&png, &seq_name, &map, &graph, &collected, setup, &rooms)?;
+    let png = a
+        .out
+        .join(format!("demo-{}cls-{seq_name}.png", setup.num_classes()));
+    draw(&png, seq_name, &map, &graph, &collected, setup, &rooms)?;
     println!("wrote {}", png.display());
-    println!("total time {:.1} s", t0.elapsed().as_secs_f64());
+    Ok(SequenceRun {
+        name: seq_name.to_string(),
+        online: scores,
+        same_graph,
+        online_values,
+        offline,
+        latencies,
+        novelty: collected.novelty.clone(),
+        scans: trajectory.samples.len(),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
 
-    if let Some(p) = &a.json {
-        let s = |s: &Scores| {
-            json!({
-                "places": s.num_places,
-                "placeholders": s.num_placeholders,
-                "scored_places": s.scored_places,
-                "scored_placeholders": s.scored_placeholders,
-                "local": s.local,
-                "toponet_places": s.places,
-                "toponet_placeholders": s.placeholders,
-            })
-        };
-        write_json(
-            p,
-            &json!({
-                "sequence": seq_name,
-                "classes": nc,
-                "split": name,
-                "online": s(&scores),
-                "offline_same_graph": s(&same_graph),
-                "offline_cold_map": s(&offline),
-                "latency_ms": {
-                    "p50": quantile(&latencies, 0.5),
-                    "p99": quantile(&latencies, 0.99),
-                    "count": latencies.len(),
-                },
-                "novelty": collected.novelty.as_ref().map(|n| json!({
-                    "log_likelihood": n.log_likelihood,
-                    "places": n.places,
-                    "per_place": n.per_place,
-                    "structure_per_place": n.structure_per_place,
-                })),
-                "scans_published": trajectory.samples.len(),
-                "seconds": t0.elapsed().as_secs_f64(),
-            }),
-        )?;
+/// The rows of one sequence: online; the offline TopoNet on the online
+/// graph with the published place values, and with grids raytraced in the
+/// floor map; offline on the sequence's COLD map.
+fn rows(r: &SequenceRun) -> [(&'static str, &'static str, &Scores); 4] {
+    [
+        ("online (services, laser scans)", "online", &r.online),
+        (
+            "offline, same graph, online values",
+            "offline_online_values",
+            &r.online_values,
+        ),
+        (
+            "offline, same graph, map grids",
+            "offline_same_graph",
+            &r.same_graph,
+        ),
+        (
+            "offline, the sequence's COLD map",
+            "offline_cold_map",
+            &r.offline,
+        ),
+    ]
+}
+
+fn print_run(r: &SequenceRun, prep: &Prepared) {
+    println!();
+    println!(
+        "TopoNet demo: {} ({} classes, models trained on floors {}), online vs offline",
+        r.name,
+        prep.setup.num_classes(),
+        prep.split
+            .train
+            .iter()
+            .map(|f| f.to_string())
+            .collect::<String>()
+    );
+    println!(
+        "{:>35}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
+        "", "places", "local", "TopoNet", "holders", "TopoNet"
+    );
+    for (label, _, s) in rows(r) {
+        println!(
+            "{:>35}  {:>6}  {:>7}  {:>8}  {:>7}  {:>8}",
+            label,
+            s.num_places,
+            pct(s.local),
+            pct(s.places),
+            s.num_placeholders,
+            pct(s.placeholders)
+        );
     }
-    Ok(())
+    if let Some(n) = &r.novelty {
+        println!(
+            "novelty: log P(map) = {:.1} over {} places ({:.2} per place; {:+.3} per place \
+             against independent places, the novelty score)",
+            n.log_likelihood, n.places, n.per_place, n.structure_per_place
+        );
+    }
+    println!(
+        "latency scan -> semantic/**: p50 {:.1} ms, p99 {:.1} ms over {} places",
+        quantile(&r.latencies, 0.5),
+        quantile(&r.latencies, 0.99),
+        r.latencies.len()
+    );
+}
+
+/// Mean and population standard deviation of the figures that exist.
+fn mean_std(v: impl Iterator<Item = Option<f64>>) -> Option<(f64, f64)> {
+    let v: Vec<f64> = v.flatten().collect();
+    if v.is_empty() {
+        return None;
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+    Some((m, var.sqrt()))
+}
+
+/// Every place's latency of every run, sorted.
+fn pooled_latencies(runs: &[SequenceRun]) -> Vec<f64> {
+    let mut l: Vec<f64> = runs
+        .iter()
+        .flat_map(|r| r.latencies.iter().copied())
+        .collect();
+    l.sort_by(f64::total_cmp);
+    l
+}
+
+fn print_summary(runs: &[SequenceRun], prep: &Prepared) {
+    let ms = |m: Option<(f64, f64)>| {
+        m.map_or_else(
+            || "-".into(),
+            |(m, s)| format!("{:.2} ± {:.2}%", 100.0 * m, 100.0 * s),
+        )
+    };
+    println!();
+    println!(
+        "TopoNet demo: {} sequences of floor {} ({} classes), mean ± std over sequences",
+        runs.len(),
+        prep.split.test,
+        prep.setup.num_classes()
+    );
+    println!(
+        "{:>35}  {:>16}  {:>16}  {:>16}",
+        "", "local", "TopoNet places", "TopoNet holders"
+    );
+    for k in 0..4 {
+        let col = |f: fn(&Scores) -> Option<f64>| mean_std(runs.iter().map(|r| f(rows(r)[k].2)));
+        println!(
+            "{:>35}  {:>16}  {:>16}  {:>16}",
+            rows(&runs[0])[k].0,
+            ms(col(|s| s.local)),
+            ms(col(|s| s.places)),
+            ms(col(|s| s.placeholders))
+        );
+    }
+    let l = pooled_latencies(runs);
+    println!(
+        "latency scan -> semantic/**: p50 {:.1} ms, p99 {:.1} ms over {} places",
+        quantile(&l, 0.5),
+        quantile(&l, 0.99),
+        l.len()
+    );
+}
+
+fn scores_json(s: &Scores) -> serde_json::Value {
+    json!({
+        "places": s.num_places,
+        "placeholders": s.num_placeholders,
+        "scored_places": s.scored_places,
+        "scored_placeholders": s.scored_placeholders,
+        "local": s.local,
+        "toponet_places": s.places,
+        "toponet_placeholders": s.placeholders,
+    })
+}
+
+fn run_json(r: &SequenceRun, prep: &Prepared) -> serde_json::Value {
+    json!({
+        "sequence": r.name,
+        "classes": prep.setup.num_classes(),
+        "split": prep.split.name,
+        "online": scores_json(&r.online),
+        "offline_online_values": scores_json(&r.online_values),
+        "offline_same_graph": scores_json(&r.same_graph),
+        "offline_cold_map": scores_json(&r.offline),
+        "latency_ms": {
+            "p50": quantile(&r.latencies, 0.5),
+            "p99": quantile(&r.latencies, 0.99),
+            "count": r.latencies.len(),
+        },
+        "novelty": r.novelty.as_ref().map(|n| json!({
+            "log_likelihood": n.log_likelihood,
+            "places": n.places,
+            "per_place": n.per_place,
+            "structure_per_place": n.structure_per_place,
+        })),
+        "scans_published": r.scans,
+        "seconds": r.seconds,
+    })
+}
+
+/// `--sequence all --json`: every run as with one sequence, and per row the
+/// mean and standard deviation over the sequences.
+fn summary_json(runs: &[SequenceRun], prep: &Prepared) -> serde_json::Value {
+    let mut mean = serde_json::Map::new();
+    for k in 0..4 {
+        let col = |f: fn(&Scores) -> Option<f64>| {
+            mean_std(runs.iter().map(|r| f(rows(r)[k].2)))
+                .map(|(m, s)| json!({"mean": m, "std": s}))
+        };
+        mean.insert(
+            rows(&runs[0])[k].1.to_string(),
+            json!({
+                "local": col(|s| s.local),
+                "toponet_places": col(|s| s.places),
+                "toponet_placeholders": col(|s| s.placeholders),
+            }),
+        );
+    }
+    let l = pooled_latencies(runs);
+    json!({
+        "classes": prep.setup.num_classes(),
+        "split": prep.split.name,
+        "sequences": runs.iter().map(|r| run_json(r, prep)).collect::<Vec<_>>(),
+        "mean": mean,
+        "latency_ms": {
+            "p50": quantile(&l, 0.5),
+            "p99": quantile(&l, 0.99),
+            "count": l.len(),
+        },
+    })
 }
 
 fn report_model<T>(what: &str, m: &Cached<T>, since: Instant) {

@@ -11,6 +11,8 @@
 
 use std::collections::BTreeMap;
 
+use anyhow::Context;
+
 use toponet_mapping::{ClassSetup, FloorMap, PolarGrid, RoomOutlines, ViewRing};
 use toponet_model::PlaceModel;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
@@ -137,6 +139,60 @@ pub fn offline_graph(
     for n in &graph.nodes {
         let (kind, lv) = match n.kind {
             NodeKind::Place => (GraphKind::Place, values.next()),
+            _ => (GraphKind::Placeholder, None),
+        };
+        let class = truth_at(rooms, setup, n.x, n.y).map(|c| c as u32);
+        let id = i64::try_from(n.id)?;
+        index.insert(n.id, g.add_node(id, kind, class, lv)?);
+    }
+    for (a, b) in &graph.edges {
+        let (Some(&a), Some(&b)) = (index.get(a), index.get(b)) else {
+            anyhow::bail!("graph edge {a}-{b} names a missing node");
+        };
+        g.add_edge(a, b)?;
+    }
+    Ok(g)
+}
+
+/// The semantic graph of a published graph with the place values the
+/// services published: ground truth from `rooms`, and for every place the
+/// log of its published `local` distribution. That is its place value up
+/// to a constant per node, which no marginal or MPE of a TopoNet or the
+/// MRF depends on. A probability published as 0 enters as
+/// `ln(f64::MIN_POSITIVE)`. Scored offline (fresh decompositions), it
+/// separates what the online values cost from what the aggregator's grown
+/// decompositions cost.
+pub fn online_values_graph(
+    graph: &GraphSnapshot,
+    collected: &Collected,
+    setup: ClassSetup,
+    rooms: &RoomOutlines,
+) -> anyhow::Result<SemanticGraph> {
+    let mut g = SemanticGraph::new(setup.num_classes());
+    let mut index = BTreeMap::new();
+    for n in &graph.nodes {
+        let (kind, lv) = match n.kind {
+            NodeKind::Place => {
+                let local = collected
+                    .nodes
+                    .get(&n.id)
+                    .and_then(|s| s.local.as_ref())
+                    .with_context(|| format!("place {} has no published local values", n.id))?;
+                let lv = setup
+                    .classes()
+                    .iter()
+                    .map(|c| {
+                        let p = local.get(*c).copied().with_context(|| {
+                            format!(
+                                "place {}: the published local values have no class {c}",
+                                n.id
+                            )
+                        })?;
+                        Ok(p.max(f64::MIN_POSITIVE).ln())
+                    })
+                    .collect::<anyhow::Result<Vec<f64>>>()?;
+                (GraphKind::Place, Some(lv))
+            }
             _ => (GraphKind::Placeholder, None),
         };
         let class = truth_at(rooms, setup, n.x, n.y).map(|c| c as u32);
