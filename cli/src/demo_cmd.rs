@@ -140,6 +140,12 @@ pub struct DemoArgs {
     /// `semantic/<robot>/places|placeholders/<id>`, sorted by id) to PATH.
     #[arg(long, value_name = "PATH")]
     pub dump: Option<PathBuf>,
+    /// Write the final topological graph to PATH as JSON: `{"nodes":
+    /// [{"id", "kind", "x", "y"}], "edges": [[a, b], ...]}`, with --dump
+    /// everything needed to study the online map offline. With `--sequence
+    /// all` PATH names a directory (one `<sequence>.json` each).
+    #[arg(long, value_name = "PATH")]
+    pub graph: Option<PathBuf>,
     /// With --connect: join as a Zenoh client (through a router) instead
     /// of as a peer of the services.
     #[arg(long, requires = "connect")]
@@ -343,9 +349,11 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         }
     }
     if every {
-        if let Some(d) = &a.dump {
-            std::fs::create_dir_all(d)
-                .with_context(|| format!("creating the --dump directory {}", d.display()))?;
+        for (flag, d) in [("--dump", &a.dump), ("--graph", &a.graph)] {
+            if let Some(d) = d {
+                std::fs::create_dir_all(d)
+                    .with_context(|| format!("creating the {flag} directory {}", d.display()))?;
+            }
         }
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -358,11 +366,12 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             eprintln!();
             eprintln!("sequence {} of {}: {name}", k + 1, names.len());
         }
-        let dump = match (&a.dump, every) {
+        let out = |p: &Option<PathBuf>| match (p, every) {
             (Some(d), true) => Some(d.join(format!("{name}.json"))),
             (d, _) => d.clone(),
         };
-        let run = run_sequence(a, &prep, name, &runtime, dump.as_deref())?;
+        let (dump, graph) = (out(&a.dump), out(&a.graph));
+        let run = run_sequence(a, &prep, name, &runtime, dump.as_deref(), graph.as_deref())?;
         print_run(&run, &prep);
         runs.push(run);
     }
@@ -406,6 +415,7 @@ fn run_sequence(
     seq_name: &str,
     runtime: &tokio::runtime::Runtime,
     dump: Option<&std::path::Path>,
+    graph_out: Option<&std::path::Path>,
 ) -> anyhow::Result<SequenceRun> {
     let t0 = Instant::now();
     let Prepared {
@@ -652,6 +662,20 @@ fn run_sequence(
             .collect::<Result<_, _>>()?;
         write_json(p, &serde_json::Value::Array(nodes))?;
         println!("wrote {} ({} nodes)", p.display(), collected.nodes.len());
+    }
+    if let Some(p) = graph_out {
+        let nodes: Vec<serde_json::Value> = graph
+            .nodes
+            .iter()
+            .map(|n| json!({"id": n.id, "kind": n.kind.as_str(), "x": n.x, "y": n.y}))
+            .collect();
+        write_json(p, &json!({"nodes": nodes, "edges": graph.edges}))?;
+        println!(
+            "wrote {} ({} nodes, {} edges)",
+            p.display(),
+            graph.nodes.len(),
+            graph.edges.len()
+        );
     }
     let png = a
         .out
