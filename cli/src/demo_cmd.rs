@@ -63,20 +63,31 @@ pub struct DemoModelArgs {
     pub split: String,
     /// Calibrate the aggregator's place-value scale, decomposition
     /// temperature, pooling and context rounds on held-out training floors,
-    /// as `toponet eval` does. Off by default: the knobs are chosen on the
-    /// COLD topological maps with floor-map grids, not on the online graph
-    /// the topo-mapper builds from laser scans; there (floor7_cloudy_a1,
-    /// scale 0.2, log-linear, 16 rounds) they leave TopoNet's online place
-    /// accuracy at 90.5% and move its placeholders from 82.8% to 86.2%,
-    /// and on the sequence's COLD map they move places and placeholders
-    /// from 97.0% and 95.2% to 99.0% and 100.0%; the latency p50 goes from
-    /// 71 to 235 ms (16 rounds of part evaluations; 77 s of calibration
-    /// before the replay). Without it the
-    /// model runs exactly as trained, or with --place-value-scale,
-    /// --decomposition-temperature, --decomposition-pooling and
-    /// --context-rounds.
+    /// as `toponet eval` does (on their COLD maps, with values from
+    /// floor-map grids). Off by default: the model then runs exactly as
+    /// trained, or with --place-value-scale, --decomposition-temperature,
+    /// --decomposition-pooling and --context-rounds. Measured over the
+    /// eight sequences of floor 7 (`--sequence all`, split 456-7; TopoNet
+    /// places / placeholders online): 6 classes 91.12% / 85.72% without,
+    /// 90.80% / 91.65% with it (scale 0.2, log-linear, 16 rounds; latency
+    /// p50 47 -> 174 ms); 10 classes 71.37% / 48.96% without, 72.47% /
+    /// 58.38% with it. The online local model gets 91.84% and 70.04%. The
+    /// fold models it trains cost about 80 s the first time. See
+    /// --calibrate-on for knobs chosen on online replays.
     #[arg(long)]
     pub calibrate: bool,
+    /// Calibrate as --calibrate does, but on recorded online replays of
+    /// the held-out training floors instead of their COLD maps: for split
+    /// 456-7, DIR holds what `toponet demo --split 45-6 --sequence all
+    /// --json DIR/6.json --dump DIR/6/dump --graph DIR/6/graph` and the
+    /// same for 46-5 write (`deploy/record-calibration.sh` runs both). The
+    /// knobs are then chosen on the graphs the topo-mapper builds and the
+    /// values scans give. Measured (`--sequence all`, the eight sequences
+    /// of floor 7, 6 classes; places / placeholders online): default knobs
+    /// 91.12% / 85.72%, --calibrate 90.80% / 91.65%, --calibrate-on
+    /// 91.74% / 93.50% (the online local model: 91.84%).
+    #[arg(long, value_name = "DIR")]
+    pub calibrate_on: Option<PathBuf>,
 }
 
 /// `toponet models`: train or load the demo's models and print their files.
@@ -189,7 +200,8 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     // Every option is checked before minutes of grids and training.
     let cfg = a.toponet.config()?;
-    if a.calibrate {
+    let calibrate = a.calibrate || a.calibrate_on.is_some();
+    if calibrate {
         let (train, _) = crate::places::parse_split(&a.split)?;
         if train.len() < 2 {
             bail!(
@@ -229,7 +241,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let toponet = cached_toponet(&train_graphs, &cfg, &a.cache)?;
     report_model("TopoNet", &toponet, t);
     drop(train_graphs);
-    let cal = if !a.calibrate {
+    let cal = if !calibrate {
         eval_cmd::Calibration::fixed(&a.toponet)
     } else {
         let grids = CalibrationArgs::with_folds(eval_cmd::CALIBRATION_FOLDS);
@@ -240,6 +252,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
             calibration: &grids,
             seed: a.toponet.seed,
             damping: a.toponet.context_damping,
+            recorded: a.calibrate_on.as_deref(),
         };
         let bp = BpConfig {
             seed: a.toponet.seed,

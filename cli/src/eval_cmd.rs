@@ -723,6 +723,11 @@ pub(crate) struct CalibrationInputs<'a> {
     pub seed: u64,
     /// Damping of context propagation (--context-damping).
     pub damping: f64,
+    /// Recorded online replays of the held-out floors (`--calibrate-on`):
+    /// when given, each fold's held-out maps are those online graphs with
+    /// their published place values instead of the floor's COLD maps with
+    /// values from the floor map ([`crate::recorded`]).
+    pub recorded: Option<&'a std::path::Path>,
 }
 
 /// Chooses the place-value scale of each method and the decomposition
@@ -799,12 +804,20 @@ pub(crate) fn calibrate(
     let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
+    // A recording is checked before minutes of training.
+    if let Some(dir) = a.recorded {
+        for &held in train.iter().rev().take(c.calibration_folds) {
+            let inner: Vec<u8> = train.iter().copied().filter(|&f| f != held).collect();
+            crate::recorded::check_fold(dir, held, &inner, nc)?;
+        }
+    }
     for &held in train.iter().rev().take(c.calibration_folds) {
         let inner: Vec<u8> = train.iter().copied().filter(|&f| f != held).collect();
         let name = format!(
             "{}-{held}",
             inner.iter().map(|f| f.to_string()).collect::<String>()
         );
+        let rooms = a.recorded.map(|_| data.rooms(held)).transpose()?;
         let (grids, labels) = training_set(all, &inner, setup);
         if grids.is_empty() {
             bail!("calibration fold {name}: no labelled training places");
@@ -821,7 +834,12 @@ pub(crate) fn calibrate(
         let scores: Vec<(Vec<f64>, Vec<f64>)> = held_out
             .par_iter()
             .map(|sp| -> anyhow::Result<_> {
-                let g = sequence_graph(data, sp, &place, setup)?;
+                let g = match (a.recorded, &rooms) {
+                    (Some(dir), Some(rooms)) => {
+                        crate::recorded::recorded_graph(dir, held, &sp.name, setup, rooms)?
+                    }
+                    _ => sequence_graph(data, sp, &place, setup)?,
+                };
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
                 let ask = InferenceRequest::MARGINALS;
@@ -1049,6 +1067,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     calibration: &a.calibration,
                     seed: a.toponet.seed,
                     damping: a.toponet.context_damping,
+                    recorded: None,
                 };
                 calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?
             };

@@ -9,6 +9,7 @@ mod grid_cache;
 mod load_cmd;
 mod place_cmd;
 mod places;
+mod recorded;
 mod render;
 mod render_map;
 mod values;
