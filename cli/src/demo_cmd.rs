@@ -85,7 +85,9 @@ pub struct DemoModelArgs {
     /// values scans give. Measured (`--sequence all`, the eight sequences
     /// of floor 7, 6 classes; places / placeholders online): default knobs
     /// 91.12% / 85.72%, --calibrate 90.80% / 91.65%, --calibrate-on
-    /// 91.74% / 93.50% (the online local model: 91.84%).
+    /// 91.74% / 93.50% (the online local model: 91.84%); 10 classes
+    /// 71.37% / 48.96%, 72.47% / 58.38% and 71.82% / 57.45% (local
+    /// 70.04%).
     #[arg(long, value_name = "DIR")]
     pub calibrate_on: Option<PathBuf>,
 }

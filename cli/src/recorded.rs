@@ -4,8 +4,9 @@
 //! `toponet eval` calibrates the aggregator's knobs on the COLD maps of
 //! held-out training floors, with place values from grids raytraced in the
 //! floor map. The online map is another graph (the topo-mapper's lattice)
-//! with other values (grids integrated from scans), and knobs chosen there
-//! serve it better (ARCHITECTURE.md, "Online knobs are chosen online").
+//! with other values (grids integrated from scans); knobs chosen on
+//! replays of it gained with six classes on floor 7 and were level with
+//! ten (ARCHITECTURE.md, "Knobs can be chosen on online replays").
 //! A recording holds, for each calibration fold (held-out floor `F`, the
 //! other training floors `I`), what
 //! `toponet demo --split I-F --sequence all --json DIR/F.json
