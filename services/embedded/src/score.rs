@@ -18,7 +18,7 @@ use toponet_model::PlaceModel;
 use toponet_model::graph::{NodeKind as GraphKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphSnapshot, NodeKind};
+use toponet_proto::{GraphSnapshot, NodeKind, NodeRecord};
 
 use crate::Collected;
 
@@ -134,11 +134,26 @@ pub fn offline_graph(
         .collect();
     let refs: Vec<Vec<&PolarGrid>> = grids.iter().map(|v| v.iter().collect()).collect();
     let mut values = place.log_likelihoods_of_views(&refs)?.into_iter();
+    graph_with_values(graph, setup, rooms, |n| {
+        values
+            .next()
+            .with_context(|| format!("no place value for place {}", n.id))
+    })
+}
+
+/// The semantic graph of `graph` with ground truth from `rooms` and each
+/// place's values from `values`, called once per place in node order.
+fn graph_with_values(
+    graph: &GraphSnapshot,
+    setup: ClassSetup,
+    rooms: &RoomOutlines,
+    mut values: impl FnMut(&NodeRecord) -> anyhow::Result<Vec<f64>>,
+) -> anyhow::Result<SemanticGraph> {
     let mut g = SemanticGraph::new(setup.num_classes());
     let mut index = BTreeMap::new();
     for n in &graph.nodes {
         let (kind, lv) = match n.kind {
-            NodeKind::Place => (GraphKind::Place, values.next()),
+            NodeKind::Place => (GraphKind::Place, Some(values(n)?)),
             _ => (GraphKind::Placeholder, None),
         };
         let class = truth_at(rooms, setup, n.x, n.y).map(|c| c as u32);
@@ -168,44 +183,26 @@ pub fn online_values_graph(
     setup: ClassSetup,
     rooms: &RoomOutlines,
 ) -> anyhow::Result<SemanticGraph> {
-    let mut g = SemanticGraph::new(setup.num_classes());
-    let mut index = BTreeMap::new();
-    for n in &graph.nodes {
-        let (kind, lv) = match n.kind {
-            NodeKind::Place => {
-                let local = collected
-                    .nodes
-                    .get(&n.id)
-                    .and_then(|s| s.local.as_ref())
-                    .with_context(|| format!("place {} has no published local values", n.id))?;
-                let lv = setup
-                    .classes()
-                    .iter()
-                    .map(|c| {
-                        let p = local.get(*c).copied().with_context(|| {
-                            format!(
-                                "place {}: the published local values have no class {c}",
-                                n.id
-                            )
-                        })?;
-                        Ok(p.max(f64::MIN_POSITIVE).ln())
-                    })
-                    .collect::<anyhow::Result<Vec<f64>>>()?;
-                (GraphKind::Place, Some(lv))
-            }
-            _ => (GraphKind::Placeholder, None),
-        };
-        let class = truth_at(rooms, setup, n.x, n.y).map(|c| c as u32);
-        let id = i64::try_from(n.id)?;
-        index.insert(n.id, g.add_node(id, kind, class, lv)?);
-    }
-    for (a, b) in &graph.edges {
-        let (Some(&a), Some(&b)) = (index.get(a), index.get(b)) else {
-            anyhow::bail!("graph edge {a}-{b} names a missing node");
-        };
-        g.add_edge(a, b)?;
-    }
-    Ok(g)
+    graph_with_values(graph, setup, rooms, |n| {
+        let local = collected
+            .nodes
+            .get(&n.id)
+            .and_then(|s| s.local.as_ref())
+            .with_context(|| format!("place {} has no published local values", n.id))?;
+        setup
+            .classes()
+            .iter()
+            .map(|c| {
+                let p = local.get(*c).copied().with_context(|| {
+                    format!(
+                        "place {}: the published local values have no class {c}",
+                        n.id
+                    )
+                })?;
+                Ok(p.max(f64::MIN_POSITIVE).ln())
+            })
+            .collect()
+    })
 }
 
 /// The test-time knobs `toponet eval` calibrates, as the aggregator applies
