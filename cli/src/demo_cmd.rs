@@ -28,13 +28,16 @@ use toponet_mapping::{
     plan_trajectory,
 };
 use toponet_model::PlaceModel;
+use toponet_model::metrics::MeanStd;
 use toponet_model::mrf::BpConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_proto::Name;
 use toponet_proto::{GraphSnapshot, NodeKind};
 use toponet_runtime::{SessionConfig, open_session};
 
-use crate::eval_cmd::{self, CalibrationArgs, TopoNetArgs, cached_toponet, semantic_graph};
+use crate::eval_cmd::{
+    self, CalibrationArgs, TopoNetArgs, cached_toponet, ms, msj, semantic_graph,
+};
 use crate::place_cmd::{
     CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set,
     with_coarse_expert, write_json,
@@ -364,6 +367,8 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         }
     }
     if every {
+        // Made now (write_json would make them later) so that a bad path
+        // fails before minutes of replays.
         for (flag, d) in [("--dump", &a.dump), ("--graph", &a.graph)] {
             if let Some(d) = d {
                 std::fs::create_dir_all(d)
@@ -776,16 +781,21 @@ fn print_run(r: &SequenceRun, prep: &Prepared) {
     );
 }
 
-/// Mean and population standard deviation of the figures that exist.
-fn mean_std(v: impl Iterator<Item = Option<f64>>) -> Option<(f64, f64)> {
-    let v: Vec<f64> = v.flatten().collect();
-    if v.is_empty() {
-        return None;
-    }
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
-    Some((m, var.sqrt()))
+/// Per row of [`rows`]: its label, its JSON key, and the mean and
+/// standard deviation over the runs of local, TopoNet places and TopoNet
+/// placeholders (NaN where no run has the figure).
+fn row_means(runs: &[SequenceRun]) -> Vec<(&'static str, &'static str, [MeanStd; 3])> {
+    (0..4)
+        .map(|k| {
+            let col = |f: fn(&Scores) -> Option<f64>| ms(runs.iter().map(|r| f(rows(r)[k].2)));
+            let (label, key, _) = rows(&runs[0])[k];
+            (
+                label,
+                key,
+                [col(|s| s.local), col(|s| s.places), col(|s| s.placeholders)],
+            )
+        })
+        .collect()
 }
 
 /// Every place's latency of every run, sorted.
@@ -799,11 +809,12 @@ fn pooled_latencies(runs: &[SequenceRun]) -> Vec<f64> {
 }
 
 fn print_summary(runs: &[SequenceRun], prep: &Prepared) {
-    let ms = |m: Option<(f64, f64)>| {
-        m.map_or_else(
-            || "-".into(),
-            |(m, s)| format!("{:.2} ± {:.2}%", 100.0 * m, 100.0 * s),
-        )
+    let cell = |m: &MeanStd| {
+        if m.mean.is_nan() {
+            "-".to_string()
+        } else {
+            format!("{:.2} ± {:.2}%", 100.0 * m.mean, 100.0 * m.std)
+        }
     };
     println!();
     println!(
@@ -816,14 +827,13 @@ fn print_summary(runs: &[SequenceRun], prep: &Prepared) {
         "{:>35}  {:>16}  {:>16}  {:>16}",
         "", "local", "TopoNet places", "TopoNet holders"
     );
-    for k in 0..4 {
-        let col = |f: fn(&Scores) -> Option<f64>| mean_std(runs.iter().map(|r| f(rows(r)[k].2)));
+    for (label, _, [l, t, h]) in row_means(runs) {
         println!(
             "{:>35}  {:>16}  {:>16}  {:>16}",
-            rows(&runs[0])[k].0,
-            ms(col(|s| s.local)),
-            ms(col(|s| s.places)),
-            ms(col(|s| s.placeholders))
+            label,
+            cell(&l),
+            cell(&t),
+            cell(&h)
         );
     }
     let l = pooled_latencies(runs);
@@ -875,21 +885,15 @@ fn run_json(r: &SequenceRun, prep: &Prepared) -> serde_json::Value {
 /// `--sequence all --json`: every run as with one sequence, and per row the
 /// mean and standard deviation over the sequences.
 fn summary_json(runs: &[SequenceRun], prep: &Prepared) -> serde_json::Value {
-    let mut mean = serde_json::Map::new();
-    for k in 0..4 {
-        let col = |f: fn(&Scores) -> Option<f64>| {
-            mean_std(runs.iter().map(|r| f(rows(r)[k].2)))
-                .map(|(m, s)| json!({"mean": m, "std": s}))
-        };
-        mean.insert(
-            rows(&runs[0])[k].1.to_string(),
-            json!({
-                "local": col(|s| s.local),
-                "toponet_places": col(|s| s.places),
-                "toponet_placeholders": col(|s| s.placeholders),
-            }),
-        );
-    }
+    let mean: serde_json::Map<String, serde_json::Value> = row_means(runs)
+        .into_iter()
+        .map(|(_, key, [l, t, h])| {
+            (
+                key.to_string(),
+                json!({"local": msj(l), "toponet_places": msj(t), "toponet_placeholders": msj(h)}),
+            )
+        })
+        .collect();
     let l = pooled_latencies(runs);
     json!({
         "classes": prep.setup.num_classes(),

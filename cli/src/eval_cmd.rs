@@ -804,20 +804,26 @@ pub(crate) fn calibrate(
     let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
+    // Each fold: the held-out floor and the floors it trains on.
+    let folds: Vec<(u8, Vec<u8>)> = train
+        .iter()
+        .rev()
+        .take(c.calibration_folds)
+        .map(|&held| (held, train.iter().copied().filter(|&f| f != held).collect()))
+        .collect();
     // A recording is checked before minutes of training.
     if let Some(dir) = a.recorded {
-        for &held in train.iter().rev().take(c.calibration_folds) {
-            let inner: Vec<u8> = train.iter().copied().filter(|&f| f != held).collect();
-            crate::recorded::check_fold(dir, held, &inner, nc)?;
+        for (held, inner) in &folds {
+            crate::recorded::check_fold(dir, *held, inner, nc)?;
         }
     }
-    for &held in train.iter().rev().take(c.calibration_folds) {
-        let inner: Vec<u8> = train.iter().copied().filter(|&f| f != held).collect();
-        let name = format!(
-            "{}-{held}",
-            inner.iter().map(|f| f.to_string()).collect::<String>()
-        );
-        let rooms = a.recorded.map(|_| data.rooms(held)).transpose()?;
+    for (held, inner) in folds {
+        let name = fold_split(&inner, held);
+        // With a recording, its directory and the held-out floor's rooms.
+        let recorded = a
+            .recorded
+            .map(|dir| data.rooms(held).map(|rooms| (dir, rooms)))
+            .transpose()?;
         let (grids, labels) = training_set(all, &inner, setup);
         if grids.is_empty() {
             bail!("calibration fold {name}: no labelled training places");
@@ -834,11 +840,11 @@ pub(crate) fn calibrate(
         let scores: Vec<(Vec<f64>, Vec<f64>)> = held_out
             .par_iter()
             .map(|sp| -> anyhow::Result<_> {
-                let g = match (a.recorded, &rooms) {
-                    (Some(dir), Some(rooms)) => {
+                let g = match &recorded {
+                    Some((dir, rooms)) => {
                         crate::recorded::recorded_graph(dir, held, &sp.name, setup, rooms)?
                     }
-                    _ => sequence_graph(data, sp, &place, setup)?,
+                    None => sequence_graph(data, sp, &place, setup)?,
                 };
                 let seed = a.seed ^ name_seed(&sp.name);
                 let inst = toponet.instantiate(&g, cfg.decompositions, seed)?;
@@ -971,12 +977,23 @@ fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8, u16)) -> usi
     best
 }
 
-fn ms(xs: impl Iterator<Item = Option<f64>>) -> MeanStd {
+/// The name of a calibration fold, and the split its online recording
+/// must have been replayed with: its training floors, a dash, the
+/// held-out floor (`45-6`).
+pub(crate) fn fold_split(inner: &[u8], held: u8) -> String {
+    format!(
+        "{}-{held}",
+        inner.iter().map(|f| f.to_string()).collect::<String>()
+    )
+}
+
+/// Mean and standard deviation of the figures that exist (NaN for none).
+pub(crate) fn ms(xs: impl Iterator<Item = Option<f64>>) -> MeanStd {
     let v: Vec<f64> = xs.flatten().collect();
     MeanStd::of(&v)
 }
 
-fn msj(m: MeanStd) -> serde_json::Value {
+pub(crate) fn msj(m: MeanStd) -> serde_json::Value {
     json!({"mean": m.mean, "std": m.std})
 }
 

@@ -57,20 +57,12 @@ fn read<T: for<'de> Deserialize<'de>>(p: &Path, what: &str) -> anyhow::Result<T>
     serde_json::from_str(&text).with_context(|| format!("{}: not {what}", p.display()))
 }
 
-/// The split a fold's recording must have been replayed with.
-pub(crate) fn fold_split(inner: &[u8], held: u8) -> String {
-    format!(
-        "{}-{held}",
-        inner.iter().map(|f| f.to_string()).collect::<String>()
-    )
-}
-
 /// Checks that `dir` holds the recording of the fold that holds out floor
 /// `held` and trains on `inner`, with `classes` classes.
 pub(crate) fn check_fold(dir: &Path, held: u8, inner: &[u8], classes: usize) -> anyhow::Result<()> {
     let p = dir.join(format!("{held}.json"));
     let s: Summary = read(&p, "the --json of a `toponet demo --sequence all`")?;
-    let want = fold_split(inner, held);
+    let want = crate::eval_cmd::fold_split(inner, held);
     if s.split != want || s.classes != classes {
         bail!(
             "{}: a replay of split {} with {} classes, but this calibration fold needs split {want} \
