@@ -33,6 +33,7 @@ use crate::place_cmd::{
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render;
 use crate::render_map::{self, DrawNode};
+use crate::spots::{self, PlaceAnswer};
 use crate::values::PlaceValues;
 
 /// The paper's figures (DESIGN.md section 6), as fractions.
@@ -554,6 +555,33 @@ fn node_answers(
         .collect()
 }
 
+/// Every labelled place of a test map with its position, room and the
+/// answers of local SPNs, MRF and TopoNet (in [`spots::METHODS`] order).
+fn place_answers(
+    g: &SemanticGraph,
+    seq: &Sequence,
+    room_of: &BTreeMap<i64, &str>,
+    answers: [&[usize]; 3],
+) -> Vec<PlaceAnswer> {
+    g.nodes()
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| n.kind == NodeKind::Place)
+        .filter_map(|(i, n)| {
+            let truth = n.class? as usize;
+            let t = seq.topo.node(seq.topo.index_of(n.id)?)?;
+            Some(PlaceAnswer {
+                floor: seq.floor,
+                room: room_of.get(&n.id).map(|r| r.to_string()),
+                x: t.x,
+                y: t.y,
+                truth,
+                answers: answers.map(|a| a[i]),
+            })
+        })
+        .collect()
+}
+
 /// The room id of every node of a sequence that `rooms.dat` lists.
 fn rooms_of(seq: &Sequence) -> BTreeMap<i64, &str> {
     seq.topo
@@ -626,6 +654,9 @@ struct SeqResult {
     /// [`room_bounds`]: place values multiplied over each true room, and
     /// TopoNet's majority in it.
     rooms_known: (Option<f64>, Option<f64>),
+    /// Every labelled place with the three methods' answers, for
+    /// [`spots`].
+    answers: Vec<PlaceAnswer>,
 }
 
 /// One method's novelty scores of a test map: the original map, then its
@@ -1155,6 +1186,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         nov,
                         confusion: Confusions::of(&g, &local, &mrf_pred, &pred),
                         rooms_known: room_bounds(&g, &rooms, &pred),
+                        answers: place_answers(&g, seq, &rooms, [&local, &mrf_pred, &pred]),
                         toponet_pred: pred,
                     })
                 })
@@ -1355,6 +1387,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         print_confusion(setup, &conf.toponet);
         println!("and on the placeholders:");
         print_confusion(setup, &conf.ph_toponet);
+        let answers: Vec<PlaceAnswer> = every
+            .iter()
+            .flat_map(|r| r.answers.iter().cloned())
+            .collect();
+        println!();
+        spots::print(&answers, setup.classes());
         let png = a.out.join(format!("confusion-toponet-{nc}cls.png"));
         render::confusion_png(
             &png,
@@ -1446,6 +1484,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
                 "confusion": conf.json(setup.classes()),
+                "error_spots": spots::summary_json(&answers, setup.classes()),
             },
             "paper": p.as_ref().map(|p| json!({
                 "places": {"local": p.local, "mrf": p.mrf, "toponet": p.toponet},

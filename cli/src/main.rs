@@ -12,6 +12,7 @@ mod places;
 mod recorded;
 mod render;
 mod render_map;
+mod spots;
 mod values;
 
 use std::process::ExitCode;
@@ -57,7 +58,9 @@ enum Command {
     /// the remaining floor. Prints Table A (places) and Table B
     /// (placeholders) beside the paper's figures, under Table A a bound that
     /// needs the true rooms (what classifying each room as one would give),
-    /// then the novelty AUC and TopoNet's confusion. --json writes every
+    /// then TopoNet's confusion, the wrong answers of each method counted by
+    /// spot of the building (the eight sequences of a floor come back to the
+    /// same spots) and the novelty AUC. --json writes every
     /// figure, --nodes every test map's answers node by node, --out the
     /// pictures.
     Eval(eval_cmd::EvalArgs),
