@@ -223,7 +223,8 @@ pub struct EvalArgs {
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
-    /// Directory for pictures (semantic maps, ROC curves, TopoNet confusion matrices).
+    /// Directory for pictures (semantic maps, ROC curves, TopoNet confusion matrices, and per floor
+    /// where each method's wrong place answers are, `spots-{classes}cls-floor{F}.png`).
     #[arg(long, value_name = "DIR", default_value = "out/eval")]
     pub out: PathBuf,
     /// Also write every test map's answers node by node, one JSON file per
@@ -1393,6 +1394,31 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             .collect();
         println!();
         spots::print(&answers, setup.classes());
+        let mut floors: Vec<u8> = answers.iter().map(|a| a.floor).collect();
+        floors.sort_unstable();
+        floors.dedup();
+        for f in floors {
+            let on_floor: Vec<PlaceAnswer> =
+                answers.iter().filter(|a| a.floor == f).cloned().collect();
+            let sp = spots::group(&on_floor);
+            let panels: Vec<(&str, Vec<render_map::SpotMark>)> =
+                ["LOCAL SPNS", "SPNS + MRF", "TOPONET"]
+                    .into_iter()
+                    .enumerate()
+                    .map(|(m, name)| (name, spots::marks(&on_floor, &sp, m)))
+                    .collect();
+            let png = a.out.join(format!("spots-{nc}cls-floor{f}.png"));
+            render_map::spots_png(
+                &png,
+                &format!(
+                    "FLOOR {f} {nc} CLASSES: WRONG PLACE ANSWERS BY SPOT OVER {} ANSWERS",
+                    on_floor.len()
+                ),
+                &data.floor_map(f)?,
+                &panels,
+            )?;
+            eprintln!("wrote {}", png.display());
+        }
         let png = a.out.join(format!("confusion-toponet-{nc}cls.png"));
         render::confusion_png(
             &png,

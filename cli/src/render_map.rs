@@ -37,55 +37,24 @@ pub fn semantic_map_png(
     panels: &[(&str, Vec<DrawNode>)],
     class_names: &[&str],
 ) -> anyhow::Result<()> {
-    let Some(first) = panels.first() else {
+    let first = panels.first().into_iter().flat_map(|p| &p.1);
+    let Some((view, mut cv)) = View::canvas(first.map(|n| (n.x, n.y)), panels.len(), title) else {
         return Ok(());
     };
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for n in &first.1 {
-        x0 = x0.min(n.x);
-        x1 = x1.max(n.x);
-        y0 = y0.min(n.y);
-        y1 = y1.max(n.y);
-    }
-    let margin = 2.0;
-    let (x0, x1, y0, y1) = (x0 - margin, x1 + margin, y0 - margin, y1 + margin);
-    let ppm = 14.0; // pixels per metre
-    let w = ((x1 - x0) * ppm).ceil() as i64;
-    let h = ((y1 - y0) * ppm).ceil() as i64;
-    let top = 40i64;
-    let legend = 24i64;
-    let gap = 10i64;
-    let np = panels.len() as i64;
-    let mut cv = Canvas::new(
-        (np * w + (np + 1) * gap) as u32,
-        (top + h + legend + gap) as u32,
-    );
-    cv.text(gap, 8, title, 1, BLACK);
-    let to_px =
-        |x: f64, y: f64| -> (i64, i64) { (((x - x0) * ppm) as i64, ((y1 - y) * ppm) as i64) };
-    let occupied = Rgb([90, 90, 90]);
-    let unknown = Rgb([215, 215, 215]);
+    let (top, gap, h) = (TOP, GAP, view.h);
     for (p, (name, nodes)) in panels.iter().enumerate() {
-        let ox = gap + p as i64 * (w + gap);
+        let ox = view.panel_x(p);
         cv.text(ox, top - 14, name, 1, BLACK);
-        for j in 0..h {
-            for i in 0..w {
-                let x = x0 + (i as f64 + 0.5) / ppm;
-                let y = y1 - (j as f64 + 0.5) / ppm;
-                let c = match map.state_at(x, y) {
-                    CellState::Occupied => occupied,
-                    CellState::Free => WHITE,
-                    CellState::Unknown => unknown,
-                };
-                cv.put(ox + i, top + j, c);
-            }
-        }
+        view.floor(&mut cv, map, ox, top);
         for &(a, b) in edges {
-            let (pa, pb) = (to_px(nodes[a].x, nodes[a].y), to_px(nodes[b].x, nodes[b].y));
+            let (pa, pb) = (
+                view.px(nodes[a].x, nodes[a].y),
+                view.px(nodes[b].x, nodes[b].y),
+            );
             line(&mut cv, ox + pa.0, top + pa.1, ox + pb.0, top + pb.1, GREY);
         }
         for n in nodes {
-            let (px, py) = to_px(n.x, n.y);
+            let (px, py) = view.px(n.x, n.y);
             let c = n.class.map_or(BLACK, |k| PALETTE[k % PALETTE.len()]);
             if n.placeholder {
                 cv.ring(ox + px, top + py, 4, c);
@@ -107,6 +76,145 @@ pub fn semantic_map_png(
     lx += 20 + render::text_width("NO CLASS", 1);
     cv.ring(lx + 4, ly + 3, 4, BLACK);
     cv.text(lx + 12, ly, "PLACEHOLDER", 1, BLACK);
+    cv.save(path)
+}
+
+/// The part of a floor map a panel shows: its top-left corner in the map
+/// frame (`x0`, `y1`), pixels per metre and size in pixels.
+struct View {
+    x0: f64,
+    y1: f64,
+    ppm: f64,
+    w: i64,
+    h: i64,
+}
+
+/// Pixels above the panels (title and panel names), below them (legend)
+/// and around each.
+const TOP: i64 = 40;
+const LEGEND: i64 = 24;
+const GAP: i64 = 10;
+
+impl View {
+    /// The view around `points` (2 m margin, 14 pixels per metre) and a
+    /// canvas for `np` panels of it side by side, with the title drawn;
+    /// `None` without points.
+    fn canvas(
+        points: impl Iterator<Item = (f64, f64)>,
+        np: usize,
+        title: &str,
+    ) -> Option<(View, Canvas)> {
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        let mut any = false;
+        for (x, y) in points {
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+            any = true;
+        }
+        if !any {
+            return None;
+        }
+        let margin = 2.0;
+        let (x0, x1, y0, y1) = (x0 - margin, x1 + margin, y0 - margin, y1 + margin);
+        let ppm = 14.0;
+        let (w, h) = (
+            ((x1 - x0) * ppm).ceil() as i64,
+            ((y1 - y0) * ppm).ceil() as i64,
+        );
+        let np = np as i64;
+        let mut cv = Canvas::new(
+            (np * w + (np + 1) * GAP) as u32,
+            (TOP + h + LEGEND + GAP) as u32,
+        );
+        cv.text(GAP, 8, title, 1, BLACK);
+        Some((View { x0, y1, ppm, w, h }, cv))
+    }
+
+    /// The left edge of panel `p`.
+    fn panel_x(&self, p: usize) -> i64 {
+        GAP + p as i64 * (self.w + GAP)
+    }
+
+    /// The panel pixel of map point (x, y).
+    fn px(&self, x: f64, y: f64) -> (i64, i64) {
+        (
+            ((x - self.x0) * self.ppm) as i64,
+            ((self.y1 - y) * self.ppm) as i64,
+        )
+    }
+
+    /// Draws the floor map under a panel whose corner is at (ox, oy).
+    fn floor(&self, cv: &mut Canvas, map: &FloorMap, ox: i64, oy: i64) {
+        let occupied = Rgb([90, 90, 90]);
+        let unknown = Rgb([215, 215, 215]);
+        for j in 0..self.h {
+            for i in 0..self.w {
+                let x = self.x0 + (i as f64 + 0.5) / self.ppm;
+                let y = self.y1 - (j as f64 + 0.5) / self.ppm;
+                let c = match map.state_at(x, y) {
+                    CellState::Occupied => occupied,
+                    CellState::Free => WHITE,
+                    CellState::Unknown => unknown,
+                };
+                cv.put(ox + i, oy + j, c);
+            }
+        }
+    }
+}
+
+/// One spot to draw: its position, its places and how many of them one
+/// method answered wrong.
+pub struct SpotMark {
+    pub x: f64,
+    pub y: f64,
+    pub places: usize,
+    pub wrong: usize,
+}
+
+/// Where each method goes wrong on one floor: a panel per method over the
+/// floor map, every spot a small green dot where all its places are right
+/// and a red disk growing with its wrong answers where some are wrong.
+pub fn spots_png(
+    path: &Path,
+    title: &str,
+    map: &FloorMap,
+    panels: &[(&str, Vec<SpotMark>)],
+) -> anyhow::Result<()> {
+    let first = panels.first().into_iter().flat_map(|p| &p.1);
+    let Some((view, mut cv)) = View::canvas(first.map(|n| (n.x, n.y)), panels.len(), title) else {
+        return Ok(());
+    };
+    let (top, gap, h) = (TOP, GAP, view.h);
+    let (green, red) = (Rgb([40, 160, 60]), Rgb([215, 40, 40]));
+    for (p, (name, spots)) in panels.iter().enumerate() {
+        let ox = view.panel_x(p);
+        let wrong: usize = spots.iter().map(|s| s.wrong).sum();
+        cv.text(ox, top - 14, &format!("{name}  {wrong} WRONG"), 1, BLACK);
+        view.floor(&mut cv, map, ox, top);
+        for s in spots.iter().filter(|s| s.wrong == 0) {
+            let (px, py) = view.px(s.x, s.y);
+            cv.disk(ox + px, top + py, 2, green);
+        }
+        for s in spots.iter().filter(|s| s.wrong > 0) {
+            let (px, py) = view.px(s.x, s.y);
+            cv.disk(ox + px, top + py, 3 + s.wrong.min(8) as i64, red);
+            if s.wrong < s.places {
+                // Right at some of its places: a green centre.
+                cv.disk(ox + px, top + py, 2, green);
+            }
+        }
+    }
+    let ly = top + h + 8;
+    cv.disk(gap + 4, ly + 3, 2, green);
+    cv.text(gap + 12, ly, "ALL RIGHT", 1, BLACK);
+    let lx = gap + 24 + render::text_width("ALL RIGHT", 1);
+    cv.disk(lx + 4, ly + 3, 6, red);
+    cv.text(
+        lx + 14,
+        ly,
+        "WRONG: SIZE BY WRONG ANSWERS, GREEN CENTRE IF RIGHT AT SOME",
+        1,
+        BLACK,
+    );
     cv.save(path)
 }
 

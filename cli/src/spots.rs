@@ -12,6 +12,8 @@
 
 use serde_json::{Value, json};
 
+use crate::render_map::SpotMark;
+
 /// Places of one room whose positions lie within this distance (m) of a
 /// spot's first place belong to that spot: half the 0.8 m lattice spacing,
 /// so two lattice neighbours are two spots.
@@ -92,6 +94,23 @@ fn wrong_in(answers: &[PlaceAnswer], s: &Spot, m: usize) -> usize {
         .iter()
         .filter(|&&i| answers[i].answers[m] != answers[i].truth)
         .count()
+}
+
+/// Every spot as a mark to draw: the first place's position, the spot's
+/// places and method `m`'s wrong answers there.
+pub fn marks(answers: &[PlaceAnswer], spots: &[Spot], m: usize) -> Vec<SpotMark> {
+    spots
+        .iter()
+        .map(|s| {
+            let f = &answers[s.members[0]];
+            SpotMark {
+                x: f.x,
+                y: f.y,
+                places: s.members.len(),
+                wrong: wrong_in(answers, s, m),
+            }
+        })
+        .collect()
 }
 
 /// What method `m` changes against method `base`: answers it gets right
@@ -387,6 +406,9 @@ mod tests {
             (&json!("q"), &json!(3), &json!(3))
         );
         assert_eq!(r[0]["spots_wrong"], 1);
+        let mk = marks(&a, &s, 0);
+        let got: Vec<(usize, usize)> = mk.iter().map(|m| (m.places, m.wrong)).collect();
+        assert_eq!(got, vec![(2, 2), (3, 0), (1, 1)]);
         // TopoNet against local: r's second place is fixed (its first is
         // wrong under both), q's three places are broken.
         assert_eq!(
