@@ -12,7 +12,7 @@ use clap::Args;
 use rayon::prelude::*;
 use serde_json::json;
 use sha2::{Digest, Sha256};
-use toponet_mapping::{ClassSetup, Dataset, Sequence};
+use toponet_mapping::{ClassSetup, Dataset, RoomOutlines, Sequence};
 use toponet_model::decompose;
 use toponet_model::graph::{Adjacency, NodeKind, SemanticGraph};
 use toponet_model::instantiate::{InferenceRequest, Pooling};
@@ -562,6 +562,7 @@ fn place_answers(
     g: &SemanticGraph,
     seq: &Sequence,
     room_of: &BTreeMap<i64, &str>,
+    outlines: &RoomOutlines,
     answers: [&[usize]; 3],
 ) -> Vec<PlaceAnswer> {
     g.nodes()
@@ -571,11 +572,15 @@ fn place_answers(
         .filter_map(|(i, n)| {
             let truth = n.class? as usize;
             let t = seq.topo.node(seq.topo.index_of(n.id)?)?;
+            let room = room_of.get(&n.id).copied();
             Some(PlaceAnswer {
                 floor: seq.floor,
-                room: room_of.get(&n.id).map(|r| r.to_string()),
+                room: room.map(str::to_string),
                 x: t.x,
                 y: t.y,
+                outline_m: room
+                    .and_then(|r| outlines.get(r))
+                    .map(|r| r.distance_to_outline(t.x, t.y)),
                 truth,
                 answers: answers.map(|a| a[i]),
             })
@@ -1187,7 +1192,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         nov,
                         confusion: Confusions::of(&g, &local, &mrf_pred, &pred),
                         rooms_known: room_bounds(&g, &rooms, &pred),
-                        answers: place_answers(&g, seq, &rooms, [&local, &mrf_pred, &pred]),
+                        answers: place_answers(
+                            &g,
+                            seq,
+                            &rooms,
+                            &data.rooms(seq.floor)?,
+                            [&local, &mrf_pred, &pred],
+                        ),
                         toponet_pred: pred,
                     })
                 })

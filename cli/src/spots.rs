@@ -19,6 +19,10 @@ use crate::render_map::SpotMark;
 /// so two lattice neighbours are two spots.
 pub const SPOT_RADIUS_M: f64 = 0.4;
 
+/// A place this close (m) to its room's outline sits where its label
+/// changes: a few centimetres decide it.
+pub const ON_OUTLINE_M: f64 = 0.1;
+
 /// The methods whose answers a [`PlaceAnswer`] holds, in its order.
 pub const METHODS: [&str; 3] = ["local", "mrf", "toponet"];
 
@@ -33,6 +37,9 @@ pub struct PlaceAnswer {
     pub x: f64,
     /// Position in the floor's map frame (m).
     pub y: f64,
+    /// Distance to its room's outline in `labels.json` (m), when the room
+    /// has one.
+    pub outline_m: Option<f64>,
     /// True class index.
     pub truth: usize,
     /// Answers of local SPNs, SPNs + MRF and TopoNet, as in [`METHODS`].
@@ -75,6 +82,9 @@ pub struct MethodSpots {
     pub spots: usize,
     /// Spots of two or more places wrong at every one of them.
     pub every_time: usize,
+    /// Wrong answers at places within [`ON_OUTLINE_M`] of their room's
+    /// outline.
+    pub on_outline: usize,
 }
 
 /// Counts method `m`'s wrong answers by spot.
@@ -86,7 +96,15 @@ pub fn count(answers: &[PlaceAnswer], spots: &[Spot], m: usize) -> MethodSpots {
         c.spots += usize::from(wrong > 0);
         c.every_time += usize::from(s.members.len() >= 2 && wrong == s.members.len());
     }
+    c.on_outline = answers
+        .iter()
+        .filter(|a| a.answers[m] != a.truth && on_outline(a))
+        .count();
     c
+}
+
+fn on_outline(a: &PlaceAnswer) -> bool {
+    a.outline_m.is_some_and(|d| d <= ON_OUTLINE_M)
 }
 
 fn wrong_in(answers: &[PlaceAnswer], s: &Spot, m: usize) -> usize {
@@ -245,10 +263,12 @@ pub fn worst_rooms(
 pub fn summary_json(answers: &[PlaceAnswer], classes: &[&str]) -> Value {
     let spots = group(answers);
     let mut doc = json!({"radius_m": SPOT_RADIUS_M, "places": answers.len(),
-                         "spots": spots.len()});
+                         "spots": spots.len(), "on_outline_m": ON_OUTLINE_M,
+                         "places_on_outline": answers.iter().filter(|a| on_outline(a)).count()});
     for (m, name) in METHODS.iter().enumerate() {
         let c = count(answers, &spots, m);
-        doc[*name] = json!({"wrong": c.wrong, "spots": c.spots, "every_time": c.every_time});
+        doc[*name] = json!({"wrong": c.wrong, "spots": c.spots, "every_time": c.every_time,
+                            "wrong_on_outline": c.on_outline});
     }
     let c = changes(answers, &spots, 2, 0);
     doc["toponet_against_local"] = json!({"fixed": c.fixed, "fixed_spots": c.fixed_spots,
@@ -268,16 +288,23 @@ pub fn print(answers: &[PlaceAnswer], classes: &[&str]) {
         spots.len()
     );
     println!(
-        "{:>12}  {:>13}  {:>8}  {:>20}",
-        "method", "wrong answers", "at spots", "wrong at every place"
+        "{:>12}  {:>13}  {:>8}  {:>20}  {:>16}",
+        "method", "wrong answers", "at spots", "wrong at every place", "on the outline"
     );
     for (m, name) in ["local SPNs", "SPNs + MRF", "TopoNet"].iter().enumerate() {
         let c = count(answers, &spots, m);
         println!(
-            "{name:>12}  {:>13}  {:>8}  {:>20}",
-            c.wrong, c.spots, c.every_time
+            "{name:>12}  {:>13}  {:>8}  {:>20}  {:>16}",
+            c.wrong, c.spots, c.every_time, c.on_outline
         );
     }
+    let on = answers.iter().filter(|a| on_outline(a)).count();
+    println!(
+        "on the outline: wrong answers at places within {ON_OUTLINE_M} m of their room's outline, \
+         where the label changes; {on} of all {} place answers ({:.1}%) are there",
+        answers.len(),
+        100.0 * on as f64 / answers.len().max(1) as f64
+    );
     let c = changes(answers, &spots, 2, 0);
     println!(
         "TopoNet against local SPNs: right where they are wrong at {} answers ({} spots), \
@@ -329,6 +356,7 @@ mod tests {
             room: Some(room.to_string()),
             x,
             y: 0.0,
+            outline_m: Some(1.0),
             truth,
             answers,
         }
@@ -368,7 +396,8 @@ mod tests {
             MethodSpots {
                 wrong: 3,
                 spots: 2,
-                every_time: 1
+                every_time: 1,
+                on_outline: 0
             }
         );
         let mrf = count(&a, &s, 1);
@@ -377,7 +406,8 @@ mod tests {
             MethodSpots {
                 wrong: 4,
                 spots: 2,
-                every_time: 1
+                every_time: 1,
+                on_outline: 0
             }
         );
         // TopoNet: wrong at all three places of q, at one of the two of r,
@@ -387,9 +417,17 @@ mod tests {
             MethodSpots {
                 wrong: 5,
                 spots: 3,
-                every_time: 1
+                every_time: 1,
+                on_outline: 0
             }
         );
+        // Places on their outline count where they are wrong.
+        let mut b = a.clone();
+        b[0].outline_m = Some(0.05);
+        b[1].outline_m = Some(0.05);
+        b[5].outline_m = None;
+        assert_eq!(count(&b, &s, 0).on_outline, 2);
+        assert_eq!(count(&b, &s, 2).on_outline, 1);
         let classes = ["A", "B", "C"];
         let w = worst(&a, &s, 1, 2, &classes);
         assert_eq!(w.len(), 2);

@@ -88,6 +88,26 @@ impl Room {
     pub fn area(&self) -> f64 {
         self.area
     }
+
+    /// Distance (m) from map point (x, y) to the nearest point of the
+    /// outline, inside or outside: how far a place is from where its label
+    /// changes.
+    pub fn distance_to_outline(&self, x: f64, y: f64) -> f64 {
+        let n = self.polygon.len();
+        (0..n)
+            .map(|k| {
+                let (a, b) = (self.polygon[k], self.polygon[(k + 1) % n]);
+                let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+                let l2 = dx * dx + dy * dy;
+                let u = if l2 > 0.0 {
+                    (((x - a.0) * dx + (y - a.1) * dy) / l2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                (a.0 + u * dx - x).hypot(a.1 + u * dy - y)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
 }
 
 /// All labelled rooms of one floor.
@@ -232,6 +252,21 @@ mod tests {
         assert_eq!(rooms.room_at(3.0, 1.0).unwrap().class_code, "CR");
         assert!(rooms.room_at(6.0, 1.0).is_none());
         assert!((rooms.get("4-1PO-1").unwrap().area() - 4.0).abs() < 0.05);
+    }
+
+    #[test]
+    fn distance_to_outline_inside_outside_and_at_corners() {
+        let r = Room::new(
+            "4-1PO-1",
+            vec![(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)],
+        )
+        .unwrap();
+        assert!((r.distance_to_outline(1.0, 1.0) - 1.0).abs() < 1e-12);
+        assert!((r.distance_to_outline(0.5, 1.2) - 0.5).abs() < 1e-12);
+        // Outside, beside an edge and beyond a corner.
+        assert!((r.distance_to_outline(1.0, -0.3) - 0.3).abs() < 1e-12);
+        assert!((r.distance_to_outline(5.0, 6.0) - 5.0).abs() < 1e-12);
+        assert_eq!(r.distance_to_outline(2.0, 1.0), 0.0);
     }
 
     #[test]
