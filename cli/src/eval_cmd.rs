@@ -1131,6 +1131,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
+            let outlines = data.rooms(*test)?;
             let results: Vec<SeqResult> = test_seqs
                 .par_iter()
                 .map(|sp| -> anyhow::Result<SeqResult> {
@@ -1196,7 +1197,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                             &g,
                             seq,
                             &rooms,
-                            &data.rooms(seq.floor)?,
+                            &outlines,
                             [&local, &mrf_pred, &pred],
                         ),
                         toponet_pred: pred,
@@ -1403,28 +1404,31 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             .iter()
             .flat_map(|r| r.answers.iter().cloned())
             .collect();
+        let spot_list = spots::group(&answers);
+        let spot_report = spots::summary_json(&answers, &spot_list, setup.classes());
         println!();
-        spots::print(&answers, setup.classes());
+        spots::print(&spot_report);
         let mut floors: Vec<u8> = answers.iter().map(|a| a.floor).collect();
         floors.sort_unstable();
         floors.dedup();
         for f in floors {
-            let on_floor: Vec<PlaceAnswer> =
-                answers.iter().filter(|a| a.floor == f).cloned().collect();
-            let sp = spots::group(&on_floor);
+            // Spots never span floors: a floor's are those of its places.
+            let on_floor: Vec<spots::Spot> = spot_list
+                .iter()
+                .filter(|s| answers[s.members[0]].floor == f)
+                .cloned()
+                .collect();
+            let n: usize = on_floor.iter().map(|s| s.members.len()).sum();
             let panels: Vec<(&str, Vec<render_map::SpotMark>)> =
                 ["LOCAL SPNS", "SPNS + MRF", "TOPONET"]
                     .into_iter()
                     .enumerate()
-                    .map(|(m, name)| (name, spots::marks(&on_floor, &sp, m)))
+                    .map(|(m, name)| (name, spots::marks(&answers, &on_floor, m)))
                     .collect();
             let png = a.out.join(format!("spots-{nc}cls-floor{f}.png"));
             render_map::spots_png(
                 &png,
-                &format!(
-                    "FLOOR {f} {nc} CLASSES: WRONG PLACE ANSWERS BY SPOT OVER {} ANSWERS",
-                    on_floor.len()
-                ),
+                &format!("FLOOR {f} {nc} CLASSES: WRONG PLACE ANSWERS BY SPOT OVER {n} ANSWERS"),
                 &data.floor_map(f)?,
                 &panels,
             )?;
@@ -1521,7 +1525,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
                 "confusion": conf.json(setup.classes()),
-                "error_spots": spots::summary_json(&answers, setup.classes()),
+                "error_spots": spot_report,
             },
             "paper": p.as_ref().map(|p| json!({
                 "places": {"local": p.local, "mrf": p.mrf, "toponet": p.toponet},

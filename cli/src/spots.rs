@@ -91,7 +91,7 @@ pub struct MethodSpots {
 pub fn count(answers: &[PlaceAnswer], spots: &[Spot], m: usize) -> MethodSpots {
     let mut c = MethodSpots::default();
     for s in spots {
-        let wrong = wrong_in(answers, s, m);
+        let wrong = wrong_at(answers, &s.members, m);
         c.wrong += wrong;
         c.spots += usize::from(wrong > 0);
         c.every_time += usize::from(s.members.len() >= 2 && wrong == s.members.len());
@@ -107,8 +107,9 @@ fn on_outline(a: &PlaceAnswer) -> bool {
     a.outline_m.is_some_and(|d| d <= ON_OUTLINE_M)
 }
 
-fn wrong_in(answers: &[PlaceAnswer], s: &Spot, m: usize) -> usize {
-    s.members
+/// Method `m`'s wrong answers at these places.
+fn wrong_at(answers: &[PlaceAnswer], members: &[usize], m: usize) -> usize {
+    members
         .iter()
         .filter(|&&i| answers[i].answers[m] != answers[i].truth)
         .count()
@@ -125,7 +126,7 @@ pub fn marks(answers: &[PlaceAnswer], spots: &[Spot], m: usize) -> Vec<SpotMark>
                 x: f.x,
                 y: f.y,
                 places: s.members.len(),
-                wrong: wrong_in(answers, s, m),
+                wrong: wrong_at(answers, &s.members, m),
             }
         })
         .collect()
@@ -179,7 +180,7 @@ pub fn worst(
 ) -> Vec<Value> {
     let mut ranked: Vec<(usize, &Spot)> = spots
         .iter()
-        .map(|s| (wrong_in(answers, s, m), s))
+        .map(|s| (wrong_at(answers, &s.members, m), s))
         .filter(|(w, _)| *w > 0)
         .collect();
     ranked.sort_by_key(|(w, _)| std::cmp::Reverse(*w));
@@ -188,18 +189,7 @@ pub fn worst(
         .take(n)
         .map(|(wrong, s)| {
             let f = &answers[s.members[0]];
-            let mut votes = vec![0usize; classes.len()];
-            for &i in &s.members {
-                let a = answers[i].answers[m];
-                if a != answers[i].truth && a < votes.len() {
-                    votes[a] += 1;
-                }
-            }
-            // First largest count: the lowest class index among ties.
-            let answer = (0..votes.len())
-                .rev()
-                .max_by_key(|&c| votes[c])
-                .map(|c| classes[c]);
+            let answer = most_frequent_wrong(answers, &s.members, m, classes);
             json!({"floor": f.floor, "room": f.room, "x": f.x, "y": f.y,
                    "wrong": wrong, "places": s.members.len(),
                    "truth": classes.get(f.truth), "answer": answer})
@@ -218,131 +208,151 @@ pub fn worst_rooms(
     n: usize,
     classes: &[&str],
 ) -> Vec<Value> {
-    // (floor, room) -> (wrong, places, spots with a wrong answer, votes, truth)
-    type Tally = (usize, usize, usize, Vec<usize>, usize);
-    let mut rooms: std::collections::BTreeMap<(u8, &str), Tally> = Default::default();
+    // (floor, room) -> (its places, its spots with a wrong answer)
+    let mut rooms: std::collections::BTreeMap<(u8, &str), (Vec<usize>, usize)> = Default::default();
     for s in spots {
         let f = &answers[s.members[0]];
         let Some(room) = f.room.as_deref() else {
             continue;
         };
-        let t = rooms
-            .entry((f.floor, room))
-            .or_insert_with(|| (0, 0, 0, vec![0; classes.len()], f.truth));
-        let wrong = wrong_in(answers, s, m);
-        t.0 += wrong;
-        t.1 += s.members.len();
-        t.2 += usize::from(wrong > 0);
-        for &i in &s.members {
-            let a = answers[i].answers[m];
-            if a != answers[i].truth && a < t.3.len() {
-                t.3[a] += 1;
-            }
-        }
+        let t = rooms.entry((f.floor, room)).or_default();
+        t.0.extend_from_slice(&s.members);
+        t.1 += usize::from(wrong_at(answers, &s.members, m) > 0);
     }
-    let mut ranked: Vec<_> = rooms.into_iter().filter(|(_, t)| t.0 > 0).collect();
-    ranked.sort_by_key(|(_, t)| std::cmp::Reverse(t.0));
+    let mut ranked: Vec<_> = rooms
+        .into_iter()
+        .map(|(key, (members, spots_wrong))| {
+            (wrong_at(answers, &members, m), key, members, spots_wrong)
+        })
+        .filter(|(wrong, ..)| *wrong > 0)
+        .collect();
+    ranked.sort_by_key(|(wrong, ..)| std::cmp::Reverse(*wrong));
     ranked
         .into_iter()
         .take(n)
-        .map(
-            |((floor, room), (wrong, places, wrong_spots, votes, truth))| {
-                let answer = (0..votes.len())
-                    .rev()
-                    .max_by_key(|&c| votes[c])
-                    .map(|c| classes[c]);
-                json!({"floor": floor, "room": room, "wrong": wrong, "places": places,
-                   "spots_wrong": wrong_spots, "truth": classes.get(truth), "answer": answer})
-            },
-        )
+        .map(|(wrong, (floor, room), members, spots_wrong)| {
+            let truth = answers[members[0]].truth;
+            let answer = most_frequent_wrong(answers, &members, m, classes);
+            json!({"floor": floor, "room": room, "wrong": wrong, "places": members.len(),
+                   "spots_wrong": spots_wrong, "truth": classes.get(truth), "answer": answer})
+        })
         .collect()
 }
 
-/// The JSON of a setup's spot counts: every method's [`MethodSpots`] and
-/// TopoNet's ten worst spots and rooms.
-pub fn summary_json(answers: &[PlaceAnswer], classes: &[&str]) -> Value {
-    let spots = group(answers);
+/// The wrong answer method `m` gives most often at these places (the
+/// lowest class index among ties), `None` where it is never wrong.
+fn most_frequent_wrong<'c>(
+    answers: &[PlaceAnswer],
+    members: &[usize],
+    m: usize,
+    classes: &[&'c str],
+) -> Option<&'c str> {
+    let mut votes = vec![0usize; classes.len()];
+    for &i in members {
+        let a = answers[i].answers[m];
+        if a != answers[i].truth && a < votes.len() {
+            votes[a] += 1;
+        }
+    }
+    (0..votes.len())
+        .rev()
+        .max_by_key(|&c| votes[c])
+        .filter(|&c| votes[c] > 0)
+        .map(|c| classes[c])
+}
+
+/// A setup's spot report, made once and both printed ([`print`]) and
+/// written to the JSON: every method's [`MethodSpots`], what TopoNet fixes
+/// and breaks against the local model, and TopoNet's ten worst spots and
+/// rooms. `spots` is [`group`] of `answers`.
+pub fn summary_json(answers: &[PlaceAnswer], spots: &[Spot], classes: &[&str]) -> Value {
     let mut doc = json!({"radius_m": SPOT_RADIUS_M, "places": answers.len(),
                          "spots": spots.len(), "on_outline_m": ON_OUTLINE_M,
                          "places_on_outline": answers.iter().filter(|a| on_outline(a)).count()});
     for (m, name) in METHODS.iter().enumerate() {
-        let c = count(answers, &spots, m);
+        let c = count(answers, spots, m);
         doc[*name] = json!({"wrong": c.wrong, "spots": c.spots, "every_time": c.every_time,
                             "wrong_on_outline": c.on_outline});
     }
-    let c = changes(answers, &spots, 2, 0);
+    let c = changes(answers, spots, 2, 0);
     doc["toponet_against_local"] = json!({"fixed": c.fixed, "fixed_spots": c.fixed_spots,
                                           "broken": c.broken, "broken_spots": c.broken_spots});
-    doc["toponet_worst"] = Value::Array(worst(answers, &spots, 2, 10, classes));
-    doc["toponet_worst_rooms"] = Value::Array(worst_rooms(answers, &spots, 2, 10, classes));
+    doc["toponet_worst"] = Value::Array(worst(answers, spots, 2, 10, classes));
+    doc["toponet_worst_rooms"] = Value::Array(worst_rooms(answers, spots, 2, 10, classes));
     doc
 }
 
-/// Prints the spot counts of a setup under its confusion matrix.
-pub fn print(answers: &[PlaceAnswer], classes: &[&str]) {
-    let spots = group(answers);
+/// Prints a [`summary_json`] report under the setup's confusion matrix,
+/// with the five worst spots and rooms.
+pub fn print(doc: &Value) {
+    let n = |v: &Value| v.as_u64().unwrap_or(0);
+    let places = n(&doc["places"]);
     println!(
-        "Wrong place answers by spot ({} place answers at {} spots; a spot: the places of one \
+        "Wrong place answers by spot ({places} place answers at {} spots; a spot: the places of one \
          room within {SPOT_RADIUS_M} m of its first place, over a floor's test sequences):",
-        answers.len(),
-        spots.len()
+        doc["spots"]
     );
     println!(
         "{:>12}  {:>13}  {:>8}  {:>20}  {:>16}",
         "method", "wrong answers", "at spots", "wrong at every place", "on the outline"
     );
-    for (m, name) in ["local SPNs", "SPNs + MRF", "TopoNet"].iter().enumerate() {
-        let c = count(answers, &spots, m);
+    for (key, name) in METHODS.iter().zip(["local SPNs", "SPNs + MRF", "TopoNet"]) {
+        let c = &doc[*key];
         println!(
             "{name:>12}  {:>13}  {:>8}  {:>20}  {:>16}",
-            c.wrong, c.spots, c.every_time, c.on_outline
+            n(&c["wrong"]),
+            n(&c["spots"]),
+            n(&c["every_time"]),
+            n(&c["wrong_on_outline"])
         );
     }
-    let on = answers.iter().filter(|a| on_outline(a)).count();
+    let on = n(&doc["places_on_outline"]);
     println!(
         "on the outline: wrong answers at places within {ON_OUTLINE_M} m of their room's outline, \
-         where the label changes; {on} of all {} place answers ({:.1}%) are there",
-        answers.len(),
-        100.0 * on as f64 / answers.len().max(1) as f64
+         where the label changes; {on} of all {places} place answers ({:.1}%) are there",
+        100.0 * on as f64 / places.max(1) as f64
     );
-    let c = changes(answers, &spots, 2, 0);
+    let c = &doc["toponet_against_local"];
     println!(
         "TopoNet against local SPNs: right where they are wrong at {} answers ({} spots), \
          wrong where they are right at {} ({} spots)",
-        c.fixed, c.fixed_spots, c.broken, c.broken_spots
+        c["fixed"], c["fixed_spots"], c["broken"], c["broken_spots"]
     );
-    let w = worst(answers, &spots, 2, 5, classes);
-    if !w.is_empty() {
-        println!("TopoNet's spots with most wrong answers:");
-        for s in &w {
-            println!(
-                "  {} at ({:.1}, {:.1}): {} of {} places, {} taken for {}",
-                s["room"].as_str().unwrap_or("(no room)"),
-                s["x"].as_f64().unwrap_or(f64::NAN),
-                s["y"].as_f64().unwrap_or(f64::NAN),
-                s["wrong"],
-                s["places"],
-                s["truth"].as_str().unwrap_or("?"),
-                s["answer"].as_str().unwrap_or("?"),
-            );
-        }
-        println!("and rooms:");
-        for r in worst_rooms(answers, &spots, 2, 5, classes) {
-            println!(
-                "  {}: {} of {} places at {} {}, {} taken for {}",
-                r["room"].as_str().unwrap_or("?"),
-                r["wrong"],
-                r["places"],
-                r["spots_wrong"],
-                if r["spots_wrong"] == 1 {
-                    "spot"
-                } else {
-                    "spots"
-                },
-                r["truth"].as_str().unwrap_or("?"),
-                r["answer"].as_str().unwrap_or("?"),
-            );
-        }
+    let text = |v: &Value, or: &'static str| v.as_str().map_or(or.to_string(), str::to_string);
+    let worst = doc["toponet_worst"]
+        .as_array()
+        .map_or(&[][..], Vec::as_slice);
+    if worst.is_empty() {
+        return;
+    }
+    println!("TopoNet's spots with most wrong answers:");
+    for s in worst.iter().take(5) {
+        println!(
+            "  {} at ({:.1}, {:.1}): {} of {} places, {} taken for {}",
+            text(&s["room"], "(no room)"),
+            s["x"].as_f64().unwrap_or(f64::NAN),
+            s["y"].as_f64().unwrap_or(f64::NAN),
+            s["wrong"],
+            s["places"],
+            text(&s["truth"], "?"),
+            text(&s["answer"], "?"),
+        );
+    }
+    println!("and rooms:");
+    let rooms = doc["toponet_worst_rooms"]
+        .as_array()
+        .map_or(&[][..], Vec::as_slice);
+    for r in rooms.iter().take(5) {
+        let k = n(&r["spots_wrong"]);
+        println!(
+            "  {}: {} of {} places at {k} {}, {} taken for {}",
+            text(&r["room"], "?"),
+            r["wrong"],
+            r["places"],
+            if k == 1 { "spot" } else { "spots" },
+            text(&r["truth"], "?"),
+            text(&r["answer"], "?"),
+        );
     }
 }
 
@@ -463,7 +473,7 @@ mod tests {
     #[test]
     fn summary_names_every_method() {
         let a = vec![at(4, "r", 0.0, 0, [1, 0, 1])];
-        let j = summary_json(&a, &["A", "B"]);
+        let j = summary_json(&a, &group(&a), &["A", "B"]);
         assert_eq!(j["spots"], 1);
         // A spot of one place wrong there is not wrong every time: one
         // answer says nothing about repetition.
