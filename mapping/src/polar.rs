@@ -119,6 +119,44 @@ pub trait OccupancyMap {
     fn state(&self, i: i64, j: i64) -> CellState;
 }
 
+/// A map read `scale` times smaller: map point (x, y) of the view is map
+/// point (x * scale, y * scale) of `map`, and a cell spans `resolution /
+/// scale` of the view. Extracting a polar grid from it at (x / scale,
+/// y / scale) gives the grid whose rings reach `scale` times as far from
+/// (x, y), with the same 56 x 21 cells ([`PolarGrid::extract_scaled`]):
+/// a wider look around a place for a model of the same shape. Every
+/// pixel keeps its state, so visibility is the map's own.
+#[derive(Debug, Clone, Copy)]
+pub struct Scaled<'a, M: ?Sized> {
+    map: &'a M,
+    scale: f64,
+}
+
+impl<'a, M: OccupancyMap + ?Sized> Scaled<'a, M> {
+    /// `None` unless `scale` is a positive finite number.
+    pub fn new(map: &'a M, scale: f64) -> Option<Self> {
+        (scale.is_finite() && scale > 0.0).then_some(Scaled { map, scale })
+    }
+}
+
+impl<M: OccupancyMap + ?Sized> OccupancyMap for Scaled<'_, M> {
+    fn resolution(&self) -> f64 {
+        self.map.resolution() / self.scale
+    }
+
+    fn yaw(&self) -> f64 {
+        self.map.yaw()
+    }
+
+    fn world_to_grid(&self, x: f64, y: f64) -> (f64, f64) {
+        self.map.world_to_grid(x * self.scale, y * self.scale)
+    }
+
+    fn state(&self, i: i64, j: i64) -> CellState {
+        self.map.state(i, j)
+    }
+}
+
 /// A polar occupancy grid of [`NUM_CELLS`] cells, index `angle * 21 + ring`.
 #[derive(Clone, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "Vec<CellState>", into = "Vec<CellState>")]
@@ -187,6 +225,18 @@ impl PolarGrid {
     pub fn extract<M: OccupancyMap + ?Sized>(map: &M, x: f64, y: f64) -> Self {
         match PolarExtractor::shared(map.resolution(), map.yaw()) {
             Some(extractor) => extractor.extract(map, x, y),
+            None => Self::unknown(),
+        }
+    }
+
+    /// The grid observed from map point (x, y) with every ring `scale`
+    /// times as far out (ring `r` covers `scale * RING_EDGES[r]` to `scale
+    /// * RING_EDGES[r + 1]`; the rays are as dense in the map's pixels as
+    /// at scale 1 over the farther disc). An unknown grid unless `scale`
+    /// is a positive finite number. Scale 1 is [`PolarGrid::extract`].
+    pub fn extract_scaled<M: OccupancyMap + ?Sized>(map: &M, x: f64, y: f64, scale: f64) -> Self {
+        match Scaled::new(map, scale) {
+            Some(view) => Self::extract(&view, x / scale, y / scale),
             None => Self::unknown(),
         }
     }
@@ -691,6 +741,51 @@ mod tests {
             .is_err()
         );
         assert!(ViewRing::DEFAULT.validate().is_ok());
+    }
+
+    #[test]
+    fn a_scaled_grid_reaches_as_many_times_as_far() {
+        // A room 14 m across: walls at |x| or |y| in [7.0, 7.04), unknown beyond.
+        let map = synthetic(8.0, |x, y| {
+            let m = x.abs().max(y.abs());
+            if m < 7.0 {
+                CellState::Free
+            } else if m < 7.04 {
+                CellState::Occupied
+            } else {
+                CellState::Unknown
+            }
+        });
+        let (x, y) = (1.01, 0.51);
+        // At scale 1 every wall is beyond the last ring: all free.
+        let near = PolarGrid::extract_scaled(&map, x, y, 1.0);
+        assert_eq!(near, PolarGrid::from_floor_map(&map, x, y));
+        assert_eq!(near.count(CellState::Free), NUM_CELLS);
+        // At scale 2 the east wall, 6 m away, sits where 3 m sits at scale
+        // 1 (ring 17, 2.903..3.333 m), the west one, 8 m away, where 4 m
+        // does (ring 19, 3.828..4.398 m); nothing behind them is seen.
+        let far = PolarGrid::extract_scaled(&map, x, y, 2.0);
+        for (a, wall) in [(0, 6.0), (NUM_ANGLES / 2, 8.0)] {
+            let mid = (a as f64 + 0.5) * TAU / NUM_ANGLES as f64;
+            let r = ring_of((wall / mid.cos().abs()) / 2.0);
+            assert_eq!(far.get(a, r), Some(CellState::Occupied), "a {a}");
+            assert!(
+                (0..r).all(|k| far.get(a, k) == Some(CellState::Free)),
+                "a {a}"
+            );
+            assert!(
+                (r + 2..NUM_RINGS).all(|k| far.get(a, k) == Some(CellState::Unknown)),
+                "a {a}"
+            );
+        }
+        assert_eq!((ring_of(3.0), ring_of(4.0)), (17, 19));
+        // A scale that is no scale gives an unknown grid.
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert_eq!(
+                PolarGrid::extract_scaled(&map, x, y, bad),
+                PolarGrid::unknown()
+            );
+        }
     }
 
     #[test]
