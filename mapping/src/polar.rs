@@ -687,6 +687,21 @@ mod tests {
         FloorMap::from_cells(n, n, res, [-half, -half, 0.0], &cells).unwrap()
     }
 
+    /// A square room centred on the origin: free inside `wall`, a wall
+    /// 0.04 m thick at |x| or |y| in `[wall, wall + 0.04)`, unknown beyond.
+    fn square_room(half: f64, wall: f64) -> FloorMap {
+        synthetic(half, |x, y| {
+            let m = x.abs().max(y.abs());
+            if m < wall {
+                CellState::Free
+            } else if m < wall + 0.04 {
+                CellState::Occupied
+            } else {
+                CellState::Unknown
+            }
+        })
+    }
+
     fn ring_of(r: f64) -> usize {
         RING_EDGES[1..].iter().position(|&e| r < e).unwrap()
     }
@@ -746,16 +761,7 @@ mod tests {
     #[test]
     fn a_scaled_grid_reaches_as_many_times_as_far() {
         // A room 14 m across: walls at |x| or |y| in [7.0, 7.04), unknown beyond.
-        let map = synthetic(8.0, |x, y| {
-            let m = x.abs().max(y.abs());
-            if m < 7.0 {
-                CellState::Free
-            } else if m < 7.04 {
-                CellState::Occupied
-            } else {
-                CellState::Unknown
-            }
-        });
+        let map = square_room(8.0, 7.0);
         let (x, y) = (1.01, 0.51);
         // At scale 1 every wall is beyond the last ring: all free.
         let near = PolarGrid::extract_scaled(&map, x, y, 1.0);
@@ -791,16 +797,7 @@ mod tests {
     #[test]
     fn square_room_walls_sit_in_the_right_rings() {
         // Walls 0.04 m thick at |x| or |y| in [2.0, 2.04); beyond: unknown.
-        let map = synthetic(6.0, |x, y| {
-            let m = x.abs().max(y.abs());
-            if m < 2.0 {
-                CellState::Free
-            } else if m < 2.04 {
-                CellState::Occupied
-            } else {
-                CellState::Unknown
-            }
-        });
+        let map = square_room(6.0, 2.0);
         let grid = PolarGrid::from_floor_map(&map, 0.01, 0.01);
         for a in 0..NUM_ANGLES {
             let mid = (a as f64 + 0.5) * TAU / NUM_ANGLES as f64;
