@@ -85,11 +85,15 @@ pub struct TopoNetArgs {
     /// adds parts to learn from, and on COLD (with the place model of the
     /// time, one DGSM) 10 -> 40 raised the calibrated TopoNet from 93.53% to
     /// 94.99% (6 classes) and its placeholders from 91.27% to 94.71%, while
-    /// 40 -> 80 added 0.1-0.3 points for twice the training time.
+    /// 40 -> 80 added 0.1-0.3 points for twice the training time. With
+    /// every present default, the calibration's held-out objective (6 / 10
+    /// classes) is 95.49% / 67.47% at 40 and 95.34% / 67.48% at 80.
     #[arg(long, default_value_t = 40)]
     pub train_decompositions: usize,
     /// Sums per region of the SPNs of the stars and of the long paths (four,
-    /// five).
+    /// five). The calibration's held-out objective (6 / 10 classes, every
+    /// other default): 95.30% / 67.24% at 8, 95.49% / 67.47% at 12, 95.44% /
+    /// 67.31% at 16, 95.40% / 67.10% at 24.
     #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES)]
     pub star_mixtures: usize,
     /// EM rounds of the template SPNs. Measured on the calibration's
@@ -145,7 +149,9 @@ pub struct TopoNetArgs {
     pub context_rounds: u16,
     /// Damping of the context messages between rounds: each round keeps this
     /// share of the previous round's message (in log space), against the
-    /// oscillations of loopy message passing.
+    /// oscillations of loopy message passing. The calibration's held-out
+    /// objective (6 / 10 classes, every other default): 95.49% / 67.41% at
+    /// 0.3, 95.49% / 67.47% at 0.5, 95.44% / 67.40% at 0.7.
     #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping)]
     pub context_damping: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
@@ -651,6 +657,10 @@ struct SeqResult {
     toponet: Option<f64>,
     ph_mrf: Option<f64>,
     ph_toponet: Option<f64>,
+    /// The MRF as DESIGN.md section 5 gives it: unary = the place values
+    /// unscaled, nothing calibrated (see [`as_specified_note`]).
+    mrf_spec: Option<f64>,
+    ph_mrf_spec: Option<f64>,
     bp_iterations: usize,
     bp_converged: bool,
     /// Novelty scores of both methods.
@@ -1059,6 +1069,86 @@ fn auc_of(
     roc(&familiar, &novel).ok()
 }
 
+/// A cell of Table A is TopoNet's when its mean place accuracy is at least
+/// both baselines' (a tie counts: "at least as good as both").
+fn table_a_cell(local: &MeanStd, mrf: &MeanStd, toponet: &MeanStd) -> bool {
+    toponet.mean >= local.mean && toponet.mean >= mrf.mean
+}
+
+/// A cell of Table B is TopoNet's when its mean placeholder accuracy is
+/// above the MRF's (a tie does not count: "better than the MRF").
+fn table_b_cell(mrf: &MeanStd, toponet: &MeanStd) -> bool {
+    toponet.mean > mrf.mean
+}
+
+/// What the second MRF of [`print_as_specified`] is, printed under it.
+fn as_specified_note() -> &'static str {
+    "MRF as specified: DESIGN.md section 5's baseline, unary = the place values as the place model \
+     gives them, nothing calibrated; the SPNs + MRF column of Tables A and B gets its own \
+     place-value scale chosen on the held-out floors, as TopoNet's knobs are (ARCHITECTURE.md, \
+     \"A calibrated pairwise MRF is a strong baseline here\")"
+}
+
+/// Tables A and B once more against the MRF as DESIGN.md section 5 gives
+/// it (the place values unscaled), beside the calibrated MRF of the main
+/// tables, so a reader can hold TopoNet against both. Returns the cells
+/// TopoNet wins against it: places (at least the local SPNs and this
+/// MRF), placeholders (above this MRF).
+fn print_as_specified(
+    nc: usize,
+    split_results: &[SplitResult],
+    every: &[&SeqResult],
+) -> (usize, usize) {
+    println!();
+    println!("Against the MRF as specified, {nc} classes");
+    println!(
+        "{:>8}  {:>18}  {:>18}  {:>6}  {:>18}  {:>18}  {:>6}",
+        "split", "places: MRF spec", "TopoNet", ">= both", "placeholders: MRF", "TopoNet", "> MRF"
+    );
+    let (mut wa, mut wb) = (0, 0);
+    let row = |name: &str, rs: &[&SeqResult], cells: Option<(usize, usize)>| {
+        let (l, m, t) = (
+            ms(rs.iter().map(|r| r.local)),
+            ms(rs.iter().map(|r| r.mrf_spec)),
+            ms(rs.iter().map(|r| r.toponet)),
+        );
+        let (pm, pt) = (
+            ms(rs.iter().map(|r| r.ph_mrf_spec)),
+            ms(rs.iter().map(|r| r.ph_toponet)),
+        );
+        let a = table_a_cell(&l, &m, &t);
+        let b = table_b_cell(&pm, &pt);
+        let yes = |w: bool| if w { "yes" } else { "no" }.to_string();
+        let (ca, cb) = match cells {
+            Some((x, y)) => (
+                format!("{x}/{}", split_results.len()),
+                format!("{y}/{}", split_results.len()),
+            ),
+            None => (yes(a), yes(b)),
+        };
+        println!(
+            "{:>8}  {}  {}  {:>6}  {}  {}  {:>6}",
+            name,
+            pct(&m),
+            pct(&t),
+            ca,
+            pct(&pm),
+            pct(&pt),
+            cb
+        );
+        (a, b)
+    };
+    for (name, _, _, _, rs) in split_results {
+        let refs: Vec<&SeqResult> = rs.iter().collect();
+        let (a, b) = row(name, &refs, None);
+        wa += a as usize;
+        wb += b as usize;
+    }
+    row("overall", every, Some((wa, wb)));
+    println!("{}", as_specified_note());
+    (wa, wb)
+}
+
 fn pct(m: &MeanStd) -> String {
     format!("{:6.2}% ± {:5.2}%", 100.0 * m.mean, 100.0 * m.std)
 }
@@ -1142,6 +1232,14 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     let gt = g.scaled(cal.toponet_scale)?;
                     let bp_r = mrf.infer(&gm, &BpConfig { seed, ..bp })?;
                     let mrf_pred = bp_r.argmax(nc);
+                    // The baseline as specified, with the place values as the
+                    // place model gives them (the same run when the
+                    // calibration chose scale 1).
+                    let spec_pred = if cal.mrf_scale == 1.0 {
+                        mrf_pred.clone()
+                    } else {
+                        mrf.infer(&g, &BpConfig { seed, ..bp })?.argmax(nc)
+                    };
                     let inst = toponet.instantiate(&gt, cfg.decompositions, seed)?;
                     let r = toponet.infer_propagated(
                         &gt,
@@ -1188,6 +1286,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                         toponet: node_accuracy(&g, &pred, NodeKind::Place),
                         ph_mrf: node_accuracy(&g, &mrf_pred, NodeKind::Placeholder),
                         ph_toponet: node_accuracy(&g, &pred, NodeKind::Placeholder),
+                        mrf_spec: node_accuracy(&g, &spec_pred, NodeKind::Place),
+                        ph_mrf_spec: node_accuracy(&g, &spec_pred, NodeKind::Placeholder),
                         bp_iterations: bp_r.iterations,
                         bp_converged: bp_r.converged,
                         nov,
@@ -1262,7 +1362,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 ms(rs.iter().map(|r| r.mrf)),
                 ms(rs.iter().map(|r| r.toponet)),
             );
-            let win = t.mean >= l.mean && t.mean >= m.mean;
+            let win = table_a_cell(&l, &m, &t);
             wins_a += win as usize;
             println!(
                 "{:>8}  {}  {}  {}  {:>6}",
@@ -1276,7 +1376,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 ms(rs.iter().map(|r| r.ph_mrf)),
                 ms(rs.iter().map(|r| r.ph_toponet)),
             );
-            wins_b += (pt.mean > pm.mean) as usize;
+            wins_b += table_b_cell(&pm, &pt) as usize;
             let refs: Vec<&SeqResult> = rs.iter().collect();
             let rt = auc_of(&refs, |r| &r.nov.toponet.structure);
             let rm = auc_of(&refs, |r| &r.nov.mrf.structure);
@@ -1292,8 +1392,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     (
                         r.name.clone(),
                         json!({
-                            "places": {"local": r.local, "mrf": r.mrf, "toponet": r.toponet},
-                            "placeholders": {"mrf": r.ph_mrf, "toponet": r.ph_toponet},
+                            "places": {"local": r.local, "mrf": r.mrf, "toponet": r.toponet,
+                                       "mrf_as_specified": r.mrf_spec},
+                            "placeholders": {"mrf": r.ph_mrf, "toponet": r.ph_toponet,
+                                             "mrf_as_specified": r.ph_mrf_spec},
                             "novelty_score": {"toponet": r.nov.toponet.structure.0, "mrf": r.nov.mrf.structure.0,
                                               "toponet_swapped": r.nov.toponet.structure.1, "mrf_swapped": r.nov.mrf.structure.1,
                                               "toponet_raw": r.nov.toponet.raw.0, "mrf_raw": r.nov.mrf.raw.0},
@@ -1304,10 +1406,16 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                     )
                 })
                 .collect();
+            let (ms_spec, ph_spec) = (
+                ms(rs.iter().map(|r| r.mrf_spec)),
+                ms(rs.iter().map(|r| r.ph_mrf_spec)),
+            );
             json_splits.push(json!({
                 "split": name, "train": train, "test": test,
-                "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
-                "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
+                "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t),
+                           "mrf_as_specified": msj(ms_spec)},
+                "placeholders": {"mrf": msj(pm), "toponet": msj(pt),
+                                 "mrf_as_specified": msj(ph_spec)},
                 "places_rooms_known": rooms_known_json(rooms_known(rs.iter())),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "calibration": cal.json(),
@@ -1367,7 +1475,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 name,
                 pct(&pm),
                 pct(&pt),
-                if pt.mean > pm.mean { "yes" } else { "no" }
+                if table_b_cell(&pm, &pt) { "yes" } else { "no" }
             );
         }
         let (pm, pt) = (
@@ -1389,6 +1497,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 format!("{:.2}%", 100.0 * p.ph_toponet)
             );
         }
+        let (spec_a, spec_b) = print_as_specified(nc, &split_results, &every);
         let mut conf = Confusions::new(nc);
         for r in &every {
             conf.merge(&r.confusion);
@@ -1514,12 +1623,14 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             render_map::roc_png(&png, &format!("NOVELTY {nc} CLASSES"), &curves)?;
             eprintln!("wrote {}", png.display());
         }
-        summary.push((nc, wins_a, wins_b, split_results.len()));
+        summary.push((nc, wins_a, wins_b, spec_a, spec_b, split_results.len()));
         json_setups.push(json!({
             "classes": nc,
             "overall": {
-                "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t)},
-                "placeholders": {"mrf": msj(pm), "toponet": msj(pt)},
+                "places": {"local": msj(l), "mrf": msj(m), "toponet": msj(t),
+                           "mrf_as_specified": msj(ms(every.iter().map(|r| r.mrf_spec)))},
+                "placeholders": {"mrf": msj(pm), "toponet": msj(pt),
+                                 "mrf_as_specified": msj(ms(every.iter().map(|r| r.ph_mrf_spec)))},
                 "places_rooms_known": rooms_known_json(rooms_all),
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
@@ -1532,7 +1643,9 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "placeholders": {"mrf": p.ph_mrf, "toponet": p.ph_toponet},
                 "novelty_auc": {"mrf": p.auc_mrf, "toponet": p.auc_toponet},
             })),
-            "cells": {"places_toponet_ge_both": wins_a, "placeholders_toponet_gt_mrf": wins_b},
+            "cells": {"places_toponet_ge_both": wins_a, "placeholders_toponet_gt_mrf": wins_b,
+                      "places_toponet_ge_both_as_specified": spec_a,
+                      "placeholders_toponet_gt_mrf_as_specified": spec_b},
             "swap_pairs": pairs,
             "bp": {"tolerance": bp.tolerance, "max_iterations": bp.max_iterations,
                    "iterations_median": median_usize(&iters), "iterations_max": iters.iter().max()},
@@ -1541,9 +1654,10 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     }
     let secs = t0.elapsed().as_secs_f64();
     println!();
-    for (nc, wa, wb, n) in &summary {
+    for (nc, wa, wb, sa, sb, n) in &summary {
         println!(
-            "{nc} classes: TopoNet >= both baselines in {wa}/{n} cells of Table A, > MRF in {wb}/{n} of Table B"
+            "{nc} classes: TopoNet >= both baselines in {wa}/{n} cells of Table A, > MRF in {wb}/{n} of Table B \
+             (against the MRF as specified: {sa}/{n} and {sb}/{n})"
         );
     }
     println!("total time {secs:.1} s");
@@ -1616,6 +1730,16 @@ fn diagnose(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn table_a_counts_ties_and_table_b_does_not() {
+        let m = |x| ms([Some(x), Some(x)].into_iter());
+        assert!(table_a_cell(&m(0.9), &m(0.95), &m(0.95)));
+        assert!(!table_a_cell(&m(0.96), &m(0.95), &m(0.955)));
+        assert!(!table_a_cell(&m(0.9), &m(0.97), &m(0.96)));
+        assert!(!table_b_cell(&m(0.95), &m(0.95)));
+        assert!(table_b_cell(&m(0.95), &m(0.951)));
+    }
 
     #[test]
     fn smoothing_prefers_a_broad_optimum_to_a_lone_spike() {
