@@ -265,18 +265,20 @@ pub struct CalibrationArgs {
     /// split to train.
     #[arg(long, default_value_t = CALIBRATION_FOLDS, value_name = "N")]
     pub calibration_folds: usize,
-    /// Place-value scales tried by the calibration (each method gets its own).
+    /// Place-value scales tried by the calibration (each method gets its own),
+    /// comma-separated: `--scale-grid 0.1,0.2,0.5`.
     #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID)]
     pub scale_grid: Vec<f64>,
-    /// Decomposition temperatures tried by the calibration (TopoNet only).
+    /// Decomposition temperatures tried by the calibration (TopoNet only),
+    /// comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID)]
     pub temperature_grid: Vec<f64>,
     /// Poolings of the decompositions' marginals tried by the calibration
-    /// (TopoNet only; see --decomposition-pooling).
+    /// (TopoNet only; see --decomposition-pooling), comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL)]
     pub pooling_grid: Vec<Pooling>,
     /// Rounds of context propagation tried with log-linear pooling (see
-    /// --context-rounds). Measured over the four splits on the same models
+    /// --context-rounds), comma-separated. Measured over the four splits on the same models
     /// with one calibration fold, before the coarse expert, the EM prior
     /// 0.01 and 200 EM rounds, with --calibration-smoothing 0 (6 / 10
     /// classes): 1 alone gives places 96.95% / 76.99% and placeholders
