@@ -299,7 +299,10 @@ pub struct CalibrationArgs {
     /// 10 classes): 0 gives TopoNet places 97.21% / 76.99% in the mean
     /// (range 97.02-97.42% / 75.80-77.81%) and placeholders 96.71% /
     /// 70.54%; 1 (the default) 97.23% / 77.40% (range 97.14-97.36% /
-    /// 77.26-77.48%) and 96.65% / 72.30%.
+    /// 77.26-77.48%) and 96.65% / 72.30%. With every present default, on
+    /// the training floors alone (the calibration crossed between its folds,
+    /// which `toponet eval` prints; mean over TopoNet seeds 0, 1, 2): 0 gives
+    /// 94.45% / 66.64%, 1 94.60% / 66.24%, 2 94.22% / 65.34%.
     #[arg(long, default_value_t = CALIBRATION_SMOOTHING, value_name = "STEPS")]
     pub calibration_smoothing: usize,
 }
@@ -726,6 +729,13 @@ pub(crate) struct Calibration {
     /// `NaN` when not calibrated.
     toponet_objective: f64,
     mrf_objective: f64,
+    /// TopoNet's knobs chosen on each calibration fold alone and scored on
+    /// another fold's held-out floor, the mean over the ordered pairs of
+    /// folds: how well a choice made on one training floor carries to
+    /// another. Unlike `toponet_objective` it does not favour settings that
+    /// pick the grid's largest raw score, so it can judge the calibration's
+    /// own settings (`NaN` with fewer than two folds).
+    toponet_crossed: f64,
 }
 
 impl Calibration {
@@ -738,6 +748,7 @@ impl Calibration {
             mrf_scale: t.place_value_scale,
             toponet_objective: f64::NAN,
             mrf_objective: f64::NAN,
+            toponet_crossed: f64::NAN,
         }
     }
 
@@ -747,7 +758,8 @@ impl Calibration {
                            "decomposition_temperature": self.temperature,
                            "decomposition_pooling": self.pooling.name(),
                            "context_rounds": self.rounds,
-                           "held_out_objective": f(self.toponet_objective)},
+                           "held_out_objective": f(self.toponet_objective),
+                           "crossed_objective": f(self.toponet_crossed)},
                "mrf": {"place_value_scale": self.mrf_scale,
                        "held_out_objective": f(self.mrf_objective)}})
     }
@@ -853,6 +865,8 @@ pub(crate) fn calibrate(
     let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
+    // Per fold: TopoNet's summed scores of every grid point, and its maps.
+    let mut per_fold: Vec<(Vec<f64>, usize)> = Vec::new();
     // Each fold: the held-out floor and the floors it trains on.
     let folds: Vec<(u8, Vec<u8>)> = train
         .iter()
@@ -932,10 +946,13 @@ pub(crate) fn calibrate(
                 Ok((t_scores, m_scores))
             })
             .collect::<anyhow::Result<_>>()?;
+        let mut fold_t = vec![0.0; points.len()];
         for (t, m) in &scores {
             sum_t.iter_mut().zip(t).for_each(|(s, x)| *s += x);
             sum_m.iter_mut().zip(m).for_each(|(s, x)| *s += x);
+            fold_t.iter_mut().zip(t).for_each(|(s, x)| *s += x);
         }
+        per_fold.push((fold_t, scores.len()));
         maps += scores.len();
     }
     if maps == 0 {
@@ -944,24 +961,29 @@ pub(crate) fn calibrate(
     // A point is chosen by the mean score of its neighbourhood in scale and
     // round count, at its own temperature and pooling.
     let steps = c.calibration_smoothing;
-    let near_t = smoothed(&sum_t, steps, |i, j| {
-        let ((_, ti, pi, _), (_, tj, pj, _)) = (points[i], points[j]);
-        let ((si, ri), (sj, rj)) = (steps_of[i], steps_of[j]);
-        (ti == tj && pi == pj).then(|| si.abs_diff(sj).max(ri.abs_diff(rj)))
-    });
+    // TopoNet's point for summed scores `sums`.
+    let choose_t = |sums: &[f64]| {
+        let near = smoothed(sums, steps, |i, j| {
+            let ((_, ti, pi, _), (_, tj, pj, _)) = (points[i], points[j]);
+            let ((si, ri), (sj, rj)) = (steps_of[i], steps_of[j]);
+            (ti == tj && pi == pj).then(|| si.abs_diff(sj).max(ri.abs_diff(rj)))
+        });
+        // Ties go to linear pooling, the exact mixture, then to fewer rounds.
+        best_point(&near, |i| {
+            let (s, t, p, r) = points[i];
+            (
+                c.scale_grid[s],
+                t,
+                u8::from(p == Pooling::Linear),
+                u16::MAX - r as u16,
+            )
+        })
+    };
+    let toponet_crossed = crossed_objective(&per_fold, choose_t);
     let near_m = smoothed(&sum_m, steps, |i, j| {
         Some(scale_rank[i].abs_diff(scale_rank[j]))
     });
-    // Ties go to linear pooling, the exact mixture, then to fewer rounds.
-    let bt = best_point(&near_t, |i| {
-        let (s, t, p, r) = points[i];
-        (
-            c.scale_grid[s],
-            t,
-            u8::from(p == Pooling::Linear),
-            u16::MAX - r as u16,
-        )
-    });
+    let bt = choose_t(&sum_t);
     let bm = best_point(&near_m, |i| (c.scale_grid[i], 0.0, 0, 0));
     let (si, temperature, pooling, rounds) = points[bt];
     Ok(Calibration {
@@ -972,7 +994,29 @@ pub(crate) fn calibrate(
         mrf_scale: c.scale_grid[bm],
         toponet_objective: sum_t[bt] / maps as f64,
         mrf_objective: sum_m[bm] / maps as f64,
+        toponet_crossed,
     })
+}
+
+/// The calibration judged across its folds: for every ordered pair of
+/// folds, the point `choose` picks from the first fold's summed scores,
+/// scored by the second fold's mean over its maps; the mean over the
+/// pairs. `NaN` with fewer than two folds.
+fn crossed_objective(per_fold: &[(Vec<f64>, usize)], choose: impl Fn(&[f64]) -> usize) -> f64 {
+    let mut crossed = Vec::new();
+    for (a, (chosen_on, _)) in per_fold.iter().enumerate() {
+        let point = choose(chosen_on);
+        for (b, (scored_on, maps)) in per_fold.iter().enumerate() {
+            if a != b && *maps > 0 {
+                crossed.push(scored_on[point] / *maps as f64);
+            }
+        }
+    }
+    if crossed.is_empty() {
+        f64::NAN
+    } else {
+        crossed.iter().sum::<f64>() / crossed.len() as f64
+    }
 }
 
 /// The rank of each of `values` in ascending order (ties by position).
@@ -1218,8 +1262,15 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 calibrate(&data, &all, setup, train, &inputs, &cfg, &bp)?
             };
             eprintln!(
-                "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {} rounds {}, MRF scale {}",
-                cal.toponet_scale, cal.temperature, cal.pooling, cal.rounds, cal.mrf_scale
+                "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {} rounds {}, MRF scale {} \
+                 (TopoNet's held-out objective {:.2}%, crossed between folds {:.2}%)",
+                cal.toponet_scale,
+                cal.temperature,
+                cal.pooling,
+                cal.rounds,
+                cal.mrf_scale,
+                100.0 * cal.toponet_objective,
+                100.0 * cal.toponet_crossed
             );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
@@ -1625,7 +1676,28 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             render_map::roc_png(&png, &format!("NOVELTY {nc} CLASSES"), &curves)?;
             eprintln!("wrote {}", png.display());
         }
-        summary.push((nc, wins_a, wins_b, spec_a, spec_b, split_results.len()));
+        // The calibration's own figures, training floors only: what a
+        // setting of the calibration can be judged by.
+        let mean_of = |f: fn(&Calibration) -> f64| {
+            let v: Vec<f64> = split_results
+                .iter()
+                .map(|s| f(&s.3))
+                .filter(|x| x.is_finite())
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let held_out = mean_of(|c| c.toponet_objective);
+        let crossed = mean_of(|c| c.toponet_crossed);
+        summary.push((
+            nc,
+            wins_a,
+            wins_b,
+            spec_a,
+            spec_b,
+            split_results.len(),
+            held_out,
+            crossed,
+        ));
         json_setups.push(json!({
             "classes": nc,
             "overall": {
@@ -1637,6 +1709,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
+                "calibration": {"toponet_held_out_objective": held_out,
+                                "toponet_crossed_objective": crossed},
                 "confusion": conf.json(setup.classes()),
                 "error_spots": spot_report,
             },
@@ -1656,10 +1730,18 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     }
     let secs = t0.elapsed().as_secs_f64();
     println!();
-    for (nc, wa, wb, sa, sb, n) in &summary {
+    for (nc, wa, wb, sa, sb, n, held_out, crossed) in &summary {
         println!(
             "{nc} classes: TopoNet >= both baselines in {wa}/{n} cells of Table A, > MRF in {wb}/{n} of Table B \
              (against the MRF as specified: {sa}/{n} and {sb}/{n})"
+        );
+        let p = |x: &Option<f64>| x.map_or("-".into(), |x| format!("{:.2}%", 100.0 * x));
+        println!(
+            "{nc} classes: calibration on the training floors alone: TopoNet's held-out objective {}, \
+             crossed between folds {} (knobs chosen on one held-out floor, scored on another; \
+             the figure to judge calibration settings by)",
+            p(held_out),
+            p(crossed)
         );
     }
     println!("total time {secs:.1} s");
@@ -1732,6 +1814,24 @@ fn diagnose(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_crossed_objective_scores_each_folds_choice_on_the_other() {
+        let argmax = |v: &[f64]| {
+            (0..v.len())
+                .max_by(|&i, &j| v[i].partial_cmp(&v[j]).unwrap())
+                .unwrap()
+        };
+        // Fold A (2 maps) prefers point 0, fold B (4 maps) point 1.
+        let folds = vec![(vec![1.8, 1.0], 2), (vec![2.0, 3.6], 4)];
+        // A's choice scored on B: 2.0 / 4; B's on A: 1.0 / 2.
+        let x = crossed_objective(&folds, argmax);
+        assert!((x - (0.5 + 0.5) / 2.0).abs() < 1e-12, "{x}");
+        // Where both folds agree it is the mean of their own best scores.
+        let folds = vec![(vec![1.8, 1.0], 2), (vec![3.6, 2.0], 4)];
+        assert!((crossed_objective(&folds, argmax) - 0.9).abs() < 1e-12);
+        assert!(crossed_objective(&folds[..1], argmax).is_nan());
+    }
 
     #[test]
     fn table_a_counts_ties_and_table_b_does_not() {
