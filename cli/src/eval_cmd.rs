@@ -1115,6 +1115,16 @@ fn auc_of(
     roc(&familiar, &novel).ok()
 }
 
+/// A fraction as a percentage, or "-" where there is none (`NaN`: not
+/// calibrated, or fewer than two calibration folds to cross).
+fn pct_or_dash(x: f64) -> String {
+    if x.is_finite() {
+        format!("{:.2}%", 100.0 * x)
+    } else {
+        "-".into()
+    }
+}
+
 /// A cell of Table A is TopoNet's when its mean place accuracy is at least
 /// both baselines' (a tie counts: "at least as good as both").
 fn table_a_cell(local: &MeanStd, mrf: &MeanStd, toponet: &MeanStd) -> bool {
@@ -1263,14 +1273,14 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             };
             eprintln!(
                 "{nc}cls {name}: calibration: TopoNet scale {} temperature {} pooling {} rounds {}, MRF scale {} \
-                 (TopoNet's held-out objective {:.2}%, crossed between folds {:.2}%)",
+                 (TopoNet's held-out objective {}, crossed between folds {})",
                 cal.toponet_scale,
                 cal.temperature,
                 cal.pooling,
                 cal.rounds,
                 cal.mrf_scale,
-                100.0 * cal.toponet_objective,
-                100.0 * cal.toponet_crossed
+                pct_or_dash(cal.toponet_objective),
+                pct_or_dash(cal.toponet_crossed)
             );
             let test_seqs: Vec<&SequencePlaces> =
                 all.values().filter(|s| s.floor == *test).collect();
@@ -1735,7 +1745,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
             "{nc} classes: TopoNet >= both baselines in {wa}/{n} cells of Table A, > MRF in {wb}/{n} of Table B \
              (against the MRF as specified: {sa}/{n} and {sb}/{n})"
         );
-        let p = |x: &Option<f64>| x.map_or("-".into(), |x| format!("{:.2}%", 100.0 * x));
+        let p = |x: &Option<f64>| pct_or_dash(x.unwrap_or(f64::NAN));
         println!(
             "{nc} classes: calibration on the training floors alone: TopoNet's held-out objective {}, \
              crossed between folds {} (knobs chosen on one held-out floor, scored on another; \
