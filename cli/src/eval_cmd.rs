@@ -663,7 +663,7 @@ struct SeqResult {
     ph_mrf: Option<f64>,
     ph_toponet: Option<f64>,
     /// The MRF as DESIGN.md section 5 gives it: unary = the place values
-    /// unscaled, nothing calibrated (see [`as_specified_note`]).
+    /// unscaled, nothing calibrated (see [`AS_SPECIFIED_NOTE`]).
     mrf_spec: Option<f64>,
     ph_mrf_spec: Option<f64>,
     bp_iterations: usize,
@@ -862,7 +862,6 @@ pub(crate) fn calibrate(
             }
         }
     }
-    let mut sum_t = vec![0.0; points.len()];
     let mut sum_m = vec![0.0; ns];
     let mut maps = 0usize;
     // Per fold: TopoNet's summed scores of every grid point, and its maps.
@@ -948,15 +947,19 @@ pub(crate) fn calibrate(
             .collect::<anyhow::Result<_>>()?;
         let mut fold_t = vec![0.0; points.len()];
         for (t, m) in &scores {
-            sum_t.iter_mut().zip(t).for_each(|(s, x)| *s += x);
-            sum_m.iter_mut().zip(m).for_each(|(s, x)| *s += x);
             fold_t.iter_mut().zip(t).for_each(|(s, x)| *s += x);
+            sum_m.iter_mut().zip(m).for_each(|(s, x)| *s += x);
         }
         per_fold.push((fold_t, scores.len()));
         maps += scores.len();
     }
     if maps == 0 {
         bail!("calibration: no held-out maps");
+    }
+    // TopoNet's scores summed over every fold.
+    let mut sum_t = vec![0.0; points.len()];
+    for (fold_t, _) in &per_fold {
+        sum_t.iter_mut().zip(fold_t).for_each(|(s, x)| *s += x);
     }
     // A point is chosen by the mean score of its neighbourhood in scale and
     // round count, at its own temperature and pooling.
@@ -1115,6 +1118,20 @@ fn auc_of(
     roc(&familiar, &novel).ok()
 }
 
+/// What the closing lines of `toponet eval` say of one class setup.
+struct SetupSummary {
+    classes: usize,
+    splits: usize,
+    /// Table A and Table B cells TopoNet wins against the calibrated MRF.
+    wins: (usize, usize),
+    /// The same against the MRF as specified.
+    wins_as_specified: (usize, usize),
+    /// TopoNet's held-out and crossed calibration objectives, mean over
+    /// the splits (`NaN` when not calibrated).
+    held_out: f64,
+    crossed: f64,
+}
+
 /// A fraction as a percentage, or "-" where there is none (`NaN`: not
 /// calibrated, or fewer than two calibration folds to cross).
 fn pct_or_dash(x: f64) -> String {
@@ -1138,12 +1155,10 @@ fn table_b_cell(mrf: &MeanStd, toponet: &MeanStd) -> bool {
 }
 
 /// What the second MRF of [`print_as_specified`] is, printed under it.
-fn as_specified_note() -> &'static str {
-    "MRF as specified: DESIGN.md section 5's baseline, unary = the place values as the place model \
-     gives them, nothing calibrated; the SPNs + MRF column of Tables A and B gets its own \
-     place-value scale chosen on the held-out floors, as TopoNet's knobs are (ARCHITECTURE.md, \
-     \"A calibrated pairwise MRF is a strong baseline here\")"
-}
+const AS_SPECIFIED_NOTE: &str = "MRF as specified: DESIGN.md section 5's baseline, unary = the place \
+     values as the place model gives them, nothing calibrated; the SPNs + MRF column of Tables A \
+     and B gets its own place-value scale chosen on the held-out floors, as TopoNet's knobs are \
+     (ARCHITECTURE.md, \"A calibrated pairwise MRF is a strong baseline here\")";
 
 /// Tables A and B once more against the MRF as DESIGN.md section 5 gives
 /// it (the place values unscaled), beside the calibrated MRF of the main
@@ -1161,47 +1176,40 @@ fn print_as_specified(
         "{:>8}  {:>18}  {:>18}  {:>6}  {:>18}  {:>18}  {:>6}",
         "split", "places: MRF spec", "TopoNet", ">= both", "placeholders: MRF", "TopoNet", "> MRF"
     );
-    let (mut wa, mut wb) = (0, 0);
-    let row = |name: &str, rs: &[&SeqResult], cells: Option<(usize, usize)>| {
-        let (l, m, t) = (
-            ms(rs.iter().map(|r| r.local)),
-            ms(rs.iter().map(|r| r.mrf_spec)),
-            ms(rs.iter().map(|r| r.toponet)),
-        );
-        let (pm, pt) = (
-            ms(rs.iter().map(|r| r.ph_mrf_spec)),
-            ms(rs.iter().map(|r| r.ph_toponet)),
-        );
-        let a = table_a_cell(&l, &m, &t);
-        let b = table_b_cell(&pm, &pt);
-        let yes = |w: bool| if w { "yes" } else { "no" }.to_string();
-        let (ca, cb) = match cells {
-            Some((x, y)) => (
-                format!("{x}/{}", split_results.len()),
-                format!("{y}/{}", split_results.len()),
-            ),
-            None => (yes(a), yes(b)),
-        };
+    // One row: the MRF's and TopoNet's places and placeholders, with the
+    // two cell columns given.
+    let row = |name: &str, rs: &[&SeqResult], cell_a: &str, cell_b: &str| {
         println!(
             "{:>8}  {}  {}  {:>6}  {}  {}  {:>6}",
             name,
-            pct(&m),
-            pct(&t),
-            ca,
-            pct(&pm),
-            pct(&pt),
-            cb
+            pct(&ms(rs.iter().map(|r| r.mrf_spec))),
+            pct(&ms(rs.iter().map(|r| r.toponet))),
+            cell_a,
+            pct(&ms(rs.iter().map(|r| r.ph_mrf_spec))),
+            pct(&ms(rs.iter().map(|r| r.ph_toponet))),
+            cell_b
         );
-        (a, b)
     };
+    let yes = |w: bool| if w { "yes" } else { "no" };
+    let (mut wa, mut wb) = (0, 0);
     for (name, _, _, _, rs) in split_results {
         let refs: Vec<&SeqResult> = rs.iter().collect();
-        let (a, b) = row(name, &refs, None);
+        let a = table_a_cell(
+            &ms(rs.iter().map(|r| r.local)),
+            &ms(rs.iter().map(|r| r.mrf_spec)),
+            &ms(rs.iter().map(|r| r.toponet)),
+        );
+        let b = table_b_cell(
+            &ms(rs.iter().map(|r| r.ph_mrf_spec)),
+            &ms(rs.iter().map(|r| r.ph_toponet)),
+        );
+        row(name, &refs, yes(a), yes(b));
         wa += a as usize;
         wb += b as usize;
     }
-    row("overall", every, Some((wa, wb)));
-    println!("{}", as_specified_note());
+    let n = split_results.len();
+    row("overall", every, &format!("{wa}/{n}"), &format!("{wb}/{n}"));
+    println!("{AS_SPECIFIED_NOTE}");
     (wa, wb)
 }
 
@@ -1694,20 +1702,18 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 .map(|s| f(&s.3))
                 .filter(|x| x.is_finite())
                 .collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+            v.iter().sum::<f64>() / v.len() as f64
         };
         let held_out = mean_of(|c| c.toponet_objective);
         let crossed = mean_of(|c| c.toponet_crossed);
-        summary.push((
-            nc,
-            wins_a,
-            wins_b,
-            spec_a,
-            spec_b,
-            split_results.len(),
+        summary.push(SetupSummary {
+            classes: nc,
+            splits: split_results.len(),
+            wins: (wins_a, wins_b),
+            wins_as_specified: (spec_a, spec_b),
             held_out,
             crossed,
-        ));
+        });
         json_setups.push(json!({
             "classes": nc,
             "overall": {
@@ -1719,8 +1725,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
                 "novelty_auc": {"mrf": am, "toponet": at},
                 "novelty_auc_pooled": {"mrf": pooled_m, "toponet": pooled_t},
                 "novelty_auc_raw": {"mrf": raw_m, "toponet": raw_t},
-                "calibration": {"toponet_held_out_objective": held_out,
-                                "toponet_crossed_objective": crossed},
+                "calibration": {"toponet_held_out_objective": held_out.is_finite().then_some(held_out),
+                                "toponet_crossed_objective": crossed.is_finite().then_some(crossed)},
                 "confusion": conf.json(setup.classes()),
                 "error_spots": spot_report,
             },
@@ -1740,18 +1746,18 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     }
     let secs = t0.elapsed().as_secs_f64();
     println!();
-    for (nc, wa, wb, sa, sb, n, held_out, crossed) in &summary {
+    for s in &summary {
+        let (nc, n, (wa, wb), (sa, sb)) = (s.classes, s.splits, s.wins, s.wins_as_specified);
         println!(
             "{nc} classes: TopoNet >= both baselines in {wa}/{n} cells of Table A, > MRF in {wb}/{n} of Table B \
              (against the MRF as specified: {sa}/{n} and {sb}/{n})"
         );
-        let p = |x: &Option<f64>| pct_or_dash(x.unwrap_or(f64::NAN));
         println!(
             "{nc} classes: calibration on the training floors alone: TopoNet's held-out objective {}, \
              crossed between folds {} (knobs chosen on one held-out floor, scored on another; \
              the figure to judge calibration settings by)",
-            p(held_out),
-            p(crossed)
+            pct_or_dash(s.held_out),
+            pct_or_dash(s.crossed)
         );
     }
     println!("total time {secs:.1} s");
