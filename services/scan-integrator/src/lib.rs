@@ -68,6 +68,21 @@ pub struct Config {
     pub pose_tolerance_s: f64,
     /// Scans kept waiting for their pose.
     pub max_pending_scans: usize,
+    /// Paired scans held for integration (the `integration_lag_s` behind
+    /// the newest); a scan that would make more is dropped and counted
+    /// (`scan_buffer_full`). 1024 by default: twice what the 5 s lag
+    /// holds of a 100 Hz laser, 3 MB of 720-beam scans. Only a sender
+    /// stamping scans far faster than any laser reaches it.
+    pub max_ready_scans: usize,
+    /// Integrated scans kept for late queries (`replay_window_s`); past it
+    /// the oldest go, with the copies of the grid that would need them, so
+    /// the window shortens (counted as `replay_window_trimmed`). 4096 by
+    /// default: the 60 s window at up to 68 Hz, 12 MB of 720-beam scans.
+    pub max_replay_scans: usize,
+    /// Polar queries held waiting for their stamp; one more is refused
+    /// with an error reply (`polar_queries_full`). 64 by default; a
+    /// topo-mapper has one or two in flight.
+    pub max_waiting_queries: usize,
     /// Longest a polar query waits for its stamp (ms) before being answered anyway.
     pub query_deadline_ms: u64,
     /// Paired scans wait this long (s, in scan time) behind the newest one
@@ -103,6 +118,9 @@ impl Default for Config {
             grid: RollingGridConfig::default(),
             pose_tolerance_s: 0.05,
             max_pending_scans: 64,
+            max_ready_scans: 1024,
+            max_replay_scans: 4096,
+            max_waiting_queries: 64,
             query_deadline_ms: 1000,
             integration_lag_s: 5.0,
             checkpoint_period_s: 10.0,
@@ -159,6 +177,15 @@ struct Integrator {
     max_ahead: f64,
     /// Waiting scans dropped to make room, not yet counted.
     evicted: u64,
+    /// Largest count of paired scans held for integration.
+    max_ready: usize,
+    /// Largest count of integrated scans kept for replay.
+    max_replay: usize,
+    /// Scans dropped from the replay buffer at its count cap, not yet counted.
+    replay_trimmed: u64,
+    /// Restarts of the robot's clock seen (poses stamped before what was
+    /// already integrated, followed by the gate), not yet counted.
+    clock_resets: u64,
     /// Stamp of the newest scan integrated.
     integrated: f64,
     /// Copies of the grid, oldest first (the first may be the empty grid,
@@ -197,6 +224,8 @@ enum ScanFate {
     OutOfOrder(String),
     /// Further ahead of the newest pose than any pose step may be.
     Ahead(String),
+    /// Paired, but the buffer of scans held for integration is full.
+    Full(String),
     Bad(String),
 }
 
@@ -213,6 +242,16 @@ impl Integrator {
                 "replay_window_s must be a non-negative number of seconds, not {}",
                 cfg.replay_window_s
             )));
+        }
+        for (name, value) in [
+            ("max_pending_scans", cfg.max_pending_scans),
+            ("max_ready_scans", cfg.max_ready_scans),
+            ("max_replay_scans", cfg.max_replay_scans),
+            ("max_waiting_queries", cfg.max_waiting_queries),
+        ] {
+            if value == 0 {
+                return Err(RuntimeError::Config(format!("{name} must be at least 1")));
+            }
         }
         let grid = RollingGrid::new(cfg.grid).map_err(|e| RuntimeError::Config(e.to_string()))?;
         Ok(Integrator {
@@ -232,6 +271,10 @@ impl Integrator {
             gate: PoseGate::new(cfg.pose_gate),
             max_ahead: cfg.pose_gate.max_stamp_step_s,
             evicted: 0,
+            max_ready: cfg.max_ready_scans,
+            max_replay: cfg.max_replay_scans,
+            replay_trimmed: 0,
+            clock_resets: 0,
             integrated: f64::NEG_INFINITY,
         })
     }
@@ -239,11 +282,24 @@ impl Integrator {
     /// Adds a pose if the gate believes it; returns the verdict and the
     /// fates of waiting scans it released.
     fn pose(&mut self, p: PoseMessage) -> (PoseVerdict, Vec<ScanFate>) {
+        let previous = self.poses.back().map(|q| q.stamp);
         let verdict = self.gate.admit(p.stamp, p.x, p.y);
+        let mut fates = Vec::new();
         match verdict {
-            PoseVerdict::Rejected(_) => return (verdict, Vec::new()),
+            PoseVerdict::Rejected(_) => return (verdict, fates),
             // The robot was moved: the poses before mean nothing now.
-            PoseVerdict::Relocked => self.poses.clear(),
+            PoseVerdict::Relocked => {
+                self.poses.clear();
+                // The gate followed poses stamped before the last one, or
+                // before scans already paired: the clock went back (a
+                // reboot, a simulator or bag restarted). Without starting
+                // the stamps over, every scan of the new clock would be out
+                // of order until it passed the old one, and queries would
+                // get the old grid.
+                if previous.is_some_and(|t| p.stamp <= t) || p.stamp < self.newest() {
+                    fates = self.restart_clock();
+                }
+            }
             PoseVerdict::Accepted => {}
         }
         // The gate admits stamps in order only: the history stays sorted.
@@ -252,7 +308,6 @@ impl Integrator {
             self.poses.pop_front();
         }
         let waiting: Vec<ScanMessage> = self.pending.drain(..).collect();
-        let mut fates = Vec::new();
         for s in waiting {
             match self.scan(s) {
                 ScanFate::Waiting => {}
@@ -260,6 +315,23 @@ impl Integrator {
             }
         }
         (verdict, fates)
+    }
+
+    /// Starts the scan stamps over after the robot's clock went back: the
+    /// scans paired under the old clock are integrated (they are real
+    /// returns), and the grid as it then stands becomes the base every
+    /// query of the new clock starts from. Scans still waiting for a pose
+    /// are judged again against the new poses by the caller.
+    fn restart_clock(&mut self) -> Vec<ScanFate> {
+        let fates = self.flush(f64::INFINITY);
+        self.integrated = f64::NEG_INFINITY;
+        self.checkpoints = VecDeque::from([Checkpoint {
+            stamp: f64::NEG_INFINITY,
+            grid: self.grid.clone(),
+        }]);
+        self.replayable.clear();
+        self.clock_resets += 1;
+        fates
     }
 
     fn scan(&mut self, s: ScanMessage) -> ScanFate {
@@ -288,6 +360,16 @@ impl Integrator {
             })
             .copied();
         match nearest {
+            Some(p)
+                if (p.stamp - s.stamp).abs() <= self.tolerance
+                    && self.ready.len() >= self.max_ready =>
+            {
+                ScanFate::Full(format!(
+                    "{} paired scans wait for integration already; scan stamped {} dropped",
+                    self.ready.len(),
+                    s.stamp
+                ))
+            }
             Some(p) if (p.stamp - s.stamp).abs() <= self.tolerance => {
                 let scan = LaserScan {
                     angle_min: s.angle_min,
@@ -368,6 +450,22 @@ impl Integrator {
             .is_some_and(|(s, _)| s.stamp <= oldest)
         {
             self.replayable.pop_front();
+        }
+        // Past the count cap the window shortens: the oldest scan goes, and
+        // with it every copy older than it, which could no longer be
+        // brought up to a stamp after it.
+        while self.replayable.len() > self.max_replay {
+            let Some((gone, _)) = self.replayable.pop_front() else {
+                break;
+            };
+            while self
+                .checkpoints
+                .front()
+                .is_some_and(|c| c.stamp < gone.stamp)
+            {
+                self.checkpoints.pop_front();
+            }
+            self.replay_trimmed += 1;
         }
     }
 
@@ -492,6 +590,14 @@ pub async fn run(
                 match read_json::<PoseMessage>(s.payload()) {
                     Ok(p) => {
                         let (verdict, fates) = integrator.pose(p);
+                        if std::mem::take(&mut integrator.clock_resets) > 0 {
+                            health.incr("clock_reset");
+                            gaps = GapWatch::default();
+                            tracing::warn!(
+                                stamp = p.stamp,
+                                "the robot's clock went back: scan stamps start over from this pose, the grid is kept"
+                            );
+                        }
                         match verdict {
                             PoseVerdict::Rejected(why) => health.reject(why.reason(), why),
                             PoseVerdict::Relocked => {
@@ -513,8 +619,13 @@ pub async fn run(
                 match read_json::<ScanMessage>(s.payload()) {
                     Ok(m) => {
                         health.incr("scans");
-                        gaps.see(m.stamp, &health);
+                        let stamp = m.stamp;
                         let f = integrator.scan(m);
+                        // Only a scan taken in gives the watch a stamp: a
+                        // refused one far ahead would silence it for good.
+                        if matches!(f, ScanFate::Paired | ScanFate::Waiting) {
+                            gaps.see(stamp, &health);
+                        }
                         note(&health, f);
                         for _ in 0..std::mem::take(&mut integrator.evicted) {
                             health.reject("scan_pending_full", "a scan waited too long for its pose");
@@ -527,6 +638,14 @@ pub async fn run(
                 let Ok(q) = q else { break };
                 let request = q.payload().map(read_binary::<PolarRequest>);
                 match request {
+                    Some(Ok(_)) if waiting.len() >= config.max_waiting_queries => {
+                        let e = format!(
+                            "{} polar queries wait for their stamps already; ask again later",
+                            waiting.len()
+                        );
+                        health.reject("polar_queries_full", &e);
+                        let _ = q.reply_err(e).await;
+                    }
                     Some(Ok(r)) => match integrator.check(&r) {
                         Ok(()) => {
                             health.incr("polar_queries");
@@ -596,6 +715,10 @@ pub async fn run(
                 note(&health, f);
             }
         }
+        let trimmed = std::mem::take(&mut integrator.replay_trimmed);
+        if trimmed > 0 {
+            health.add("replay_window_trimmed", trimmed);
+        }
     }
     health_task.stop().await;
     Ok(())
@@ -608,6 +731,7 @@ fn note(health: &Health, fate: ScanFate) {
         ScanFate::NoPose => health.reject("scan_without_pose", "no pose within tolerance"),
         ScanFate::OutOfOrder(e) => health.reject("scan_out_of_order", e),
         ScanFate::Ahead(e) => health.reject("scan_stamp_ahead", e),
+        ScanFate::Full(e) => health.reject("scan_buffer_full", e),
         ScanFate::Bad(e) => health.reject("scan_invalid", e),
     }
 }
@@ -824,5 +948,102 @@ mod tests {
             it.ready.back().map(|(s, p)| (s.stamp, p.x)),
             Some((1.2, 0.05))
         );
+    }
+
+    #[test]
+    fn a_clock_that_goes_back_starts_the_stamps_over() {
+        let mut it = drive(&Config::default(), 50, 5.0);
+        assert_eq!(it.integrated, 5.0);
+        let before = it.grid.polar_grid(2.5, 0.0).to_u8_vec();
+        // The robot's clock restarts at 0.1 s where it stood (x = 2.5 m).
+        let mut verdicts = Vec::new();
+        for k in 1..=20 {
+            let t = f64::from(k) / 10.0;
+            let (v, _) = it.pose(PoseMessage::new(t, 2.5, 0.0, 0.0));
+            verdicts.push(v);
+        }
+        assert!(
+            verdicts[..19].iter().all(
+                |v| matches!(v, PoseVerdict::Rejected(r) if r.reason() == "pose_out_of_order")
+            ),
+            "{verdicts:?}"
+        );
+        assert_eq!(verdicts[19], PoseVerdict::Relocked);
+        assert_eq!(it.clock_resets, 1);
+        assert_eq!(it.integrated, f64::NEG_INFINITY);
+        // A query of the new clock gets the grid as it stood, not a copy
+        // from the old clock's stamps; a scan of the new clock is taken in,
+        // not refused as out of order until the clock passes 5 s.
+        let (kept, answered) = it.answer(&PolarRequest::new(2.5, 0.0, 1.0, 0.5));
+        assert_eq!(answered, Answered::Live);
+        assert_eq!(kept.polar, before, "the grid is kept");
+        assert_eq!(it.scan(scan(2.0)), ScanFate::Paired);
+        it.flush(2.0);
+        assert_eq!(it.integrated, 2.0);
+        let (reply, answered) = it.answer(&PolarRequest::new(2.5, 0.0, 1.0, 2.0));
+        assert_eq!(answered, Answered::Live);
+        assert_eq!(reply.stamp, 2.0);
+        // A relock forward in time (the robot carried away) keeps the stamps.
+        let mut forward = drive(&Config::default(), 10, 1.0);
+        for k in 1..=20 {
+            let t = 1.0 + f64::from(k) / 10.0;
+            forward.pose(PoseMessage::new(t, 50.0, 0.0, 0.0));
+        }
+        assert_eq!(forward.clock_resets, 0);
+        assert_eq!(forward.integrated, 1.0);
+    }
+
+    #[test]
+    fn the_buffers_are_bounded_by_count() {
+        // A sender stamping scans a microsecond apart fills the held scans.
+        let mut it = Integrator::new(&Config {
+            max_ready_scans: 3,
+            ..Config::default()
+        })
+        .unwrap();
+        it.pose(PoseMessage::new(1.0, 0.0, 0.0, 0.0));
+        for k in 0..3 {
+            assert_eq!(it.scan(scan(1.0 + 1e-6 * f64::from(k))), ScanFate::Paired);
+        }
+        assert!(matches!(it.scan(scan(1.00001)), ScanFate::Full(_)));
+        assert_eq!(it.ready.len(), 3);
+        it.pose(PoseMessage::new(2.0, 0.01, 0.0, 0.0));
+        assert_eq!(
+            it.scan(scan(1.5)),
+            ScanFate::NoPose,
+            "no pose near it: not 'full'"
+        );
+        // Integrated scans kept for replay: at most the cap, and every copy
+        // kept can still be brought up to any later stamp, exactly.
+        let cfg = Config {
+            checkpoint_period_s: 0.5,
+            replay_window_s: 60.0,
+            max_replay_scans: 12,
+            ..Config::default()
+        };
+        let ask = |stamp: f64| PolarRequest::new(1.0, 0.0, 1.5, stamp);
+        let late = drive(&cfg, 50, 5.0);
+        assert!(late.replayable.len() <= 12, "{}", late.replayable.len());
+        assert!(late.replay_trimmed > 0);
+        for stamp in [4.0, 4.35, 4.9] {
+            let (want, _) = drive(&cfg, 50, stamp).answer(&ask(stamp));
+            let (got, answered) = late.answer(&ask(stamp));
+            assert_eq!(answered, Answered::Replayed, "stamp {stamp}");
+            assert_eq!(got, want, "stamp {stamp}");
+        }
+        // The window shrank to the copies kept (at 4, 4.5 and 5 s).
+        assert_eq!(late.answer(&ask(3.9)).1, Answered::PastWindow);
+        for zero in [
+            Config {
+                max_ready_scans: 0,
+                ..Config::default()
+            },
+            Config {
+                max_replay_scans: 0,
+                ..Config::default()
+            },
+        ] {
+            assert!(Integrator::new(&zero).is_err());
+        }
     }
 }
