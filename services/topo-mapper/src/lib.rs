@@ -17,6 +17,28 @@
 //! `toponet/<robot>/graph/history` (`from=<seq>`), so a service that missed
 //! some can replay them and grow exactly the state it would have had.
 //!
+//! # When the graph log fails
+//!
+//! A place whose record the log does not take (a full or failing disk) is
+//! *held*: it stays in the growing graph (later places join it), but its
+//! delta, and those of the places grown after it, are neither published nor
+//! served, by the history or by the snapshot, which both stop at the last
+//! released delta. The held records are appended again, oldest first, before
+//! every new place and every second ([`LOG_RETRY`]); the deltas the log takes
+//! are published in order, so consumers see no gap and no renumbering.
+//! Publishing a delta whose place is not on disk would break the promise the
+//! graph log makes: a mapper restarted then would give that place's id and
+//! number to another, and consumers that applied the first could not follow.
+//! Held deltas are not served either, for the same reason: a consumer that
+//! read one from the history or a snapshot would be as far ahead of a
+//! restarted mapper. A mapper that stops while holding loses the held places
+//! (nobody heard of them; they are grown again if the robot comes back), as
+//! it loses the places the robot passes while it is down. A failure burst is
+//! logged and counted (`graph_log_failures`) once, and its end once;
+//! `deltas_held` counts the deltas it held. At most [`MAX_HELD`] places
+//! are held; past that no new place is grown (`places_skipped_log_backlog`)
+//! until the log takes the held ones.
+//!
 //! Poses pass the same [`PoseGate`] as in the scan-integrator: one that
 //! jumps, goes back in time or skips far ahead is counted and dropped, so
 //! it can neither grow a place where the robot is not nor hold up growth.
@@ -31,7 +53,7 @@
 
 pub mod log;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::future::Future;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -43,13 +65,21 @@ use toponet_proto::{
     GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage, keys,
 };
 use toponet_runtime::wire::{read_binary, read_json, wait_for_queryable};
-use toponet_runtime::{RuntimeError, SessionConfig};
+use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
 
 /// The service's name in health keys.
 pub const SERVICE: &str = "topo-mapper";
+
+/// How often held places are appended to a failing graph log again (besides
+/// before every new place).
+pub const LOG_RETRY: Duration = Duration::from_secs(1);
+
+/// Most places held while the graph log fails (their records, grids and
+/// deltas: about 30 KB each); past that no new place is grown.
+pub const MAX_HELD: usize = 1024;
 
 /// Settings of the topo-mapper.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -103,12 +133,36 @@ struct Mapper {
     seen: BTreeMap<u64, (Vec<u8>, Vec<Vec<u8>>)>,
     stamps: BTreeMap<u64, f64>,
     seq: u64,
-    stamp: f64,
-    /// Every delta published, `history[k]` numbered `k + 1`.
+    /// Every delta grown, `history[k]` numbered `k + 1`; those up to
+    /// `released` are published and served.
     history: Vec<GraphDelta>,
+    /// The graph log, if any.
+    log: Option<log::GraphLog>,
+    /// Deltas numbered up to this are on disk (or there is no log) and go out.
+    released: u64,
+    /// The inputs of deltas `released + 1 ..= seq`, oldest first: grown but
+    /// not yet taken by the log (without a log: until the next release).
+    held: VecDeque<log::Record>,
+    /// Whether the log refused the last append (a failure burst, logged and
+    /// counted once).
+    log_failing: bool,
 }
 
 impl Mapper {
+    fn new(growth: TopoGrowth) -> Self {
+        Mapper {
+            growth,
+            seen: BTreeMap::new(),
+            stamps: BTreeMap::new(),
+            seq: 0,
+            history: Vec::new(),
+            log: None,
+            released: 0,
+            held: VecDeque::new(),
+            log_failing: false,
+        }
+    }
+
     fn record(&self, id: u64) -> NodeRecord {
         let n = self.growth.node(id).expect("a grown node");
         let (kind, polar, views) = match n.kind {
@@ -122,8 +176,9 @@ impl Mapper {
     }
 
     /// Applies a polar reply for a reached lattice point (`Err` if growth
-    /// refused it: then nothing changed).
-    fn place(&mut self, r: &log::Record) -> Result<&GraphDelta, String> {
+    /// refused it: then nothing changed). The delta is not released: see
+    /// [`Mapper::add`] and [`Mapper::release`].
+    fn grow(&mut self, r: &log::Record) -> Result<&GraphDelta, String> {
         let (p, reply) = (r.point, &r.reply);
         let cells = reply
             .patch
@@ -150,7 +205,6 @@ impl Mapper {
             self.stamps.insert(ph, r.stamp);
         }
         self.seq += 1;
-        self.stamp = r.stamp;
         let mut nodes = vec![self.record(d.place)];
         nodes.extend(d.placeholders.iter().map(|&id| self.record(id)));
         self.history.push(GraphDelta::new(
@@ -163,21 +217,98 @@ impl Mapper {
         Ok(self.history.last().expect("just pushed"))
     }
 
-    /// Deltas numbered `from` and later.
-    fn history_from(&self, from: u64) -> &[GraphDelta] {
-        let k = (from.max(1) - 1).min(self.history.len() as u64) as usize;
-        &self.history[k..]
+    /// Grows a place from a live reply; its record waits in `held`, and its
+    /// delta goes out from [`Mapper::release`].
+    fn add(&mut self, r: log::Record) -> Result<&GraphDelta, String> {
+        self.grow(&r)?;
+        self.held.push_back(r);
+        debug_assert_eq!(self.released + self.held.len() as u64, self.seq);
+        Ok(self.history.last().expect("just grown"))
     }
 
+    /// Whether places wait for the graph log.
+    fn holding(&self) -> bool {
+        !self.held.is_empty()
+    }
+
+    /// Appends the held records to the graph log, oldest first, until one
+    /// fails, and returns the deltas released by it, in order: the ones to
+    /// publish now. A failure burst is logged and counted
+    /// (`graph_log_failures`) once however many appends it refuses, its end
+    /// logged once, and every delta released during it counted in
+    /// `deltas_held`.
+    fn release(&mut self, health: &Health) -> &[GraphDelta] {
+        let from = self.released as usize;
+        if let Some(log) = &mut self.log {
+            while let Some(r) = self.held.front() {
+                match log.append(r) {
+                    Ok(()) => {
+                        self.held.pop_front();
+                        self.released += 1;
+                        if self.log_failing {
+                            // It waited behind a failed append.
+                            health.incr("deltas_held");
+                        }
+                    }
+                    Err(e) => {
+                        if !self.log_failing {
+                            self.log_failing = true;
+                            health.incr("graph_log_failures");
+                            tracing::error!(
+                                "{e}: holding place deltas from {} on until the log takes \
+                                 them (retried every {} ms; a restart before then loses them)",
+                                self.released + 1,
+                                LOG_RETRY.as_millis()
+                            );
+                        }
+                        break;
+                    }
+                }
+            }
+            if self.log_failing && self.held.is_empty() {
+                self.log_failing = false;
+                tracing::warn!(
+                    "graph log takes records again: publishing the held deltas up to {}",
+                    self.released
+                );
+            }
+        } else {
+            self.held.clear();
+            self.released = self.seq;
+        }
+        &self.history[from..self.released as usize]
+    }
+
+    /// Released deltas numbered `from` and later.
+    fn history_from(&self, from: u64) -> &[GraphDelta] {
+        let released = &self.history[..self.released as usize];
+        let k = (from.max(1) - 1).min(released.len() as u64) as usize;
+        &released[k..]
+    }
+
+    /// The graph as of the last released delta: the released deltas
+    /// applied in order (held places are not in it).
     fn snapshot(&self) -> GraphSnapshot {
-        let nodes = self
-            .growth
-            .nodes()
-            .keys()
-            .map(|&id| self.record(id))
-            .collect();
-        let edges = self.growth.edges().iter().copied().collect();
-        GraphSnapshot::new(self.seq, self.stamp, nodes, edges)
+        let released = &self.history[..self.released as usize];
+        let mut nodes = BTreeMap::new();
+        let mut edges = BTreeSet::new();
+        for d in released {
+            for n in &d.nodes {
+                nodes.insert(n.id, n);
+            }
+            for id in &d.removed {
+                nodes.remove(id);
+                edges.retain(|&(a, b)| a != *id && b != *id);
+            }
+            edges.extend(d.edges.iter().copied());
+        }
+        let stamp = released.last().map_or(0.0, |d| d.stamp);
+        GraphSnapshot::new(
+            self.released,
+            stamp,
+            nodes.into_values().cloned().collect(),
+            edges.into_iter().collect(),
+        )
     }
 }
 
@@ -193,40 +324,32 @@ pub async fn run(
         .place_views
         .validate()
         .map_err(|e| RuntimeError::Config(format!("place_views: {e}")))?;
-    let mut mapper = Mapper {
-        growth,
-        seen: BTreeMap::new(),
-        stamps: BTreeMap::new(),
-        seq: 0,
-        stamp: 0.0,
-        history: Vec::new(),
-    };
-    let mut graph_log = match &config.graph_log {
-        None => None,
-        Some(path) => {
-            let (log, records) = log::GraphLog::open(path, robot.as_str(), config.growth)
-                .map_err(|e| RuntimeError::Config(e.to_string()))?;
-            for (k, r) in records.iter().enumerate() {
-                mapper.place(r).map_err(|e| {
-                    RuntimeError::Config(format!(
-                        "graph log {}: record {} no longer grows a place ({e}); \
-                         was it written by another version?",
-                        path.display(),
-                        k + 1
-                    ))
-                })?;
-            }
-            if !records.is_empty() {
-                tracing::info!(
-                    path = %path.display(),
-                    places = records.len(),
-                    nodes = mapper.growth.nodes().len(),
-                    "graph restored from its log"
-                );
-            }
-            Some(log)
+    let mut mapper = Mapper::new(growth);
+    if let Some(path) = &config.graph_log {
+        let (log, records) = log::GraphLog::open(path, robot.as_str(), config.growth)
+            .map_err(|e| RuntimeError::Config(e.to_string()))?;
+        for (k, r) in records.iter().enumerate() {
+            mapper.grow(r).map_err(|e| {
+                RuntimeError::Config(format!(
+                    "graph log {}: record {} no longer grows a place ({e}); \
+                     was it written by another version?",
+                    path.display(),
+                    k + 1
+                ))
+            })?;
         }
-    };
+        if !records.is_empty() {
+            tracing::info!(
+                path = %path.display(),
+                places = records.len(),
+                nodes = mapper.growth.nodes().len(),
+                "graph restored from its log"
+            );
+        }
+        // On disk already: released.
+        mapper.released = mapper.seq;
+        mapper.log = Some(log);
+    }
     let (health, health_task) =
         toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
     let poses = session
@@ -251,6 +374,8 @@ pub async fn run(
         .map_err(RuntimeError::zenoh)?;
     let polar_key = keys::polar(&robot);
     let mut gate = PoseGate::new(config.pose_gate);
+    let mut retry = tokio::time::interval(LOG_RETRY);
+    retry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     tokio::pin!(shutdown);
     tracing::info!(%robot, "topo-mapper up; waiting for the scan-integrator");
     tokio::select! {
@@ -281,6 +406,12 @@ pub async fn run(
                 }
                 health.incr("poses");
                 let Some(p) = mapper.growth.reached(pose.x, pose.y) else { continue };
+                if mapper.held.len() >= MAX_HELD {
+                    // The log has refused the last MAX_HELD places (the
+                    // failure was logged when it began); grow no more.
+                    health.incr("places_skipped_log_backlog");
+                    continue;
+                }
                 let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp)
                     .with_views(config.place_views.count as u32, config.place_views.radius);
                 let reply = tokio::select! {
@@ -295,27 +426,23 @@ pub async fn run(
                     }
                 };
                 let record = log::Record { point: p, x: pose.x, y: pose.y, stamp: pose.stamp, reply };
-                match mapper.place(&record) {
+                match mapper.add(record) {
                     Ok(delta) => {
                         health.incr("places");
                         health.add("placeholders", delta.nodes.len() as u64 - 1);
-                        let bytes = toponet_proto::encode(delta);
-                        // On disk before anyone hears of it.
-                        if let Some(log) = &mut graph_log
-                            && let Err(e) = log.append(&record)
-                        {
-                            tracing::error!("{e}: place {} will not survive a restart", mapper.seq);
-                            health.incr("graph_log_failures");
-                        }
-                        if let Err(e) = deltas.put(bytes).await {
-                            tracing::warn!("delta put failed: {e}");
-                        }
                     }
                     Err(e) => {
                         health.incr("places_refused");
                         tracing::debug!("lattice point {p:?} refused: {e}");
+                        continue;
                     }
                 }
+                // On disk before anyone hears of it: the held places first,
+                // then this one; whatever the log took goes out in order.
+                publish(&deltas, mapper.release(&health)).await;
+            }
+            _ = retry.tick(), if mapper.holding() => {
+                publish(&deltas, mapper.release(&health)).await;
             }
             q = snapshots.recv_async() => {
                 let Ok(q) = q else { break };
@@ -356,6 +483,15 @@ pub async fn run(
     }
     health_task.stop().await;
     Ok(())
+}
+
+/// Publishes released deltas, in order.
+async fn publish(publisher: &zenoh::pubsub::Publisher<'_>, released: &[GraphDelta]) {
+    for d in released {
+        if let Err(e) = publisher.put(toponet_proto::encode(d)).await {
+            tracing::warn!("delta put failed: {e}");
+        }
+    }
 }
 
 /// The first delta a history query asks for: `from=<seq>` (default 1).
@@ -414,6 +550,181 @@ async fn ask_polar(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use toponet_proto::OccupancyPatch;
+
+    /// The inputs of a place at lattice point (k, 0), seen in free space.
+    fn record(k: i64) -> log::Record {
+        let (x, y) = (k as f64 * 0.8 + 0.05, -0.05);
+        let side = 80; // 4 m at 0.05 m: every lattice neighbour is in it
+        let patch = OccupancyPatch::new(x - 2.0, y - 2.0, 0.05, side, vec![1; 80 * 80]);
+        let polar = vec![(k % 3) as u8; toponet_proto::POLAR_CELLS];
+        log::Record {
+            point: (k, 0),
+            x,
+            y,
+            stamp: k as f64,
+            reply: PolarReply::new(x, y, k as f64, polar, patch),
+        }
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("toponet-mapper-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir.join("graph.log")
+    }
+
+    fn mapper() -> Mapper {
+        Mapper::new(TopoGrowth::new(GrowthConfig::default()).unwrap())
+    }
+
+    fn seqs(deltas: &[GraphDelta]) -> Vec<u64> {
+        deltas.iter().map(|d| d.seq).collect()
+    }
+
+    /// The snapshot read off the growth state, as the mapper served it
+    /// before snapshots stopped at the released deltas.
+    fn grown_snapshot(m: &Mapper) -> GraphSnapshot {
+        let nodes = m.growth.nodes().keys().map(|&id| m.record(id)).collect();
+        let edges = m.growth.edges().iter().copied().collect();
+        let stamp = m.history.last().map_or(0.0, |d| d.stamp);
+        GraphSnapshot::new(m.seq, stamp, nodes, edges)
+    }
+
+    #[test]
+    fn without_a_log_every_delta_goes_out_at_once() {
+        let health = Health::new(SERVICE, "test");
+        let mut m = mapper();
+        for k in 0..3 {
+            m.add(record(k)).unwrap();
+            assert_eq!(seqs(m.release(&health)), [k as u64 + 1]);
+        }
+        assert!(!m.holding());
+        assert_eq!(seqs(m.history_from(2)), [2, 3]);
+        assert_eq!(
+            toponet_proto::encode(&m.snapshot()),
+            toponet_proto::encode(&grown_snapshot(&m))
+        );
+    }
+
+    #[test]
+    fn a_place_the_log_refuses_is_held_then_published_in_order() {
+        let path = temp("held");
+        let g = GrowthConfig::default();
+        let health = Health::new(SERVICE, "test");
+        let mut m = mapper();
+        m.log = Some(log::GraphLog::open(&path, "r1", g).unwrap().0);
+        let faults = |m: &mut Mapper, f: log::Faults| m.log.as_mut().unwrap().inject(f);
+
+        m.add(record(0)).unwrap();
+        assert_eq!(seqs(m.release(&health)), [1]);
+        let snapshot = toponet_proto::encode(&m.snapshot());
+        assert_eq!(snapshot, toponet_proto::encode(&grown_snapshot(&m)));
+        let on_disk = std::fs::read(&path).unwrap();
+
+        // The disk fills up: each append takes part of its record, then fails.
+        faults(
+            &mut m,
+            log::Faults {
+                torn_write: Some(100),
+                ..Default::default()
+            },
+        );
+        for k in 1..=3 {
+            m.add(record(k)).unwrap();
+            assert!(m.release(&health).is_empty(), "place {k} went out unlogged");
+        }
+        assert!(
+            m.release(&health).is_empty(),
+            "a retry while it still fails"
+        );
+        assert_eq!(m.seq, 4, "growth goes on");
+        assert!(m.holding());
+        // Neither the history nor the snapshot shows a held place.
+        assert_eq!(seqs(m.history_from(1)), [1]);
+        assert!(m.history_from(2).is_empty());
+        assert_eq!(toponet_proto::encode(&m.snapshot()), snapshot);
+        assert_eq!(std::fs::read(&path).unwrap(), on_disk, "no torn bytes");
+        assert_eq!(
+            health.counter("graph_log_failures"),
+            1,
+            "one burst, one count"
+        );
+
+        // Room again: the next retry writes the held places and they go out
+        // in order, numbered on from the last one published.
+        faults(&mut m, log::Faults::default());
+        assert_eq!(seqs(m.release(&health)), [2, 3, 4]);
+        assert!(!m.holding());
+        assert_eq!(health.counter("deltas_held"), 3);
+        assert_eq!(seqs(m.history_from(1)), [1, 2, 3, 4]);
+        assert_eq!(
+            toponet_proto::encode(&m.snapshot()),
+            toponet_proto::encode(&grown_snapshot(&m))
+        );
+
+        // A second burst (the sync fails), ended by the next place's append.
+        faults(
+            &mut m,
+            log::Faults {
+                failed_sync: true,
+                ..Default::default()
+            },
+        );
+        m.add(record(4)).unwrap();
+        assert!(m.release(&health).is_empty());
+        assert_eq!(health.counter("graph_log_failures"), 2);
+        faults(&mut m, log::Faults::default());
+        m.add(record(5)).unwrap();
+        assert_eq!(seqs(m.release(&health)), [5, 6]);
+        assert_eq!(health.counter("deltas_held"), 5);
+
+        // What went out is what a restarted mapper replays from the log.
+        drop(m.log.take());
+        let (_, records) = log::GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(records, (0..=5).map(record).collect::<Vec<_>>());
+        let mut again = mapper();
+        for r in &records {
+            again.grow(r).unwrap();
+        }
+        again.released = again.seq;
+        let wire = |ds: &[GraphDelta]| ds.iter().map(toponet_proto::encode).collect::<Vec<_>>();
+        assert_eq!(wire(again.history_from(1)), wire(m.history_from(1)));
+        assert_eq!(
+            toponet_proto::encode(&again.snapshot()),
+            toponet_proto::encode(&m.snapshot())
+        );
+    }
+
+    #[test]
+    fn a_poisoned_log_holds_every_later_place() {
+        let path = temp("poisoned");
+        let health = Health::new(SERVICE, "test");
+        let mut m = mapper();
+        m.log = Some(
+            log::GraphLog::open(&path, "r1", GrowthConfig::default())
+                .unwrap()
+                .0,
+        );
+        m.add(record(0)).unwrap();
+        assert_eq!(seqs(m.release(&health)), [1]);
+        m.log.as_mut().unwrap().inject(log::Faults {
+            torn_write: Some(40),
+            failed_undo: true,
+            ..Default::default()
+        });
+        m.add(record(1)).unwrap();
+        assert!(m.release(&health).is_empty());
+        m.log.as_mut().unwrap().inject(log::Faults::default());
+        m.add(record(2)).unwrap();
+        assert!(m.release(&health).is_empty(), "nothing after torn bytes");
+        assert_eq!(seqs(m.history_from(1)), [1]);
+        assert_eq!(health.counter("graph_log_failures"), 1);
+        // A restart cuts the torn tail: the published place, nothing else.
+        drop(m.log.take());
+        let (_, records) = log::GraphLog::open(&path, "r1", GrowthConfig::default()).unwrap();
+        assert_eq!(records, vec![record(0)]);
+    }
 
     /// A ring the config accepts is one the wire accepts: the bounds of
     /// `ViewRing` (mapping) and of `PolarRequest` (proto) agree.

@@ -16,7 +16,23 @@
 //! All integers little-endian. A record cut short or failing its checksum
 //! at the end of the file is what a crash mid-append leaves: it is cut off
 //! (with a warning) and the mapper goes on from the last whole record. A bad
-//! record followed by good ones is corruption and an error.
+//! record followed by good ones is corruption and an error. A file that is
+//! only the beginning of the header this log would write is what a crash
+//! while creating it leaves, and is begun again.
+//!
+//! # A failing append
+//!
+//! An append that fails (a full disk can take part of a record and then
+//! refuse the rest; `fdatasync` can fail after the write) is undone: the file
+//! is cut back to the length it had before (`set_len` and a seek there), so
+//! it holds exactly its previous whole records and the next append, once the
+//! disk takes it, lands right after them. Without that, the next successful
+//! append would follow the torn bytes and [`GraphLog::open`] would refuse
+//! the file ("with records after it"). If even cutting back fails, the
+//! log is *poisoned*: it refuses every further append
+//! ([`LogError::Poisoned`]) rather than write after bytes it could not
+//! remove, so the torn record stays the file's tail, which the next
+//! [`GraphLog::open`] cuts off.
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -52,15 +68,30 @@ struct Header {
 }
 
 /// Why a graph log cannot be used.
+///
+/// The message names the cause; it is not also returned as `source()`
+/// (ARCHITECTURE.md, first invariant).
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
-    /// Reading or writing the file failed.
-    #[error("graph log {path}: {source}")]
+    /// Reading or writing the file failed (an append that failed was undone:
+    /// the file holds its previous records).
+    #[error("graph log {path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// What failed.
-        source: std::io::Error,
+        error: std::io::Error,
+    },
+    /// An append failed and could not be undone, so the log takes no more.
+    #[error(
+        "graph log {path}: refusing appends: {why}; restart the mapper \
+         (opening the log cuts the torn record off its end)"
+    )]
+    Poisoned {
+        /// The file.
+        path: PathBuf,
+        /// The failed append and the failed undo.
+        why: String,
     },
     /// The file is not a graph log of this robot and settings, or is damaged.
     #[error("graph log {path}: {why}")]
@@ -77,6 +108,26 @@ pub enum LogError {
 pub struct GraphLog {
     path: PathBuf,
     file: File,
+    /// Bytes of whole content (header and records): where the next record
+    /// goes, and what a failed append is cut back to.
+    len: u64,
+    /// Set when a failed append could not be undone: why appends are refused.
+    poisoned: Option<String>,
+    #[cfg(test)]
+    faults: Faults,
+}
+
+/// Failures a test makes the next appends meet, until it clears them.
+#[cfg(test)]
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Faults {
+    /// Each append writes this many bytes of its record, then fails as a
+    /// full disk does.
+    pub(crate) torn_write: Option<usize>,
+    /// Each append writes its record whole, then `fdatasync` fails.
+    pub(crate) failed_sync: bool,
+    /// Undoing a failed append fails too.
+    pub(crate) failed_undo: bool,
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -124,9 +175,9 @@ impl GraphLog {
         robot: &str,
         growth: GrowthConfig,
     ) -> Result<(GraphLog, Vec<Record>), LogError> {
-        let io = |source| LogError::Io {
+        let io = |error| LogError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         };
         let invalid = |why: String| LogError::Invalid {
             path: path.to_path_buf(),
@@ -148,21 +199,25 @@ impl GraphLog {
             robot: robot.to_string(),
             growth,
         };
-        if bytes.is_empty() {
-            let json = serde_json::to_vec(&header).expect("JSON of plain settings");
-            let mut h = MAGIC.to_vec();
-            h.extend_from_slice(&(json.len() as u32).to_le_bytes());
-            h.extend_from_slice(&json);
-            file.write_all(&h).map_err(io)?;
-            file.sync_all().map_err(io)?;
-            sync_dir(path).map_err(io)?;
-            return Ok((
-                GraphLog {
-                    path: path.to_path_buf(),
-                    file,
-                },
-                Vec::new(),
-            ));
+        let json = serde_json::to_vec(&header).expect("JSON of plain settings");
+        let mut h = MAGIC.to_vec();
+        h.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        h.extend_from_slice(&json);
+        // Empty, or the start of this very header: a crash while creating it.
+        if bytes.len() < h.len() && h.starts_with(&bytes) {
+            let begun = (|| {
+                file.set_len(0)?;
+                file.seek(SeekFrom::Start(0))?;
+                file.write_all(&h)?;
+                file.sync_all()?;
+                sync_dir(path)
+            })();
+            if let Err(e) = begun {
+                // Leave no half header behind (best effort: the error is the news).
+                let _ = file.set_len(0);
+                return Err(io(e));
+            }
+            return Ok((GraphLog::new(path, file, h.len() as u64), Vec::new()));
         }
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(invalid("not a TopoNet graph log".into()));
@@ -213,28 +268,101 @@ impl GraphLog {
             file.sync_all().map_err(io)?;
         }
         file.seek(SeekFrom::Start(good as u64)).map_err(io)?;
-        Ok((
-            GraphLog {
-                path: path.to_path_buf(),
-                file,
-            },
-            records,
-        ))
+        Ok((GraphLog::new(path, file, good as u64), records))
     }
 
-    /// Appends `record` and waits until it is on disk.
+    fn new(path: &Path, file: File, len: u64) -> GraphLog {
+        GraphLog {
+            path: path.to_path_buf(),
+            file,
+            len,
+            poisoned: None,
+            #[cfg(test)]
+            faults: Faults::default(),
+        }
+    }
+
+    /// Appends `record` and waits until it is on disk. On `Err` either the
+    /// append was undone and the file holds exactly what it held before the
+    /// call ([`LogError::Io`]: a later append may succeed), or it could not
+    /// be undone and the log is poisoned ([`LogError::Poisoned`]: it refuses
+    /// this and every later append).
     pub fn append(&mut self, record: &Record) -> Result<(), LogError> {
+        if let Some(why) = &self.poisoned {
+            return Err(LogError::Poisoned {
+                path: self.path.clone(),
+                why: why.clone(),
+            });
+        }
         let body = record.body();
         let mut out = Vec::with_capacity(12 + body.len());
         out.extend_from_slice(&(body.len() as u32).to_le_bytes());
         out.extend_from_slice(&fnv1a(&body).to_le_bytes());
         out.extend_from_slice(&body);
-        let io = |source| LogError::Io {
-            path: self.path.clone(),
-            source,
-        };
-        self.file.write_all(&out).map_err(io)?;
-        self.file.sync_data().map_err(io)
+        match self.write_synced(&out) {
+            Ok(()) => {
+                self.len += out.len() as u64;
+                Ok(())
+            }
+            Err(error) => match self.undo() {
+                Ok(()) => Err(LogError::Io {
+                    path: self.path.clone(),
+                    error,
+                }),
+                Err(undo) => {
+                    let why = format!(
+                        "an append failed ({error}) and cutting the file back to its \
+                         {} bytes of whole records failed too ({undo})",
+                        self.len
+                    );
+                    tracing::error!(path = %self.path.display(), "graph log poisoned: {why}");
+                    self.poisoned = Some(why.clone());
+                    Err(LogError::Poisoned {
+                        path: self.path.clone(),
+                        why,
+                    })
+                }
+            },
+        }
+    }
+
+    /// Writes `out` at the end of the whole records and syncs it.
+    fn write_synced(&mut self, out: &[u8]) -> std::io::Result<()> {
+        #[cfg(test)]
+        if let Some(n) = self.faults.torn_write {
+            self.file.write_all(&out[..n.min(out.len())])?;
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::StorageFull,
+                "no space left on device (injected)",
+            ));
+        }
+        self.file.write_all(out)?;
+        #[cfg(test)]
+        if self.faults.failed_sync {
+            return Err(std::io::Error::other("fdatasync failed (injected)"));
+        }
+        self.file.sync_data()
+    }
+
+    /// Cuts the file back to its whole records and puts the cursor at their
+    /// end. Not synced: the next append's `fdatasync` makes the length
+    /// durable with its record, and a crash before it leaves at most a torn
+    /// tail (cut off by [`GraphLog::open`]) or the whole record that failed
+    /// to sync, which nobody has heard of and which a restart then replays.
+    fn undo(&mut self) -> std::io::Result<()> {
+        #[cfg(test)]
+        if self.faults.failed_undo {
+            return Err(std::io::Error::other("ftruncate failed (injected)"));
+        }
+        self.file.set_len(self.len)?;
+        self.file.seek(SeekFrom::Start(self.len))?;
+        Ok(())
+    }
+
+    /// Makes the next appends meet `faults` (until called again).
+    #[cfg(test)]
+    pub(crate) fn inject(&mut self, faults: Faults) {
+        self.faults = faults;
     }
 }
 
@@ -347,6 +475,126 @@ mod tests {
         assert!(e.to_string().contains("records after it"), "{e}");
 
         std::fs::write(&path, b"not a log at all").unwrap();
+        assert!(GraphLog::open(&path, "r1", g).is_err());
+    }
+
+    /// The length of one framed record.
+    fn framed(k: i64) -> usize {
+        12 + record(k).body().len()
+    }
+
+    #[test]
+    fn a_failed_append_is_undone_and_the_log_goes_on() {
+        let path = temp("undone");
+        let g = GrowthConfig::default();
+        let (mut log, _) = GraphLog::open(&path, "r1", g).unwrap();
+        for k in 1..=2 {
+            log.append(&record(k)).unwrap();
+        }
+        let before = std::fs::read(&path).unwrap();
+        let failures = [
+            // A full disk taking part of the frame, all of it but a byte,
+            // or all of it with the sync failing.
+            Faults {
+                torn_write: Some(5),
+                ..Faults::default()
+            },
+            Faults {
+                torn_write: Some(100),
+                ..Faults::default()
+            },
+            Faults {
+                torn_write: Some(framed(3) - 1),
+                ..Faults::default()
+            },
+            Faults {
+                failed_sync: true,
+                ..Faults::default()
+            },
+        ];
+        for faults in failures {
+            log.inject(faults);
+            let e = log.append(&record(3)).unwrap_err();
+            assert!(matches!(e, LogError::Io { .. }), "{faults:?}: {e}");
+            assert!(e.to_string().contains("(injected)"), "{e}");
+            assert_eq!(
+                std::fs::read(&path).unwrap(),
+                before,
+                "{faults:?} left bytes behind"
+            );
+        }
+        // The disk has room again: the next appends follow the whole records.
+        log.inject(Faults::default());
+        log.append(&record(3)).unwrap();
+        log.append(&record(4)).unwrap();
+        drop(log);
+        let (_, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(back, vec![record(1), record(2), record(3), record(4)]);
+        let len = std::fs::metadata(&path).unwrap().len() as usize;
+        assert_eq!(len, before.len() + framed(3) + framed(4));
+    }
+
+    #[test]
+    fn an_append_that_cannot_be_undone_poisons_the_log() {
+        let path = temp("poisoned");
+        let g = GrowthConfig::default();
+        let (mut log, _) = GraphLog::open(&path, "r1", g).unwrap();
+        log.append(&record(1)).unwrap();
+        let before = std::fs::read(&path).unwrap();
+        log.inject(Faults {
+            torn_write: Some(40),
+            failed_undo: true,
+            ..Faults::default()
+        });
+        let e = log.append(&record(2)).unwrap_err();
+        assert!(matches!(e, LogError::Poisoned { .. }), "{e}");
+        let message = e.to_string();
+        assert!(
+            message.contains("no space left on device") && message.contains("ftruncate failed"),
+            "{message}"
+        );
+        // The disk is fine again, but the torn bytes are still there: no
+        // record may follow them.
+        log.inject(Faults::default());
+        let e = log.append(&record(3)).unwrap_err();
+        assert!(e.to_string().contains("refusing appends"), "{e}");
+        let torn = std::fs::read(&path).unwrap();
+        assert_eq!(torn.len(), before.len() + 40);
+        assert_eq!(torn[..before.len()], before[..]);
+        drop(log);
+        // Opening it again cuts the torn tail and goes on.
+        let (mut log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(back, vec![record(1)]);
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+        log.append(&record(2)).unwrap();
+        drop(log);
+        let (_, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(back, vec![record(1), record(2)]);
+    }
+
+    #[test]
+    fn a_half_written_header_is_begun_again() {
+        let g = GrowthConfig::default();
+        let whole = temp("header-whole");
+        drop(GraphLog::open(&whole, "r1", g).unwrap());
+        let header = std::fs::read(&whole).unwrap();
+        let path = temp("header-half");
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        for cut in [1, 8, 11, 12, header.len() - 1] {
+            std::fs::write(&path, &header[..cut]).unwrap();
+            let (mut log, back) = GraphLog::open(&path, "r1", g).unwrap();
+            assert!(back.is_empty());
+            assert_eq!(std::fs::read(&path).unwrap(), header, "cut at {cut}");
+            log.append(&record(1)).unwrap();
+            drop(log);
+            let (_, back) = GraphLog::open(&path, "r1", g).unwrap();
+            assert_eq!(back, vec![record(1)]);
+        }
+        // The beginning of another robot's header is not this log's.
+        let other = temp("header-other");
+        drop(GraphLog::open(&other, "r2", g).unwrap());
+        let theirs = std::fs::read(&other).unwrap();
+        std::fs::write(&path, &theirs[..theirs.len() - 1]).unwrap();
         assert!(GraphLog::open(&path, "r1", g).is_err());
     }
 }
