@@ -20,6 +20,7 @@ use toponet_model::instantiate::{InferenceRequest, Pooling};
 use toponet_model::mrf::{BpConfig, CooccurrenceMrf};
 use toponet_model::topo::TopoNet;
 
+use crate::check;
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, floor_graphs, name_seed, sequence_graph};
 use crate::place_cmd::{
     CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set,
@@ -37,11 +38,12 @@ pub struct BenchArgs {
     pub toponet: TopoNetArgs,
     #[command(flatten)]
     pub cache: CacheArgs,
-    /// Class setup.
+    /// Class setup: 6 or 10 classes.
     #[arg(long, default_value_t = 10)]
     pub classes: usize,
     /// Timed repetitions of each query.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = check::at_least_one,
+          allow_negative_numbers = true)]
     pub repeats: usize,
     /// Besides the largest map, the maps closest to these node counts
     /// (comma-separated; the paper timed 105 and 155 nodes).
@@ -113,7 +115,7 @@ fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()>
     let t = Instant::now();
     let inst = toponet.instantiate(&g, decompositions, a.inference_seed)?;
     let decompose_s = t.elapsed().as_secs_f64();
-    let reps = a.repeats.max(1);
+    let reps = a.repeats;
     let marg = time(reps, || {
         Ok(toponet.infer(&g, &inst, InferenceRequest::MARGINALS)?)
     })?;
@@ -161,6 +163,11 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         return inference_only(a, map, model);
     }
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
+    // Tried before the benchmark, not found unwritable after it.
+    if let Some(p) = &a.json {
+        check::output_file("--json", p)?;
+    }
+    a.cache.check()?;
     let data = a.data.open()?;
     let sizes: Vec<(usize, String, u8)> = data
         .sequences()

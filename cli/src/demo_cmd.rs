@@ -35,6 +35,7 @@ use toponet_proto::Name;
 use toponet_proto::{GraphSnapshot, NodeKind};
 use toponet_runtime::{SessionConfig, open_session};
 
+use crate::check;
 use crate::eval_cmd::{
     self, CalibrationArgs, TopoNetArgs, cached_toponet, ms, msj, semantic_graph,
 };
@@ -149,8 +150,9 @@ pub struct DemoArgs {
     /// Stay up after the replay, answering `semantic/**`, until Ctrl-C.
     #[arg(long)]
     pub linger: bool,
-    /// Replay only up to the first N places of the sequence.
-    #[arg(long, value_name = "N", value_parser = at_least_one)]
+    /// Replay only up to the first N places of the sequence (a replay of
+    /// no place never settles).
+    #[arg(long, value_name = "N", value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub max_places: Option<usize>,
     /// Write every node's published semantics (the JSON of
     /// `semantic/<robot>/places|placeholders/<id>`, sorted by id) to PATH.
@@ -192,19 +194,11 @@ pub(crate) struct Prepared {
     pub(crate) knobs: Calibration,
 }
 
-/// A count of at least one (`--max-places`: a replay of no place never settles).
-fn at_least_one(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(e.to_string()),
-    }
-}
-
 pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     // Every option is checked before minutes of grids and training.
     let cfg = a.toponet.config()?;
+    a.cache.check()?;
     let calibrate = a.calibrate || a.calibrate_on.is_some();
     if calibrate {
         let (train, _) = crate::places::parse_split(&a.split)?;
@@ -338,6 +332,19 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     if every && a.linger {
         bail!("--sequence all cannot --linger (which sequence's map would stay up?)");
     }
+    // Every output is tried now, not found unwritable after minutes of
+    // training and replays. With `all`, --dump and --graph name directories.
+    if let Some(p) = &a.json {
+        check::output_file("--json", p)?;
+    }
+    check::output_dir("--out", &a.out)?;
+    for (flag, p) in [("--dump", &a.dump), ("--graph", &a.graph)] {
+        match (p, every) {
+            (Some(d), true) => check::output_dir(flag, d)?,
+            (Some(f), false) => check::output_file(flag, f)?,
+            (None, _) => {}
+        }
+    }
     let prep = prepare(&a.models)?;
     let test = prep.split.test;
     let on_floor: Vec<&str> = prep
@@ -364,16 +371,6 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                 prep.split.name,
                 on_floor.join(", ")
             );
-        }
-    }
-    if every {
-        // Made now (write_json would make them later) so that a bad path
-        // fails before minutes of replays.
-        for (flag, d) in [("--dump", &a.dump), ("--graph", &a.graph)] {
-            if let Some(d) = d {
-                std::fs::create_dir_all(d)
-                    .with_context(|| format!("creating the {flag} directory {}", d.display()))?;
-            }
         }
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()

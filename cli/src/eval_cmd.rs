@@ -26,6 +26,7 @@ use toponet_model::template_spn::TemplateTrainConfig;
 use toponet_model::topo::{TopoNet, TopoNetConfig};
 use toponet_spn::learn::EmConfig;
 
+use crate::check;
 use crate::place_cmd::{
     CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, print_confusion,
     training_set, with_coarse_expert, write_json,
@@ -79,7 +80,8 @@ pub struct TopoNetArgs {
     /// Measured in `toponet eval` (mean over TopoNet seeds 0, 1, 2; 6 / 10
     /// classes): TopoNet places 97.36% / 78.61% with 40, 97.52% / 78.46% with
     /// 80, 97.41% / 78.34% with 160, within the seed noise.
-    #[arg(long, default_value_t = decompose::DEFAULT_DECOMPOSITIONS)]
+    #[arg(long, default_value_t = decompose::DEFAULT_DECOMPOSITIONS,
+          value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub decompositions: usize,
     /// Decompositions of each training map. The paper used 10; every one
     /// adds parts to learn from, and on COLD (with the place model of the
@@ -88,20 +90,23 @@ pub struct TopoNetArgs {
     /// 40 -> 80 added 0.1-0.3 points for twice the training time. With
     /// every present default, the calibration's held-out objective (6 / 10
     /// classes) is 95.49% / 67.47% at 40 and 95.34% / 67.48% at 80.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 40, value_parser = check::at_least_one,
+          allow_negative_numbers = true)]
     pub train_decompositions: usize,
     /// Sums per region of the SPNs of the stars and of the long paths (four,
     /// five). The calibration's held-out objective (6 / 10 classes, every
     /// other default): 95.30% / 67.24% at 8, 95.49% / 67.47% at 12, 95.44% /
     /// 67.31% at 16, 95.40% / 67.10% at 24.
-    #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES)]
+    #[arg(long, default_value_t = toponet_model::topo::STAR_MIXTURES,
+          value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub star_mixtures: usize,
     /// EM rounds of the template SPNs. Measured on the calibration's
     /// held-out floors (training floors only; mean of place and placeholder
     /// accuracy over the splits and TopoNet seeds 0, 1, 2; 6 / 10 classes):
     /// 94.82% / 66.95% at 40, 95.40% / 67.28% at 100, 95.50% / 67.32% at
     /// 200, 95.55% / 67.24% at 1000 (see ARCHITECTURE.md).
-    #[arg(long, default_value_t = toponet_model::template_spn::EM_ROUNDS)]
+    #[arg(long, default_value_t = toponet_model::template_spn::EM_ROUNDS,
+          value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub em_iterations: usize,
     /// Dirichlet smoothing of the EM counts: a pseudo-count added to every
     /// weight of a sum that some training part reached. Small, so the
@@ -112,7 +117,8 @@ pub struct TopoNetArgs {
     /// 0.01, 97.51% / 78.81% with 0.001, 95.27% / 74.09% with 40; the
     /// default is chosen by the held-out floors of the calibration, never
     /// the test floor (see ARCHITECTURE.md).
-    #[arg(long, default_value_t = toponet_model::template_spn::EM_PRIOR)]
+    #[arg(long, default_value_t = toponet_model::template_spn::EM_PRIOR,
+          value_parser = check::non_negative, allow_negative_numbers = true)]
     pub em_prior: f64,
     /// Templates, comma-separated, matched largest first and stars before paths
     /// of one size (singletons always added): singleton, pair, three, four
@@ -125,12 +131,14 @@ pub struct TopoNetArgs {
     /// `toponet eval` chooses it per method on held-out floors unless
     /// --calibration-folds is 0 (`demo`, `models` and `load` with
     /// --calibrate; `bench` times the model as trained).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = check::positive,
+          allow_negative_numbers = true)]
     pub place_value_scale: f64,
     /// Mixes the node marginals over decompositions by P(x | d)^T: 1 is the
     /// exact posterior of the mixture, 0 averages the decompositions equally
     /// (calibrated like --place-value-scale).
-    #[arg(long, default_value_t = 1.0, value_name = "T")]
+    #[arg(long, default_value_t = 1.0, value_name = "T", value_parser = check::non_negative,
+          allow_negative_numbers = true)]
     pub decomposition_temperature: f64,
     /// How a node's marginals in the decompositions are combined, under the
     /// weights P(x | d)^T: linear (their mixture, the exact marginal when T
@@ -145,14 +153,16 @@ pub struct TopoNetArgs {
     /// the rest of the map says about its nodes, so evidence travels one
     /// part further (calibrated like --place-value-scale, `toponet eval`
     /// over --rounds-grid).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=32), value_name = "N")]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=32), value_name = "N",
+          allow_negative_numbers = true)]
     pub context_rounds: u16,
     /// Damping of the context messages between rounds: each round keeps this
     /// share of the previous round's message (in log space), against the
     /// oscillations of loopy message passing. The calibration's held-out
     /// objective (6 / 10 classes, every other default): 95.49% / 67.41% at
     /// 0.3, 95.49% / 67.47% at 0.5, 95.44% / 67.40% at 0.7.
-    #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping)]
+    #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping,
+          allow_negative_numbers = true)]
     pub context_damping: f64,
     /// Seed of template structures, weights, decompositions, swaps and BP schedules.
     #[arg(
@@ -267,11 +277,13 @@ pub struct CalibrationArgs {
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own),
     /// comma-separated: `--scale-grid 0.1,0.2,0.5`.
-    #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID)]
+    #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID,
+          value_parser = check::positive, allow_negative_numbers = true)]
     pub scale_grid: Vec<f64>,
     /// Decomposition temperatures tried by the calibration (TopoNet only),
     /// comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID)]
+    #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID,
+          value_parser = check::non_negative, allow_negative_numbers = true)]
     pub temperature_grid: Vec<f64>,
     /// Poolings of the decompositions' marginals tried by the calibration
     /// (TopoNet only; see --decomposition-pooling), comma-separated.
@@ -287,7 +299,8 @@ pub struct CalibrationArgs {
     /// 96.80% / 72.92%; adding 32 rounds, chosen in two cells, gives 97.42%
     /// / 77.33% and the same placeholders, so the messages have settled by
     /// 16.
-    #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID)]
+    #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID,
+          value_parser = clap::value_parser!(u16).range(1..), allow_negative_numbers = true)]
     pub rounds_grid: Vec<u16>,
     /// How far the calibration looks around each grid point: a point's
     /// score is the mean of the scores of the points at most this many grid
@@ -1219,9 +1232,14 @@ fn pct(m: &MeanStd) -> String {
 
 pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    // Every output is tried before the evaluation, not found unwritable after it.
+    if let Some(p) = &a.json {
+        check::output_file("--json", p)?;
+    }
+    a.cache.check()?;
+    check::output_dir("--out", &a.out)?;
     if let Some(dir) = &a.nodes {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating {} for --nodes", dir.display()))?;
+        check::output_dir("--nodes", dir)?;
     }
     let data: Dataset = a.data.open()?;
     let Protocol {

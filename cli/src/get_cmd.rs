@@ -3,15 +3,16 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use clap::Args;
 use clap::builder::ArgPredicate;
 use toponet_proto::NodeSemantics;
 use toponet_runtime::{SessionConfig, open_session};
 use zenoh::query::ConsolidationMode;
 
+use crate::check;
 use crate::place_cmd::write_json;
 
 #[derive(Args, Debug)]
@@ -32,11 +33,14 @@ pub struct GetArgs {
     /// --connect, where given, replaces its endpoints.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
-    /// Seconds to wait for replies.
+    /// Seconds to wait for replies at most: the query ends sooner once
+    /// every queryable it reached has replied (at once where it reached
+    /// none). Nothing answered: exit status 1.
     #[arg(long, default_value_t = 10)]
     pub timeout: u64,
     /// Write the nodes' semantics (places and placeholders, sorted by id;
-    /// the format of `toponet demo --dump`) to PATH instead of printing.
+    /// the format of `toponet demo --dump`) to PATH instead of printing
+    /// (not written where nothing answered).
     #[arg(long, value_name = "PATH")]
     pub nodes_out: Option<PathBuf>,
 }
@@ -100,6 +104,39 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
+/// Routers and peers the session is connected to.
+async fn links(session: &zenoh::Session) -> usize {
+    let info = session.info();
+    info.routers_zid().await.count() + info.peers_zid().await.count()
+}
+
+/// The mode of a session of `get` or `put`, for messages.
+fn mode_of(mode: &str, zenoh_config: &Option<PathBuf>) -> String {
+    match zenoh_config {
+        Some(_) => "the file's mode".to_string(),
+        None => format!("{mode} mode"),
+    }
+}
+
+/// What `put` can say it did: Zenoh confirms no delivery, so it says
+/// whether the session reached any router or peer and whether it knew of
+/// a subscriber of the key.
+fn put_report(what: &str, links: usize, matched: bool, dest: &str, mode: &str) -> String {
+    if links == 0 {
+        format!(
+            "warning: put {what} reached nobody: this session ({mode}) was connected to no \
+             router or peer at {dest}"
+        )
+    } else if !matched {
+        format!(
+            "warning: put {what}, but no subscriber of it was known to this session: \
+             it may have reached nobody"
+        )
+    } else {
+        format!("put {what}; a subscriber of it was known (Zenoh does not confirm delivery)")
+    }
+}
+
 /// `toponet put`: publishes a payload, as any Zenoh client could (the
 /// access-control test uses it as the intruder).
 pub fn put(a: &PutArgs) -> anyhow::Result<()> {
@@ -114,27 +151,96 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
             .with_context(|| {
                 format!("connecting to {}", destination(&a.connect, &a.zenoh_config))
             })?;
+        let publisher = session
+            .declare_publisher(&a.key)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await
+            .map_err(|e| anyhow::anyhow!("put {}: {e}", a.key))?;
         for _ in 0..a.repeat {
-            session
-                .put(&a.key, payload.clone())
-                .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            publisher
+                .put(payload.clone())
                 .await
                 .map_err(|e| anyhow::anyhow!("put {}: {e}", a.key))?;
         }
         // Let the puts leave before the session closes.
         tokio::time::sleep(Duration::from_millis(200)).await;
+        let matched = publisher
+            .matching_status()
+            .await
+            .map(|m| m.matching())
+            .unwrap_or(false);
+        let links = links(&session).await;
+        drop(publisher);
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
-        eprintln!("put {} x{} ({} bytes)", a.key, a.repeat, payload.len());
+        let what = format!("{} x{} ({} bytes)", a.key, a.repeat, payload.len());
+        eprintln!(
+            "{}",
+            put_report(
+                &what,
+                links,
+                matched,
+                &destination(&a.connect, &a.zenoh_config),
+                &mode_of(&a.mode, &a.zenoh_config)
+            )
+        );
         anyhow::Ok(())
     })
 }
 
+/// Why `get` got no value: how long its query took against the timeout,
+/// error replies, and whether the session reached any router or peer.
+struct Unanswered<'a> {
+    key: &'a str,
+    waited: Duration,
+    timeout: Duration,
+    error_replies: usize,
+    links: usize,
+    destination: String,
+    mode: String,
+}
+
+impl std::fmt::Display for Unanswered<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (key, secs, timeout) = (self.key, self.waited.as_secs_f64(), self.timeout.as_secs());
+        match self.error_replies {
+            0 => write!(f, "nothing answered {key}")?,
+            n => write!(f, "only {n} error replies answered {key}")?,
+        }
+        // Zenoh ends a query at its timeout, or sooner once every
+        // queryable it reached has replied (at once where it reached none).
+        if self.waited + Duration::from_millis(100) >= self.timeout {
+            write!(f, ": no value came within the --timeout of {timeout} s")?;
+        } else {
+            write!(
+                f,
+                ": the query ended after {secs:.1} s, before the --timeout of {timeout} s \
+                 (Zenoh ends it once every queryable it reached has replied, at once where it \
+                 reached none)"
+            )?;
+        }
+        if self.links == 0 {
+            write!(f, "; this session was connected to no router or peer")?;
+        }
+        write!(
+            f,
+            ". Is a TopoNet session reachable at {} ({}), and does the key match (e.g. 'semantic/r1/**')?",
+            self.destination, self.mode
+        )
+    }
+}
+
 pub fn get(a: &GetArgs) -> anyhow::Result<()> {
+    if let Some(p) = &a.nodes_out {
+        check::output_file("--nodes-out", p)?;
+    }
     runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or("warn");
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .with_context(|| format!("connecting to {}", destination(&a.connect, &a.zenoh_config)))?;
+            .with_context(|| {
+                format!("connecting to {}", destination(&a.connect, &a.zenoh_config))
+            })?;
+        let asked = Instant::now();
         let replies = session
             .get(&a.key)
             .consolidation(ConsolidationMode::None)
@@ -142,6 +248,7 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
             .await
             .map_err(|e| anyhow::anyhow!("get {}: {e}", a.key))?;
         let mut values: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+        let mut error_replies = 0usize;
         while let Ok(r) = replies.recv_async().await {
             match r.result() {
                 Ok(s) => {
@@ -150,31 +257,38 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
                         s.payload().to_bytes().to_vec(),
                     );
                 }
-                Err(e) => eprintln!(
-                    "error reply: {}",
-                    e.payload().try_to_string().unwrap_or_default()
-                ),
+                Err(e) => {
+                    error_replies += 1;
+                    eprintln!(
+                        "error reply: {}",
+                        e.payload().try_to_string().unwrap_or_default()
+                    )
+                }
             }
         }
+        let waited = asked.elapsed();
+        let links = links(&session).await;
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        if values.is_empty() {
+            bail!(
+                "{}",
+                Unanswered {
+                    key: &a.key,
+                    waited,
+                    timeout: Duration::from_secs(a.timeout),
+                    error_replies,
+                    links,
+                    destination: destination(&a.connect, &a.zenoh_config),
+                    mode: mode_of(&a.mode, &a.zenoh_config),
+                }
+            );
+        }
         match &a.nodes_out {
             None => {
                 for (k, v) in &values {
                     println!("{k} {}", String::from_utf8_lossy(v));
                 }
                 eprintln!("{} values", values.len());
-                if values.is_empty() {
-                    eprintln!(
-                        "nothing answered {} in {} s: is a TopoNet session reachable at {} ({}), and does the key match (e.g. 'semantic/r1/**')?",
-                        a.key,
-                        a.timeout,
-                        destination(&a.connect, &a.zenoh_config),
-                        match &a.zenoh_config {
-                            Some(_) => "the file's mode".to_string(),
-                            None => format!("{} mode", a.mode),
-                        }
-                    );
-                }
             }
             Some(p) => {
                 let mut nodes: BTreeMap<u64, NodeSemantics> = BTreeMap::new();
@@ -226,6 +340,102 @@ mod tests {
             .get_json("connect/endpoints")
             .expect("connect/endpoints is set");
         (endpoints, destination(&a.connect, &a.zenoh_config))
+    }
+
+    fn get_args(options: &[&str]) -> GetArgs {
+        use clap::Parser;
+        Get::try_parse_from(std::iter::once("get").chain(options.iter().copied()))
+            .expect("valid options")
+            .args
+    }
+
+    /// Against a session with one queryable: its value is read, and a key
+    /// nothing answers fails, saying so.
+    #[test]
+    fn get_reads_what_answers_and_fails_where_nothing_does() {
+        let rt = runtime().unwrap();
+        let endpoint = format!("tcp/127.0.0.1:{}", toponet_embedded::free_port());
+        let server = rt.block_on(async {
+            let s = open_session(&SessionConfig {
+                listen: vec![endpoint.clone()],
+                ..SessionConfig::default()
+            })
+            .await
+            .unwrap();
+            let q = s.declare_queryable("toponet-test/answer").await.unwrap();
+            tokio::spawn(async move {
+                while let Ok(query) = q.recv_async().await {
+                    query.reply("toponet-test/answer", "42").await.unwrap();
+                }
+            });
+            s
+        });
+        let answered = get(&get_args(&[
+            "--connect",
+            &endpoint,
+            "--timeout",
+            "60",
+            "toponet-test/**",
+        ]));
+        assert!(answered.is_ok(), "{answered:?}");
+        let e = get(&get_args(&[
+            "--connect",
+            &endpoint,
+            "--timeout",
+            "60",
+            "toponet-nothing/**",
+        ]))
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("nothing answered toponet-nothing/**"), "{e}");
+        assert!(e.contains(&endpoint) && e.contains("client mode"), "{e}");
+        rt.block_on(async { server.close().await }).unwrap();
+    }
+
+    #[test]
+    fn an_unanswered_get_says_how_long_it_waited() {
+        let u = |waited_ms, error_replies, links| {
+            Unanswered {
+                key: "semantic/r1/**",
+                waited: Duration::from_millis(waited_ms),
+                timeout: Duration::from_secs(10),
+                error_replies,
+                links,
+                destination: "tcp/127.0.0.1:1".into(),
+                mode: "peer mode".into(),
+            }
+            .to_string()
+        };
+        let early = u(20, 0, 0);
+        assert!(
+            early.starts_with("nothing answered semantic/r1/**: the query ended after 0.0 s, before the --timeout of 10 s"),
+            "{early}"
+        );
+        assert!(early.contains("connected to no router or peer"), "{early}");
+        assert!(early.contains("tcp/127.0.0.1:1 (peer mode)"), "{early}");
+        let late = u(10_002, 2, 1);
+        assert!(
+            late.starts_with("only 2 error replies answered semantic/r1/**: no value came within the --timeout of 10 s"),
+            "{late}"
+        );
+        assert!(!late.contains("no router or peer"), "{late}");
+    }
+
+    #[test]
+    fn put_claims_no_more_than_it_knows() {
+        let r =
+            |links, matched| put_report("k x1 (2 bytes)", links, matched, "tcp/h:1", "peer mode");
+        assert_eq!(
+            r(0, false),
+            "warning: put k x1 (2 bytes) reached nobody: this session (peer mode) was \
+             connected to no router or peer at tcp/h:1"
+        );
+        assert!(
+            r(1, false).starts_with("warning:") && r(1, false).contains("may have reached nobody")
+        );
+        assert!(
+            !r(1, true).starts_with("warning:") && r(1, true).contains("does not confirm delivery")
+        );
     }
 
     #[test]

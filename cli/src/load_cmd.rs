@@ -80,6 +80,10 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
     if !(a.seconds > 0.0 && a.seconds.is_finite()) {
         bail!("--seconds must be a positive number, got {}", a.seconds);
     }
+    if let Some(p) = &a.json {
+        // Tried before the models and the replay, not found unwritable after them.
+        crate::check::output_file("--json", p)?;
+    }
     let t0 = Instant::now();
     let Prepared {
         data,

@@ -2,6 +2,7 @@
 //! the libraries; every figure it prints comes from `toponet-model`.
 
 mod bench_cmd;
+mod check;
 mod demo_cmd;
 mod eval_cmd;
 mod get_cmd;
@@ -83,8 +84,11 @@ enum PlaceCommand {
 fn run() -> anyhow::Result<ExitCode> {
     // Before any thread starts (most commands train or evaluate SPNs).
     toponet_runtime::heap::keep_freed_memory();
-    let cli = Cli::parse();
-    match cli.command {
+    run_command(Cli::parse().command)
+}
+
+fn run_command(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Place(PlaceCommand::Train(a)) => place_cmd::train(&a)?,
         Command::Place(PlaceCommand::Eval(a)) => place_cmd::eval(&a)?,
         Command::Demo(a) => demo_cmd::demo(&a)?,
@@ -110,6 +114,129 @@ fn main() -> ExitCode {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    fn parse(args: &str) -> Result<Cli, clap::Error> {
+        Cli::try_parse_from(std::iter::once("toponet").chain(args.split_whitespace()))
+    }
+
+    /// Every range check, in every command that has the option: the bad
+    /// value is refused at parse time by a message naming the option and
+    /// its range, with `=` or a space before a negative value; a good value
+    /// passes.
+    #[test]
+    fn bad_numbers_are_refused_at_parse_time_naming_option_and_range() {
+        let train = [
+            "place train -o m.tplc",
+            "place eval",
+            "eval",
+            "bench",
+            "models",
+            "demo",
+            "load",
+        ];
+        let toponet = ["eval", "bench", "models", "demo", "load"];
+        let cases: [(&[&str], &str, &str, &str, &str); 17] = [
+            (&train, "--epochs", "0", "at least 1", "12"),
+            (&train, "--batch-size", "0", "at least 1", "32"),
+            (&train, "--members", "0", "at least 1", "1"),
+            (&train, "--learning-rate", "-1", "> 0", "0.05"),
+            (&train, "--learning-rate", "0", "> 0", "1e-3"),
+            (&train, "--cell-dropout", "1.5", "[0, 1)", "0"),
+            (&train, "--label-smoothing", "1", "[0, 1)", "0.1"),
+            (&train, "--nearby-radius", "-1", ">= 0", "0"),
+            (&train, "--path-views", "-0.5", ">= 0", "0"),
+            (&train, "--place-view-radius", "-1", "0..=2", "0.2"),
+            (&toponet, "--em-prior", "-1", ">= 0", "0"),
+            (&toponet, "--train-decompositions", "0", "at least 1", "10"),
+            (&toponet, "--star-mixtures", "0", "at least 1", "8"),
+            (&toponet, "--em-iterations", "0", "at least 1", "40"),
+            (&toponet, "--decompositions", "0", "at least 1", "80"),
+            (&toponet, "--place-value-scale", "0", "> 0", "0.2"),
+            (&toponet, "--decomposition-temperature", "-1", ">= 0", "0"),
+        ];
+        for (commands, flag, bad, range, good) in cases {
+            for cmd in commands {
+                for args in [format!("{cmd} {flag} {bad}"), format!("{cmd} {flag}={bad}")] {
+                    let e = parse(&args)
+                        .err()
+                        .unwrap_or_else(|| panic!("{args}: accepted"));
+                    let msg = e.to_string();
+                    assert!(
+                        msg.contains(&format!("'{flag} <")) && msg.contains(range),
+                        "{args}: {msg}"
+                    );
+                }
+                let args = format!("{cmd} {flag} {good}");
+                assert!(parse(&args).is_ok(), "{args}: {:?}", parse(&args).err());
+            }
+        }
+        for (args, range) in [
+            ("bench --repeats 0", "at least 1"),
+            ("eval --scale-grid 0.1,-1", "> 0"),
+            ("eval --temperature-grid=-1", ">= 0"),
+            ("eval --rounds-grid 0", "1.."),
+            ("demo --max-places 0", "at least 1"),
+        ] {
+            let msg = parse(args).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(msg.contains(range), "{args}: {msg}");
+        }
+        assert!(parse("bench --repeats 1").is_ok());
+    }
+
+    /// `eval --json` where nothing can be written fails before any work:
+    /// no model appears in the (empty) cache. The data directory does not
+    /// exist, so were the path not checked first the run would still stop
+    /// at once, on another error.
+    #[test]
+    fn an_unwritable_json_fails_before_any_work() {
+        let dir = std::env::temp_dir().join(format!("toponet-early-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cache = dir.join("cache");
+        std::fs::create_dir_all(&cache).unwrap();
+        let args = format!(
+            "eval --json /proc/nope.json --cache {} --out {} --data {}",
+            cache.display(),
+            dir.join("out").display(),
+            dir.join("no-data").display()
+        );
+        let e = run_command(parse(&args).unwrap().command).unwrap_err();
+        assert!(
+            format!("{e:#}").starts_with("--json /proc/nope.json: cannot be written"),
+            "{e:#}"
+        );
+        assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 0);
+        assert!(!dir.join("out").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// An unwritable cache fails at once, naming the directory.
+    #[test]
+    fn an_unwritable_cache_fails_before_any_work() {
+        let file = std::env::temp_dir().join(format!("toponet-cache-file-{}", std::process::id()));
+        std::fs::write(&file, "").unwrap();
+        for cmd in [
+            "models",
+            "place eval",
+            "eval --calibration-folds 0",
+            "bench",
+        ] {
+            let args = format!("{cmd} --cache {} --data /nonexistent", file.display());
+            let e = format!(
+                "{:#}",
+                run_command(parse(&args).unwrap().command).unwrap_err()
+            );
+            assert!(
+                e.starts_with(&format!(
+                    "cache directory {} (--cache): not a directory",
+                    file.display()
+                )) && e.contains("pass --cache DIR"),
+                "{cmd}: {e}"
+            );
+        }
+        std::fs::remove_file(&file).unwrap();
+    }
+
     /// What `main` prints: every cause once, though the errors print
     /// their causes in their own messages.
     #[test]

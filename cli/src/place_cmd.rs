@@ -17,6 +17,7 @@ use toponet_model::{PlaceModel, PlaceModelConfig, TrainConfig, UnknownCells};
 use toponet_spn::generate::Dense;
 use toponet_spn::learn::AdamConfig;
 
+use crate::check;
 use crate::places::{self, Protocol, SequencePlaces, Split, Views};
 use crate::render::{self, Canvas};
 use crate::values::Keyed;
@@ -73,7 +74,7 @@ impl DataArgs {
 pub struct PlaceModelArgs {
     /// Passes over the training places. With every other default (6 / 10
     /// classes): 12 gives 94.72% / 73.77%, 16 gives 93.87% / 73.44%.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 12, value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub epochs: usize,
     /// Adam step size. Measured (--place-views 0) over the four splits with 6 classes: 0.02
     /// with --batch-size 32 gave 91.17% against 92.87% for the defaults. With every
@@ -81,11 +82,11 @@ pub struct PlaceModelArgs {
     /// 72.49%, 0.08 95.40% / 73.84% (seed 3: 93.38% / 73.04% against 93.48% / 71.36%;
     /// TopoNet's places in `toponet eval` 95.93% / 77.26% against 97.42% / 78.93%),
     /// 0.12 94.25% / 73.73%.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.05, value_parser = check::positive, allow_negative_numbers = true)]
     pub learning_rate: f64,
     /// Places per Adam step. With every other default (6 / 10 classes): 64
     /// gives 94.72% / 73.77%, 32 gives 93.61% / 73.99%.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = check::at_least_one, allow_negative_numbers = true)]
     pub batch_size: usize,
     /// How unknown cells enter the model (and how cells hidden by
     /// --cell-dropout enter).
@@ -99,13 +100,14 @@ pub struct PlaceModelArgs {
     /// Share of cells hidden at random in each training sample (occlusion
     /// augmentation). With every other default (6 / 10 classes): 0.3 gives
     /// 94.72% / 73.77%, 0.15 gives 93.97% / 73.66%.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = 0.3, value_parser = check::share, allow_negative_numbers = true)]
     pub cell_dropout: f64,
     /// Label smoothing of the training cross-entropy: this share of each
     /// target goes evenly to all classes (0: plain cross-entropy).
     /// Measured (--place-views 0, 4 view outputs) with 6 classes on split 456-7: 0.1 gave 90.00% against
     /// 95.64% without.
-    #[arg(long, default_value_t = 0.0, value_name = "EPS")]
+    #[arg(long, default_value_t = 0.0, value_name = "EPS", value_parser = check::share,
+          allow_negative_numbers = true)]
     pub label_smoothing: f64,
     /// Rounds of generative EM per class before the discriminative epochs.
     /// Measured over the four splits (6 / 10 classes, other options
@@ -118,13 +120,13 @@ pub struct PlaceModelArgs {
     /// --coarse-weight 0) over the four splits (6 / 10 classes): 4 gives 92.66% / 69.91%, 14 (the default,
     /// as in the original DGSM code) 92.87% / 70.55%.
     #[arg(long, default_value_t = PlaceModelConfig::default().view_outputs as u16, value_name = "N",
-          value_parser = clap::value_parser!(u16).range(1..=64))]
+          value_parser = clap::value_parser!(u16).range(1..=64), allow_negative_numbers = true)]
     pub view_outputs: u16,
     /// Sums per internal region of each view's sub-SPN. Measured (--place-views 0) over the
     /// four splits with 6 classes and 4 view outputs: 4 gives 92.66%, 8
     /// gives 91.89% for 1.5 times the training time.
     #[arg(long, default_value_t = PlaceModelConfig::default().view.mixtures as u16, value_name = "M",
-          value_parser = clap::value_parser!(u16).range(1..=64))]
+          value_parser = clap::value_parser!(u16).range(1..=64), allow_negative_numbers = true)]
     pub view_mixtures: u16,
     /// Seed of structure, initial weights and mini-batch order.
     #[arg(long, default_value_t = 0)]
@@ -135,7 +137,8 @@ pub struct PlaceModelArgs {
     /// 3 gives 92.66%, 4 gives 92.98%, within the seed noise (5 members of
     /// 8 epochs: 91.40%). With every other default (6 / 10 classes): 3
     /// gives 94.72% / 73.77%, 5 gives 94.72% / 73.86%.
-    #[arg(long, default_value_t = 3, value_name = "K")]
+    #[arg(long, default_value_t = 3, value_name = "K", value_parser = check::at_least_one,
+          allow_negative_numbers = true)]
     pub members: usize,
     /// Extra training views per place: grids seen from random free points
     /// near it in the same room; each epoch trains on one view per place
@@ -145,11 +148,13 @@ pub struct PlaceModelArgs {
     /// 4 gives 94.72% / 73.77%, 8 gives 93.87% / 73.59%.
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub nearby: usize,
-    /// Radius of the disc the nearby views are drawn from, metres.
+    /// Radius of the disc the nearby views are drawn from, metres (0:
+    /// --nearby copies of the place's own grid).
     /// With every other default (6 / 10 classes): 0.4 gives 94.72% /
     /// 73.77%, 0.6 gives 92.65% / 72.15% (0.2, measured before the coarse
     /// expert: 92.65% / 70.69% against 94.72% / 72.59%).
-    #[arg(long, default_value_t = 0.4, value_name = "M")]
+    #[arg(long, default_value_t = 0.4, value_name = "M", value_parser = check::non_negative,
+          allow_negative_numbers = true)]
     pub nearby_radius: f64,
     /// Also train on a grid every this many metres along each training
     /// sequence's simulated trajectory (clearance-aware shortest paths
@@ -160,7 +165,8 @@ pub struct PlaceModelArgs {
     /// classes), both within the seed noise. With every other default, 0.5
     /// m (about 6,800 extra views per split; 23 min for `place eval`):
     /// 94.11% / 72.91% against 94.72% / 73.77% without.
-    #[arg(long, default_value_t = 0.0, value_name = "M")]
+    #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = check::non_negative,
+          allow_negative_numbers = true)]
     pub path_views: f64,
     /// Points around each place of the training and test maps that its
     /// grid is also raytraced from, evenly spaced on a circle of
@@ -171,14 +177,15 @@ pub struct PlaceModelArgs {
     /// Measured over the four splits (6 / 10 classes, --coarse-weight 0):
     /// 0 gives 92.87% / 70.55%, 8 at 0.2 m 94.72% / 72.59%.
     #[arg(long, default_value_t = ViewRing::DEFAULT.count as u16, value_name = "N",
-          value_parser = clap::value_parser!(u16).range(0..=ViewRing::MAX_COUNT as i64))]
+          value_parser = clap::value_parser!(u16).range(0..=ViewRing::MAX_COUNT as i64),
+          allow_negative_numbers = true)]
     pub place_views: u16,
     /// Radius (m) of the circle of --place-views. Measured (8 views, 6 /
     /// 10 classes, --coarse-weight 0): 0.1 m 93.85% / 71.53%, 0.15 m 94.39% / 72.71%, 0.2 m
     /// 94.72% / 72.59%, 0.3 m 94.44% / 72.46%, 0.4 m 94.29% / 72.10%,
     /// 0.8 m 87.09% / 67.71% (the views leave the room).
     #[arg(long, default_value_t = ViewRing::DEFAULT.radius, value_name = "M",
-          value_parser = parse_view_radius)]
+          value_parser = parse_view_radius, allow_negative_numbers = true)]
     pub place_view_radius: f64,
     /// Weight of a 10-class model's coarse expert: the 6-class model
     /// trained on the same places (cached like any), whose posterior of
@@ -188,7 +195,8 @@ pub struct PlaceModelArgs {
     /// none). Measured over the four splits (10 classes): 0 gives 72.59%,
     /// 0.5 73.43%, 1 (the default: an equal product of experts, not tuned
     /// on the test floors) 73.77%, 2 73.91%, 4 74.12%, 8 74.32%.
-    #[arg(long, default_value_t = 1.0, value_name = "W", value_parser = parse_coarse_weight)]
+    #[arg(long, default_value_t = 1.0, value_name = "W", value_parser = parse_coarse_weight,
+          allow_negative_numbers = true)]
     pub coarse_weight: f64,
 }
 
@@ -271,26 +279,53 @@ pub struct CacheArgs {
     /// models' place values (default: $TOPONET_CACHE or ~/.cache/toponet).
     #[arg(long, value_name = "DIR")]
     pub cache: Option<PathBuf>,
-    /// Train again (and raytrace the polar grids and compute the place
-    /// values again) even if the cache has them.
+    /// Train the models, raytrace the polar grids and compute the place
+    /// values again even where the cache has them. What is made is still
+    /// written to the cache (replacing what was there).
     #[arg(long)]
     pub no_cache: bool,
 }
 
 impl CacheArgs {
     pub fn dir(&self) -> PathBuf {
+        self.dir_and_origin().0
+    }
+
+    /// The cache directory, and where it comes from (for messages).
+    fn dir_and_origin(&self) -> (PathBuf, &'static str) {
         if let Some(d) = &self.cache {
-            return d.clone();
+            return (d.clone(), "--cache");
         }
         if let Ok(d) = std::env::var("TOPONET_CACHE") {
-            return PathBuf::from(d);
+            return (PathBuf::from(d), "$TOPONET_CACHE");
         }
         let home = std::env::var("HOME").unwrap_or_else(|_| ".".into());
-        PathBuf::from(home).join(".cache").join("toponet")
+        (
+            PathBuf::from(home).join(".cache").join("toponet"),
+            "the default",
+        )
+    }
+
+    /// Fails now where the cache directory cannot be made or written in:
+    /// every command that reads it also writes what it computes there, so
+    /// it would fail later, after the work. `--no-cache` writes there too.
+    pub fn check(&self) -> anyhow::Result<()> {
+        let (dir, origin) = self.dir_and_origin();
+        check::writable_dir(&dir).map_err(|e| {
+            anyhow::anyhow!(
+                "cache directory {} ({origin}): {e:#}; pass --cache DIR for one that can be written",
+                dir.display()
+            )
+        })
     }
 }
 
 #[derive(Args, Debug)]
+#[command(mut_arg("no_cache", |a| a.help(
+    "Raytrace the polar grids and train the coarse expert again even where the cache has \
+     them (the model itself is always trained, and goes to --output). What is made is \
+     still written to the cache"
+)))]
 pub struct PlaceTrainArgs {
     #[command(flatten)]
     pub data: DataArgs,
@@ -305,8 +340,8 @@ pub struct PlaceTrainArgs {
     /// Where to write the trained model.
     #[arg(long, short, value_name = "PATH")]
     pub output: PathBuf,
-    // Where the floors' polar grids are cached (the model itself goes to
-    // --output and is never cached).
+    // Where the floors' polar grids and the coarse expert are cached (the
+    // model itself goes to --output, is always trained and never cached).
     #[command(flatten)]
     pub cache: CacheArgs,
 }
@@ -353,6 +388,13 @@ fn parse_floors(s: &str) -> anyhow::Result<Vec<u8>> {
         .collect::<anyhow::Result<_>>()?;
     if f.is_empty() {
         bail!("no floors given");
+    }
+    if let Some(d) = f
+        .iter()
+        .enumerate()
+        .find_map(|(i, d)| f[..i].contains(d).then_some(d))
+    {
+        bail!("floor {d} is given twice in '{s}'");
     }
     Ok(f)
 }
@@ -613,11 +655,9 @@ pub fn with_coarse_expert(
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
     let floors = parse_floors(&a.floors)?;
-    // The output's directory is made before training, not found missing after it.
-    if let Some(dir) = a.output.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating {} for the model", dir.display()))?;
-    }
+    // Tried before training, not found unwritable after it.
+    check::output_file("--output", &a.output)?;
+    a.cache.check()?;
     let data = a.data.open()?;
     let t0 = Instant::now();
     // Training alone never reads the view ring: no need to raytrace it.
@@ -664,6 +704,12 @@ struct SplitResult {
 
 pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    // Tried before the evaluation, not found unwritable after it.
+    if let Some(p) = &a.json {
+        check::output_file("--json", p)?;
+    }
+    a.cache.check()?;
+    check::output_dir("--out", &a.out)?;
     let data = a.data.open()?;
     let Protocol {
         splits,
@@ -880,4 +926,18 @@ fn example_grids_png(
         }
     }
     cv.save(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn training_floors_are_each_given_once() {
+        assert_eq!(parse_floors("456").unwrap(), vec![4, 5, 6]);
+        assert_eq!(parse_floors("4,5").unwrap(), vec![4, 5]);
+        let e = parse_floors("454").unwrap_err().to_string();
+        assert_eq!(e, "floor 4 is given twice in '454'");
+        assert!(parse_floors("").is_err());
+    }
 }

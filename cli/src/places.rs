@@ -175,6 +175,13 @@ pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
     if train.contains(&test[0]) {
         bail!("split '{s}' tests on a training floor");
     }
+    if let Some(f) = train
+        .iter()
+        .enumerate()
+        .find_map(|(i, f)| train[..i].contains(f).then_some(f))
+    {
+        bail!("split '{s}' names training floor {f} twice");
+    }
     Ok((train, test[0]))
 }
 
@@ -397,6 +404,13 @@ impl Protocol {
                 })
             })
             .collect::<anyhow::Result<_>>()?;
+        if let Some(twice) = splits
+            .iter()
+            .enumerate()
+            .find_map(|(i, s)| splits[..i].iter().any(|t| t.name == s.name).then_some(s))
+        {
+            bail!("split '{}' is given twice", twice.name);
+        }
         let setups: Vec<ClassSetup> = classes
             .iter()
             .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
@@ -503,6 +517,17 @@ mod tests {
             views,
             path_views(&map, &planner, &rooms, &seq.topo, spacing).unwrap()
         );
+    }
+
+    #[test]
+    fn a_split_names_each_floor_once() {
+        assert_eq!(parse_split("456-7").unwrap(), (vec![4, 5, 6], 7));
+        assert_eq!(parse_split("45-6").unwrap(), (vec![4, 5], 6));
+        let e = parse_split("44-7").unwrap_err().to_string();
+        assert_eq!(e, "split '44-7' names training floor 4 twice");
+        let e = parse_split("454-7").unwrap_err().to_string();
+        assert!(e.contains("floor 4 twice"), "{e}");
+        assert!(parse_split("456-4").is_err());
     }
 
     #[test]

@@ -1,0 +1,206 @@
+//! Checks made before any work, so that a bad option fails in its first
+//! second rather than after minutes of training: range checks for clap's
+//! `value_parser` (clap's message names the option, these name the range),
+//! and output paths tried for writing ([`output_file`], [`output_dir`]).
+
+use std::fs::OpenOptions;
+use std::io::ErrorKind;
+use std::path::Path;
+
+use anyhow::{Context, bail};
+
+/// A count of at least 1 (`--epochs`, `--batch-size`, `--max-places`, ...).
+pub fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("'{s}' is not a whole number of at least 1")),
+    }
+}
+
+/// A finite number that `ok` accepts, else an error naming `range`.
+fn number(s: &str, ok: impl Fn(f64) -> bool, range: &str) -> Result<f64, String> {
+    let x: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{s}' is not a number (must be {range})"))?;
+    if x.is_finite() && ok(x) {
+        Ok(x)
+    } else {
+        Err(format!("{x} is not {range}"))
+    }
+}
+
+/// A finite number >= 0 (`--em-prior`, radii, `--path-views`, ...).
+pub fn non_negative(s: &str) -> Result<f64, String> {
+    number(s, |x| x >= 0.0, "a finite number >= 0")
+}
+
+/// A finite number > 0 (`--learning-rate`, `--place-value-scale`).
+pub fn positive(s: &str) -> Result<f64, String> {
+    number(s, |x| x > 0.0, "a finite number > 0")
+}
+
+/// A share in [0, 1) (`--cell-dropout`, `--label-smoothing`).
+pub fn share(s: &str) -> Result<f64, String> {
+    number(s, |x| (0.0..1.0).contains(&x), "in [0, 1)")
+}
+
+/// Fails now, naming `flag`, where `path` could not be written as a file
+/// later: makes its parent directories (as writing it would), refuses a
+/// directory, and opens it for writing without changing it. An existing
+/// file is opened to append and left as it was; a new one is created and
+/// removed again, so nothing is left behind.
+pub fn output_file(flag: &str, path: &Path) -> anyhow::Result<()> {
+    let what = || format!("{flag} {}", path.display());
+    if path.is_dir() {
+        bail!("{}: is a directory, not a file", what());
+    }
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d)
+            .with_context(|| format!("{}: creating {}", what(), d.display()))?;
+    }
+    try_write(path).with_context(|| format!("{}: cannot be written", what()))
+}
+
+/// Fails now, naming `flag`, where files could not be written in `dir`
+/// later: makes it (as writing into it would), refuses a file, and creates
+/// and removes a file in it.
+pub fn output_dir(flag: &str, dir: &Path) -> anyhow::Result<()> {
+    writable_dir(dir).with_context(|| format!("{flag} {}", dir.display()))
+}
+
+/// [`output_dir`] without the flag: the error says what failed.
+pub fn writable_dir(dir: &Path) -> anyhow::Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        bail!("not a directory");
+    }
+    std::fs::create_dir_all(dir).context("cannot be created")?;
+    let probe = dir.join(format!(".toponet-write-test-{}", std::process::id()));
+    try_write(&probe).context("cannot be written in")
+}
+
+/// Opens `path` for writing and leaves it as it was: an existing file is
+/// opened to append (and not written), a new one created and removed.
+fn try_write(path: &Path) -> std::io::Result<()> {
+    match OpenOptions::new().append(true).open(path) {
+        Ok(_) => Ok(()),
+        Err(e) if e.kind() == ErrorKind::NotFound => {
+            OpenOptions::new().write(true).create_new(true).open(path)?;
+            std::fs::remove_file(path)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    /// A fresh, empty directory of this test.
+    fn temp_dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("toponet-check-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn counts_must_be_at_least_one() {
+        assert_eq!(at_least_one("1"), Ok(1));
+        assert_eq!(at_least_one("12"), Ok(12));
+        assert_eq!(at_least_one("0"), Err("must be at least 1".into()));
+        for bad in ["-1", "1.5", "x", ""] {
+            let e = at_least_one(bad).unwrap_err();
+            assert!(e.contains("at least 1"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn numbers_outside_their_range_are_refused_naming_it() {
+        assert_eq!(non_negative("0"), Ok(0.0));
+        assert_eq!(non_negative("0.01"), Ok(0.01));
+        assert_eq!(positive("0.05"), Ok(0.05));
+        assert_eq!(share("0"), Ok(0.0));
+        assert_eq!(share("0.3"), Ok(0.3));
+        for (parse, bad, range) in [
+            (
+                non_negative as fn(&str) -> Result<f64, String>,
+                "-1",
+                ">= 0",
+            ),
+            (non_negative, "inf", ">= 0"),
+            (non_negative, "nan", ">= 0"),
+            (non_negative, "x", ">= 0"),
+            (positive, "0", "> 0"),
+            (positive, "-0.1", "> 0"),
+            (positive, "inf", "> 0"),
+            (share, "1", "[0, 1)"),
+            (share, "1.5", "[0, 1)"),
+            (share, "-0.1", "[0, 1)"),
+            (share, "nan", "[0, 1)"),
+        ] {
+            let e = parse(bad).unwrap_err();
+            assert!(e.contains(range), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn an_output_file_is_tried_and_left_as_it_was() {
+        let d = temp_dir("file");
+        // A new path: accepted, its directories made, the file not left behind.
+        let new = d.join("sub/dir/x.json");
+        output_file("--json", &new).unwrap();
+        assert!(new.parent().unwrap().is_dir());
+        assert!(!new.exists());
+        // An existing file: accepted, unchanged.
+        let old = d.join("old.json");
+        std::fs::write(&old, "kept").unwrap();
+        output_file("--json", &old).unwrap();
+        assert_eq!(std::fs::read_to_string(&old).unwrap(), "kept");
+        // A directory is refused, by name.
+        let e = format!("{:#}", output_file("--json", &d).unwrap_err());
+        assert!(
+            e.starts_with("--json ") && e.contains("is a directory"),
+            "{e}"
+        );
+        // Under a file: its directory cannot be made.
+        let e = format!("{:#}", output_file("-o", &old.join("x.tplc")).unwrap_err());
+        assert!(e.starts_with("-o ") && e.contains("creating"), "{e}");
+        // Where nothing can be created (procfs).
+        let e = format!(
+            "{:#}",
+            output_file("--json", Path::new("/proc/nope.json")).unwrap_err()
+        );
+        assert!(e.contains("/proc/nope.json: cannot be written"), "{e}");
+        assert!(!Path::new("/proc/nope.json").exists());
+        let left: Vec<_> = std::fs::read_dir(&d).unwrap().collect();
+        assert_eq!(left.len(), 2, "{left:?}"); // sub/ and old.json
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn an_output_directory_is_made_and_tried() {
+        let d = temp_dir("dir");
+        let out = d.join("out/eval");
+        output_dir("--out", &out).unwrap();
+        assert!(out.is_dir());
+        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0);
+        let file = d.join("f");
+        std::fs::write(&file, "").unwrap();
+        let e = format!("{:#}", output_dir("--out", &file).unwrap_err());
+        assert!(e.contains("--out ") && e.contains("not a directory"), "{e}");
+        let e = format!("{:#}", output_dir("--out", &file.join("sub")).unwrap_err());
+        assert!(e.contains("cannot be created"), "{e}");
+        let e = format!(
+            "{:#}",
+            output_dir("--out", Path::new("/proc/c")).unwrap_err()
+        );
+        assert!(
+            e.contains("/proc/c") && e.contains("cannot be created"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
