@@ -1168,8 +1168,9 @@ fn table_b_cell(mrf: &MeanStd, toponet: &MeanStd) -> bool {
 }
 
 /// What the second MRF of [`print_as_specified`] is, printed under it.
-const AS_SPECIFIED_NOTE: &str = "MRF as specified: DESIGN.md section 5's baseline, unary = the place \
-     values as the place model gives them, nothing calibrated; the SPNs + MRF column of Tables A \
+const AS_SPECIFIED_NOTE: &str = "MRF as specified: the design brief's baseline (co-occurrence \
+     potentials, loopy BP), unary = the place values as the place model gives them, nothing \
+     calibrated; the SPNs + MRF column of Tables A \
      and B gets its own place-value scale chosen on the held-out floors, as TopoNet's knobs are \
      (ARCHITECTURE.md, \"A calibrated pairwise MRF is a strong baseline here\")";
 
