@@ -92,7 +92,11 @@ pub trait Public: Serialize + DeserializeOwned {
     /// payloads are refused before parsing (unknown fields are ignored, so
     /// without a bound any size would parse).
     const MAX_BYTES: usize = usize::MAX;
-    /// Checks values beyond what the JSON's shape guarantees.
+    /// Checks values beyond what the JSON's shape guarantees. Every number
+    /// of a message that passes is finite (JSON has no NaN or infinity:
+    /// `serde_json` writes them as `null`, which [`decode_json`] refuses),
+    /// so a publisher that checks before [`encode_json`] never sends what
+    /// its readers refuse.
     fn validate(&self) -> Result<(), String>;
 }
 

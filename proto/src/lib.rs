@@ -99,7 +99,10 @@ pub mod place_worker_to_aggregator;
 pub mod robot_to_toponet;
 pub mod toponet_to_clients;
 
-pub use aggregator_to_template_worker::{PartBatch, PartResults};
+pub use aggregator_to_template_worker::{
+    PartBatch, PartResults, RESULT_ABS_TOLERANCE, RESULT_EXACT_SPREAD, RESULT_REL_TOLERANCE,
+    ResultsError,
+};
 pub use codec::{
     BINARY_ENCODING, DecodeError, Internal, JSON_ENCODING, MessageKind, PROTOCOL_VERSION, Public,
     decode, decode_json, encode, encode_json,

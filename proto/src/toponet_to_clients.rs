@@ -172,7 +172,19 @@ impl Novelty {
 
 impl Public for Novelty {
     fn validate(&self) -> Result<(), String> {
-        finite("stamp", &[self.stamp])
+        finite(
+            "stamp, log_likelihood, per_place, structure_per_place",
+            &[
+                self.stamp,
+                self.log_likelihood,
+                self.per_place,
+                self.structure_per_place,
+            ],
+        )?;
+        if let Some(t) = self.threshold {
+            finite("threshold", &[t])?;
+        }
+        Ok(())
     }
 }
 
@@ -233,6 +245,9 @@ impl Public for GraphView {
         let ids: std::collections::BTreeSet<u64> = self.nodes.iter().map(|n| n.id).collect();
         if ids.len() != self.nodes.len() {
             return Err("a node is listed twice".into());
+        }
+        for n in &self.nodes {
+            finite(&format!("node {} x, y", n.id), &[n.x, n.y])?;
         }
         for &(a, b) in &self.edges {
             if a >= b || !ids.contains(&a) || !ids.contains(&b) {

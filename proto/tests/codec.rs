@@ -30,50 +30,192 @@ fn batch() -> PartBatch {
     )
 }
 
+/// What a pair template with the joint `P(y0, y1)` below gives for
+/// [`batch`]'s part (slot 1's class 1 has probability 0): exactly, so
+/// every bound of `check_answers` holds.
 fn results() -> PartResults {
+    let p = [[0.5, 0.1], [0.3, 0.1]];
+    // Slot 1 can only be class 0: S = sum over y0 of P(y0, 0) P(x0 | y0).
+    let x0 = [-1.0f64, -2.0];
+    let terms = [p[0][0] * x0[0].exp(), p[1][0] * x0[1].exp()];
+    let log_s = (terms[0] + terms[1]).ln();
     PartResults::new(
         9,
         2,
         2,
-        vec![-1.0],
-        vec![-1.5, -2.0, -1.2, -3.0],
-        vec![-1.7],
-        vec![0, 1],
+        vec![log_s],
+        vec![terms[0].ln(), terms[1].ln(), log_s, f64::NEG_INFINITY],
+        vec![terms[0].ln()],
+        vec![0, 0],
     )
+}
+
+fn impossible(r: &PartResults, b: &PartBatch) -> String {
+    match r.check_answers(b) {
+        Err(e @ ResultsError::Impossible { .. }) => e.to_string(),
+        other => panic!("{r:?} should be impossible for {b:?}, got {other:?}"),
+    }
 }
 
 #[test]
 fn results_answer_only_the_batch_they_were_asked() {
     let (b, r) = (batch(), results());
     assert_eq!(r.check_answers(&b), Ok(()));
+    let unanswered = |r: &PartResults, b: &PartBatch| match r.check_answers(b) {
+        Err(e @ ResultsError::Unanswered(_)) => e.to_string(),
+        other => panic!("{r:?} should not answer {b:?}, got {other:?}"),
+    };
     let mut other = r.clone();
     other.batch = 10;
-    assert!(other.check_answers(&b).unwrap_err().contains("batch 10"));
+    assert!(unanswered(&other, &b).contains("batch 10"));
     // A valid message from a worker with another class setup.
     let three = PartResults::new(9, 3, 2, vec![-1.0], vec![-1.0; 6], vec![], vec![]);
     assert!(decode::<PartResults>(&encode(&three)).is_ok());
-    assert!(three.check_answers(&b).unwrap_err().contains("3 classes"));
+    assert!(unanswered(&three, &b).contains("3 classes"));
     let mut short = r.clone();
     short.log_value.push(-2.0);
-    assert!(short.check_answers(&b).is_err());
+    unanswered(&short, &b);
     let mut no_clamped = r.clone();
     no_clamped.log_clamped.clear();
-    assert!(
-        no_clamped
-            .check_answers(&b)
-            .unwrap_err()
-            .contains("clamped")
-    );
+    assert!(unanswered(&no_clamped, &b).contains("clamped"));
     let mut no_mpe = r.clone();
     no_mpe.mpe_log_value.clear();
     no_mpe.mpe_assignment.clear();
-    assert!(no_mpe.check_answers(&b).unwrap_err().contains("MPE"));
+    assert!(unanswered(&no_mpe, &b).contains("MPE"));
     // What was not asked for need not come.
     let mut lean = b.clone();
     lean.want_clamped = false;
     lean.want_mpe = false;
     no_mpe.log_clamped.clear();
     assert_eq!(no_mpe.check_answers(&lean), Ok(()));
+}
+
+/// Results of the right shape whose values no template SPN gives for the
+/// batch's place values are refused, each with the bound it breaks; the
+/// aggregator would otherwise cache them and publish what they make.
+#[test]
+fn results_no_template_spn_gives_are_impossible() {
+    let (b, r) = (batch(), results());
+    let with = |f: &dyn Fn(&mut PartResults)| {
+        let mut r = r.clone();
+        f(&mut r);
+        r
+    };
+    // NaN and +inf are no log-probabilities, wherever they are.
+    for bad in [f64::NAN, f64::INFINITY] {
+        assert!(impossible(&with(&|r| r.log_value[0] = bad), &b).contains("NaN or +inf"));
+        assert!(impossible(&with(&|r| r.log_clamped[1] = bad), &b).contains("NaN or +inf"));
+        assert!(impossible(&with(&|r| r.mpe_log_value[0] = bad), &b).contains("NaN or +inf"));
+    }
+    // log S above the largest the place values allow (-1 + 0), by a huge
+    // amount or just past the tolerance; at the bound itself it is taken.
+    let e = impossible(&with(&|r| r.log_value[0] = 1e308), &b);
+    assert!(
+        e.contains("part 0 of batch 9") && e.contains("above -1"),
+        "{e}"
+    );
+    let past = -1.0 + 2.0 * RESULT_ABS_TOLERANCE;
+    impossible(&with(&|r| r.log_value[0] = past), &b);
+    // A clamped value above the unclamped total, beyond the tolerance.
+    let e = impossible(&with(&|r| r.log_clamped[0] = r.log_value[0] + 0.01), &b);
+    assert!(e.contains("more than log S"), "{e}");
+    // A class with no probability in its slot stays impossible clamped.
+    let e = impossible(&with(&|r| r.log_clamped[3] = -5.0), &b);
+    assert!(e.contains("slot 1 clamped to class 1"), "{e}");
+    // An MPE above what its own assignment's place values allow.
+    let e = impossible(&with(&|r| r.mpe_log_value[0] = -0.5), &b);
+    assert!(e.contains("MPE value -0.5 is above -1"), "{e}");
+    let e = impossible(&with(&|r| r.mpe_assignment[1] = 1), &b);
+    assert!(e.contains("own assignment"), "{e}");
+    // Rounding is not refused.
+    let nudged = with(&|r| {
+        r.log_value[0] += 1e-9;
+        r.log_clamped[0] -= 1e-9;
+    });
+    assert_eq!(nudged.check_answers(&b), Ok(()));
+    // All of it passes `validate`: only `check_answers` can know.
+    for r in [
+        with(&|r| r.log_value[0] = 1e308),
+        with(&|r| r.mpe_log_value[0] = -0.5),
+    ] {
+        assert!(decode::<PartResults>(&encode(&r)).is_ok());
+    }
+}
+
+/// Where every place value is finite and close enough to the others,
+/// `log S` and the clamped values are bounded from below too: `-inf`, or
+/// a clamped row that adds up to less than `log S`, is refused there and
+/// only there.
+#[test]
+fn results_are_bounded_below_within_the_exact_spread() {
+    // Two placeholders (every value 0): S = sum_y P(y) = 1 for any weights.
+    let b = PartBatch::new(4, Name::new("pair").unwrap(), 2, 2, vec![0.0; 4]);
+    let q = [0.7f64, 0.3];
+    let ok = PartResults::new(
+        4,
+        2,
+        2,
+        vec![0.0],
+        vec![q[0].ln(), q[1].ln(), q[0].ln(), q[1].ln()],
+        vec![(q[0] * q[0]).ln()],
+        vec![0, 0],
+    );
+    assert_eq!(ok.check_answers(&b), Ok(()));
+    let mut gone = ok.clone();
+    gone.log_value[0] = f64::NEG_INFINITY;
+    gone.log_clamped.fill(f64::NEG_INFINITY);
+    gone.mpe_log_value[0] = f64::NEG_INFINITY;
+    assert!(impossible(&gone, &b).contains("below 0"));
+    let mut thin = ok.clone();
+    thin.log_clamped[2] -= 1.0;
+    assert!(impossible(&thin, &b).contains("less than log S"));
+    // An MPE above log S (uniform weights, each slot's class 1 e^-1 as
+    // likely as its class 0: log S = ln 1/4 + 2 ln(1 + 1/e)).
+    let soft = PartBatch::new(
+        6,
+        Name::new("pair").unwrap(),
+        2,
+        2,
+        vec![0.0, -1.0, 0.0, -1.0],
+    );
+    let (a, z) = (0.25f64.ln(), (1.0 + (-1.0f64).exp()).ln());
+    let mut over = PartResults::new(
+        6,
+        2,
+        2,
+        vec![a + 2.0 * z],
+        vec![a + z, a - 1.0 + z, a + z, a - 1.0 + z],
+        vec![a],
+        vec![0, 0],
+    );
+    assert_eq!(over.check_answers(&soft), Ok(()));
+    over.mpe_log_value[0] = -0.5;
+    let e = impossible(&over, &soft);
+    assert!(e.contains("above log S"), "{e}");
+    // Past the spread (one class 1000 nats below the other), the engine
+    // may drop channels: a probability of 0 can be the true answer of a
+    // template with weights of 0, and is taken.
+    let far = PartBatch::new(
+        5,
+        Name::new("pair").unwrap(),
+        2,
+        2,
+        vec![0.0, -1000.0, 0.0, 0.0],
+    );
+    const { assert!(1000.0 > RESULT_EXACT_SPREAD) };
+    let mut zero = gone.clone();
+    zero.batch = 5;
+    assert_eq!(zero.check_answers(&far), Ok(()));
+    // A clamp leaves out the other classes' share of the mixture, which
+    // the values do not tell (0 with weights of 0): no bound from below,
+    // even where the values allowed are all 0.
+    let mut clamped = b.clone();
+    clamped.clamps = vec![0, u32::MAX];
+    let mut zero = gone.clone();
+    zero.batch = 4;
+    zero.log_clamped = vec![f64::NEG_INFINITY; 4];
+    assert_eq!(zero.check_answers(&clamped), Ok(()));
+    assert!(impossible(&zero, &b).contains("below 0"));
 }
 
 fn reply() -> PolarReply {
@@ -266,6 +408,75 @@ fn public_json_is_validated() {
     );
 }
 
+/// A public message with a non-finite number fails its own validation:
+/// JSON has no NaN or infinity (`serde_json` writes `null`), so its
+/// readers would refuse it or read another value. A publisher that validates first (the
+/// aggregator does) never sends such a message; what validates decodes.
+#[test]
+fn public_messages_with_non_finite_numbers_do_not_validate() {
+    fn refused<M: Public + PartialEq + std::fmt::Debug>(m: &M) {
+        assert!(m.validate().is_err(), "{m:?} validates");
+        // Refused, or read back as another message (a `null` threshold
+        // is none at all).
+        let back = decode_json::<M>(&encode_json(m));
+        assert!(
+            back.as_ref().ok() != Some(m),
+            "{m:?} reads back as {back:?}"
+        );
+    }
+    fn taken<M: Public + PartialEq + std::fmt::Debug>(m: &M) {
+        assert_eq!(m.validate(), Ok(()));
+        assert_eq!(&decode_json::<M>(&encode_json(m)).unwrap(), m);
+    }
+    let novelty = Novelty::new(3.0, -120.0, -130.0, 10, Some(-0.5));
+    taken(&novelty);
+    for bad in [f64::NEG_INFINITY, f64::INFINITY, f64::NAN] {
+        // The map's log P(x) of results that were all -inf, say.
+        refused(&Novelty::new(3.0, bad, -130.0, 10, Some(-0.5)));
+        refused(&Novelty::new(3.0, -120.0, bad, 10, None));
+        refused(&Novelty::new(3.0, -120.0, -130.0, 10, Some(bad)));
+        let mut graph = GraphView::new(
+            1.0,
+            vec![
+                GraphNode::new(1, NodeKind::Place, 0.0, 0.0),
+                GraphNode::new(2, NodeKind::Placeholder, 0.8, 0.0),
+            ],
+            vec![(1, 2)],
+        );
+        taken(&graph);
+        graph.nodes[1].y = bad;
+        refused(&graph);
+        let node = |p: f64| {
+            NodeSemantics::new(
+                1,
+                NodeKind::Place,
+                0.0,
+                0.0,
+                [("CR".to_string(), p), ("DW".to_string(), 1.0 - p)].into(),
+                "CR".into(),
+                Some([("CR".to_string(), 0.5), ("DW".to_string(), 0.5)].into()),
+                2.0,
+            )
+        };
+        taken(&node(0.25));
+        refused(&node(bad));
+    }
+    // Marginals of an aggregation that had nothing to weigh: all zero.
+    let mut zero = NodeSemantics::new(
+        1,
+        NodeKind::Placeholder,
+        0.0,
+        0.0,
+        [("CR".to_string(), 0.0), ("DW".to_string(), 0.0)].into(),
+        "CR".into(),
+        None,
+        2.0,
+    );
+    refused(&zero);
+    zero.posterior.insert("DW".into(), 1.0);
+    taken(&zero);
+}
+
 #[test]
 fn scans_whose_beams_do_not_fit_their_angles_are_errors() {
     let scan = |angle_min: f64, increment: f64, beams: usize| {
@@ -444,4 +655,15 @@ fn views_out_of_bounds_are_refused() {
     assert!(node(NodeKind::Place, Some(polar()), vec![polar()]).is_ok());
     assert!(node(NodeKind::Place, Some(polar()), vec![vec![0; 3]]).is_err());
     assert!(node(NodeKind::Placeholder, None, vec![polar()]).is_err());
+}
+
+#[test]
+fn part_checks_of_mismatched_sizes_are_errors_not_panics() {
+    use toponet_proto::aggregator_to_template_worker::check_part;
+    let lv = [0.0; 4];
+    assert_eq!(check_part(&lv, &[], 2, 0.0, &[], None), Ok(()));
+    assert!(check_part(&lv, &[], 3, 0.0, &[], None).is_err());
+    assert!(check_part(&lv, &[0], 2, 0.0, &[], None).is_err());
+    assert!(check_part(&lv, &[], 2, 0.0, &[0.0; 6], None).is_err());
+    assert!(check_part(&lv, &[], 2, -1.0, &[], Some((-1.0, &[0]))).is_err());
 }

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use toponet_model::template_spn::{PartBatch, PartResults};
-use toponet_proto::{Name, keys};
+use toponet_proto::{Name, ResultsError, keys};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError};
 use zenoh::bytes::Encoding;
@@ -262,9 +262,15 @@ impl Dispatcher {
                     Ok(r) => match r.check_answers(batch) {
                         Ok(()) => return Ok(r),
                         Err(e) => {
-                            self.health
-                                .reject("results_mismatch", format!("from {worker}: {e}"));
-                            last = e;
+                            // Values no template SPN gives are told apart
+                            // from an answer to another question; either
+                            // way the reply is not taken.
+                            let reason = match e {
+                                ResultsError::Impossible { .. } => "results_impossible",
+                                _ => "results_mismatch",
+                            };
+                            self.health.reject(reason, format!("from {worker}: {e}"));
+                            last = e.to_string();
                         }
                     },
                     Err(e) => {
@@ -317,4 +323,334 @@ async fn wait_for_change(rx: &mut tokio::sync::watch::Receiver<u64>) -> Result<(
     rx.changed()
         .await
         .map_err(|_| RuntimeError::Zenoh("worker liveliness ended".into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::AtomicBool;
+
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use toponet_model::template::Template;
+    use toponet_model::template_spn::{PartOutputs, evaluate_parts};
+    use toponet_model::topo::TopoNet;
+    use toponet_proto::{
+        RESULT_ABS_TOLERANCE, RESULT_EXACT_SPREAD, RESULT_REL_TOLERANCE, ResultsError, encode,
+    };
+    use toponet_runtime::SessionConfig;
+    use toponet_spn::MISSING;
+
+    use super::*;
+    use crate::state::tests::{tiny_model, tiny_model_with_prior};
+
+    const C: usize = 6;
+
+    /// `batch` as the dispatcher sends it, numbered `id`.
+    fn wire_batch(id: u64, batch: &PartBatch) -> toponet_proto::PartBatch {
+        let t = batch.template;
+        let mut w = toponet_proto::PartBatch::new(
+            id,
+            Name::new(t.name()).unwrap(),
+            batch.num_classes,
+            t.size() as u32,
+            batch.log_values.clone(),
+        );
+        w.clamps = batch.clamps.clone();
+        w
+    }
+
+    /// What a worker with `model` replies to `wire`: the real template SPN
+    /// evaluation (`evaluate_parts`), as the template worker sends it.
+    fn evaluate_wire(
+        model: &TopoNet,
+        wire: &toponet_proto::PartBatch,
+    ) -> toponet_proto::PartResults {
+        let t = Template::from_name(wire.template.as_str()).unwrap();
+        let r = evaluate_parts(
+            model.spn(t).unwrap(),
+            &PartBatch {
+                template: t,
+                num_classes: wire.classes,
+                log_values: wire.log_values.clone(),
+                clamps: wire.clamps.clone(),
+                outputs: PartOutputs::ALL,
+            },
+        )
+        .unwrap();
+        toponet_proto::PartResults::new(
+            wire.batch,
+            wire.classes,
+            wire.nodes_per_part,
+            r.log_value,
+            r.log_clamped,
+            r.mpe_log_value,
+            r.mpe_assignment,
+        )
+    }
+
+    /// One slot's place values, from one of the kinds a map holds and the
+    /// extremes the wire allows: a placeholder's zeros, soft values, a
+    /// sharp place (the others hundreds to thousands of nats below: past
+    /// the engine's range), classes of probability 0, and magnitudes near
+    /// `MAX_LOG_MAGNITUDE`.
+    fn slot_values(rng: &mut ChaCha8Rng) -> Vec<f64> {
+        let top = rng.random_range(0..C);
+        match rng.random_range(0..6) {
+            0 => vec![0.0; C],
+            1 => (0..C).map(|_| rng.random_range(-9.0..-0.5)).collect(),
+            2 => {
+                let base = rng.random_range(-50.0..0.0);
+                (0..C)
+                    .map(|k| {
+                        if k == top {
+                            base
+                        } else {
+                            base - rng.random_range(100.0..3000.0)
+                        }
+                    })
+                    .collect()
+            }
+            3 => (0..C)
+                .map(|k| {
+                    if k != top && rng.random_bool(0.5) {
+                        f64::NEG_INFINITY
+                    } else {
+                        rng.random_range(-20.0..0.0)
+                    }
+                })
+                .collect(),
+            4 => {
+                let base = rng.random_range(-9.9e8..9.9e8);
+                (0..C)
+                    .map(|_| base + rng.random_range(-40.0..0.0))
+                    .collect()
+            }
+            _ => (0..C).map(|_| rng.random_range(-150.0..0.0)).collect(),
+        }
+    }
+
+    /// A batch of `parts` random parts of `t`, every slot clamped to a
+    /// random class with probability `clamp`.
+    fn random_batch(rng: &mut ChaCha8Rng, t: Template, parts: usize, clamp: f64) -> PartBatch {
+        let n = t.size();
+        let mut b = PartBatch {
+            template: t,
+            num_classes: C as u32,
+            log_values: Vec::new(),
+            clamps: Vec::new(),
+            outputs: PartOutputs::ALL,
+        };
+        for _ in 0..parts * n {
+            b.log_values.extend(slot_values(rng));
+            if clamp > 0.0 {
+                b.clamps.push(if rng.random_bool(clamp) {
+                    rng.random_range(0..C as u32)
+                } else {
+                    MISSING
+                });
+            }
+        }
+        b
+    }
+
+    /// Whether part `p` of `b` is within the spread where `check_answers`
+    /// bounds `log S` from below (no clamp, every value finite, and the sum
+    /// over the slots of each one's largest minus its smallest value at
+    /// most `RESULT_EXACT_SPREAD`), and the tolerance of its bounds.
+    fn exact_and_tolerance(b: &toponet_proto::PartBatch, p: usize) -> (bool, f64) {
+        let n = b.nodes_per_part as usize;
+        let unclamped = b.clamps.iter().skip(p * n).take(n).all(|&y| y == MISSING);
+        let (mut hi, mut lo, mut mag) = (0.0, 0.0, 0.0);
+        for row in b.log_values[p * n * C..(p + 1) * n * C].chunks(C) {
+            hi += row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            lo += row.iter().copied().fold(f64::INFINITY, f64::min);
+            mag += row
+                .iter()
+                .filter(|x| x.is_finite())
+                .fold(0.0, |m: f64, x| m.max(x.abs()));
+        }
+        (
+            unclamped && lo.is_finite() && hi - lo <= RESULT_EXACT_SPREAD,
+            RESULT_ABS_TOLERANCE + RESULT_REL_TOLERANCE * mag,
+        )
+    }
+
+    /// The check is sound: every answer of a real template SPN passes it,
+    /// over every template, with and without clamps, for place values of
+    /// every kind, and for a model with weights of 0 (EM without
+    /// smoothing), whose parts of probability 0 it must take.
+    #[test]
+    fn results_of_real_template_spns_pass_the_check() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for prior in [0.5, 0.0] {
+            let model = tiny_model_with_prior(C, 3, prior);
+            let (mut checked, mut exact, mut zero) = (0, 0, 0);
+            // How close the clamped rows of exact parts come to log S,
+            // against the tolerance (the margin the bounds leave).
+            let mut worst = 0.0f64;
+            for &t in model.templates() {
+                for round in 0..6 {
+                    let clamp = if round % 2 == 0 { 0.0 } else { 0.3 };
+                    let b = wire_batch(round, &random_batch(&mut rng, t, 60, clamp));
+                    let r = evaluate_wire(&model, &b);
+                    let n = t.size();
+                    if let Err(e) = r.check_answers(&b) {
+                        // The part's values and answers, to see the bound broken.
+                        let p = match e {
+                            ResultsError::Impossible { part, .. } => part,
+                            _ => 0,
+                        };
+                        panic!(
+                            "prior {prior}, {t}: a real answer refused: {e}\nvalues {:?}\nclamps {:?}\nlog S {}, clamped {:?}",
+                            &b.log_values[p * n * C..(p + 1) * n * C],
+                            b.clamps.get(p * n..(p + 1) * n),
+                            r.log_value[p],
+                            &r.log_clamped[p * n * C..(p + 1) * n * C],
+                        );
+                    }
+                    for p in 0..b.len() {
+                        checked += 1;
+                        zero += usize::from(r.log_value[p] == f64::NEG_INFINITY);
+                        let (is_exact, tol) = exact_and_tolerance(&b, p);
+                        if !is_exact {
+                            continue;
+                        }
+                        exact += 1;
+                        for s in 0..n {
+                            let row = &r.log_clamped[(p * n + s) * C..(p * n + s + 1) * C];
+                            let m = row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                            let z = m + row.iter().map(|x| (x - m).exp()).sum::<f64>().ln();
+                            worst = worst.max((z - r.log_value[p]).abs() / tol);
+                        }
+                    }
+                }
+            }
+            eprintln!(
+                "prior {prior}: {checked} parts, {exact} within the spread, {zero} of probability 0; clamped rows within {worst:.2e} of the tolerance"
+            );
+            assert!(
+                exact > 100 && checked - exact > 100,
+                "both regimes are exercised"
+            );
+            assert!(
+                worst < 0.01,
+                "the tolerance leaves a margin of 100: {worst}"
+            );
+            if prior == 0.0 {
+                assert!(zero > 0, "parts of probability 0 are exercised");
+            }
+        }
+    }
+
+    /// Real results made impossible, each the way a broken or hostile
+    /// worker could, are refused as `Impossible`, not as a mismatch.
+    #[test]
+    fn real_results_made_impossible_are_refused() {
+        let model = tiny_model(C, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Soft values only: every part within the spread.
+        let mut b = random_batch(&mut rng, Template::Three, 20, 0.0);
+        b.log_values = (0..b.log_values.len())
+            .map(|_| rng.random_range(-9.0..-0.5))
+            .collect();
+        let b = wire_batch(7, &b);
+        let real = evaluate_wire(&model, &b);
+        assert_eq!(real.check_answers(&b), Ok(()));
+        // Part 1's first slot starts at 3 * C: its class 2, clamped.
+        type Tamper = fn(&mut toponet_proto::PartResults);
+        let cases: [(&str, Tamper); 7] = [
+            ("NaN clamped", |r| r.log_clamped[5] = f64::NAN),
+            ("+inf log S", |r| r.log_value[3] = f64::INFINITY),
+            ("+inf MPE", |r| r.mpe_log_value[0] = f64::INFINITY),
+            ("huge log S", |r| r.log_value[2] = 1e308),
+            ("clamped above the total", |r| {
+                r.log_clamped[3 * C + 2] = r.log_value[1] + 0.01;
+            }),
+            ("every part of probability 0", |r| {
+                r.log_value.fill(f64::NEG_INFINITY);
+                r.log_clamped.fill(f64::NEG_INFINITY);
+                r.mpe_log_value.fill(f64::NEG_INFINITY);
+            }),
+            ("MPE above log S", |r| {
+                r.mpe_log_value[4] = r.log_value[4] + 0.01;
+            }),
+        ];
+        for (what, tamper) in cases {
+            let mut r = real.clone();
+            tamper(&mut r);
+            match r.check_answers(&b) {
+                Err(ResultsError::Impossible { batch: 7, .. }) => {}
+                other => panic!("{what}: {other:?}"),
+            }
+        }
+    }
+
+    /// A worker whose replies no template SPN gives is counted as
+    /// `results_impossible`, re-asked like any bad reply, and given up;
+    /// the same worker's real answers are taken. A real Zenoh session
+    /// (no endpoints) carries the queries to the worker's queryable.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn impossible_results_are_counted_and_not_taken() {
+        let session = toponet_runtime::open_session(&SessionConfig::default())
+            .await
+            .unwrap();
+        let model = Arc::new(tiny_model(C, 3));
+        let family = Name::new(Template::Pair.name()).unwrap();
+        let worker = Name::new("w0").unwrap();
+        let queryable = session
+            .declare_queryable(keys::eval(&family, &worker))
+            .await
+            .unwrap();
+        let _token = session
+            .liveliness()
+            .declare_token(keys::worker_token(&family, &worker))
+            .await
+            .unwrap();
+        let tamper = Arc::new(AtomicBool::new(false));
+        let (m, t) = (Arc::clone(&model), Arc::clone(&tamper));
+        let key = keys::eval(&family, &worker);
+        let serve = tokio::spawn(async move {
+            while let Ok(q) = queryable.recv_async().await {
+                let b: toponet_proto::PartBatch = read_binary(q.payload().unwrap()).unwrap();
+                let mut r = evaluate_wire(&m, &b);
+                if t.load(Ordering::Relaxed) {
+                    // The right shape, and a value far above what the
+                    // place values allow.
+                    r.log_value[0] = 1e300;
+                }
+                q.reply(key.clone(), encode(&r)).await.unwrap();
+            }
+        });
+        let health = Health::new("aggregator", "test");
+        let dispatcher =
+            Dispatcher::start(session.clone(), health.clone(), Duration::from_secs(5), 64)
+                .await
+                .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let batch = random_batch(&mut rng, Template::Pair, 10, 0.0);
+        let within = |f| tokio::time::timeout(Duration::from_secs(30), f);
+        let answer = within(dispatcher.evaluate(&batch)).await.unwrap().unwrap();
+        let local = evaluate_parts(model.spn(Template::Pair).unwrap(), &batch).unwrap();
+        assert_eq!(answer, local, "real answers are taken");
+        assert!(health.report().rejected.is_empty());
+        tamper.store(true, Ordering::Relaxed);
+        let e = within(dispatcher.evaluate(&batch))
+            .await
+            .unwrap()
+            .unwrap_err();
+        assert!(e.to_string().contains("1e300"), "{e}");
+        let report = health.report();
+        assert_eq!(
+            report.rejected,
+            BTreeMap::from([(
+                "results_impossible".to_string(),
+                u64::from(MAX_FAILED_ROUNDS)
+            )]),
+            "one per attempt, nothing else"
+        );
+        assert_eq!(health.counter("shards_failed"), 1);
+        drop(dispatcher);
+        serve.abort();
+        session.close().await.unwrap();
+    }
 }

@@ -27,7 +27,7 @@ use toponet_mapping::ClassSetup;
 use toponet_model::decompose::DEFAULT_DECOMPOSITIONS;
 use toponet_model::instantiate::Pooling;
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphDelta, Name, NodeKind, PlaceLikelihoods, keys};
+use toponet_proto::{GraphDelta, Name, NodeKind, PlaceLikelihoods, Public, keys};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -305,7 +305,10 @@ pub async fn run(
             "cache_hits",
             stats.hits.saturating_sub(health.counter("cache_hits")),
         );
-        // Publish the nodes whose semantics changed, then novelty and graph.
+        // Publish the nodes whose semantics changed, then novelty and graph,
+        // each only if it passes its own validation (what every reader's
+        // decoder checks): a message that does not is counted and skipped
+        // (a node's stays due, so it goes out once it is whole).
         for n in state.semantics(&inference) {
             if last.get(&n.id) == Some(&n) {
                 continue;
@@ -314,6 +317,9 @@ pub async fn run(
                 NodeKind::Place => keys::semantic_place(&robot, n.id),
                 _ => keys::semantic_placeholder(&robot, n.id),
             };
+            let Some(json) = publishable(&health, &key, &n) else {
+                continue;
+            };
             let other = match n.kind {
                 NodeKind::Place => keys::semantic_placeholder(&robot, n.id),
                 _ => keys::semantic_place(&robot, n.id),
@@ -321,33 +327,37 @@ pub async fn run(
             if published.values.remove(&other).is_some() {
                 let _ = session.delete(other).await;
             }
-            put(
-                &session,
-                &mut published,
-                key,
-                toponet_proto::encode_json(&n),
-            )
-            .await;
+            put(&session, &mut published, key, json).await;
             last.insert(n.id, n);
         }
         let novelty = state.novelty(&inference, config.novelty_threshold);
-        put(
-            &session,
-            &mut published,
-            keys::semantic_novelty(&robot),
-            toponet_proto::encode_json(&novelty),
-        )
-        .await;
-        put(
-            &session,
-            &mut published,
-            keys::semantic_graph(&robot),
-            toponet_proto::encode_json(&state.graph_view()),
-        )
-        .await;
+        let key = keys::semantic_novelty(&robot);
+        if let Some(json) = publishable(&health, &key, &novelty) {
+            put(&session, &mut published, key, json).await;
+        }
+        let key = keys::semantic_graph(&robot);
+        if let Some(json) = publishable(&health, &key, &state.graph_view()) {
+            put(&session, &mut published, key, json).await;
+        }
     }
     health_task.stop().await;
     Ok(())
+}
+
+/// `message` as JSON if it passes its own validation, else `None`, counted
+/// as `publish_invalid` and logged with the `key` it was for: the
+/// aggregator never publishes what its readers' `decode_json` refuses (a
+/// `null` where the aggregation gave a non-finite number, posteriors that
+/// do not sum to 1).
+fn publishable<M: Public>(health: &Health, key: &str, message: &M) -> Option<Vec<u8>> {
+    match message.validate() {
+        Ok(()) => Some(toponet_proto::encode_json(message)),
+        Err(e) => {
+            health.incr("publish_invalid");
+            tracing::error!("not publishing {key}: {e}");
+            None
+        }
+    }
 }
 
 async fn put(session: &zenoh::Session, published: &mut Published, key: String, json: Vec<u8>) {
@@ -437,7 +447,9 @@ async fn on_delta(
             }
         },
         Err(e) => {
-            tracing::warn!("snapshot failed: {e}");
+            // The delta is dropped (the next one after a gap tries again).
+            health.incr("snapshot_failed");
+            tracing::warn!("delta {} dropped: snapshot failed: {e}", delta.seq);
             false
         }
     }
@@ -576,5 +588,159 @@ fn on_likelihood(
             health.reject("likelihood_invalid", e);
             false
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use toponet_model::template_spn::evaluate_parts;
+    use toponet_proto::{GraphView, NodeRecord, NodeSemantics, Novelty, decode_json, encode};
+    use toponet_runtime::SessionConfig;
+
+    use super::*;
+    use crate::state::tests::tiny_model;
+
+    /// A path of `places` places, each with a placeholder beside it.
+    fn path(places: u64) -> GraphDelta {
+        let mut nodes = Vec::new();
+        let mut edges = Vec::new();
+        for i in 0..places {
+            let (p, ph) = (2 * i + 1, 2 * i + 2);
+            let x = i as f64 * 0.8;
+            nodes.push(NodeRecord::new(
+                p,
+                NodeKind::Place,
+                x,
+                0.0,
+                1.0,
+                Some(vec![2; 1176]),
+            ));
+            nodes.push(NodeRecord::new(
+                ph,
+                NodeKind::Placeholder,
+                x,
+                0.8,
+                1.0,
+                None,
+            ));
+            edges.push((p, ph));
+            if i > 0 {
+                edges.push((p - 2, p));
+            }
+        }
+        GraphDelta::new(1, 1.0, nodes, Vec::new(), edges)
+    }
+
+    /// What validates is published as its JSON, which its readers decode;
+    /// what does not is withheld and counted.
+    #[test]
+    fn only_messages_that_validate_are_published() {
+        let health = Health::new(SERVICE, "test");
+        let good = Novelty::new(2.0, -12.0, -14.0, 3, None);
+        let json = publishable(&health, "semantic/r1/novelty", &good).unwrap();
+        assert_eq!(decode_json::<Novelty>(&json).unwrap(), good);
+        assert_eq!(health.counter("publish_invalid"), 0);
+        let bad = Novelty::new(2.0, f64::NEG_INFINITY, -14.0, 3, None);
+        assert_eq!(publishable(&health, "semantic/r1/novelty", &bad), None);
+        assert_eq!(health.counter("publish_invalid"), 1);
+    }
+
+    /// Part results whose values no template SPN gives (every part of
+    /// probability 0, say, where the place values rule that out) are
+    /// refused by `check_answers` before they reach the state; should such
+    /// an aggregation still come about, the map it makes (log P(x) = -inf,
+    /// posteriors all 0, that JSON writes as `null`s and zeros its readers
+    /// refuse) is not published: each message is counted as
+    /// `publish_invalid` instead. The graph, which does not depend on the
+    /// results, still goes out.
+    #[test]
+    fn an_aggregation_of_impossible_results_is_not_published() {
+        let setup = ClassSetup::Six;
+        let model = tiny_model(6, 3);
+        let mut state = MapState::new(setup, model.templates(), 4, 1);
+        state.apply_delta(&path(4)).unwrap();
+        for (i, id) in [1, 3, 5, 7].into_iter().enumerate() {
+            let lv = (0..6).map(|k| -1.0 - ((k + i) % 6) as f64).collect();
+            state.set_likelihoods(id, lv, 1.0).unwrap();
+        }
+        let plan = state.plan().unwrap().unwrap();
+        let mut results = Vec::new();
+        for (k, b) in plan.requests.iter().enumerate() {
+            let real = evaluate_parts(model.spn(b.template).unwrap(), b).unwrap();
+            let mut wire = toponet_proto::PartResults::new(
+                k as u64,
+                b.num_classes,
+                b.template.size() as u32,
+                real.log_value.clone(),
+                real.log_clamped.clone(),
+                real.mpe_log_value.clone(),
+                real.mpe_assignment.clone(),
+            );
+            let asked = toponet_proto::PartBatch::new(
+                k as u64,
+                Name::new(b.template.name()).unwrap(),
+                b.num_classes,
+                b.template.size() as u32,
+                b.log_values.clone(),
+            );
+            assert_eq!(wire.check_answers(&asked), Ok(()));
+            wire.log_value.fill(f64::NEG_INFINITY);
+            wire.log_clamped.fill(f64::NEG_INFINITY);
+            wire.mpe_log_value.fill(f64::NEG_INFINITY);
+            // Soft values a few nats apart: such results are impossible.
+            assert!(matches!(
+                wire.check_answers(&asked),
+                Err(toponet_proto::ResultsError::Impossible { .. })
+            ));
+            results.push(toponet_model::template_spn::PartResults {
+                log_value: wire.log_value,
+                log_clamped: wire.log_clamped,
+                mpe_log_value: wire.mpe_log_value,
+                mpe_assignment: wire.mpe_assignment,
+            });
+        }
+        let inference = state.complete(plan, &results).unwrap().done().unwrap();
+        assert_eq!(inference.log_likelihood, f64::NEG_INFINITY);
+        let health = Health::new(SERVICE, "test");
+        let nodes = state.semantics(&inference);
+        assert_eq!(nodes.len(), 8);
+        for n in &nodes {
+            assert_eq!(publishable::<NodeSemantics>(&health, "node", n), None);
+        }
+        let novelty = state.novelty(&inference, None);
+        assert_eq!(publishable(&health, "novelty", &novelty), None);
+        assert_eq!(health.counter("publish_invalid"), 9);
+        let graph = publishable(&health, "graph", &state.graph_view()).unwrap();
+        assert_eq!(decode_json::<GraphView>(&graph).unwrap().nodes.len(), 8);
+        assert_eq!(health.counter("publish_invalid"), 9);
+    }
+
+    /// A delta after a gap that neither the history nor a snapshot can
+    /// fill (no topo-mapper answers) is dropped, logged and counted as
+    /// `snapshot_failed`, and the state does not move. A real Zenoh
+    /// session (no endpoints) carries the queries, which nobody answers.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_delta_whose_snapshot_fails_is_counted() {
+        let session = toponet_runtime::open_session(&SessionConfig::default())
+            .await
+            .unwrap();
+        let robot = Name::new("r1").unwrap();
+        let model = tiny_model(6, 3);
+        let mut state = MapState::new(ClassSetup::Six, model.templates(), 4, 1);
+        let health = Health::new(SERVICE, "test");
+        let mut ahead = path(2);
+        ahead.seq = 5;
+        let payload = zenoh::bytes::ZBytes::from(encode(&ahead));
+        let applied = tokio::time::timeout(
+            Duration::from_secs(30),
+            on_delta(&session, &robot, &mut state, &health, &payload),
+        )
+        .await
+        .unwrap();
+        assert!(!applied);
+        assert_eq!(state.seq(), 0);
+        assert_eq!(health.counter("snapshot_failed"), 1);
+        assert_eq!(health.counter("delta_gaps"), 0);
+        session.close().await.unwrap();
     }
 }

@@ -687,7 +687,7 @@ pub fn softmax(lv: &[f64]) -> Vec<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::Rng;
     use toponet_model::graph::Adjacency;
@@ -697,6 +697,12 @@ mod tests {
 
     /// A small TopoNet trained from a seed on a random labelled grid graph.
     pub(crate) fn tiny_model(c: usize, seed: u64) -> TopoNet {
+        tiny_model_with_prior(c, seed, 0.5)
+    }
+
+    /// [`tiny_model`] with EM smoothing `prior` (0: the class combinations
+    /// its training parts never show get weights of 0).
+    pub(crate) fn tiny_model_with_prior(c: usize, seed: u64, prior: f64) -> TopoNet {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut g = SemanticGraph::new(c);
         let side = 6;
@@ -724,7 +730,7 @@ mod tests {
             train: TemplateTrainConfig {
                 em: EmConfig {
                     iterations: 3,
-                    prior: 0.5,
+                    prior,
                 },
                 seed,
             },
