@@ -5,6 +5,11 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+/// Log filter of the one-shot client commands when `RUST_LOG` is unset:
+/// warnings, except zenoh's own lines about an endpoint it cannot reach,
+/// which the command's error says once, with the endpoint.
+const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
+
 use anyhow::{Context, bail};
 use clap::Args;
 use clap::builder::ArgPredicate;
@@ -145,7 +150,7 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
         None => a.payload.clone().into_bytes(),
     };
     runtime()?.block_on(async {
-        toponet_runtime::cli::init_tracing_or("warn");
+        toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
             .with_context(|| {
@@ -234,7 +239,7 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
         check::output_file("--nodes-out", p)?;
     }
     runtime()?.block_on(async {
-        toponet_runtime::cli::init_tracing_or("warn");
+        toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
             .with_context(|| {

@@ -59,13 +59,16 @@ pub fn init_tracing() {
 }
 
 /// Logs to stderr, filtered by `RUST_LOG`, else by `default` (e.g. `warn`
-/// where a progress display owns the terminal).
+/// where a progress display owns the terminal). Colours only on a terminal:
+/// a log file, a pipe or journald gets plain text.
 pub fn init_tracing_or(default: &str) {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .try_init();
 }
 

@@ -46,9 +46,27 @@ pub enum RuntimeError {
 }
 
 impl RuntimeError {
-    /// Wraps a Zenoh error.
+    /// Wraps a Zenoh error, without the source location zenoh appends to
+    /// its messages (` at /.../orchestrator.rs:447.`), which tells an
+    /// operator nothing.
     pub fn zenoh(e: impl std::fmt::Display) -> Self {
-        RuntimeError::Zenoh(e.to_string())
+        RuntimeError::Zenoh(without_source_location(&e.to_string()).to_string())
+    }
+}
+
+/// `message` without a trailing ` at <path>.rs:<line>` (and a final dot).
+fn without_source_location(message: &str) -> &str {
+    let Some(at) = message.rfind(" at ") else {
+        return message;
+    };
+    let tail = message[at + 4..].trim_end().trim_end_matches('.');
+    let is_location = tail.rsplit_once(".rs:").is_some_and(|(path, line)| {
+        !path.is_empty() && !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit())
+    });
+    if is_location {
+        message[..at].trim_end()
+    } else {
+        message
     }
 }
 
@@ -63,4 +81,28 @@ pub fn wall_clock() -> f64 {
 /// A key segment from a configured name (robot, worker), as a config error if invalid.
 pub fn config_name(s: impl Into<String>) -> Result<toponet_proto::Name, RuntimeError> {
     toponet_proto::Name::new(s.into()).map_err(|e| RuntimeError::Config(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_errors_lose_their_source_location_only() {
+        let e = RuntimeError::zenoh(
+            "Unable to connect to any of [Single(tcp/192.0.2.1:7447)]!  at \
+             /root/.cargo/registry/src/index/zenoh-1.10.2/src/net/runtime/orchestrator.rs:447.",
+        );
+        assert_eq!(
+            e.to_string(),
+            "zenoh: Unable to connect to any of [Single(tcp/192.0.2.1:7447)]!"
+        );
+        for kept in [
+            "no router at tcp/10.0.0.1:7447",
+            "stopped at line 3",
+            "look at x.rs:12a",
+        ] {
+            assert_eq!(without_source_location(kept), kept);
+        }
+    }
 }
