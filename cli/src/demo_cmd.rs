@@ -345,6 +345,22 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             (None, _) => {}
         }
     }
+    // A mistyped --sequence fails now, not after the models are trained.
+    if let Some(name) = a.sequence.as_deref().filter(|&n| n != "all") {
+        let (_, test) = crate::places::parse_split(&a.models.split)?;
+        let data: Dataset = a.models.data.open()?;
+        if !data.sequences_of_floor(test).any(|s| s.name == name) {
+            let there: Vec<&str> = data
+                .sequences_of_floor(test)
+                .map(|s| s.name.as_str())
+                .collect();
+            bail!(
+                "no sequence '{name}' on test floor {test} of split {} (there are: {}, or all)",
+                a.models.split,
+                there.join(", ")
+            );
+        }
+    }
     let prep = prepare(&a.models)?;
     let test = prep.split.test;
     let on_floor: Vec<&str> = prep
