@@ -669,8 +669,10 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     let grid = || Some(vec![1u8; POLAR_CELLS]);
     let place =
         |id: u64, polar: Option<Vec<u8>>| NodeRecord::new(id, NodeKind::Place, x, y, t, polar);
+    // The mapper's graph (its deltas are numbered and its ids unique only in it).
+    let g = first.graph.graph_epoch;
     let delta = |seq: u64, nodes: Vec<NodeRecord>, edges: Vec<(u64, u64)>| {
-        encode(&GraphDelta::new(seq, t, nodes, Vec::new(), edges))
+        encode(&GraphDelta::new(g, seq, t, nodes, Vec::new(), edges))
     };
     let (a, b) = (places[0], places[1]);
     let decode_garbage: Vec<(&str, Vec<u8>)> = vec![
@@ -744,6 +746,7 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         (
             "an infinite stamp",
             encode(&GraphDelta::new(
+                g,
                 s + 1,
                 f64::INFINITY,
                 vec![],
@@ -773,6 +776,10 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
             ),
         ),
         ("seq 0", delta(0, vec![], vec![])),
+        (
+            "graph epoch 0",
+            encode(&GraphDelta::new(0, s + 1, t, vec![], vec![], vec![])),
+        ),
     ];
     for (what, bytes) in decode_garbage {
         ledger.delta_payloads.insert(bytes.clone());
@@ -814,6 +821,38 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         }
         ledger.case(&key, what);
     }
+    // A delta of a graph the mapper is not growing (a late one of an old
+    // graph): the mapper's snapshot says so; dropped and counted, and it
+    // moves nobody onto that graph.
+    for (what, bytes) in [
+        (
+            "the next seq of another graph, reusing an id",
+            encode(&GraphDelta::new(
+                g ^ 1,
+                s + 1,
+                t,
+                vec![place(a, grid())],
+                vec![],
+                vec![],
+            )),
+        ),
+        (
+            "delta 1 of another graph",
+            encode(&GraphDelta::new(
+                g.wrapping_add(7).max(1),
+                1,
+                t,
+                vec![place(1, grid())],
+                vec![],
+                vec![],
+            )),
+        ),
+    ] {
+        ledger.delta_payloads.insert(bytes.clone());
+        put(&hub, &key, bytes, false).await;
+        ledger.count(&[PW, AG], "deltas_other_graph");
+        ledger.case(&key, what);
+    }
 
     // toponet/<r>/likelihood/<place>: the aggregator.
     let c = topo.num_classes();
@@ -824,7 +863,7 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         .expect("likelihoods of a place")
         .clone();
     let genuine = encode(&genuine_l);
-    let lik = |place: u64, values: Vec<f64>| encode(&PlaceLikelihoods::new(place, s, t, values));
+    let lik = |place: u64, values: Vec<f64>| encode(&PlaceLikelihoods::new(place, g, s, t, values));
     let mut nan = genuine_l.log_likelihoods.clone();
     nan[1] = f64::NAN;
     let mut plus_inf = genuine_l.log_likelihoods.clone();
@@ -857,9 +896,14 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         ("values of 1e300", a, lik(a, vec![1e300; c])),
         ("values of -1e300", a, lik(a, vec![-1e300; c])),
         (
+            "graph epoch 0",
+            a,
+            encode(&PlaceLikelihoods::new(a, 0, s, t, vec![-1.0; c])),
+        ),
+        (
             "a NaN stamp",
             a,
-            encode(&PlaceLikelihoods::new(a, s, f64::NAN, vec![-1.0; c])),
+            encode(&PlaceLikelihoods::new(a, g, s, f64::NAN, vec![-1.0; c])),
         ),
     ];
     for (what, id, bytes) in decode_garbage {
@@ -912,6 +956,18 @@ async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
         put(&hub, &keys::likelihood(&robot, id), lik(id, v), false).await;
         ledger.count(&[AG], "likelihoods_deferred");
         ledger.case("toponet/<r>/likelihood/<place>", what);
+    }
+    {
+        // A place of another graph with the same id as place a.
+        let mut v = vec![-50.0; c];
+        v[1] = -0.5;
+        let other = encode(&PlaceLikelihoods::new(a, g ^ 1, s, t, v));
+        put(&hub, &keys::likelihood(&robot, a), other, false).await;
+        ledger.count(&[AG], "likelihoods_other_graph");
+        ledger.case(
+            "toponet/<r>/likelihood/<place>",
+            "values of place a of another graph",
+        );
     }
 
     // toponet/<r>/polar: the scan-integrator's queryable.

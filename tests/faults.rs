@@ -13,8 +13,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{
-    Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, offline, settle,
-    test_models, test_pipeline,
+    Collected, Collector, Pipeline, PipelineConfig, Replayer, Route, close, health, offline,
+    settle, test_models, test_pipeline,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::topo::TopoNet;
@@ -42,6 +42,9 @@ struct Outcome {
     /// How long the service was down, and how long it took to catch up.
     down: Option<Duration>,
     recovery: Option<Duration>,
+    /// New graphs of the mapper the place-worker and the aggregator saw
+    /// (`graph_restarts`; none, whatever was restarted).
+    graph_restarts: u64,
 }
 
 /// Polls until service `name`, restarted at `since`, has caught up with
@@ -185,6 +188,11 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
                 .iter()
                 .all(|e| collected.nodes.get(&e.id).is_some_and(|n| close(n, e)));
         if settled {
+            let h = health(&hub, &robot).await;
+            let graph_restarts = ["place-worker", "aggregator"]
+                .iter()
+                .filter_map(|s| h.get(*s)?.counters.get("graph_restarts").copied())
+                .sum();
             pipeline.stop().await?;
             let _ = std::fs::remove_dir_all(&dir);
             return Ok(Outcome {
@@ -195,6 +203,7 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
                 at_kill,
                 down,
                 recovery,
+                graph_restarts,
             });
         }
         anyhow::ensure!(
@@ -205,9 +214,23 @@ async fn replay(tag: &str, models: &Models, fault: Option<&str>) -> anyhow::Resu
     }
 }
 
+/// Deltas as grown, whatever graph they were grown in: every run's mapper
+/// begins its own graph (a fresh graph log), with its own epoch.
+fn grown(deltas: &[GraphDelta]) -> Vec<GraphDelta> {
+    deltas
+        .iter()
+        .map(|d| {
+            let mut d = d.clone();
+            d.graph_epoch = 1;
+            d
+        })
+        .collect()
+}
+
 fn same_map(what: &str, got: &Outcome, reference: &Outcome) {
     assert_eq!(
-        got.deltas, reference.deltas,
+        grown(&got.deltas),
+        grown(&reference.deltas),
         "{what}: the graph differs from the undisturbed run's"
     );
     let ids = |o: &Outcome| o.collected.nodes.keys().copied().collect::<Vec<_>>();
@@ -247,12 +270,14 @@ async fn killed_services_come_back_and_the_map_is_whole() {
 
     let reference = replay("undisturbed", &models, None).await.unwrap();
     assert!(reference.graph.nodes.len() > PLACES, "a short graph");
+    assert_eq!(reference.graph_restarts, 0);
     let mut table: BTreeMap<String, (Option<Duration>, Option<Duration>, usize)> = BTreeMap::new();
 
     let worker = format!("worker-{}-w0", templates[0]);
     for name in [worker.as_str(), "place-worker", "aggregator"] {
         let got = replay(name, &models, Some(name)).await.unwrap();
         same_map(name, &got, &reference);
+        assert_eq!(got.graph_restarts, 0, "{name}: a new graph counted");
         assert!(got.recovery.is_some(), "{name} never caught up");
         table.insert(name.into(), (got.down, got.recovery, got.graph.nodes.len()));
     }
@@ -280,10 +305,17 @@ async fn killed_services_come_back_and_the_map_is_whole() {
     }
     for (k, d) in got.deltas.iter().enumerate() {
         assert_eq!(d.seq, k as u64 + 1, "delta numbering after the restart");
+        assert_eq!(
+            d.graph_epoch, before.graph_epoch,
+            "delta {}: a mapper restored from its log stays in its graph",
+            d.seq
+        );
     }
+    assert_eq!(got.graph.graph_epoch, before.graph_epoch);
+    assert_eq!(got.graph_restarts, 0, "the consumers saw a new graph");
     assert_eq!(
-        got.deltas[..before.seq as usize],
-        reference.deltas[..before.seq as usize],
+        grown(&got.deltas[..before.seq as usize]),
+        grown(&reference.deltas[..before.seq as usize]),
         "the deltas before the kill are the undisturbed run's"
     );
     assert!(

@@ -50,6 +50,7 @@ async fn lost_likelihoods_and_values_are_asked_for_again() {
     // aggregator.
     let grid: Vec<u8> = (0..POLAR_CELLS).map(|k| (k % 3) as u8).collect();
     let delta = GraphDelta::new(
+        0x5eed,
         1,
         10.0,
         vec![NodeRecord::new(

@@ -113,7 +113,8 @@ pub(crate) fn recorded_graph(
         };
         records.push(NodeRecord::new(n.id, kind, n.x, n.y, 0.0, None));
     }
-    let snapshot = GraphSnapshot::new(0, 0.0, records, g.edges);
+    // A graph read from a file, never sent: it names no mapper's graph (epoch 0).
+    let snapshot = GraphSnapshot::new(0, 0, 0.0, records, g.edges);
     let collected = Collected {
         nodes: nodes.into_iter().map(|n| (n.id, n)).collect(),
         ..Collected::default()

@@ -98,24 +98,24 @@ fn main() {
     internal(
         "graph_delta",
         &[
-            GraphDelta::new(3, 10.5, nodes.clone(), vec![7], vec![(1, 2), (2, 3)]),
-            GraphDelta::new(1, 0.0, vec![], vec![], vec![]),
-            GraphDelta::new(9, 11.0, nodes[1..].to_vec(), vec![4, 5], vec![(2, 3), (1, 9)]),
+            GraphDelta::new(0x5eed, 3, 10.5, nodes.clone(), vec![7], vec![(1, 2), (2, 3)]),
+            GraphDelta::new(1, 1, 0.0, vec![], vec![], vec![]),
+            GraphDelta::new(u64::MAX, 9, 11.0, nodes[1..].to_vec(), vec![4, 5], vec![(2, 3), (1, 9)]),
         ],
     );
     internal(
         "graph_snapshot",
         &[
-            GraphSnapshot::new(3, 10.5, nodes.clone(), vec![(1, 2), (1, 3), (2, 3)]),
-            GraphSnapshot::default(),
-            GraphSnapshot::new(8, 2.0, nodes[1..].to_vec(), vec![(2, 3)]),
+            GraphSnapshot::new(0x5eed, 3, 10.5, nodes.clone(), vec![(1, 2), (1, 3), (2, 3)]),
+            GraphSnapshot::new(1, 0, 0.0, vec![], vec![]),
+            GraphSnapshot::new(u64::MAX, 8, 2.0, nodes[1..].to_vec(), vec![(2, 3)]),
         ],
     );
     internal(
         "place_likelihoods",
         &[
-            PlaceLikelihoods::new(17, 4, 12.5, vec![-3.0, -1.5]),
-            PlaceLikelihoods::new(1, 1, 0.0, vec![f64::NEG_INFINITY, -1e9, 0.0, -250.5, 1e9]),
+            PlaceLikelihoods::new(17, 0x5eed, 4, 12.5, vec![-3.0, -1.5]),
+            PlaceLikelihoods::new(1, u64::MAX, 1, 0.0, vec![f64::NEG_INFINITY, -1e9, 0.0, -250.5, 1e9]),
         ],
     );
     let name = Name::new("pair").unwrap();

@@ -9,7 +9,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 /// Version of the internal binary protocol; bumped on any incompatible change.
-pub const PROTOCOL_VERSION: u8 = 2;
+pub const PROTOCOL_VERSION: u8 = 3;
 
 /// Zenoh encoding string of every public (JSON) message.
 pub const JSON_ENCODING: &str = "application/json";

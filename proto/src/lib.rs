@@ -74,12 +74,17 @@
 //! | `toponet/eval/<template>/<worker>` | [`PartBatch`] -> [`PartResults`] | query |
 //! | `toponet/workers/<template>/<worker>` | (liveliness token) | |
 //!
+//! Deltas, snapshots and likelihoods name the graph they belong to
+//! (`graph_epoch`): a topo-mapper that begins a new graph numbers its
+//! deltas and node ids from 1 again, and consumers tell the graphs apart
+//! by it ([`mapper_to_services`], "Which graph").
+//!
 //! Each frame is `[PROTOCOL_VERSION, kind, postcard body]`:
 //!
 //! ```
 //! use toponet_proto::{PlaceLikelihoods, decode, encode};
 //!
-//! let m = PlaceLikelihoods::new(17, 4, 12.5, vec![-3.0, -1.5]);
+//! let m = PlaceLikelihoods::new(17, 0x5eed, 4, 12.5, vec![-3.0, -1.5]);
 //! let bytes = encode(&m);
 //! assert_eq!(bytes[0], toponet_proto::PROTOCOL_VERSION);
 //! assert_eq!(decode::<PlaceLikelihoods>(&bytes), Ok(m));
@@ -108,7 +113,7 @@ pub use keys::{InvalidName, Name};
 pub use mapper_to_integrator::{
     MAX_VIEW_RADIUS, MAX_VIEWS, OccupancyPatch, POLAR_CELLS, PolarReply, PolarRequest,
 };
-pub use mapper_to_services::{GraphDelta, GraphSnapshot, NodeKind, NodeRecord};
+pub use mapper_to_services::{Follow, GraphDelta, GraphSnapshot, NodeKind, NodeRecord, follow};
 pub use place_worker_to_aggregator::{MAX_LOG_MAGNITUDE, PlaceLikelihoods};
 pub use robot_to_toponet::{
     MAX_BEAMS, MAX_COORDINATE, MAX_POSE_BYTES, MAX_SCAN_BYTES, PoseMessage, ScanMessage,

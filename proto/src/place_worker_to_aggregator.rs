@@ -20,6 +20,9 @@ pub const MAX_LOG_MAGNITUDE: f64 = 1e9;
 pub struct PlaceLikelihoods {
     /// The place's node id.
     pub place: u64,
+    /// The graph the place belongs to: the epoch of the delta or snapshot
+    /// it came in (never 0; [`crate::mapper_to_services`], "Which graph").
+    pub graph_epoch: u64,
     /// The graph delta whose observation was evaluated.
     pub graph_seq: u64,
     /// Stamp (s) of that observation.
@@ -31,10 +34,18 @@ pub struct PlaceLikelihoods {
 }
 
 impl PlaceLikelihoods {
-    /// A likelihood message.
-    pub fn new(place: u64, graph_seq: u64, stamp: f64, log_likelihoods: Vec<f64>) -> Self {
+    /// The likelihoods of `place` of graph `graph_epoch`, evaluated as of
+    /// its delta `graph_seq`.
+    pub fn new(
+        place: u64,
+        graph_epoch: u64,
+        graph_seq: u64,
+        stamp: f64,
+        log_likelihoods: Vec<f64>,
+    ) -> Self {
         PlaceLikelihoods {
             place,
+            graph_epoch,
             graph_seq,
             stamp,
             log_likelihoods,
@@ -45,6 +56,7 @@ impl PlaceLikelihoods {
 impl Internal for PlaceLikelihoods {
     const KIND: MessageKind = MessageKind::PlaceLikelihoods;
     fn validate(&self) -> Result<(), String> {
+        crate::mapper_to_services::graph_epoch(self.graph_epoch)?;
         if !self.stamp.is_finite() {
             return Err("stamp must be finite".into());
         }

@@ -9,6 +9,7 @@ fn polar() -> Vec<u8> {
 
 fn delta() -> GraphDelta {
     GraphDelta::new(
+        0x5eed,
         3,
         10.5,
         vec![
@@ -117,9 +118,16 @@ fn every_internal_message_round_trips_strictly() {
     let mut with_views = delta();
     with_views.nodes[0] = with_views.nodes[0].clone().with_views(vec![polar()]);
     round_trip(&with_views);
-    round_trip(&GraphSnapshot::new(3, 1.0, delta().nodes, vec![(1, 2)]));
+    round_trip(&GraphSnapshot::new(
+        0x5eed,
+        3,
+        1.0,
+        delta().nodes,
+        vec![(1, 2)],
+    ));
     round_trip(&PlaceLikelihoods::new(
         1,
+        0x5eed,
         3,
         2.0,
         vec![-1.0, -2.0, f64::NEG_INFINITY],
@@ -200,12 +208,12 @@ fn wrong_sizes_are_errors() {
         decode::<GraphDelta>(&encode(&d)),
         Err(DecodeError::Invalid(_))
     ));
-    let s = GraphSnapshot::new(3, 1.0, delta().nodes, vec![(1, 5)]);
+    let s = GraphSnapshot::new(0x5eed, 3, 1.0, delta().nodes, vec![(1, 5)]);
     assert!(matches!(
         decode::<GraphSnapshot>(&encode(&s)),
         Err(DecodeError::Invalid(_))
     ));
-    let l = PlaceLikelihoods::new(1, 3, 2.0, vec![-1.0, f64::INFINITY]);
+    let l = PlaceLikelihoods::new(1, 0x5eed, 3, 2.0, vec![-1.0, f64::INFINITY]);
     assert!(matches!(
         decode::<PlaceLikelihoods>(&encode(&l)),
         Err(DecodeError::Invalid(_))
@@ -332,7 +340,9 @@ fn values_no_place_or_point_can_have_are_errors() {
         );
     }
     assert!(decode::<PolarRequest>(&encode(&PolarRequest::new(-9e5, 9e5, 10.0, 0.0))).is_ok());
-    let l = |v: Vec<f64>| decode::<PlaceLikelihoods>(&encode(&PlaceLikelihoods::new(1, 3, 2.0, v)));
+    let l = |v: Vec<f64>| {
+        decode::<PlaceLikelihoods>(&encode(&PlaceLikelihoods::new(1, 0x5eed, 3, 2.0, v)))
+    };
     assert!(l(vec![-1.0, f64::NEG_INFINITY]).is_ok());
     assert!(
         l(vec![f64::NEG_INFINITY; 2]).is_err(),

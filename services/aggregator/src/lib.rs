@@ -5,6 +5,13 @@
 //! JSON under `semantic/<robot>/...`, with a queryable answering
 //! `semantic/<robot>/**` from the latest state.
 //!
+//! It follows one graph of the topo-mapper (`toponet_proto::mapper_to_services`,
+//! "Which graph"). When the mapper begins a new one, everything of the old
+//! graph goes (map state, cached parts, waiting likelihoods), every key it
+//! published for it is deleted (`semantic/<robot>/...`: subscribers see a
+//! delete, the queryable stops serving it), and the new graph is caught up
+//! with as after a gap (`graph_restarts`).
+//!
 //! # Layout
 //!
 //! - [`state`]: the map state, free of Zenoh: graph, decompositions,
@@ -27,7 +34,9 @@ use toponet_mapping::ClassSetup;
 use toponet_model::decompose::DEFAULT_DECOMPOSITIONS;
 use toponet_model::instantiate::Pooling;
 use toponet_model::topo::TopoNet;
-use toponet_proto::{GraphDelta, Name, NodeKind, PlaceLikelihoods, keys};
+use toponet_proto::{
+    Follow, GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods, follow, keys,
+};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -194,6 +203,8 @@ pub async fn run(
     let mut repair_tick = tokio::time::interval(repair_after.max(Duration::from_millis(1)));
     repair_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut owed = BTreeMap::new();
+    // The graph whose values are published.
+    let mut shown = state.graph_epoch();
     'outer: loop {
         // Take one message (or wait, unless there is work already: a
         // catch-up at start, an evaluation to retry), then whatever else is
@@ -227,6 +238,17 @@ pub async fn run(
             } else {
                 break;
             }
+        }
+        if state.graph_epoch() != shown {
+            // Another graph: nothing published of the old one stays.
+            for key in std::mem::take(&mut published.values).into_keys() {
+                if let Err(e) = session.delete(key.clone()).await {
+                    tracing::warn!("delete {key} failed: {e}");
+                }
+            }
+            last.clear();
+            owed.clear();
+            shown = state.graph_epoch();
         }
         if !dirty {
             continue;
@@ -377,6 +399,10 @@ async fn on_delta(
         }
     };
     health.incr("deltas");
+    match follow(state.graph_epoch(), delta.graph_epoch) {
+        Follow::Same | Follow::First => {}
+        Follow::Other => return on_other_graph(session, robot, state, health, &delta).await,
+    }
     if delta.seq <= state.seq() {
         health.incr("deltas_duplicate");
         return false;
@@ -413,6 +439,10 @@ async fn on_delta(
         }
     }
     match toponet_runtime::wire::fetch_snapshot(session, robot).await {
+        Ok(s) if follow(state.graph_epoch(), s.graph_epoch) == Follow::Other => {
+            // The mapper began a new graph since this delta.
+            begin_new_graph(session, robot, state, health, s).await
+        }
         Ok(s) if s.seq < delta.seq => {
             health.reject(
                 "delta_seq_ahead",
@@ -443,8 +473,83 @@ async fn on_delta(
     }
 }
 
+/// A delta of another graph than the one followed: the mapper's snapshot
+/// says whether the mapper began a new graph (then start over from it) or
+/// the delta is a late one of an old graph (dropped, counted as
+/// `deltas_other_graph`, as it is when the snapshot fails); `true` if the
+/// state changed.
+async fn on_other_graph(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    delta: &GraphDelta,
+) -> bool {
+    let followed = state.graph_epoch();
+    match toponet_runtime::wire::fetch_snapshot(session, robot).await {
+        Ok(s) if follow(followed, s.graph_epoch) == Follow::Other => {
+            begin_new_graph(session, robot, state, health, s).await
+        }
+        Ok(s) => {
+            health.incr("deltas_other_graph");
+            tracing::warn!(
+                "dropped delta {} of graph {:016x}: the mapper's graph is {:016x}, the one followed",
+                delta.seq,
+                delta.graph_epoch,
+                s.graph_epoch
+            );
+            false
+        }
+        Err(e) => {
+            health.incr("deltas_other_graph");
+            tracing::warn!(
+                "dropped delta {} of graph {:016x} (following {followed:016x}): the mapper's \
+                 snapshot, which says whether it began a new graph, failed: {e}",
+                delta.seq,
+                delta.graph_epoch
+            );
+            false
+        }
+    }
+}
+
+/// The mapper began a new graph, whose snapshot is `s`: logged, counted
+/// (`graph_restarts`), everything of the old graph dropped, and the new one
+/// caught up with as after a gap: its history replayed from delta 1 (the
+/// decompositions an undisturbed run grows), else the snapshot.
+async fn begin_new_graph(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    s: GraphSnapshot,
+) -> bool {
+    tracing::warn!(
+        "the topo-mapper began a new graph ({:016x}, at delta {}; was {:016x} at {}): \
+         dropping the old graph's map and published values, starting over from the new one",
+        s.graph_epoch,
+        s.seq,
+        state.graph_epoch(),
+        state.seq()
+    );
+    health.incr("graph_restarts");
+    state.begin_graph(s.graph_epoch);
+    catch_up(session, robot, state, health).await;
+    if state.seq() < s.seq {
+        match state.reset(&s) {
+            Ok(()) => {
+                absorb_served_likelihoods(session, robot, state, health, None).await;
+            }
+            Err(e) => health.reject("snapshot_invalid", e),
+        }
+    }
+    true
+}
+
 /// Applies the mapper's deltas after the last one applied, then every
 /// place's likelihoods the place-worker serves; `true` if anything changed.
+/// The history stops at a delta of another graph than the one followed
+/// (the mapper began a new graph since: the next delta tells).
 async fn catch_up(
     session: &zenoh::Session,
     robot: &Name,
@@ -463,6 +568,14 @@ async fn catch_up(
         };
     let mut applied = 0u64;
     for d in &history {
+        if follow(state.graph_epoch(), d.graph_epoch) == Follow::Other {
+            tracing::debug!(
+                "history of graph {:016x}, not {:016x}: stopped",
+                d.graph_epoch,
+                state.graph_epoch()
+            );
+            break;
+        }
         if let Err(e) = state.apply_delta(d) {
             health.reject("history_invalid", format!("delta {}: {e}", d.seq));
             break;
@@ -559,6 +672,18 @@ fn on_likelihood(
         health.reject(
             "likelihood_key",
             format!("likelihoods of place {} on {key}", l.place),
+        );
+        return false;
+    }
+    if l.graph_epoch != state.graph_epoch() {
+        // Of an old graph (or before any is followed): another place with
+        // the same id, if any.
+        health.incr("likelihoods_other_graph");
+        tracing::debug!(
+            "dropped likelihoods of place {} of graph {:016x}, following {:016x}",
+            l.place,
+            l.graph_epoch,
+            state.graph_epoch()
         );
         return false;
     }

@@ -137,6 +137,8 @@ pub struct MapState {
     decompositions: Vec<Decomposition>,
     cache: HashMap<PartKey, Cached>,
     pending: HashMap<u64, (Vec<f64>, f64)>,
+    /// The graph followed (the mapper's epoch of it; 0: none yet).
+    graph_epoch: u64,
     seq: u64,
     stamp: f64,
     stats: CacheStats,
@@ -169,6 +171,7 @@ impl MapState {
             decompositions: Vec::new(),
             cache: HashMap::new(),
             pending: HashMap::new(),
+            graph_epoch: 0,
             seq: 0,
             stamp: 0.0,
             stats: CacheStats::default(),
@@ -236,6 +239,34 @@ impl MapState {
         self.seq
     }
 
+    /// The graph followed: the epoch of the deltas and snapshot applied (0
+    /// before any).
+    pub fn graph_epoch(&self) -> u64 {
+        self.graph_epoch
+    }
+
+    /// Forgets the graph followed, with everything learnt of it (nodes,
+    /// decompositions, likelihoods, those waiting for their nodes, cached
+    /// parts), and follows graph `graph_epoch` from its first delta: the
+    /// topo-mapper began a new graph. Settings and counters are kept.
+    pub fn begin_graph(&mut self, graph_epoch: u64) {
+        *self = MapState {
+            stats: self.stats,
+            scale: self.scale,
+            temperature: self.temperature,
+            pooling: self.pooling,
+            context_rounds: self.context_rounds,
+            context_damping: self.context_damping,
+            graph_epoch,
+            ..MapState::new(
+                self.setup,
+                &self.templates,
+                self.num_decompositions,
+                self.seed,
+            )
+        };
+    }
+
     /// The nodes in arrival order (graph index order).
     pub fn nodes(&self) -> &[NodeInfo] {
         &self.nodes
@@ -256,10 +287,17 @@ impl MapState {
         self.stats
     }
 
-    /// Applies the next delta (its `seq` must follow the last one): adds
-    /// nodes and edges, promotes placeholders, and extends every
-    /// decomposition over the new nodes.
+    /// Applies the next delta (its `seq` must follow the last one, in the
+    /// graph followed; the first delta of a state that follows none makes
+    /// it follow the delta's graph): adds nodes and edges, promotes
+    /// placeholders, and extends every decomposition over the new nodes.
     pub fn apply_delta(&mut self, delta: &GraphDelta) -> Result<(), String> {
+        if self.graph_epoch != 0 && delta.graph_epoch != self.graph_epoch {
+            return Err(format!(
+                "delta {} of graph {:016x}, not of {:016x}",
+                delta.seq, delta.graph_epoch, self.graph_epoch
+            ));
+        }
         if Some(delta.seq) != self.seq.checked_add(1) {
             return Err(format!("delta {} after {}", delta.seq, self.seq));
         }
@@ -267,6 +305,7 @@ impl MapState {
             return Err("node removal needs a snapshot".into());
         }
         self.apply(&delta.nodes, &delta.edges)?;
+        self.graph_epoch = delta.graph_epoch;
         self.seq = delta.seq;
         self.stamp = self.stamp.max(delta.stamp);
         Ok(())
@@ -275,14 +314,20 @@ impl MapState {
     /// Replaces everything by a snapshot (after a gap); decompositions are
     /// made afresh. Known likelihoods are kept, and so is every setting
     /// (calibration, context propagation), so a reset state answers as a
-    /// state that saw the same map delta by delta would. A snapshot that
-    /// does not apply leaves the state as it was.
+    /// state that saw the same map delta by delta would. A snapshot of
+    /// another graph than the one followed keeps no likelihoods and no
+    /// cached parts: the state follows its graph. A snapshot that does not
+    /// apply leaves the state as it was.
     pub fn reset(&mut self, snapshot: &GraphSnapshot) -> Result<(), String> {
+        let same_graph = snapshot.graph_epoch == self.graph_epoch;
         let mut known: HashMap<u64, (Vec<f64>, f64)> = self.pending.clone();
         for n in &self.nodes {
             if let Some(l) = &n.likelihoods {
                 known.insert(n.id, (l.clone(), n.stamp));
             }
+        }
+        if !same_graph {
+            known.clear();
         }
         // Fresh graph and decompositions; settings, part cache and counters kept.
         let mut fresh = MapState {
@@ -294,6 +339,7 @@ impl MapState {
             pooling: self.pooling,
             context_rounds: self.context_rounds,
             context_damping: self.context_damping,
+            graph_epoch: snapshot.graph_epoch,
             ..MapState::new(
                 self.setup,
                 &self.templates,
@@ -304,6 +350,9 @@ impl MapState {
         if let Err(e) = fresh.apply(&snapshot.nodes, &snapshot.edges) {
             self.cache = fresh.cache;
             return Err(e);
+        }
+        if !same_graph {
+            fresh.cache.clear();
         }
         fresh.seq = snapshot.seq;
         fresh.stamp = snapshot.stamp;
@@ -740,6 +789,9 @@ mod tests {
             .collect()
     }
 
+    /// The graph of the tests' deltas.
+    const GRAPH: u64 = 0x5eed;
+
     /// A path that grows by one place (and a placeholder beside it) per delta.
     fn delta(seq: u64) -> GraphDelta {
         let place = 2 * seq - 1;
@@ -749,6 +801,7 @@ mod tests {
             edges.push((place - 2, place));
         }
         GraphDelta::new(
+            GRAPH,
             seq,
             seq as f64,
             vec![
@@ -872,7 +925,7 @@ mod tests {
             .collect();
         let edges: Vec<(u64, u64)> = (1..12u64).map(|id| (id, id + 1)).collect();
         state
-            .apply_delta(&GraphDelta::new(1, 1.0, nodes, Vec::new(), edges))
+            .apply_delta(&GraphDelta::new(GRAPH, 1, 1.0, nodes, Vec::new(), edges))
             .unwrap();
         let mut raw = SemanticGraph::new(6);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
@@ -1094,12 +1147,12 @@ mod tests {
         let before = state.nodes().len();
         assert!(
             state
-                .reset(&GraphSnapshot::new(6, 6.0, nodes.clone(), bad_edges))
+                .reset(&GraphSnapshot::new(GRAPH, 6, 6.0, nodes.clone(), bad_edges))
                 .is_err()
         );
         assert_eq!((state.seq(), state.nodes().len()), (6, before));
         state
-            .reset(&GraphSnapshot::new(6, 6.0, nodes, edges))
+            .reset(&GraphSnapshot::new(GRAPH, 6, 6.0, nodes, edges))
             .unwrap();
         let (reset, seen) = run(&mut state);
         assert_eq!(
@@ -1120,5 +1173,79 @@ mod tests {
                 .with_propagation(2, 1.0)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn a_new_graph_of_the_mapper_leaves_nothing_of_the_old_one() {
+        let setup = ClassSetup::Six;
+        let model = tiny_model(6, 3);
+        let mut state = MapState::new(setup, model.templates(), 4, 11);
+        assert_eq!(state.graph_epoch(), 0);
+        for seq in 1..=4 {
+            state.apply_delta(&delta(seq)).unwrap();
+            state
+                .set_likelihoods(2 * seq - 1, vec![-1.0; 6], 1.0)
+                .unwrap();
+        }
+        assert_eq!(
+            state.graph_epoch(),
+            GRAPH,
+            "follows its first delta's graph"
+        );
+        // Likelihoods of a node to come wait for it.
+        assert!(!state.set_likelihoods(9, vec![-2.0; 6], 1.0).unwrap());
+        let before = (state.seq(), state.nodes().to_vec());
+        // Delta 5 of another graph does not apply to this one.
+        let mut other = delta(5);
+        other.graph_epoch = GRAPH + 1;
+        let e = state.apply_delta(&other).unwrap_err();
+        assert!(e.contains("of graph"), "{e}");
+        assert_eq!((state.seq(), state.nodes().to_vec()), before);
+
+        // The mapper began graph GRAPH + 1: its deltas from 1, its ids
+        // from 1, at other places.
+        state.begin_graph(GRAPH + 1);
+        assert_eq!((state.seq(), state.graph_epoch()), (0, GRAPH + 1));
+        assert!(state.nodes().is_empty() && state.decompositions().is_empty());
+        let new = |seq: u64| {
+            let mut d = delta(seq);
+            d.graph_epoch = GRAPH + 1;
+            for n in &mut d.nodes {
+                n.y += 10.0;
+            }
+            d
+        };
+        assert!(
+            state.apply_delta(&delta(1)).is_err(),
+            "a late delta of the old graph"
+        );
+        state.apply_delta(&new(1)).unwrap();
+        state.apply_delta(&new(2)).unwrap();
+        let ids: Vec<u64> = state.nodes().iter().map(|n| n.id).collect();
+        assert_eq!(ids, [1, 2, 3, 4]);
+        assert!(state.nodes().iter().all(|n| n.y >= 10.0), "old positions");
+        assert!(
+            state.nodes().iter().all(|n| n.likelihoods.is_none()),
+            "old likelihoods"
+        );
+        // Node 9's waiting likelihoods were the old graph's.
+        let mut d = new(5);
+        d.seq = 3;
+        d.edges = vec![(9, 10)];
+        state.apply_delta(&d).unwrap();
+        assert!(state.nodes().iter().all(|n| n.likelihoods.is_none()));
+
+        // A snapshot of the graph followed keeps its likelihoods; one of
+        // another graph keeps none.
+        state.set_likelihoods(1, vec![-1.5; 6], 2.0).unwrap();
+        let nodes: Vec<NodeRecord> = (1..=2).flat_map(|s| new(s).nodes).collect();
+        let edges: Vec<(u64, u64)> = (1..=2).flat_map(|s| new(s).edges).collect();
+        let snapshot =
+            |graph_epoch| GraphSnapshot::new(graph_epoch, 2, 2.0, nodes.clone(), edges.clone());
+        state.reset(&snapshot(GRAPH + 1)).unwrap();
+        assert!(state.nodes()[0].likelihoods.is_some());
+        state.reset(&snapshot(GRAPH + 2)).unwrap();
+        assert_eq!(state.graph_epoch(), GRAPH + 2);
+        assert!(state.nodes().iter().all(|n| n.likelihoods.is_none()));
     }
 }

@@ -391,7 +391,9 @@ impl Replayer {
 }
 
 /// Follows `semantic/<robot>/**`: the latest value of every node, and when
-/// each place first arrived with its local likelihoods.
+/// each place first arrived with its local likelihoods. A deleted key's
+/// value is forgotten (the aggregator deletes what it published of a graph
+/// the topo-mapper no longer grows).
 #[derive(Clone, Default)]
 pub struct Collector {
     inner: Arc<Mutex<Collected>>,
@@ -421,6 +423,13 @@ impl Collected {
     /// yet (and never the novelty). Returns whether a node's value was taken.
     fn take(&mut self, novelty_key: &str, s: &zenoh::sample::Sample, only_missing: bool) -> bool {
         let key = s.key_expr().as_str();
+        if s.kind() == zenoh::sample::SampleKind::Delete {
+            if !only_missing {
+                self.samples += 1;
+                self.forget(novelty_key, key);
+            }
+            return false;
+        }
         if key == novelty_key {
             if let Ok(n) = toponet_proto::decode_json::<Novelty>(&s.payload().to_bytes())
                 && !only_missing
@@ -452,6 +461,35 @@ impl Collected {
         self.updated.insert(n.id, Instant::now());
         self.nodes.insert(n.id, n);
         true
+    }
+}
+
+impl Collected {
+    /// Forgets the value under `key`, which the aggregator deleted: a
+    /// node of a graph the topo-mapper no longer grows, or the other kind's
+    /// key of a node that changed kind (kept if the value held is of the
+    /// kind the key does not name).
+    fn forget(&mut self, novelty_key: &str, key: &str) {
+        if key == novelty_key {
+            self.novelty = None;
+            return;
+        }
+        let place = key.contains("/places/");
+        if !(place || key.contains("/placeholders/")) {
+            return;
+        }
+        let Some(id) = key.rsplit('/').next().and_then(|i| i.parse::<u64>().ok()) else {
+            return;
+        };
+        if self
+            .nodes
+            .get(&id)
+            .is_some_and(|n| (n.kind == NodeKind::Place) == place)
+        {
+            self.nodes.remove(&id);
+            self.updated.remove(&id);
+            self.first_complete.remove(&id);
+        }
     }
 }
 

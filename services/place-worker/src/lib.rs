@@ -11,6 +11,15 @@
 //! one whose edges name nodes the graph does not have, or one numbered
 //! ahead of the mapper's own graph (its snapshot says so).
 //!
+//! Every likelihood names the graph its place belongs to (`graph_epoch`).
+//! A delta of another graph than the one followed makes the worker ask the
+//! mapper's snapshot: of another graph too, the mapper began a new one
+//! (logged, counted as `graph_restarts`): every value of the old graph is
+//! dropped, no longer served, and the new graph's places are evaluated;
+//! of the graph followed, the delta was a late one of an old graph, and is
+//! dropped (`deltas_other_graph`), as it is when the snapshot fails
+//! (`toponet_proto::mapper_to_services`, "Which graph").
+//!
 //! # Layout
 //!
 //! - [`Config`]: what a deployment sets (TOML or flags).
@@ -26,7 +35,9 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use toponet_mapping::PolarGrid;
 use toponet_model::PlaceModel;
-use toponet_proto::{GraphDelta, NodeKind, NodeRecord, PlaceLikelihoods, keys};
+use toponet_proto::{
+    Follow, GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PlaceLikelihoods, follow, keys,
+};
 use toponet_runtime::wire::read_binary;
 use toponet_runtime::{RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -85,18 +96,27 @@ pub async fn run(
         .map_err(RuntimeError::zenoh)?;
     tracing::info!(%robot, classes = model.setup().num_classes(), "place-worker up");
     let mut done = Done::new();
-    // Every node of the graph so far, which a delta's edges must attach to.
-    let mut known: BTreeSet<u64> = BTreeSet::new();
-    let mut seq = 0u64;
+    // The graph followed (its epoch, 0 before any), how far, and every
+    // node of it so far, which a delta's edges must attach to.
+    let mut graph = Followed::default();
     // A restarted worker evaluates the places the graph already has (a
     // fresh one finds no mapper or an empty graph: nothing to do).
     if let Ok(s) = toponet_runtime::wire::fetch_snapshot(&session, &robot).await
         && s.seq > 0
     {
         tracing::info!(%robot, seq = s.seq, nodes = s.nodes.len(), "catching up with the mapper's graph");
-        seq = s.seq;
-        known.extend(s.nodes.iter().map(|n| n.id));
-        evaluate(&session, &robot, &model, &health, &mut done, s.nodes, seq).await;
+        graph.start(&s, &mut done);
+        evaluate(
+            &session,
+            &robot,
+            &model,
+            &health,
+            &mut done,
+            s.nodes,
+            graph.epoch,
+            s.seq,
+        )
+        .await;
     }
     tokio::pin!(shutdown);
     loop {
@@ -110,6 +130,24 @@ pub async fn run(
                         continue;
                     }
                 };
+                match follow(graph.epoch, delta.graph_epoch) {
+                    Follow::Same => {}
+                    Follow::First => graph.epoch = delta.graph_epoch,
+                    Follow::Other => {
+                        // A new graph, or a late delta of an old one: the
+                        // mapper's snapshot says which.
+                        match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
+                            Ok(s) if follow(graph.epoch, s.graph_epoch) == Follow::Other => {
+                                graph.restart(&s, &health, &mut done);
+                                evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
+                            }
+                            Ok(s) => other_graph(&health, &delta, graph.epoch, Ok(s.graph_epoch)),
+                            Err(e) => other_graph(&health, &delta, graph.epoch, Err(e)),
+                        }
+                        continue;
+                    }
+                }
+                let (seq, known) = (graph.seq, &graph.known);
                 // The nodes to evaluate, as of which delta, and whether the
                 // worker has then seen the graph up to that delta.
                 let (nodes, at, caught_up) = if Some(delta.seq) == seq.checked_add(1) {
@@ -130,6 +168,11 @@ pub async fn run(
                     continue;
                 } else {
                     match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
+                        Ok(s) if follow(graph.epoch, s.graph_epoch) == Follow::Other => {
+                            // The mapper began a new graph since this delta.
+                            graph.restart(&s, &health, &mut done);
+                            (s.nodes, s.seq, true)
+                        }
                         Ok(s) if s.seq < delta.seq => {
                             health.reject(
                                 "delta_seq_ahead",
@@ -159,10 +202,10 @@ pub async fn run(
                     }
                 };
                 if caught_up {
-                    seq = at;
+                    graph.seq = at;
                 }
-                known.extend(nodes.iter().map(|n| n.id));
-                evaluate(&session, &robot, &model, &health, &mut done, nodes, at).await;
+                graph.known.extend(nodes.iter().map(|n| n.id));
+                evaluate(&session, &robot, &model, &health, &mut done, nodes, graph.epoch, at).await;
             }
             q = served.recv_async() => {
                 let Ok(q) = q else { break };
@@ -190,14 +233,88 @@ pub async fn run(
 /// message published.
 type Done = BTreeMap<u64, (Vec<Vec<u8>>, PlaceLikelihoods)>;
 
+/// The mapper's graph as the worker follows it.
+#[derive(Debug, Default)]
+struct Followed {
+    /// Its epoch (0: none followed yet).
+    epoch: u64,
+    /// The last delta it has seen the graph up to.
+    seq: u64,
+    /// Every node of it so far.
+    known: BTreeSet<u64>,
+}
+
+impl Followed {
+    /// Follows the graph of snapshot `s` from scratch: nothing of another
+    /// graph is kept (its places' values are neither reused nor served).
+    fn start(&mut self, s: &GraphSnapshot, done: &mut Done) {
+        if self.epoch != s.graph_epoch {
+            done.clear();
+        }
+        *self = Followed {
+            epoch: s.graph_epoch,
+            seq: s.seq,
+            known: s.nodes.iter().map(|n| n.id).collect(),
+        };
+    }
+
+    /// [`Followed::start`] when the mapper began a new graph: logged and
+    /// counted (`graph_restarts`), unless nothing of the old one was taken
+    /// (its epoch came with a delta that led to this snapshot).
+    fn restart(&mut self, s: &GraphSnapshot, health: &toponet_runtime::Health, done: &mut Done) {
+        if self.seq == 0 && done.is_empty() {
+            self.start(s, done);
+            return;
+        }
+        tracing::warn!(
+            "the topo-mapper began a new graph ({:016x}, at delta {}; was {:016x} at {}): \
+             dropping the old graph's {} place values and evaluating the new one's places",
+            s.graph_epoch,
+            s.seq,
+            self.epoch,
+            self.seq,
+            done.len()
+        );
+        health.incr("graph_restarts");
+        self.start(s, done);
+    }
+}
+
+/// Counts and logs a delta of a graph other than the one followed, which
+/// the mapper's snapshot (of graph `current`, or failed) did not make the
+/// new one.
+fn other_graph(
+    health: &toponet_runtime::Health,
+    delta: &GraphDelta,
+    followed: u64,
+    current: Result<u64, String>,
+) {
+    health.incr("deltas_other_graph");
+    match current {
+        Ok(c) => tracing::warn!(
+            "dropped delta {} of graph {:016x}: the mapper's graph is {:016x}, the one followed",
+            delta.seq,
+            delta.graph_epoch,
+            c
+        ),
+        Err(e) => tracing::warn!(
+            "dropped delta {} of graph {:016x} (following {followed:016x}): the mapper's \
+             snapshot, which says whether it began a new graph, failed: {e}",
+            delta.seq,
+            delta.graph_epoch
+        ),
+    }
+}
+
 /// A place's grids as the wire carries them: its own, then its views.
 fn grids_of(n: &NodeRecord) -> impl Iterator<Item = &Vec<u8>> {
     n.polar.iter().chain(&n.views)
 }
 
 /// Evaluates the places among `nodes` whose grids are new and publishes
-/// their likelihoods (the mean over each place's grids), as of graph
-/// delta `seq`.
+/// their likelihoods (the mean over each place's grids), as of delta `seq`
+/// of graph `graph_epoch`.
+#[allow(clippy::too_many_arguments)]
 async fn evaluate(
     session: &zenoh::Session,
     robot: &toponet_proto::Name,
@@ -205,6 +322,7 @@ async fn evaluate(
     health: &toponet_runtime::Health,
     done: &mut Done,
     nodes: Vec<NodeRecord>,
+    graph_epoch: u64,
     seq: u64,
 ) {
     let todo: Vec<NodeRecord> = nodes
@@ -249,7 +367,7 @@ async fn evaluate(
         }
     };
     for (n, lv) in todo.into_iter().zip(values) {
-        let msg = PlaceLikelihoods::new(n.id, seq, n.stamp, lv);
+        let msg = PlaceLikelihoods::new(n.id, graph_epoch, seq, n.stamp, lv);
         let key = keys::likelihood(robot, n.id);
         if let Err(e) = session
             .put(key, toponet_proto::encode(&msg))

@@ -39,6 +39,16 @@
 //! are held; past that no new place is grown (`places_skipped_log_backlog`)
 //! until the log takes the held ones.
 //!
+//! # Which graph
+//!
+//! Every delta and snapshot carries the graph's epoch
+//! ([`GraphDelta::graph_epoch`]), chosen when the mapper begins a graph
+//! ([`new_graph_epoch`]): at every start without a graph log, and when it
+//! creates its log; a mapper restarted from its log keeps the log's epoch.
+//! A new graph numbers its deltas and node ids from 1 again, and the epoch
+//! is how consumers tell it from the old one (`toponet_proto::mapper_to_services`,
+//! "Which graph").
+//!
 //! Poses pass the same [`PoseGate`] as in the scan-integrator: one that
 //! jumps, goes back in time or skips far ahead is counted and dropped, so
 //! it can neither grow a place where the robot is not nor hold up growth.
@@ -56,7 +66,8 @@ pub mod log;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::future::Future;
 use std::path::PathBuf;
-use std::time::Duration;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, SystemTime};
 
 use serde::{Deserialize, Serialize};
 use toponet_mapping::topo_growth::{GridPatch, GrownKind, GrowthConfig, TopoGrowth};
@@ -81,6 +92,30 @@ pub const LOG_RETRY: Duration = Duration::from_secs(1);
 /// deltas: about 30 KB each); past that no new place is grown.
 pub const MAX_HELD: usize = 1024;
 
+/// A new graph's epoch: the wall clock's nanoseconds mixed with the process
+/// id and a count of the epochs this process made, never 0. No random
+/// generator is involved (nothing it computes depends on it but the name of
+/// the graph): two mappers of one robot started in the same nanosecond on
+/// hosts whose processes have the same id would collide, and nothing else
+/// does in practice.
+pub fn new_graph_epoch() -> u64 {
+    static MADE: AtomicU64 = AtomicU64::new(0);
+    let nanos = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let made = MADE.fetch_add(1, Ordering::Relaxed);
+    let pid = u64::from(std::process::id());
+    mix64(nanos ^ mix64((pid << 32) ^ made)).max(1)
+}
+
+/// The SplitMix64 finaliser: every input bit moves every output bit.
+pub(crate) fn mix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
 /// Settings of the topo-mapper.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -104,7 +139,8 @@ pub struct Config {
     /// Health report period (ms).
     pub health_interval_ms: u64,
     /// Append-only log of the graph's growth, replayed at start (none: the
-    /// graph lives in memory only and a restart begins a new one).
+    /// graph lives in memory only and a restart begins a new one, with a
+    /// new graph epoch).
     pub graph_log: Option<PathBuf>,
 }
 
@@ -129,6 +165,8 @@ impl Default for Config {
 /// Growth state and what has been published of it.
 struct Mapper {
     growth: TopoGrowth,
+    /// The graph's epoch, on every delta and snapshot.
+    graph_epoch: u64,
     /// Per place: its polar grid and its extra views.
     seen: BTreeMap<u64, (Vec<u8>, Vec<Vec<u8>>)>,
     stamps: BTreeMap<u64, f64>,
@@ -149,9 +187,10 @@ struct Mapper {
 }
 
 impl Mapper {
-    fn new(growth: TopoGrowth) -> Self {
+    fn new(growth: TopoGrowth, graph_epoch: u64) -> Self {
         Mapper {
             growth,
+            graph_epoch,
             seen: BTreeMap::new(),
             stamps: BTreeMap::new(),
             seq: 0,
@@ -208,6 +247,7 @@ impl Mapper {
         let mut nodes = vec![self.record(d.place)];
         nodes.extend(d.placeholders.iter().map(|&id| self.record(id)));
         self.history.push(GraphDelta::new(
+            self.graph_epoch,
             self.seq,
             r.stamp,
             nodes,
@@ -304,6 +344,7 @@ impl Mapper {
         }
         let stamp = released.last().map_or(0.0, |d| d.stamp);
         GraphSnapshot::new(
+            self.graph_epoch,
             self.released,
             stamp,
             nodes.into_values().cloned().collect(),
@@ -324,10 +365,12 @@ pub async fn run(
         .place_views
         .validate()
         .map_err(|e| RuntimeError::Config(format!("place_views: {e}")))?;
-    let mut mapper = Mapper::new(growth);
+    let mut mapper = Mapper::new(growth, new_graph_epoch());
     if let Some(path) = &config.graph_log {
         let (log, records) = log::GraphLog::open(path, robot.as_str(), config.growth)
             .map_err(|e| RuntimeError::Config(e.to_string()))?;
+        // The log's graph goes on.
+        mapper.graph_epoch = log.graph_epoch();
         for (k, r) in records.iter().enumerate() {
             mapper.grow(r).map_err(|e| {
                 RuntimeError::Config(format!(
@@ -343,6 +386,7 @@ pub async fn run(
                 path = %path.display(),
                 places = records.len(),
                 nodes = mapper.growth.nodes().len(),
+                graph_epoch = %format!("{:016x}", mapper.graph_epoch),
                 "graph restored from its log"
             );
         }
@@ -377,7 +421,11 @@ pub async fn run(
     let mut retry = tokio::time::interval(LOG_RETRY);
     retry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     tokio::pin!(shutdown);
-    tracing::info!(%robot, "topo-mapper up; waiting for the scan-integrator");
+    tracing::info!(
+        %robot,
+        graph_epoch = %format!("{:016x}", mapper.graph_epoch),
+        "topo-mapper up; waiting for the scan-integrator"
+    );
     tokio::select! {
         r = wait_for_queryable(&session, &polar_key, std::future::pending()) => { r?; }
         () = &mut shutdown => return Ok(()),
@@ -575,7 +623,7 @@ mod tests {
     }
 
     fn mapper() -> Mapper {
-        Mapper::new(TopoGrowth::new(GrowthConfig::default()).unwrap())
+        Mapper::new(TopoGrowth::new(GrowthConfig::default()).unwrap(), 0x5eed)
     }
 
     fn seqs(deltas: &[GraphDelta]) -> Vec<u64> {
@@ -588,7 +636,7 @@ mod tests {
         let nodes = m.growth.nodes().keys().map(|&id| m.record(id)).collect();
         let edges = m.growth.edges().iter().copied().collect();
         let stamp = m.history.last().map_or(0.0, |d| d.stamp);
-        GraphSnapshot::new(m.seq, stamp, nodes, edges)
+        GraphSnapshot::new(m.graph_epoch, m.seq, stamp, nodes, edges)
     }
 
     #[test]
@@ -613,7 +661,9 @@ mod tests {
         let g = GrowthConfig::default();
         let health = Health::new(SERVICE, "test");
         let mut m = mapper();
-        m.log = Some(log::GraphLog::open(&path, "r1", g).unwrap().0);
+        let log = log::GraphLog::open(&path, "r1", g).unwrap().0;
+        m.graph_epoch = log.graph_epoch();
+        m.log = Some(log);
         let faults = |m: &mut Mapper, f: log::Faults| m.log.as_mut().unwrap().inject(f);
 
         m.add(record(0)).unwrap();
@@ -679,11 +729,14 @@ mod tests {
         assert_eq!(seqs(m.release(&health)), [5, 6]);
         assert_eq!(health.counter("deltas_held"), 5);
 
-        // What went out is what a restarted mapper replays from the log.
+        // What went out is what a restarted mapper replays from the log,
+        // in the same graph.
         drop(m.log.take());
-        let (_, records) = log::GraphLog::open(&path, "r1", g).unwrap();
+        let (reopened, records) = log::GraphLog::open(&path, "r1", g).unwrap();
         assert_eq!(records, (0..=5).map(record).collect::<Vec<_>>());
+        assert_eq!(reopened.graph_epoch(), m.graph_epoch);
         let mut again = mapper();
+        again.graph_epoch = reopened.graph_epoch();
         for r in &records {
             again.grow(r).unwrap();
         }
@@ -724,6 +777,40 @@ mod tests {
         drop(m.log.take());
         let (_, records) = log::GraphLog::open(&path, "r1", GrowthConfig::default()).unwrap();
         assert_eq!(records, vec![record(0)]);
+    }
+
+    #[test]
+    fn every_delta_and_snapshot_names_the_mappers_graph() {
+        let health = Health::new(SERVICE, "test");
+        let epochs: Vec<u64> = (0..3).map(|_| new_graph_epoch()).collect();
+        assert!(epochs.iter().all(|&e| e != 0));
+        assert!(
+            epochs[0] != epochs[1] && epochs[1] != epochs[2] && epochs[0] != epochs[2],
+            "{epochs:x?}"
+        );
+        let growth = || TopoGrowth::new(GrowthConfig::default()).unwrap();
+        let (mut a, mut b) = (
+            Mapper::new(growth(), epochs[0]),
+            Mapper::new(growth(), epochs[1]),
+        );
+        for k in 0..3 {
+            a.add(record(k)).unwrap();
+            a.release(&health);
+        }
+        b.add(record(0)).unwrap();
+        b.release(&health);
+        assert!(a.history_from(1).iter().all(|d| d.graph_epoch == epochs[0]));
+        assert_eq!(a.snapshot().graph_epoch, epochs[0]);
+        // A new graph numbers deltas and ids from 1 again: only the epoch
+        // tells its first delta from the old graph's.
+        let (old, new) = (&a.history_from(1)[0], &b.history_from(1)[0]);
+        assert_eq!((old.seq, &old.nodes), (new.seq, &new.nodes));
+        assert_ne!(old.graph_epoch, new.graph_epoch);
+        assert_eq!(b.snapshot().graph_epoch, epochs[1]);
+        // An empty graph's snapshot names it too, and is valid on the wire.
+        let empty = Mapper::new(growth(), epochs[2]).snapshot();
+        let back = toponet_proto::decode::<GraphSnapshot>(&toponet_proto::encode(&empty)).unwrap();
+        assert_eq!((back.seq, back.graph_epoch), (0, epochs[2]));
     }
 
     /// A ring the config accepts is one the wire accepts: the bounds of

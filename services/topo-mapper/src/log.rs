@@ -8,17 +8,37 @@
 //! # Format
 //!
 //! ```text
-//! header:  b"TNGRAPH1" | u32 len | JSON {"robot": .., "growth": GrowthConfig}
+//! header:  b"TNGRAPH1" | u32 len | JSON {"robot": .., "growth": GrowthConfig,
+//!                                          "graph_epoch": "<16 hex digits>"}
 //! record:  u32 len | u64 FNV-1a(body) | body
 //! body:    i64 lattice i | i64 lattice j | f64 x | f64 y | f64 stamp | PolarReply frame
 //! ```
 //!
-//! All integers little-endian. A record cut short or failing its checksum
-//! at the end of the file is what a crash mid-append leaves: it is cut off
-//! (with a warning) and the mapper goes on from the last whole record. A bad
-//! record followed by good ones is corruption and an error. A file that is
-//! only the beginning of the header this log would write is what a crash
-//! while creating it leaves, and is begun again.
+//! All integers little-endian. `graph_epoch` names the graph
+//! ([`toponet_proto::GraphDelta::graph_epoch`]): chosen when the log is
+//! created ([`crate::new_graph_epoch`]), so a mapper restarted from its log
+//! goes on with the same graph and consumers carry on, while a new log (one
+//! deleted to begin a new map) is a new graph. It is written as a
+//! fixed-width string so that every header of one robot and setting has the
+//! same length (see the half-written header below). Whether a log fits the
+//! mapper is decided by the robot and the growth settings only.
+//!
+//! A log written before the epoch existed has no `graph_epoch`. With
+//! records, its epoch is derived from its header and first record (a hash
+//! of the file's bytes up to the end of that record, `legacy_epoch`):
+//! the same at every opening, different for two logs that grew different
+//! graphs, and the file is left as it is (rewriting its header would mean
+//! rewriting the whole file, a new way to fail on the very path that
+//! guards against failing disks). A legacy log without records has
+//! published nothing, and is begun again with a fresh epoch.
+//!
+//! A record cut short or failing its checksum at the end of the file is
+//! what a crash mid-append leaves: it is cut off (with a warning) and the
+//! mapper goes on from the last whole record. A bad record followed by good
+//! ones is corruption and an error. A file that is only the beginning of
+//! the header this log would write (with any epoch digits, or without the
+//! epoch, as an older version wrote it) is what a crash while creating it
+//! leaves, and is begun again.
 //!
 //! # A failing append
 //!
@@ -65,6 +85,50 @@ pub struct Record {
 struct Header {
     robot: String,
     growth: GrowthConfig,
+    /// `None` only in a log written before graph epochs existed.
+    #[serde(default, with = "hex_epoch", skip_serializing_if = "Option::is_none")]
+    graph_epoch: Option<u64>,
+}
+
+impl Header {
+    /// The header as this log writes it: magic, length, JSON.
+    fn bytes(&self) -> Vec<u8> {
+        let json = serde_json::to_vec(self).expect("JSON of plain settings");
+        let mut h = MAGIC.to_vec();
+        h.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        h.extend_from_slice(&json);
+        h
+    }
+}
+
+/// A graph epoch in the header's JSON: exactly 16 lowercase hex digits, not
+/// all zero (a fixed width, so headers of one robot and setting have one
+/// length whatever their epoch).
+mod hex_epoch {
+    use serde::{Deserialize, Deserializer, Serializer, de::Error};
+
+    pub(super) const DIGITS: usize = 16;
+
+    pub(super) fn serialize<S: Serializer>(epoch: &Option<u64>, s: S) -> Result<S::Ok, S::Error> {
+        match epoch {
+            Some(e) => s.serialize_str(&format!("{e:016x}")),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
+        let text = String::deserialize(d)?;
+        let digits = |c: char| c.is_ascii_digit() || ('a'..='f').contains(&c);
+        if text.len() != DIGITS || !text.chars().all(digits) {
+            return Err(D::Error::custom(format!(
+                "graph_epoch {text:?} is not {DIGITS} lowercase hex digits"
+            )));
+        }
+        match u64::from_str_radix(&text, 16) {
+            Ok(0) | Err(_) => Err(D::Error::custom("graph_epoch 0 names no graph")),
+            Ok(e) => Ok(Some(e)),
+        }
+    }
 }
 
 /// Why a graph log cannot be used.
@@ -113,6 +177,8 @@ pub struct GraphLog {
     len: u64,
     /// Set when a failed append could not be undone: why appends are refused.
     poisoned: Option<String>,
+    /// The graph's epoch, from the header (or derived, for a legacy log).
+    graph_epoch: u64,
     #[cfg(test)]
     faults: Faults,
 }
@@ -169,7 +235,8 @@ impl Record {
 
 impl GraphLog {
     /// Opens (or creates) the log at `path` for `robot` grown with
-    /// `growth`, and returns it with the records it already holds.
+    /// `growth`, and returns it with the records it already holds. Its
+    /// graph's epoch is [`GraphLog::graph_epoch`].
     pub fn open(
         path: &Path,
         robot: &str,
@@ -195,29 +262,23 @@ impl GraphLog {
             .map_err(io)?;
         let mut bytes = Vec::new();
         file.read_to_end(&mut bytes).map_err(io)?;
+        let fresh = crate::new_graph_epoch();
         let header = Header {
             robot: robot.to_string(),
             growth,
+            graph_epoch: Some(fresh),
         };
-        let json = serde_json::to_vec(&header).expect("JSON of plain settings");
-        let mut h = MAGIC.to_vec();
-        h.extend_from_slice(&(json.len() as u32).to_le_bytes());
-        h.extend_from_slice(&json);
-        // Empty, or the start of this very header: a crash while creating it.
-        if bytes.len() < h.len() && h.starts_with(&bytes) {
-            let begun = (|| {
-                file.set_len(0)?;
-                file.seek(SeekFrom::Start(0))?;
-                file.write_all(&h)?;
-                file.sync_all()?;
-                sync_dir(path)
-            })();
-            if let Err(e) = begun {
-                // Leave no half header behind (best effort: the error is the news).
-                let _ = file.set_len(0);
-                return Err(io(e));
-            }
-            return Ok((GraphLog::new(path, file, h.len() as u64), Vec::new()));
+        let h = header.bytes();
+        let legacy = Header {
+            graph_epoch: None,
+            ..header
+        }
+        .bytes();
+        // Empty, or the start of a header this log would write: a crash
+        // while creating it.
+        if begun(&bytes, &h, &legacy) {
+            begin(&mut file, path, &h).map_err(io)?;
+            return Ok((GraphLog::new(path, file, h.len() as u64, fresh), Vec::new()));
         }
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(invalid("not a TopoNet graph log".into()));
@@ -227,7 +288,8 @@ impl GraphLog {
             .get(12..12 + hlen)
             .ok_or_else(|| invalid("header cut short".into()))
             .and_then(|j| serde_json::from_slice(j).map_err(|e| invalid(format!("header: {e}"))))?;
-        if found != header {
+        // The graph's epoch is no reason to refuse a log: robot and settings are.
+        if found.robot != robot || found.growth != growth {
             return Err(invalid(format!(
                 "written for robot {:?} with {:?}, not robot {robot:?} with {growth:?}; \
                  move it away to start a new graph",
@@ -237,6 +299,9 @@ impl GraphLog {
         let mut at = 12 + hlen;
         let mut records = Vec::new();
         let mut good = at;
+        // Where the first record ends (a legacy log's epoch is derived from
+        // the bytes up to there).
+        let mut first_end = None;
         while at < bytes.len() {
             let parsed = parse_record(&bytes[at..]);
             match parsed {
@@ -244,6 +309,7 @@ impl GraphLog {
                     records.push(record);
                     at += used;
                     good = at;
+                    first_end.get_or_insert(at);
                 }
                 Err(why) => {
                     // A damaged record is a torn append only if nothing
@@ -263,19 +329,43 @@ impl GraphLog {
                 }
             }
         }
+        let graph_epoch = match (found.graph_epoch, first_end) {
+            (Some(e), _) => e,
+            (None, Some(end)) => {
+                let e = legacy_epoch(&bytes[..end]);
+                tracing::info!(
+                    path = %path.display(),
+                    "graph log without a graph_epoch (written by an older version): \
+                     its graph is {e:016x}, derived from its header and first record"
+                );
+                e
+            }
+            (None, None) => {
+                // An older version's log with no whole record: nothing was
+                // published from it. Begin it again, with an epoch.
+                begin(&mut file, path, &h).map_err(io)?;
+                return Ok((GraphLog::new(path, file, h.len() as u64, fresh), Vec::new()));
+            }
+        };
         if good < bytes.len() {
             file.set_len(good as u64).map_err(io)?;
             file.sync_all().map_err(io)?;
         }
         file.seek(SeekFrom::Start(good as u64)).map_err(io)?;
-        Ok((GraphLog::new(path, file, good as u64), records))
+        Ok((GraphLog::new(path, file, good as u64, graph_epoch), records))
     }
 
-    fn new(path: &Path, file: File, len: u64) -> GraphLog {
+    /// The epoch of the graph this log holds (never 0).
+    pub fn graph_epoch(&self) -> u64 {
+        self.graph_epoch
+    }
+
+    fn new(path: &Path, file: File, len: u64, graph_epoch: u64) -> GraphLog {
         GraphLog {
             path: path.to_path_buf(),
             file,
             len,
+            graph_epoch,
             poisoned: None,
             #[cfg(test)]
             faults: Faults::default(),
@@ -364,6 +454,47 @@ impl GraphLog {
     pub(crate) fn inject(&mut self, faults: Faults) {
         self.faults = faults;
     }
+}
+
+/// Whether `bytes` is the beginning, short of its end, of a header this log
+/// would write: `fresh` with any epoch digits, or a legacy header (`legacy`,
+/// no epoch) of an older version. Empty bytes are.
+fn begun(bytes: &[u8], fresh: &[u8], legacy: &[u8]) -> bool {
+    // `fresh` ends `..."graph_epoch":"<digits>"}`.
+    let digits = fresh.len() - 2 - hex_epoch::DIGITS..fresh.len() - 2;
+    let hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
+    let this = bytes.len() < fresh.len()
+        && bytes
+            .iter()
+            .zip(fresh)
+            .enumerate()
+            .all(|(i, (&b, &f))| b == f || (digits.contains(&i) && hex(b)));
+    let old = bytes.len() < legacy.len() && legacy.starts_with(bytes);
+    this || old
+}
+
+/// Writes header `h` over whatever `file` held, durably; on failure leaves
+/// no half header behind (best effort: the error is the news).
+fn begin(file: &mut File, path: &Path, h: &[u8]) -> std::io::Result<()> {
+    let begun = (|| {
+        file.set_len(0)?;
+        file.seek(SeekFrom::Start(0))?;
+        file.write_all(h)?;
+        file.sync_all()?;
+        sync_dir(path)
+    })();
+    if begun.is_err() {
+        let _ = file.set_len(0);
+    }
+    begun
+}
+
+/// The graph epoch of a log written before epochs existed: a hash of its
+/// bytes up to the end of its first record (header and first place), so
+/// the same log always gets the same epoch and logs of different graphs
+/// different ones. Never 0.
+fn legacy_epoch(prefix: &[u8]) -> u64 {
+    crate::mix64(fnv1a(prefix)).max(1)
 }
 
 /// One record at the start of `b` and the bytes it took.
@@ -572,6 +703,15 @@ mod tests {
         assert_eq!(back, vec![record(1), record(2)]);
     }
 
+    /// A header with its epoch digits zeroed: what every header of one robot
+    /// and setting has in common.
+    fn without_epoch(h: &[u8]) -> Vec<u8> {
+        let mut h = h.to_vec();
+        let n = h.len();
+        h[n - 2 - hex_epoch::DIGITS..n - 2].fill(b'0');
+        h
+    }
+
     #[test]
     fn a_half_written_header_is_begun_again() {
         let g = GrowthConfig::default();
@@ -580,15 +720,24 @@ mod tests {
         let header = std::fs::read(&whole).unwrap();
         let path = temp("header-half");
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        for cut in [1, 8, 11, 12, header.len() - 1] {
+        // Cut in the magic, the length, the JSON, the epoch's digits, its end.
+        for cut in [1, 8, 11, 12, header.len() - 10, header.len() - 1] {
             std::fs::write(&path, &header[..cut]).unwrap();
             let (mut log, back) = GraphLog::open(&path, "r1", g).unwrap();
             assert!(back.is_empty());
-            assert_eq!(std::fs::read(&path).unwrap(), header, "cut at {cut}");
+            let begun = std::fs::read(&path).unwrap();
+            assert_eq!(
+                without_epoch(&begun),
+                without_epoch(&header),
+                "cut at {cut}"
+            );
+            let epoch = log.graph_epoch();
+            assert!(begun.ends_with(format!("\"{epoch:016x}\"}}").as_bytes()));
             log.append(&record(1)).unwrap();
             drop(log);
-            let (_, back) = GraphLog::open(&path, "r1", g).unwrap();
+            let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
             assert_eq!(back, vec![record(1)]);
+            assert_eq!(log.graph_epoch(), epoch);
         }
         // The beginning of another robot's header is not this log's.
         let other = temp("header-other");
@@ -596,5 +745,165 @@ mod tests {
         let theirs = std::fs::read(&other).unwrap();
         std::fs::write(&path, &theirs[..theirs.len() - 1]).unwrap();
         assert!(GraphLog::open(&path, "r1", g).is_err());
+        // Nor is the beginning of a header of an older version's of another
+        // robot; the beginning of this robot's is begun again.
+        let legacy = |robot: &str| {
+            Header {
+                robot: robot.into(),
+                growth: g,
+                graph_epoch: None,
+            }
+            .bytes()
+        };
+        let theirs = legacy("r2");
+        std::fs::write(&path, &theirs[..theirs.len() - 1]).unwrap();
+        assert!(GraphLog::open(&path, "r1", g).is_err());
+        let ours = legacy("r1");
+        std::fs::write(&path, &ours[..ours.len() - 1]).unwrap();
+        let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert!(back.is_empty());
+        assert_eq!(
+            without_epoch(&std::fs::read(&path).unwrap()),
+            without_epoch(&header)
+        );
+        assert_ne!(log.graph_epoch(), 0);
+    }
+
+    #[test]
+    fn the_graph_epoch_is_kept_by_a_reopen_and_a_new_log_is_a_new_graph() {
+        let g = GrowthConfig::default();
+        let path = temp("epoch");
+        let (mut log, _) = GraphLog::open(&path, "r1", g).unwrap();
+        let epoch = log.graph_epoch();
+        assert_ne!(epoch, 0);
+        log.append(&record(1)).unwrap();
+        drop(log);
+        let text = String::from_utf8_lossy(&std::fs::read(&path).unwrap()).into_owned();
+        assert!(
+            text.contains(&format!("\"graph_epoch\":\"{epoch:016x}\"")),
+            "{text}"
+        );
+        let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!((log.graph_epoch(), back), (epoch, vec![record(1)]));
+        drop(log);
+        // The epoch is no reason to refuse a log; robot and settings still are.
+        let other = GrowthConfig { spacing: 1.0, ..g };
+        assert!(GraphLog::open(&path, "r1", other).is_err());
+        // Deleted to begin a new map: a new graph.
+        std::fs::remove_file(&path).unwrap();
+        let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert!(back.is_empty());
+        assert_ne!(log.graph_epoch(), epoch);
+        // Another log beside it is another graph too.
+        let (beside, _) = GraphLog::open(&temp("epoch-beside"), "r1", g).unwrap();
+        assert_ne!(beside.graph_epoch(), log.graph_epoch());
+    }
+
+    #[test]
+    fn a_bad_graph_epoch_in_the_header_is_refused() {
+        let g = GrowthConfig::default();
+        let path = temp("epoch-bad");
+        drop(GraphLog::open(&path, "r1", g).unwrap());
+        let good = std::fs::read(&path).unwrap();
+        let n = good.len();
+        for (digits, why) in [
+            (b"0000000000000000", "names no graph"),
+            (b"00000000000000zz", "hex digits"),
+            (b"00000000000000AB", "hex digits"),
+        ] {
+            let mut bad = good.clone();
+            bad[n - 2 - hex_epoch::DIGITS..n - 2].copy_from_slice(digits);
+            std::fs::write(&path, &bad).unwrap();
+            let e = GraphLog::open(&path, "r1", g).unwrap_err();
+            assert!(e.to_string().contains(why), "{e}");
+            assert_eq!(std::fs::read(&path).unwrap(), bad, "left as it was");
+        }
+    }
+
+    /// A log as an older version wrote it: no epoch in the header.
+    fn legacy_log(path: &Path, records: &[Record]) -> Vec<u8> {
+        let g = GrowthConfig::default();
+        let (mut log, _) = GraphLog::open(path, "r1", g).unwrap();
+        for r in records {
+            log.append(r).unwrap();
+        }
+        drop(log);
+        let bytes = std::fs::read(path).unwrap();
+        let hlen = u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize;
+        let mut old = Header {
+            robot: "r1".into(),
+            growth: g,
+            graph_epoch: None,
+        }
+        .bytes();
+        assert!(!String::from_utf8_lossy(&old).contains("graph_epoch"));
+        old.extend_from_slice(&bytes[12 + hlen..]);
+        std::fs::write(path, &old).unwrap();
+        old
+    }
+
+    #[test]
+    fn a_legacy_log_opens_with_an_epoch_of_its_header_and_first_record() {
+        let g = GrowthConfig::default();
+        let path = temp("legacy");
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let bytes = legacy_log(&path, &[record(1), record(2)]);
+        let (mut log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(back, vec![record(1), record(2)]);
+        let epoch = log.graph_epoch();
+        assert_ne!(epoch, 0);
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            bytes,
+            "the file is left as it is"
+        );
+        // It takes appends, and the epoch stays what its first record made it.
+        log.append(&record(3)).unwrap();
+        drop(log);
+        let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
+        assert_eq!(back, vec![record(1), record(2), record(3)]);
+        assert_eq!(log.graph_epoch(), epoch);
+        drop(log);
+        // Another legacy log, another first place: another graph.
+        let other = temp("legacy-other");
+        std::fs::create_dir_all(other.parent().unwrap()).unwrap();
+        legacy_log(&other, &[record(4), record(2)]);
+        let (log, _) = GraphLog::open(&other, "r1", g).unwrap();
+        assert_ne!(log.graph_epoch(), epoch);
+        // A legacy log of another robot is still refused.
+        assert!(GraphLog::open(&path, "r2", g).is_err());
+    }
+
+    #[test]
+    fn a_legacy_log_without_records_is_begun_again_with_an_epoch() {
+        let g = GrowthConfig::default();
+        let path = temp("legacy-empty");
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let old = legacy_log(&path, &[]);
+        // A torn first record is no record either.
+        let mut torn = old.clone();
+        let mut framed = Vec::new();
+        {
+            let body = record(1).body();
+            framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
+            framed.extend_from_slice(&fnv1a(&body).to_le_bytes());
+            framed.extend_from_slice(&body);
+        }
+        torn.extend_from_slice(&framed[..framed.len() / 2]);
+        for bytes in [old, torn] {
+            std::fs::write(&path, &bytes).unwrap();
+            let (log, back) = GraphLog::open(&path, "r1", g).unwrap();
+            assert!(back.is_empty());
+            let epoch = log.graph_epoch();
+            assert_ne!(epoch, 0);
+            let now = std::fs::read(&path).unwrap();
+            assert!(
+                String::from_utf8_lossy(&now).contains(&format!("{epoch:016x}")),
+                "the header was written with its epoch"
+            );
+            drop(log);
+            let (log, _) = GraphLog::open(&path, "r1", g).unwrap();
+            assert_eq!(log.graph_epoch(), epoch);
+        }
     }
 }
