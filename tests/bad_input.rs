@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, test_models,
+    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, put, test_models,
     test_pipeline,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
@@ -136,19 +136,6 @@ fn random_frame(rng: &mut ChaCha8Rng, n: usize) -> Vec<u8> {
     let mut v = random_bytes(rng, n);
     v[0] = PROTOCOL_VERSION.wrapping_add(7);
     v
-}
-
-async fn put(hub: &zenoh::Session, key: &str, payload: Vec<u8>, json: bool) {
-    let encoding = if json {
-        Encoding::APPLICATION_JSON
-    } else {
-        Encoding::APPLICATION_OCTET_STREAM
-    };
-    hub.put(key, payload)
-        .encoding(encoding)
-        .congestion_control(CongestionControl::Block)
-        .await
-        .expect("put");
 }
 
 /// A query's replies: `Ok(payload)` or `Err(error payload)`.

@@ -14,14 +14,12 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, health, offline};
-use toponet_e2e::{test_models, test_pipeline};
+use toponet_e2e::{put, test_models, test_pipeline};
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_proto::{
     GraphSnapshot, GraphView, Name, NodeKind, NodeSemantics, decode_json, encode, keys,
 };
 use toponet_runtime::wire::{fetch_history, fetch_likelihoods, fetch_snapshot};
-use zenoh::bytes::Encoding;
-use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
 
 const DECOMPOSITIONS: usize = 4;
@@ -73,14 +71,6 @@ async fn count(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) ->
             .copied()
             .unwrap_or(0)
     })
-}
-
-async fn put(hub: &zenoh::Session, key: String, payload: Vec<u8>) {
-    hub.put(key, payload)
-        .encoding(Encoding::APPLICATION_OCTET_STREAM)
-        .congestion_control(CongestionControl::Block)
-        .await
-        .expect("put");
 }
 
 /// Why the published map is not (yet) exactly graph `b` of the mapper, or
@@ -246,10 +236,10 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     );
     let lik = count(&hub, &robot, "aggregator", "likelihoods_other_graph").await;
     for d in [&a_deltas[0], a_deltas.last().unwrap()] {
-        put(&hub, keys::graph_delta(&robot), encode(d)).await;
+        put(&hub, &keys::graph_delta(&robot), encode(d), false).await;
     }
     let l = &a_likelihoods[0];
-    put(&hub, keys::likelihood(&robot, l.place), encode(l)).await;
+    put(&hub, &keys::likelihood(&robot, l.place), encode(l), false).await;
     let give_up = Instant::now() + GIVE_UP;
     loop {
         let now = (

@@ -18,6 +18,21 @@ use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, Health, Name, NodeSemantics, PlaceLikelihoods, decode_json};
 use zenoh::query::ConsolidationMode;
 
+/// Publishes `payload` on `key` as a service would: reliable, blocking on
+/// congestion, JSON or binary as `json` says.
+pub async fn put(hub: &zenoh::Session, key: &str, payload: Vec<u8>, json: bool) {
+    let encoding = if json {
+        zenoh::bytes::Encoding::APPLICATION_JSON
+    } else {
+        zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM
+    };
+    hub.put(key, payload)
+        .encoding(encoding)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .expect("put");
+}
+
 /// Every service's health report, by the last segment of its key.
 pub async fn health(hub: &zenoh::Session, robot: &Name) -> BTreeMap<String, Health> {
     let replies = hub
