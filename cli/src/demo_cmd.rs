@@ -345,50 +345,10 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             (None, _) => {}
         }
     }
-    // A mistyped --sequence fails now, not after the models are trained.
-    if let Some(name) = a.sequence.as_deref().filter(|&n| n != "all") {
-        let (_, test) = crate::places::parse_split(&a.models.split)?;
-        let data: Dataset = a.models.data.open()?;
-        if !data.sequences_of_floor(test).any(|s| s.name == name) {
-            let there: Vec<&str> = data
-                .sequences_of_floor(test)
-                .map(|s| s.name.as_str())
-                .collect();
-            bail!(
-                "no sequence '{name}' on test floor {test} of split {} (there are: {}, or all)",
-                a.models.split,
-                there.join(", ")
-            );
-        }
-    }
+    // The sequences, checked now: a mistyped --sequence fails before the
+    // models are trained.
+    let names = sequences_to_replay(a)?;
     let prep = prepare(&a.models)?;
-    let test = prep.split.test;
-    let on_floor: Vec<&str> = prep
-        .places
-        .values()
-        .filter(|s| s.floor == test)
-        .map(|s| s.name.as_str())
-        .collect();
-    let names: Vec<String> = match a.sequence.as_deref() {
-        Some("all") => on_floor.iter().map(|s| s.to_string()).collect(),
-        Some(s) => vec![s.to_string()],
-        None => on_floor
-            .first()
-            .map(|s| vec![s.to_string()])
-            .unwrap_or_default(),
-    };
-    if names.is_empty() {
-        bail!("floor {test} has no sequence");
-    }
-    for n in &names {
-        if !on_floor.contains(&n.as_str()) {
-            bail!(
-                "no sequence '{n}' on test floor {test} of split {} (there are: {}, or all)",
-                prep.split.name,
-                on_floor.join(", ")
-            );
-        }
-    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -421,6 +381,35 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         write_json(p, &v)?;
     }
     Ok(())
+}
+
+/// The sequences of the test floor `--sequence` names (all of them for
+/// `all`, the first by name by default), from the data directory alone.
+fn sequences_to_replay(a: &DemoArgs) -> anyhow::Result<Vec<String>> {
+    let (_, test) = crate::places::parse_split(&a.models.split)?;
+    let data: Dataset = a.models.data.open()?;
+    let mut on_floor: Vec<&str> = data
+        .sequences_of_floor(test)
+        .map(|s| s.name.as_str())
+        .collect();
+    on_floor.sort_unstable();
+    let names: Vec<String> = match a.sequence.as_deref() {
+        Some("all") => on_floor.iter().map(|s| s.to_string()).collect(),
+        Some(n) if !on_floor.contains(&n) => bail!(
+            "no sequence '{n}' on test floor {test} of split {} (there are: {}, or all)",
+            a.models.split,
+            on_floor.join(", ")
+        ),
+        Some(n) => vec![n.to_string()],
+        None => on_floor
+            .first()
+            .map(|s| vec![s.to_string()])
+            .unwrap_or_default(),
+    };
+    if names.is_empty() {
+        bail!("floor {test} has no sequence");
+    }
+    Ok(names)
 }
 
 /// What one replayed sequence measured.

@@ -5,11 +5,6 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-/// Log filter of the one-shot client commands when `RUST_LOG` is unset:
-/// warnings, except zenoh's own lines about an endpoint it cannot reach,
-/// which the command's error says once, with the endpoint.
-const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
-
 use anyhow::{Context, bail};
 use clap::Args;
 use clap::builder::ArgPredicate;
@@ -19,6 +14,11 @@ use zenoh::query::ConsolidationMode;
 
 use crate::check;
 use crate::place_cmd::write_json;
+
+/// Log filter of the one-shot client commands when `RUST_LOG` is unset:
+/// warnings, except zenoh's own lines about an endpoint it cannot reach,
+/// which the command's error says once, with the endpoint.
+const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
 
 #[derive(Args, Debug)]
 pub struct GetArgs {
