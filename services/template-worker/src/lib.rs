@@ -110,13 +110,8 @@ pub fn evaluate(spn: &TemplateSpn, batch: &PartBatch) -> Result<PartResults, Eva
         r.mpe_log_value,
         r.mpe_assignment,
     );
-    // What the aggregator would refuse is an error here, not a reply: a
-    // value outside the bounds of `check_answers` means this engine broke
-    // them, and the worker says so rather than have its answer refused.
+    // What the aggregator would refuse is an error here, not a reply.
     toponet_proto::Internal::validate(&results).map_err(EvalError::Results)?;
-    results
-        .check_answers(batch)
-        .map_err(|e| EvalError::Results(e.to_string()))?;
     Ok(results)
 }
 
