@@ -247,7 +247,9 @@ impl Public for GraphView {
             return Err("a node is listed twice".into());
         }
         for n in &self.nodes {
-            finite(&format!("node {} x, y", n.id), &[n.x, n.y])?;
+            if !(n.x.is_finite() && n.y.is_finite()) {
+                return Err(format!("node {} x, y must be finite", n.id));
+            }
         }
         for &(a, b) in &self.edges {
             if a >= b || !ids.contains(&a) || !ids.contains(&b) {

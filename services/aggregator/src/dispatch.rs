@@ -254,7 +254,7 @@ impl Dispatcher {
             .congestion_control(CongestionControl::Block)
             .timeout(self.timeout)
             .await
-            .map_err(|e| e.to_string())?;
+            .map_err(toponet_runtime::zenoh_message)?;
         let mut last = "no reply (timeout)".to_string();
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {

@@ -250,7 +250,13 @@ impl MapState {
     /// parts), and follows graph `graph_epoch` from its first delta: the
     /// topo-mapper began a new graph. Settings and counters are kept.
     pub fn begin_graph(&mut self, graph_epoch: u64) {
-        *self = MapState {
+        *self = self.blank(graph_epoch);
+    }
+
+    /// An empty state following graph `graph_epoch`, with this one's
+    /// settings and counters.
+    fn blank(&self, graph_epoch: u64) -> MapState {
+        MapState {
             stats: self.stats,
             scale: self.scale,
             temperature: self.temperature,
@@ -264,7 +270,7 @@ impl MapState {
                 self.num_decompositions,
                 self.seed,
             )
-        };
+        }
     }
 
     /// The nodes in arrival order (graph index order).
@@ -292,7 +298,9 @@ impl MapState {
     /// it follow the delta's graph): adds nodes and edges, promotes
     /// placeholders, and extends every decomposition over the new nodes.
     pub fn apply_delta(&mut self, delta: &GraphDelta) -> Result<(), String> {
-        if self.graph_epoch != 0 && delta.graph_epoch != self.graph_epoch {
+        if toponet_proto::follow(self.graph_epoch, delta.graph_epoch)
+            == toponet_proto::Follow::Other
+        {
             return Err(format!(
                 "delta {} of graph {:016x}, not of {:016x}",
                 delta.seq, delta.graph_epoch, self.graph_epoch
@@ -320,32 +328,20 @@ impl MapState {
     /// apply leaves the state as it was.
     pub fn reset(&mut self, snapshot: &GraphSnapshot) -> Result<(), String> {
         let same_graph = snapshot.graph_epoch == self.graph_epoch;
-        let mut known: HashMap<u64, (Vec<f64>, f64)> = self.pending.clone();
-        for n in &self.nodes {
-            if let Some(l) = &n.likelihoods {
-                known.insert(n.id, (l.clone(), n.stamp));
+        let mut known: HashMap<u64, (Vec<f64>, f64)> = HashMap::new();
+        if same_graph {
+            known.clone_from(&self.pending);
+            for n in &self.nodes {
+                if let Some(l) = &n.likelihoods {
+                    known.insert(n.id, (l.clone(), n.stamp));
+                }
             }
-        }
-        if !same_graph {
-            known.clear();
         }
         // Fresh graph and decompositions; settings, part cache and counters kept.
         let mut fresh = MapState {
             cache: std::mem::take(&mut self.cache),
-            stats: self.stats,
             pending: known,
-            scale: self.scale,
-            temperature: self.temperature,
-            pooling: self.pooling,
-            context_rounds: self.context_rounds,
-            context_damping: self.context_damping,
-            graph_epoch: snapshot.graph_epoch,
-            ..MapState::new(
-                self.setup,
-                &self.templates,
-                self.num_decompositions,
-                self.seed,
-            )
+            ..self.blank(snapshot.graph_epoch)
         };
         if let Err(e) = fresh.apply(&snapshot.nodes, &snapshot.edges) {
             self.cache = fresh.cache;

@@ -50,8 +50,14 @@ impl RuntimeError {
     /// its messages (` at /.../orchestrator.rs:447.`), which tells an
     /// operator nothing.
     pub fn zenoh(e: impl std::fmt::Display) -> Self {
-        RuntimeError::Zenoh(without_source_location(&e.to_string()).to_string())
+        RuntimeError::Zenoh(zenoh_message(e))
     }
+}
+
+/// A Zenoh error's message without the source location zenoh appends
+/// (see [`RuntimeError::zenoh`]), for errors kept as strings.
+pub fn zenoh_message(e: impl std::fmt::Display) -> String {
+    without_source_location(&e.to_string()).to_string()
 }
 
 /// `message` without a trailing ` at <path>.rs:<line>` (and a final dot).

@@ -133,7 +133,7 @@ pub async fn fetch_snapshot(
         .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(std::time::Duration::from_secs(5))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(crate::zenoh_message)?;
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.result() {
             return read_binary::<toponet_proto::GraphSnapshot>(s.payload())
@@ -160,7 +160,7 @@ pub async fn fetch_history(
         .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(std::time::Duration::from_secs(5))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(crate::zenoh_message)?;
     let mut out = Vec::new();
     while let Ok(r) = replies.recv_async().await {
         match r.result() {
