@@ -326,19 +326,35 @@ impl Mapper {
         &released[k..]
     }
 
-    /// The graph as of the last released delta: the released deltas
-    /// applied in order (held places are not in it).
+    /// The graph as of the last released delta: the growth state itself
+    /// while nothing is held, else the released deltas applied in order
+    /// (held places are not in it).
     fn snapshot(&self) -> GraphSnapshot {
+        if self.holding() {
+            return self.released_snapshot();
+        }
+        let nodes = self
+            .growth
+            .nodes()
+            .keys()
+            .map(|&id| self.record(id))
+            .collect();
+        let edges = self.growth.edges().iter().copied().collect();
+        let stamp = self.history.last().map_or(0.0, |d| d.stamp);
+        GraphSnapshot::new(self.graph_epoch, self.seq, stamp, nodes, edges)
+    }
+
+    /// The released deltas applied in order. Growth never removes a node,
+    /// so a later record of a node (a placeholder made a place) replaces
+    /// the earlier one and edges only add up.
+    fn released_snapshot(&self) -> GraphSnapshot {
         let released = &self.history[..self.released as usize];
         let mut nodes = BTreeMap::new();
         let mut edges = BTreeSet::new();
         for d in released {
+            debug_assert!(d.removed.is_empty(), "growth removed a node");
             for n in &d.nodes {
                 nodes.insert(n.id, n);
-            }
-            for id in &d.removed {
-                nodes.remove(id);
-                edges.retain(|&(a, b)| a != *id && b != *id);
             }
             edges.extend(d.edges.iter().copied());
         }
@@ -630,15 +646,6 @@ mod tests {
         deltas.iter().map(|d| d.seq).collect()
     }
 
-    /// The snapshot read off the growth state, as the mapper served it
-    /// before snapshots stopped at the released deltas.
-    fn grown_snapshot(m: &Mapper) -> GraphSnapshot {
-        let nodes = m.growth.nodes().keys().map(|&id| m.record(id)).collect();
-        let edges = m.growth.edges().iter().copied().collect();
-        let stamp = m.history.last().map_or(0.0, |d| d.stamp);
-        GraphSnapshot::new(m.graph_epoch, m.seq, stamp, nodes, edges)
-    }
-
     #[test]
     fn without_a_log_every_delta_goes_out_at_once() {
         let health = Health::new(SERVICE, "test");
@@ -651,7 +658,7 @@ mod tests {
         assert_eq!(seqs(m.history_from(2)), [2, 3]);
         assert_eq!(
             toponet_proto::encode(&m.snapshot()),
-            toponet_proto::encode(&grown_snapshot(&m))
+            toponet_proto::encode(&m.released_snapshot())
         );
     }
 
@@ -669,7 +676,7 @@ mod tests {
         m.add(record(0)).unwrap();
         assert_eq!(seqs(m.release(&health)), [1]);
         let snapshot = toponet_proto::encode(&m.snapshot());
-        assert_eq!(snapshot, toponet_proto::encode(&grown_snapshot(&m)));
+        assert_eq!(snapshot, toponet_proto::encode(&m.released_snapshot()));
         let on_disk = std::fs::read(&path).unwrap();
 
         // The disk fills up: each append takes part of its record, then fails.
@@ -710,7 +717,7 @@ mod tests {
         assert_eq!(seqs(m.history_from(1)), [1, 2, 3, 4]);
         assert_eq!(
             toponet_proto::encode(&m.snapshot()),
-            toponet_proto::encode(&grown_snapshot(&m))
+            toponet_proto::encode(&m.released_snapshot())
         );
 
         // A second burst (the sync fails), ended by the next place's append.
