@@ -498,30 +498,9 @@ async fn on_other_graph(
     delta: &GraphDelta,
 ) -> bool {
     let followed = state.graph_epoch();
-    match toponet_runtime::wire::fetch_snapshot(session, robot).await {
-        Ok(s) if follow(followed, s.graph_epoch) == Follow::Other => {
-            begin_new_graph(session, robot, state, health, s).await
-        }
-        Ok(s) => {
-            health.incr("deltas_other_graph");
-            tracing::warn!(
-                "dropped delta {} of graph {:016x}: the mapper's graph is {:016x}, the one followed",
-                delta.seq,
-                delta.graph_epoch,
-                s.graph_epoch
-            );
-            false
-        }
-        Err(e) => {
-            health.incr("deltas_other_graph");
-            tracing::warn!(
-                "dropped delta {} of graph {:016x} (following {followed:016x}): the mapper's \
-                 snapshot, which says whether it began a new graph, failed: {e}",
-                delta.seq,
-                delta.graph_epoch
-            );
-            false
-        }
+    match toponet_runtime::wire::new_graph_of(session, robot, health, followed, delta).await {
+        Some(s) => begin_new_graph(session, robot, state, health, s).await,
+        None => false,
     }
 }
 

@@ -136,13 +136,9 @@ pub async fn run(
                     Follow::Other => {
                         // A new graph, or a late delta of an old one: the
                         // mapper's snapshot says which.
-                        match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
-                            Ok(s) if follow(graph.epoch, s.graph_epoch) == Follow::Other => {
-                                graph.restart(&s, &health, &mut done);
-                                evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
-                            }
-                            Ok(s) => other_graph(&health, &delta, graph.epoch, Ok(s.graph_epoch)),
-                            Err(e) => other_graph(&health, &delta, graph.epoch, Err(e)),
+                        if let Some(s) = toponet_runtime::wire::new_graph_of(&session, &robot, &health, graph.epoch, &delta).await {
+                            graph.restart(&s, &health, &mut done);
+                            evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
                         }
                         continue;
                     }
@@ -277,32 +273,6 @@ impl Followed {
         );
         health.incr("graph_restarts");
         self.start(s, done);
-    }
-}
-
-/// Counts and logs a delta of a graph other than the one followed, which
-/// the mapper's snapshot (of graph `current`, or failed) did not make the
-/// new one.
-fn other_graph(
-    health: &toponet_runtime::Health,
-    delta: &GraphDelta,
-    followed: u64,
-    current: Result<u64, String>,
-) {
-    health.incr("deltas_other_graph");
-    match current {
-        Ok(c) => tracing::warn!(
-            "dropped delta {} of graph {:016x}: the mapper's graph is {:016x}, the one followed",
-            delta.seq,
-            delta.graph_epoch,
-            c
-        ),
-        Err(e) => tracing::warn!(
-            "dropped delta {} of graph {:016x} (following {followed:016x}): the mapper's \
-             snapshot, which says whether it began a new graph, failed: {e}",
-            delta.seq,
-            delta.graph_epoch
-        ),
     }
 }
 

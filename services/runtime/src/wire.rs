@@ -143,6 +143,38 @@ pub async fn fetch_snapshot(
     Err("no snapshot".into())
 }
 
+/// What a delta of another graph than `followed` means, from the
+/// topo-mapper's snapshot: `Some(snapshot)` where the mapper began a new
+/// graph (the consumer starts over from it); else a late delta of an old
+/// graph, or the snapshot failed: the delta is counted
+/// (`deltas_other_graph`), logged, and `None`.
+pub async fn new_graph_of(
+    session: &zenoh::Session,
+    robot: &toponet_proto::Name,
+    health: &crate::Health,
+    followed: u64,
+    delta: &toponet_proto::GraphDelta,
+) -> Option<toponet_proto::GraphSnapshot> {
+    use toponet_proto::{Follow, follow};
+    match fetch_snapshot(session, robot).await {
+        Ok(s) if follow(followed, s.graph_epoch) == Follow::Other => return Some(s),
+        Ok(s) => tracing::warn!(
+            "dropped delta {} of graph {:016x}: the mapper's graph is {:016x}, the one followed",
+            delta.seq,
+            delta.graph_epoch,
+            s.graph_epoch
+        ),
+        Err(e) => tracing::warn!(
+            "dropped delta {} of graph {:016x} (following {followed:016x}): the mapper's \
+             snapshot, which says whether it began a new graph, failed: {e}",
+            delta.seq,
+            delta.graph_epoch
+        ),
+    }
+    health.incr("deltas_other_graph");
+    None
+}
+
 /// Reads the topo-mapper's deltas numbered `from` and later
 /// (`toponet/<robot>/graph/history`), in order. `Ok` only when they are
 /// consecutive from `from` on; empty when the mapper has no newer ones or
