@@ -76,16 +76,25 @@ impl Dispatcher {
                 };
                 {
                     let mut live = l.lock().unwrap_or_else(|e| e.into_inner());
-                    let set = live.workers.entry(template.to_string()).or_default();
                     match s.kind() {
                         SampleKind::Put => {
                             tracing::info!(%template, %worker, "worker joined");
-                            set.insert(worker);
+                            live.workers
+                                .entry(template.to_string())
+                                .or_default()
+                                .insert(worker);
                         }
                         SampleKind::Delete => {
                             tracing::info!(%template, %worker, "worker left");
-                            set.remove(&worker);
                             h.incr("workers_lost");
+                            // A family whose last worker left has no entry:
+                            // entries come and go with live tokens only.
+                            if let Some(set) = live.workers.get_mut(template.as_str()) {
+                                set.remove(&worker);
+                                if set.is_empty() {
+                                    live.workers.remove(template.as_str());
+                                }
+                            }
                         }
                     }
                 }

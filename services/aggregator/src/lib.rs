@@ -12,6 +12,13 @@
 //! delete, the queryable stops serving it), and the new graph is caught up
 //! with as after a gap (`graph_restarts`).
 //!
+//! Deltas that ask for the mapper's snapshot (numbered ahead, or of another
+//! graph) get it within a budget (`toponet_runtime::wire::SnapshotBudget`);
+//! past it they are counted (`snapshot_deferred`) and one resync settles
+//! them when the budget allows. The delta and likelihood subscriptions are
+//! [`toponet_runtime::Inbox`]es, so an evaluation waiting on its workers
+//! never holds up the session that brings their tokens and replies.
+//!
 //! # Layout
 //!
 //! - [`state`]: the map state, free of Zenoh: graph, decompositions,
@@ -37,8 +44,9 @@ use toponet_model::topo::TopoNet;
 use toponet_proto::{
     Follow, GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods, Public, follow, keys,
 };
-use toponet_runtime::wire::read_binary;
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::inbox::Bounds;
+use toponet_runtime::wire::{SnapshotBudget, read_binary};
+use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
@@ -48,6 +56,13 @@ use crate::state::{MapState, Step};
 
 /// The service's name in health keys.
 pub const SERVICE: &str = "aggregator";
+
+/// What the delta and likelihood subscriptions hold while the aggregator is
+/// busy (an evaluation waiting on its workers, a catch-up): samples past
+/// this are dropped, oldest first, and counted (`deltas_dropped`,
+/// `likelihoods_dropped`); the gap repair and the likelihood repair make
+/// them good ([`toponet_runtime::inbox`]).
+pub const INBOX: Bounds = Bounds::new(4096, 256 << 20);
 
 /// Settings of the aggregator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -177,14 +192,22 @@ pub async fn run(
         config.max_parts_per_shard,
     )
     .await?;
-    let deltas = session
-        .declare_subscriber(keys::graph_delta(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
-    let likelihoods = session
-        .declare_subscriber(keys::likelihood_all(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    let deltas = Inbox::subscribe(
+        &session,
+        &keys::graph_delta(&robot),
+        INBOX,
+        &health,
+        "deltas_dropped",
+    )
+    .await?;
+    let likelihoods = Inbox::subscribe(
+        &session,
+        &keys::likelihood_all(&robot),
+        INBOX,
+        &health,
+        "likelihoods_dropped",
+    )
+    .await?;
     let queryable = session
         .declare_queryable(keys::semantic_all(&robot))
         .await
@@ -203,6 +226,7 @@ pub async fn run(
     let mut repair_tick = tokio::time::interval(repair_after.max(Duration::from_millis(1)));
     repair_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut owed = BTreeMap::new();
+    let mut snapshots = SnapshotBudget::new(std::time::Instant::now());
     // The graph whose values are published.
     let mut shown = state.graph_epoch();
     'outer: loop {
@@ -210,13 +234,12 @@ pub async fn run(
         // catch-up at start, an evaluation to retry), then whatever else is
         // already queued.
         if !dirty {
+            let resync_due = snapshots.resync_due();
             tokio::select! {
-                s = deltas.recv_async() => {
-                    let Ok(s) = s else { break };
-                    dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
+                s = deltas.recv() => {
+                    dirty |= on_delta(&session, &robot, &mut state, &health, &mut snapshots, s.payload()).await;
                 }
-                s = likelihoods.recv_async() => {
-                    let Ok(s) = s else { break };
+                s = likelihoods.recv() => {
                     dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
                 }
                 q = queryable.recv_async() => {
@@ -227,17 +250,34 @@ pub async fn run(
                 _ = repair_tick.tick(), if !repair_after.is_zero() => {
                     dirty |= repair_likelihoods(&session, &robot, &mut state, &health, &mut owed, repair_after).await;
                 }
+                () = tokio::time::sleep_until(resync_due.unwrap_or_else(tokio::time::Instant::now)), if resync_due.is_some() => {
+                    dirty |= resync(&session, &robot, &mut state, &health, &mut snapshots).await;
+                }
                 () = &mut shutdown => break,
             }
         }
         loop {
-            if let Ok(Some(s)) = deltas.try_recv() {
-                dirty |= on_delta(&session, &robot, &mut state, &health, s.payload()).await;
-            } else if let Ok(Some(s)) = likelihoods.try_recv() {
+            if let Some(s) = deltas.try_recv() {
+                dirty |= on_delta(
+                    &session,
+                    &robot,
+                    &mut state,
+                    &health,
+                    &mut snapshots,
+                    s.payload(),
+                )
+                .await;
+            } else if let Some(s) = likelihoods.try_recv() {
                 dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
             } else {
                 break;
             }
+        }
+        if snapshots
+            .resync_due()
+            .is_some_and(|t| t <= tokio::time::Instant::now())
+        {
+            dirty |= resync(&session, &robot, &mut state, &health, &mut snapshots).await;
         }
         if state.graph_epoch() != shown {
             // Another graph: nothing published of the old one stays.
@@ -313,9 +353,23 @@ pub async fn run(
             Err(retry) => {
                 if retry {
                     dirty = true;
-                    tokio::select! {
-                        () = tokio::time::sleep(Duration::from_secs(1)) => {}
-                        () = &mut shutdown => break 'outer,
+                    let again = tokio::time::sleep(Duration::from_secs(1));
+                    tokio::pin!(again);
+                    loop {
+                        tokio::select! {
+                            () = &mut again => break,
+                            q = queryable.recv_async() => {
+                                let Ok(q) = q else { break 'outer };
+                                health.incr("queries");
+                                published.answer(q).await;
+                            }
+                            // The repair tick would otherwise never fire while
+                            // updates keep failing.
+                            _ = repair_tick.tick(), if !repair_after.is_zero() => {
+                                repair_likelihoods(&session, &robot, &mut state, &health, &mut owed, repair_after).await;
+                            }
+                            () = &mut shutdown => break 'outer,
+                        }
                     }
                 }
                 continue;
@@ -366,6 +420,46 @@ pub async fn run(
     Ok(())
 }
 
+/// What deltas deferred by the snapshot budget wanted, once it allows:
+/// the missed history, then the mapper's snapshot, which says whether it
+/// began a new graph (start over from it) or is ahead of the state (start
+/// again from it, as after a gap the history could not fill); `true` if
+/// the state changed.
+async fn resync(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    snapshots: &mut SnapshotBudget,
+) -> bool {
+    if !snapshots.begin_resync(health) {
+        return false;
+    }
+    let changed = catch_up(session, robot, state, health).await;
+    match toponet_runtime::wire::fetch_snapshot(session, robot).await {
+        Ok(s) if follow(state.graph_epoch(), s.graph_epoch) == Follow::Other => {
+            begin_new_graph(session, robot, state, health, s).await
+        }
+        Ok(s) if s.seq > state.seq() => match state.reset(&s) {
+            Ok(()) => {
+                health.incr("delta_gaps");
+                absorb_served_likelihoods(session, robot, state, health, None).await;
+                true
+            }
+            Err(e) => {
+                health.reject("snapshot_invalid", e);
+                changed
+            }
+        },
+        Ok(_) => changed,
+        Err(e) => {
+            health.incr("snapshot_failed");
+            tracing::warn!("resync: snapshot failed: {e}");
+            changed
+        }
+    }
+}
+
 /// `message` as JSON if it passes its own validation, else `None`, counted
 /// as `publish_invalid` and logged with the `key` it was for: the
 /// aggregator never publishes what its readers' `decode_json` refuses (a
@@ -399,6 +493,7 @@ async fn on_delta(
     robot: &Name,
     state: &mut MapState,
     health: &Health,
+    snapshots: &mut SnapshotBudget,
     payload: &zenoh::bytes::ZBytes,
 ) -> bool {
     let delta = match read_binary::<GraphDelta>(payload) {
@@ -411,7 +506,12 @@ async fn on_delta(
     health.incr("deltas");
     match follow(state.graph_epoch(), delta.graph_epoch) {
         Follow::Same | Follow::First => {}
-        Follow::Other => return on_other_graph(session, robot, state, health, &delta).await,
+        Follow::Other => {
+            if !snapshots.allow(health, &delta) {
+                return false;
+            }
+            return on_other_graph(session, robot, state, health, &delta).await;
+        }
     }
     if delta.seq <= state.seq() {
         health.incr("deltas_duplicate");
@@ -447,6 +547,9 @@ async fn on_delta(
                 delta.seq
             );
         }
+    }
+    if !snapshots.allow(health, &delta) {
+        return false;
     }
     match toponet_runtime::wire::fetch_snapshot(session, robot).await {
         Ok(s) if follow(state.graph_epoch(), s.graph_epoch) == Follow::Other => {
@@ -837,7 +940,14 @@ mod tests {
         let payload = zenoh::bytes::ZBytes::from(encode(&ahead));
         let applied = tokio::time::timeout(
             Duration::from_secs(30),
-            on_delta(&session, &robot, &mut state, &health, &payload),
+            on_delta(
+                &session,
+                &robot,
+                &mut state,
+                &health,
+                &mut SnapshotBudget::new(std::time::Instant::now()),
+                &payload,
+            ),
         )
         .await
         .unwrap();

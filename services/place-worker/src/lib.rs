@@ -20,6 +20,12 @@
 //! dropped (`deltas_other_graph`), as it is when the snapshot fails
 //! (`toponet_proto::mapper_to_services`, "Which graph").
 //!
+//! Those snapshots are fetched within a budget
+//! (`toponet_runtime::wire::SnapshotBudget`: four at once, then one a
+//! second), since a 20-byte delta from anyone on the key can ask for one;
+//! a delta past it is counted (`snapshot_deferred`) and one resync, once the
+//! budget allows, evaluates whatever the mapper's snapshot then holds.
+//!
 //! # Layout
 //!
 //! - [`Config`]: what a deployment sets (TOML or flags).
@@ -38,8 +44,9 @@ use toponet_model::PlaceModel;
 use toponet_proto::{
     Follow, GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PlaceLikelihoods, follow, keys,
 };
-use toponet_runtime::wire::read_binary;
-use toponet_runtime::{RuntimeError, SessionConfig};
+use toponet_runtime::inbox::Bounds;
+use toponet_runtime::wire::{SnapshotBudget, read_binary};
+use toponet_runtime::{Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
@@ -86,10 +93,15 @@ pub async fn run(
     let model = Arc::new(model);
     let (health, health_task) =
         toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
-    let deltas = session
-        .declare_subscriber(keys::graph_delta(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    // Held while the worker evaluates or fetches; see `toponet_runtime::inbox`.
+    let deltas = Inbox::subscribe(
+        &session,
+        &keys::graph_delta(&robot),
+        Bounds::new(4096, 256 << 20),
+        &health,
+        "deltas_dropped",
+    )
+    .await?;
     let served = session
         .declare_queryable(keys::likelihood_all(&robot))
         .await
@@ -119,10 +131,35 @@ pub async fn run(
         .await;
     }
     tokio::pin!(shutdown);
+    // Snapshots fetched on a delta's word (`SnapshotBudget`).
+    let mut snapshots = SnapshotBudget::new(std::time::Instant::now());
     loop {
+        let resync_due = snapshots.resync_due();
         tokio::select! {
-            s = deltas.recv_async() => {
-                let Ok(s) = s else { break };
+            () = tokio::time::sleep_until(resync_due.unwrap_or_else(tokio::time::Instant::now)), if resync_due.is_some() => {
+                if !snapshots.begin_resync(&health) {
+                    continue;
+                }
+                // What the deferred deltas wanted: the snapshot says it.
+                match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
+                    Ok(s) if follow(graph.epoch, s.graph_epoch) != Follow::Same => {
+                        graph.restart(&s, &health, &mut done);
+                        evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
+                    }
+                    Ok(s) if s.seq > graph.seq => {
+                        health.incr("delta_gaps");
+                        graph.seq = s.seq;
+                        graph.known.extend(s.nodes.iter().map(|n| n.id));
+                        evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        health.incr("snapshot_failed");
+                        tracing::warn!("resync: snapshot failed: {e}");
+                    }
+                }
+            }
+            s = deltas.recv() => {
                 let delta = match read_binary::<GraphDelta>(s.payload()) {
                     Ok(d) => d,
                     Err(e) => {
@@ -136,6 +173,9 @@ pub async fn run(
                     Follow::Other => {
                         // A new graph, or a late delta of an old one: the
                         // mapper's snapshot says which.
+                        if !snapshots.allow(&health, &delta) {
+                            continue;
+                        }
                         if let Some(s) = toponet_runtime::wire::new_graph_of(&session, &robot, &health, graph.epoch, &delta).await {
                             graph.restart(&s, &health, &mut done);
                             evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
@@ -161,6 +201,9 @@ pub async fn run(
                     (delta.nodes, delta.seq, true)
                 } else if delta.seq <= seq {
                     health.incr("deltas_duplicate");
+                    continue;
+                } else if !snapshots.allow(&health, &delta) {
+                    // The resync owed evaluates what it brings.
                     continue;
                 } else {
                     match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {

@@ -15,6 +15,8 @@
 //!   publishes and serves them under `semantic/<robot>/health/<service>`.
 //! - [`wire`]: putting and reading proto messages on Zenoh, waiting for
 //!   matching subscribers or queryables before the first put.
+//! - [`inbox`]: subscriptions whose samples never hold Zenoh's receive
+//!   path up, bounded and counted.
 //! - [`cli`]: flags every binary has, and logging set-up.
 //! - [`heap`]: the allocator policy every binary sets first: freed memory
 //!   is kept for the next evaluation.
@@ -25,11 +27,13 @@ pub mod cli;
 pub mod config;
 pub mod health;
 pub mod heap;
+pub mod inbox;
 pub mod session;
 pub mod wire;
 
 pub use config::{SessionConfig, load_toml};
 pub use health::{Health, HealthTask, serve_health};
+pub use inbox::Inbox;
 pub use session::open_session;
 pub use wire::shutdown_of;
 

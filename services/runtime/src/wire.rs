@@ -143,6 +143,108 @@ pub async fn fetch_snapshot(
     Err("no snapshot".into())
 }
 
+/// How often a consumer of the topo-mapper's deltas may fetch its
+/// snapshot on a delta's word: a token bucket of [`SnapshotBudget::BURST`]
+/// fetches, refilled at [`SnapshotBudget::PER_SECOND`].
+///
+/// A snapshot is the whole graph (about 10 KB a place with the default
+/// views, 1.8 MB at 170 places), and a delta that asks for one (numbered
+/// ahead, or of another graph) can be 20 bytes from anyone on the key. So
+/// the aggregator and the place-worker spend a budget on them: a real gap
+/// or a new graph fits it (a few fetches, then one a second), a flood of
+/// such deltas costs the mapper one snapshot a second per consumer however
+/// fast it comes. A delta that finds the budget spent is counted
+/// (`snapshot_deferred`) and leaves a resync owed, which the consumer runs
+/// once the budget allows ([`SnapshotBudget::ready_at`]): whatever the
+/// deferred deltas meant (a gap, a new graph, nothing), the snapshot then
+/// says it.
+#[derive(Clone, Debug)]
+pub struct SnapshotBudget {
+    /// Saved-up time, in nanoseconds: a fetch costs a second's worth.
+    credit_ns: u128,
+    at: std::time::Instant,
+    /// A delta wanted a fetch the budget did not have.
+    owed: bool,
+}
+
+impl SnapshotBudget {
+    /// Fetches allowed at once.
+    pub const BURST: u32 = 4;
+    /// Fetches allowed per second after the burst.
+    pub const PER_SECOND: u32 = 1;
+
+    const COST_NS: u128 = 1_000_000_000 / Self::PER_SECOND as u128;
+    const FULL_NS: u128 = Self::BURST as u128 * Self::COST_NS;
+
+    /// A full budget as of `now`.
+    pub fn new(now: std::time::Instant) -> Self {
+        SnapshotBudget {
+            credit_ns: Self::FULL_NS,
+            at: now,
+            owed: false,
+        }
+    }
+
+    fn refill(&mut self, now: std::time::Instant) {
+        let dt = now.saturating_duration_since(self.at).as_nanos();
+        self.credit_ns = (self.credit_ns + dt).min(Self::FULL_NS);
+        self.at = self.at.max(now);
+    }
+
+    /// Spends one fetch at `now`, if the budget has one.
+    pub fn take(&mut self, now: std::time::Instant) -> bool {
+        self.refill(now);
+        if self.credit_ns >= Self::COST_NS {
+            self.credit_ns -= Self::COST_NS;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// When the next fetch is allowed (`now` or later).
+    pub fn ready_at(&self, now: std::time::Instant) -> std::time::Instant {
+        let mut b = self.clone();
+        b.refill(now);
+        let short = Self::COST_NS.saturating_sub(b.credit_ns);
+        now + std::time::Duration::from_nanos(short as u64)
+    }
+
+    /// Spends a fetch now for `delta`, which wants the mapper's snapshot;
+    /// without one left, counts the delta as `snapshot_deferred` and owes a
+    /// resync.
+    pub fn allow(&mut self, health: &crate::Health, delta: &toponet_proto::GraphDelta) -> bool {
+        if self.take(std::time::Instant::now()) {
+            return true;
+        }
+        health.incr("snapshot_deferred");
+        tracing::debug!(
+            "delta {} of graph {:016x} wants a snapshot and the budget has none left: resync owed",
+            delta.seq,
+            delta.graph_epoch
+        );
+        self.owed = true;
+        false
+    }
+
+    /// When the resync owed is due, if one is.
+    pub fn resync_due(&self) -> Option<tokio::time::Instant> {
+        self.owed
+            .then(|| tokio::time::Instant::from_std(self.ready_at(std::time::Instant::now())))
+    }
+
+    /// Begins the resync owed, spending a fetch (counted as `resyncs`):
+    /// `false` if none is owed or none is left yet.
+    pub fn begin_resync(&mut self, health: &crate::Health) -> bool {
+        if !self.owed || !self.take(std::time::Instant::now()) {
+            return false;
+        }
+        self.owed = false;
+        health.incr("resyncs");
+        true
+    }
+}
+
 /// What a delta of another graph than `followed` means, from the
 /// topo-mapper's snapshot: `Some(snapshot)` where the mapper began a new
 /// graph (the consumer starts over from it); else a late delta of an old
@@ -266,5 +368,36 @@ pub async fn shutdown_of(mut rx: tokio::sync::watch::Receiver<bool>) {
         if rx.changed().await.is_err() {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, Instant};
+
+    use super::SnapshotBudget;
+
+    /// A burst of fetches, then one a second, however often they are asked.
+    #[test]
+    fn the_snapshot_budget_allows_a_burst_then_one_a_second() {
+        let t0 = Instant::now();
+        let mut b = SnapshotBudget::new(t0);
+        let burst = SnapshotBudget::BURST as usize;
+        for k in 0..burst {
+            assert!(b.take(t0), "fetch {k} of the burst");
+        }
+        assert!(!b.take(t0));
+        assert_eq!(b.ready_at(t0), t0 + Duration::from_secs(1));
+        // A flood over 10 s (1000 asks) gets 10 fetches.
+        let granted = (1..=1000)
+            .filter(|&k| b.take(t0 + Duration::from_millis(10 * k)))
+            .count();
+        assert_eq!(granted, 10);
+        // Idle long enough, it is full again, no more than full.
+        let later = t0 + Duration::from_secs(3600);
+        assert_eq!(b.ready_at(later), later);
+        assert_eq!((0..10).filter(|_| b.take(later)).count(), burst);
+        // Instants before the last one asked (another clock) spend nothing new.
+        assert!(!b.take(t0));
     }
 }

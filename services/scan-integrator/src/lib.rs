@@ -46,8 +46,9 @@ use toponet_mapping::{
     RollingGridConfig, ViewRing,
 };
 use toponet_proto::{OccupancyPatch, PolarReply, PolarRequest, PoseMessage, ScanMessage, keys};
+use toponet_runtime::inbox::Bounds;
 use toponet_runtime::wire::{read_binary, read_json};
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::query::Query;
 
@@ -563,14 +564,25 @@ pub async fn run(
     let mut integrator = Integrator::new(&config)?;
     let (health, health_task) =
         toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
-    let scans = session
-        .declare_subscriber(keys::robot_scan(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
-    let poses = session
-        .declare_subscriber(keys::robot_pose(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    // Held while a polar query is raytraced (`toponet_runtime::inbox`):
+    // the oldest go past the bounds, counted as `scans_dropped` and
+    // `poses_dropped`.
+    let scans = Inbox::subscribe(
+        &session,
+        &keys::robot_scan(&robot),
+        Bounds::new(1024, 64 << 20),
+        &health,
+        "scans_dropped",
+    )
+    .await?;
+    let poses = Inbox::subscribe(
+        &session,
+        &keys::robot_pose(&robot),
+        Bounds::new(4096, 16 << 20),
+        &health,
+        "poses_dropped",
+    )
+    .await?;
     let polar_key = keys::polar(&robot);
     let queryable = session
         .declare_queryable(polar_key.clone())
@@ -585,8 +597,7 @@ pub async fn run(
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
-            s = poses.recv_async() => {
-                let Ok(s) = s else { break };
+            s = poses.recv() => {
                 match read_json::<PoseMessage>(s.payload()) {
                     Ok(p) => {
                         let (verdict, fates) = integrator.pose(p);
@@ -614,8 +625,7 @@ pub async fn run(
                     Err(e) => health.reject("pose_decode", e),
                 }
             }
-            s = scans.recv_async() => {
-                let Ok(s) = s else { break };
+            s = scans.recv() => {
                 match read_json::<ScanMessage>(s.payload()) {
                     Ok(m) => {
                         health.incr("scans");

@@ -75,8 +75,9 @@ use toponet_mapping::{CellState, PoseGate, PoseGateConfig, PoseVerdict, ViewRing
 use toponet_proto::{
     GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PolarReply, PolarRequest, PoseMessage, keys,
 };
+use toponet_runtime::inbox::Bounds;
 use toponet_runtime::wire::{read_binary, read_json, wait_for_queryable};
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 use zenoh::query::ConsolidationMode;
@@ -87,6 +88,11 @@ pub const SERVICE: &str = "topo-mapper";
 /// How often held places are appended to a failing graph log again (besides
 /// before every new place).
 pub const LOG_RETRY: Duration = Duration::from_secs(1);
+
+/// What the pose subscription holds while the mapper waits for a polar
+/// reply (up to `query_timeout_ms`): past it the oldest poses go, counted as
+/// `poses_dropped` ([`toponet_runtime::inbox`]); they are stale by then.
+pub const POSE_INBOX: Bounds = Bounds::new(4096, 16 << 20);
 
 /// Most places held while the graph log fails (their records, grids and
 /// deltas: about 30 KB each); past that no new place is grown.
@@ -412,10 +418,14 @@ pub async fn run(
     }
     let (health, health_task) =
         toponet_runtime::HealthTask::start(&session, &robot, SERVICE, config.health_interval_ms)?;
-    let poses = session
-        .declare_subscriber(keys::robot_pose(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    let poses = Inbox::subscribe(
+        &session,
+        &keys::robot_pose(&robot),
+        POSE_INBOX,
+        &health,
+        "poses_dropped",
+    )
+    .await?;
     let snapshot_key = keys::graph_snapshot(&robot);
     let snapshots = session
         .declare_queryable(snapshot_key.clone())
@@ -446,10 +456,16 @@ pub async fn run(
         r = wait_for_queryable(&session, &polar_key, std::future::pending()) => { r?; }
         () = &mut shutdown => return Ok(()),
     }
+    // The encoded snapshot, as of the released delta it was made at.
+    let mut cached: Option<(u64, zenoh::bytes::ZBytes)> = None;
+    let served = Served {
+        snapshot_key: &snapshot_key,
+        history_key: &history_key,
+        health: &health,
+    };
     loop {
         tokio::select! {
-            s = poses.recv_async() => {
-                let Ok(s) = s else { break };
+            s = poses.recv() => {
                 let pose = match read_json::<PoseMessage>(s.payload()) {
                     Ok(p) => p,
                     Err(e) => {
@@ -478,6 +494,10 @@ pub async fn run(
                 }
                 let request = PolarRequest::new(pose.x, pose.y, config.patch_half_extent, pose.stamp)
                     .with_views(config.place_views.count as u32, config.place_views.radius);
+                // While the scan-integrator answers, poses wait in their
+                // inbox (`POSE_INBOX`), and snapshot and history queries
+                // wait too: what they are answered then includes this
+                // place (a reader that saw the graph settle saw it whole).
                 let reply = tokio::select! {
                     r = ask_polar(&session, &polar_key, &request, config.query_timeout_ms) => r,
                     () = &mut shutdown => break,
@@ -490,6 +510,7 @@ pub async fn run(
                     }
                 };
                 let record = log::Record { point: p, x: pose.x, y: pose.y, stamp: pose.stamp, reply };
+                let was_holding = mapper.holding();
                 match mapper.add(record) {
                     Ok(delta) => {
                         health.incr("places");
@@ -504,49 +525,87 @@ pub async fn run(
                 // On disk before anyone hears of it: the held places first,
                 // then this one; whatever the log took goes out in order.
                 publish(&deltas, mapper.release(&health)).await;
+                if !was_holding && mapper.holding() {
+                    // A failure burst begins: the first retry a whole
+                    // period on, not at once (the tick idled meanwhile).
+                    retry.reset();
+                }
             }
             _ = retry.tick(), if mapper.holding() => {
                 publish(&deltas, mapper.release(&health)).await;
             }
             q = snapshots.recv_async() => {
                 let Ok(q) = q else { break };
-                health.incr("snapshot_queries");
-                let bytes = toponet_proto::encode(&mapper.snapshot());
-                if let Err(e) = q
-                    .reply(snapshot_key.clone(), bytes)
-                    .encoding(Encoding::APPLICATION_OCTET_STREAM)
-                    .await
-                {
-                    tracing::warn!("snapshot reply failed: {e}");
-                }
+                served.snapshot(q, &mapper, &mut cached).await;
             }
             q = histories.recv_async() => {
                 let Ok(q) = q else { break };
-                health.incr("history_queries");
-                let from = match history_start(q.parameters().as_str()) {
-                    Ok(f) => f,
-                    Err(e) => {
-                        health.reject("history_query", &e);
-                        let _ = q.reply_err(e).await;
-                        continue;
-                    }
-                };
-                for d in mapper.history_from(from) {
-                    if let Err(e) = q
-                        .reply(history_key.clone(), toponet_proto::encode(d))
-                        .encoding(Encoding::APPLICATION_OCTET_STREAM)
-                        .await
-                    {
-                        tracing::warn!("history reply failed: {e}");
-                        break;
-                    }
-                }
+                served.history(q, &mapper).await;
             }
             () = &mut shutdown => break,
         }
     }
     health_task.stop().await;
     Ok(())
+}
+
+/// The mapper's queryables: the snapshot and the history.
+struct Served<'a> {
+    snapshot_key: &'a str,
+    history_key: &'a str,
+    health: &'a Health,
+}
+
+impl Served<'_> {
+    /// Answers a snapshot query. The snapshot is encoded once per released
+    /// delta (`cached`), however many ask: anyone on the key can ask, and
+    /// at 170 places one is about 1.8 MB.
+    async fn snapshot(
+        &self,
+        q: zenoh::query::Query,
+        mapper: &Mapper,
+        cached: &mut Option<(u64, zenoh::bytes::ZBytes)>,
+    ) {
+        self.health.incr("snapshot_queries");
+        let bytes = match cached {
+            Some((at, bytes)) if *at == mapper.released => bytes.clone(),
+            _ => {
+                let bytes = zenoh::bytes::ZBytes::from(toponet_proto::encode(&mapper.snapshot()));
+                *cached = Some((mapper.released, bytes.clone()));
+                bytes
+            }
+        };
+        if let Err(e) = q
+            .reply(self.snapshot_key, bytes)
+            .encoding(Encoding::APPLICATION_OCTET_STREAM)
+            .await
+        {
+            tracing::warn!("snapshot reply failed: {e}");
+        }
+    }
+
+    /// Answers a history query (`from=<seq>`), one reply per released delta.
+    async fn history(&self, q: zenoh::query::Query, mapper: &Mapper) {
+        self.health.incr("history_queries");
+        let from = match history_start(q.parameters().as_str()) {
+            Ok(f) => f,
+            Err(e) => {
+                self.health.reject("history_query", &e);
+                let _ = q.reply_err(e).await;
+                return;
+            }
+        };
+        for d in mapper.history_from(from) {
+            if let Err(e) = q
+                .reply(self.history_key, toponet_proto::encode(d))
+                .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                .await
+            {
+                tracing::warn!("history reply failed: {e}");
+                break;
+            }
+        }
+    }
 }
 
 /// Publishes released deltas, in order.

@@ -1,0 +1,301 @@
+//! Services that are busy, or made busy, keep working.
+//!
+//! - An aggregator waiting on its template workers (none live: a
+//!   distributed deployment whose workers start late, or all restarting)
+//!   keeps taking the samples that arrive meanwhile. Zenoh hands a
+//!   subscriber's samples over through a 256-slot channel whose sender
+//!   blocks when it is full, and with it everything the session receives on
+//!   that link, the workers' liveliness tokens included: an aggregator that
+//!   stopped taking samples during an evaluation would wait for workers it
+//!   could no longer hear of.
+//! - Deltas that ask for the mapper's snapshot (numbered ahead, or of
+//!   another graph; 20 bytes from anyone on the key) cost the mapper a
+//!   bounded number of snapshots, however many come, and the map stays
+//!   right.
+
+use std::time::{Duration, Instant};
+
+use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, health, offline};
+use toponet_e2e::{put, test_models, test_pipeline};
+use toponet_mapping::{LaserConfig, LaserSimulator};
+use toponet_proto::{GraphDelta, Name, PlaceLikelihoods, encode, keys};
+use toponet_runtime::wire::{SnapshotBudget, fetch_history, fetch_likelihoods};
+
+const DECOMPOSITIONS: usize = 4;
+/// Places of the floor-4 route visited first.
+const PLACES: usize = 6;
+/// Give-up limit of every wait (not a measurement).
+const GIVE_UP: Duration = Duration::from_secs(90);
+
+/// A counter of `service`'s health report (its counters, then its rejections).
+async fn count(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) -> u64 {
+    health(hub, robot).await.get(service).map_or(0, |h| {
+        h.counters
+            .get(name)
+            .or_else(|| h.rejected.get(name))
+            .copied()
+            .unwrap_or(0)
+    })
+}
+
+/// Waits until `f` holds, re-checked every 200 ms; panics with `what` and
+/// `f`'s last reading after [`GIVE_UP`].
+async fn wait_until<F, Fut>(what: &str, mut f: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), String>>,
+{
+    let give_up = Instant::now() + GIVE_UP;
+    loop {
+        match f().await {
+            Ok(()) => return,
+            Err(why) => assert!(Instant::now() < give_up, "{what}: {why}"),
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// What [`mapped`] starts: the pipeline, its TopoNet, a subscriber's view
+/// of `semantic/<robot>/**` (with its subscription), and the models'
+/// directory.
+struct Mapped {
+    pipeline: Pipeline,
+    topo: toponet_model::topo::TopoNet,
+    collector: Collector,
+    _sub: zenoh::pubsub::Subscriber<()>,
+    dir: std::path::PathBuf,
+}
+
+/// A pipeline that has mapped the first [`PLACES`] places of floor 4's
+/// first sequence, settled.
+async fn mapped(tag: &str) -> Mapped {
+    toponet_runtime::cli::init_tracing_or("warn");
+    let (dir, place_model, topo_model, topo) = test_models(tag).unwrap();
+    let pipeline = Pipeline::start(test_pipeline(
+        place_model,
+        topo_model,
+        topo.template_names(),
+        1,
+        DECOMPOSITIONS,
+    ))
+    .await
+    .unwrap();
+    let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
+    let (collector, sub) = Collector::start(&hub, &robot).await.unwrap();
+    let route = Route::first_of_floor(4).unwrap();
+    let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
+    let mut replayer = Replayer::new(&hub, &robot).await.unwrap();
+    for i in 0..route.visit(PLACES) {
+        replayer
+            .publish(&route.map, &mut laser, &route.trajectory, i)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    pipeline
+        .settle(&collector, Duration::from_millis(500), GIVE_UP)
+        .await
+        .unwrap();
+    Mapped {
+        pipeline,
+        topo,
+        collector,
+        _sub: sub,
+        dir,
+    }
+}
+
+/// Whether the aggregator's published map is the offline model's on the
+/// mapper's deltas and the `likelihoods` given.
+async fn published_is_offline(
+    hub: &zenoh::Session,
+    robot: &Name,
+    topo: &toponet_model::topo::TopoNet,
+    collector: &Collector,
+    likelihoods: &[PlaceLikelihoods],
+) -> Result<(), String> {
+    let deltas = fetch_history(hub, robot, 1).await?;
+    let expected = offline(topo, &deltas, likelihoods, DECOMPOSITIONS);
+    let got = collector.snapshot();
+    for e in &expected {
+        match got.nodes.get(&e.id) {
+            Some(n) if close(n, e) => {}
+            other => return Err(format!("node {}: published {other:?}, offline {e:?}", e.id)),
+        }
+    }
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_aggregator_waiting_for_workers_keeps_taking_samples() {
+    let Mapped {
+        mut pipeline,
+        topo,
+        collector,
+        _sub,
+        dir,
+    } = mapped("busy-workers").await;
+    let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
+    let workers: Vec<String> = topo
+        .template_names()
+        .iter()
+        .map(|t| format!("worker-{t}-w0"))
+        .collect();
+    for w in &workers {
+        pipeline.kill(w).await.unwrap();
+    }
+    // New values for one place: its parts must be evaluated again, and no
+    // worker is there to do it.
+    let mut likelihoods = fetch_likelihoods(&hub, &robot).await;
+    likelihoods.sort_by_key(|l| l.place);
+    let changed = &mut likelihoods[0];
+    changed.log_likelihoods[0] += 3.0;
+    let place = changed.place;
+    put(
+        &hub,
+        &keys::likelihood(&robot, place),
+        encode(changed),
+        false,
+    )
+    .await;
+    let updates = count(&hub, &robot, "aggregator", "updates").await;
+    let rejected = count(&hub, &robot, "aggregator", "likelihood_decode").await;
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    // Far more samples than a subscriber's channel holds, each put blocking
+    // while the link is congested, as the services' own puts do.
+    const FLOOD: u64 = 2000;
+    let flood = async {
+        for k in 0..FLOOD {
+            put(
+                &hub,
+                &keys::likelihood(&robot, place),
+                vec![0xde, 0xad, k as u8],
+                false,
+            )
+            .await;
+        }
+    };
+    tokio::time::timeout(GIVE_UP, flood)
+        .await
+        .expect("the aggregator stopped taking samples while it waited for workers");
+    assert!(
+        health(&hub, &robot).await.contains_key("aggregator"),
+        "the aggregator no longer answers its health queries: its session is held up"
+    );
+    assert_eq!(
+        count(&hub, &robot, "aggregator", "updates").await,
+        updates,
+        "no update without workers (the test means something)"
+    );
+    for w in &workers {
+        pipeline.start_service(w).await.unwrap();
+    }
+    wait_until("after the workers came back", || async {
+        let now = (
+            count(&hub, &robot, "aggregator", "updates").await,
+            count(&hub, &robot, "aggregator", "likelihood_decode").await,
+        );
+        if now.0 > updates && now.1 == rejected + FLOOD {
+            return published_is_offline(&hub, &robot, &topo, &collector, &likelihoods).await;
+        }
+        Err(format!(
+            "updates {} (was {updates}), undecodable likelihoods {} (was {rejected}, {FLOOD} sent)",
+            now.0, now.1
+        ))
+    })
+    .await;
+    assert_eq!(count(&hub, &robot, "aggregator", "inbox_dropped").await, 0);
+    pipeline.stop().await.unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
+    let Mapped {
+        pipeline,
+        topo,
+        collector,
+        _sub,
+        dir,
+    } = mapped("busy-snapshots").await;
+    let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
+    let graph = toponet_runtime::wire::fetch_snapshot(&hub, &robot)
+        .await
+        .unwrap();
+    let snapshots = count(&hub, &robot, "topo-mapper", "snapshot_queries").await;
+    const SVC: [&str; 2] = ["place-worker", "aggregator"];
+    const JUDGED: [&str; 3] = ["snapshot_deferred", "delta_seq_ahead", "deltas_other_graph"];
+    let mut before = Vec::new();
+    for svc in SVC {
+        let mut n = 0;
+        for c in JUDGED {
+            n += count(&hub, &robot, svc, c).await;
+        }
+        before.push(n);
+    }
+    // Empty deltas numbered far ahead of the mapper's graph, and of another
+    // graph, interleaved.
+    const FLOOD: u64 = 300;
+    let start = Instant::now();
+    for k in 0..FLOOD {
+        let d = if k % 2 == 0 {
+            GraphDelta::new(
+                graph.graph_epoch,
+                graph.seq + 1000 + k,
+                1.0,
+                vec![],
+                vec![],
+                vec![],
+            )
+        } else {
+            GraphDelta::new(graph.graph_epoch ^ 1, k + 1, 1.0, vec![], vec![], vec![])
+        };
+        put(&hub, &keys::graph_delta(&robot), encode(&d), false).await;
+    }
+    // Every flood delta judged by both consumers, each either refused on
+    // the mapper's snapshot or deferred to a resync.
+    wait_until("the flood judged", || async {
+        let mut now = Vec::new();
+        for svc in SVC {
+            let mut n = 0;
+            for c in JUDGED {
+                n += count(&hub, &robot, svc, c).await;
+            }
+            now.push(n);
+        }
+        let judged: Vec<u64> = now.iter().zip(&before).map(|(a, b)| a - b).collect();
+        if judged.iter().all(|&j| j == FLOOD) {
+            Ok(())
+        } else {
+            Err(format!("judged {judged:?} of {FLOOD} ({SVC:?})"))
+        }
+    })
+    .await;
+    // Every owed resync done.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let elapsed = start.elapsed().as_secs_f64();
+    let asked = count(&hub, &robot, "topo-mapper", "snapshot_queries").await - snapshots;
+    // Each consumer: its burst, one a second since, and a resync; the bound
+    // grows with the time taken, so a slow machine does not fail it.
+    let per_consumer =
+        SnapshotBudget::BURST as f64 + elapsed * SnapshotBudget::PER_SECOND as f64 + 1.0;
+    eprintln!("{FLOOD} junk deltas: the mapper served {asked} snapshots in {elapsed:.1} s");
+    assert!(
+        (asked as f64) <= 2.0 * per_consumer,
+        "{FLOOD} junk deltas made the mapper serve {asked} snapshots in {elapsed:.1} s"
+    );
+    for svc in SVC {
+        assert!(
+            count(&hub, &robot, svc, "snapshot_deferred").await > 0,
+            "{svc}: the budget was met"
+        );
+        assert_eq!(count(&hub, &robot, svc, "graph_restarts").await, 0, "{svc}");
+    }
+    // The map is still the mapper's, and still follows it.
+    let likelihoods = fetch_likelihoods(&hub, &robot).await;
+    published_is_offline(&hub, &robot, &topo, &collector, &likelihoods)
+        .await
+        .unwrap();
+    pipeline.stop().await.unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
