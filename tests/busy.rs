@@ -16,7 +16,7 @@
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, health, offline};
-use toponet_e2e::{put, test_models, test_pipeline};
+use toponet_e2e::{health_count, put, test_models, test_pipeline};
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_proto::{GraphDelta, Name, PlaceLikelihoods, encode, keys};
 use toponet_runtime::wire::{SnapshotBudget, fetch_history, fetch_likelihoods};
@@ -26,17 +26,6 @@ const DECOMPOSITIONS: usize = 4;
 const PLACES: usize = 6;
 /// Give-up limit of every wait (not a measurement).
 const GIVE_UP: Duration = Duration::from_secs(90);
-
-/// A counter of `service`'s health report (its counters, then its rejections).
-async fn count(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) -> u64 {
-    health(hub, robot).await.get(service).map_or(0, |h| {
-        h.counters
-            .get(name)
-            .or_else(|| h.rejected.get(name))
-            .copied()
-            .unwrap_or(0)
-    })
-}
 
 /// Waits until `f` holds, re-checked every 200 ms; panics with `what` and
 /// `f`'s last reading after [`GIVE_UP`].
@@ -64,6 +53,11 @@ struct Mapped {
     collector: Collector,
     _sub: zenoh::pubsub::Subscriber<()>,
     dir: std::path::PathBuf,
+    /// The route, its laser and replayer, and the next sample to replay.
+    route: Route,
+    laser: LaserSimulator,
+    replayer: Replayer,
+    next: usize,
 }
 
 /// A pipeline that has mapped the first [`PLACES`] places of floor 4's
@@ -85,7 +79,8 @@ async fn mapped(tag: &str) -> Mapped {
     let route = Route::first_of_floor(4).unwrap();
     let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
     let mut replayer = Replayer::new(&hub, &robot).await.unwrap();
-    for i in 0..route.visit(PLACES) {
+    let next = route.visit(PLACES);
+    for i in 0..next {
         replayer
             .publish(&route.map, &mut laser, &route.trajectory, i)
             .await
@@ -102,6 +97,10 @@ async fn mapped(tag: &str) -> Mapped {
         collector,
         _sub: sub,
         dir,
+        route,
+        laser,
+        replayer,
+        next,
     }
 }
 
@@ -134,6 +133,10 @@ async fn an_aggregator_waiting_for_workers_keeps_taking_samples() {
         collector,
         _sub,
         dir,
+        route,
+        mut laser,
+        mut replayer,
+        next,
     } = mapped("busy-workers").await;
     let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
     let workers: Vec<String> = topo
@@ -148,27 +151,39 @@ async fn an_aggregator_waiting_for_workers_keeps_taking_samples() {
     // worker is there to do it.
     let mut likelihoods = fetch_likelihoods(&hub, &robot).await;
     likelihoods.sort_by_key(|l| l.place);
-    let changed = &mut likelihoods[0];
+    let mut changed = likelihoods[0].clone();
     changed.log_likelihoods[0] += 3.0;
-    let place = changed.place;
+    let taken = health_count(&hub, &robot, "aggregator", "likelihoods").await;
     put(
         &hub,
-        &keys::likelihood(&robot, place),
-        encode(changed),
+        &keys::likelihood(&robot, changed.place),
+        encode(&changed),
         false,
     )
     .await;
-    let updates = count(&hub, &robot, "aggregator", "updates").await;
-    let rejected = count(&hub, &robot, "aggregator", "likelihood_decode").await;
-    tokio::time::sleep(Duration::from_secs(1)).await;
+    wait_until("the changed likelihoods taken", || async {
+        let now = health_count(&hub, &robot, "aggregator", "likelihoods").await;
+        if now > taken {
+            Ok(())
+        } else {
+            Err(format!("likelihoods {now}"))
+        }
+    })
+    .await;
+    let updates = health_count(&hub, &robot, "aggregator", "updates").await;
+    let rejected = health_count(&hub, &robot, "aggregator", "likelihood_decode").await;
+    // It plans at once and waits for workers from then on.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
     // Far more samples than a subscriber's channel holds, each put blocking
-    // while the link is congested, as the services' own puts do.
+    // while the link is congested, as the services' own puts do:
+    // likelihoods that do not decode, all of them to be counted ...
     const FLOOD: u64 = 2000;
     let flood = async {
         for k in 0..FLOOD {
             put(
                 &hub,
-                &keys::likelihood(&robot, place),
+                &keys::likelihood(&robot, changed.place),
                 vec![0xde, 0xad, k as u8],
                 false,
             )
@@ -183,20 +198,60 @@ async fn an_aggregator_waiting_for_workers_keeps_taking_samples() {
         "the aggregator no longer answers its health queries: its session is held up"
     );
     assert_eq!(
-        count(&hub, &robot, "aggregator", "updates").await,
+        health_count(&hub, &robot, "aggregator", "updates").await,
         updates,
         "no update without workers (the test means something)"
     );
+    // ... then the robot drives on: new places, whose deltas wait in the
+    // aggregator's inbox, and behind them more stale deltas than it holds,
+    // which push the real ones out. Only a resync brings those back.
+    let more = route.visit(PLACES + 2);
+    let grown = toponet_runtime::wire::fetch_snapshot(&hub, &robot)
+        .await
+        .unwrap()
+        .seq;
+    for i in next..more {
+        replayer
+            .publish(&route.map, &mut laser, &route.trajectory, i)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    wait_until("the mapper grown", || async {
+        match toponet_runtime::wire::fetch_snapshot(&hub, &robot).await {
+            Ok(g) if g.seq > grown => Ok(()),
+            other => Err(format!("{:?}", other.map(|g| g.seq))),
+        }
+    })
+    .await;
+    let epoch = toponet_runtime::wire::fetch_snapshot(&hub, &robot)
+        .await
+        .unwrap()
+        .graph_epoch;
+    let stale = encode(&GraphDelta::new(epoch, 1, 1.0, vec![], vec![], vec![]));
+    let flood = async {
+        for _ in 0..toponet_aggregator::INBOX.samples + 500 {
+            put(&hub, &keys::graph_delta(&robot), stale.clone(), false).await;
+        }
+    };
+    tokio::time::timeout(GIVE_UP, flood)
+        .await
+        .expect("the aggregator stopped taking deltas while it waited for workers");
+
     for w in &workers {
         pipeline.start_service(w).await.unwrap();
     }
     wait_until("after the workers came back", || async {
         let now = (
-            count(&hub, &robot, "aggregator", "updates").await,
-            count(&hub, &robot, "aggregator", "likelihood_decode").await,
+            health_count(&hub, &robot, "aggregator", "updates").await,
+            health_count(&hub, &robot, "aggregator", "likelihood_decode").await,
         );
         if now.0 > updates && now.1 == rejected + FLOOD {
-            return published_is_offline(&hub, &robot, &topo, &collector, &likelihoods).await;
+            // The place-worker's values: the resync that brings the lost
+            // deltas back takes every place's values from it again, so
+            // the changed one sent by hand is gone too.
+            let expected = fetch_likelihoods(&hub, &robot).await;
+            return published_is_offline(&hub, &robot, &topo, &collector, &expected).await;
         }
         Err(format!(
             "updates {} (was {updates}), undecodable likelihoods {} (was {rejected}, {FLOOD} sent)",
@@ -204,9 +259,38 @@ async fn an_aggregator_waiting_for_workers_keeps_taking_samples() {
         ))
     })
     .await;
-    assert_eq!(count(&hub, &robot, "aggregator", "inbox_dropped").await, 0);
+    assert_eq!(
+        health_count(&hub, &robot, "aggregator", "likelihoods_dropped").await,
+        0
+    );
+    assert!(health_count(&hub, &robot, "aggregator", "deltas_dropped").await > 0);
+    assert!(health_count(&hub, &robot, "aggregator", "resyncs").await > 0);
     pipeline.stop().await.unwrap();
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The consumers of the mapper's deltas.
+const SVC: [&str; 2] = ["place-worker", "aggregator"];
+/// What a flood delta is counted as: deferred, or refused on the
+/// mapper's snapshot, or dropped because the snapshot failed.
+const JUDGED: [&str; 4] = [
+    "snapshot_deferred",
+    "delta_seq_ahead",
+    "deltas_other_graph",
+    "snapshot_failed",
+];
+
+/// Per consumer ([`SVC`]), how many deltas it has counted as [`JUDGED`].
+async fn judged(hub: &zenoh::Session, robot: &Name) -> Vec<u64> {
+    let mut out = Vec::new();
+    for svc in SVC {
+        let mut n = 0;
+        for c in JUDGED {
+            n += health_count(hub, robot, svc, c).await;
+        }
+        out.push(n);
+    }
+    out
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -217,22 +301,14 @@ async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
         collector,
         _sub,
         dir,
+        ..
     } = mapped("busy-snapshots").await;
     let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
     let graph = toponet_runtime::wire::fetch_snapshot(&hub, &robot)
         .await
         .unwrap();
-    let snapshots = count(&hub, &robot, "topo-mapper", "snapshot_queries").await;
-    const SVC: [&str; 2] = ["place-worker", "aggregator"];
-    const JUDGED: [&str; 3] = ["snapshot_deferred", "delta_seq_ahead", "deltas_other_graph"];
-    let mut before = Vec::new();
-    for svc in SVC {
-        let mut n = 0;
-        for c in JUDGED {
-            n += count(&hub, &robot, svc, c).await;
-        }
-        before.push(n);
-    }
+    let snapshots = health_count(&hub, &robot, "topo-mapper", "snapshot_queries").await;
+    let before = judged(&hub, &robot).await;
     // Empty deltas numbered far ahead of the mapper's graph, and of another
     // graph, interleaved.
     const FLOOD: u64 = 300;
@@ -255,16 +331,9 @@ async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
     // Every flood delta judged by both consumers, each either refused on
     // the mapper's snapshot or deferred to a resync.
     wait_until("the flood judged", || async {
-        let mut now = Vec::new();
-        for svc in SVC {
-            let mut n = 0;
-            for c in JUDGED {
-                n += count(&hub, &robot, svc, c).await;
-            }
-            now.push(n);
-        }
+        let now = judged(&hub, &robot).await;
         let judged: Vec<u64> = now.iter().zip(&before).map(|(a, b)| a - b).collect();
-        if judged.iter().all(|&j| j == FLOOD) {
+        if judged.iter().all(|&j| j >= FLOOD) {
             Ok(())
         } else {
             Err(format!("judged {judged:?} of {FLOOD} ({SVC:?})"))
@@ -274,7 +343,7 @@ async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
     // Every owed resync done.
     tokio::time::sleep(Duration::from_secs(2)).await;
     let elapsed = start.elapsed().as_secs_f64();
-    let asked = count(&hub, &robot, "topo-mapper", "snapshot_queries").await - snapshots;
+    let asked = health_count(&hub, &robot, "topo-mapper", "snapshot_queries").await - snapshots;
     // Each consumer: its burst, one a second since, and a resync; the bound
     // grows with the time taken, so a slow machine does not fail it.
     let per_consumer =
@@ -286,10 +355,18 @@ async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
     );
     for svc in SVC {
         assert!(
-            count(&hub, &robot, svc, "snapshot_deferred").await > 0,
+            health_count(&hub, &robot, svc, "snapshot_deferred").await > 0,
             "{svc}: the budget was met"
         );
-        assert_eq!(count(&hub, &robot, svc, "graph_restarts").await, 0, "{svc}");
+        assert!(
+            health_count(&hub, &robot, svc, "resyncs").await > 0,
+            "{svc}: the resync owed ran"
+        );
+        assert_eq!(
+            health_count(&hub, &robot, svc, "graph_restarts").await,
+            0,
+            "{svc}"
+        );
     }
     // The map is still the mapper's, and still follows it.
     let likelihoods = fetch_likelihoods(&hub, &robot).await;

@@ -13,8 +13,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
-use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, health, offline};
-use toponet_e2e::{put, test_models, test_pipeline};
+use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, offline};
+use toponet_e2e::{health_count, put, test_models, test_pipeline};
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_proto::{
     GraphSnapshot, GraphView, Name, NodeKind, NodeSemantics, decode_json, encode, keys,
@@ -60,17 +60,6 @@ async fn answers(
         nodes.insert(n.id, (kind, n));
     }
     (nodes, graph)
-}
-
-/// A counter of `service`'s health report (its counters, then its rejections).
-async fn count(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) -> u64 {
-    health(hub, robot).await.get(service).map_or(0, |h| {
-        h.counters
-            .get(name)
-            .or_else(|| h.rejected.get(name))
-            .copied()
-            .unwrap_or(0)
-    })
 }
 
 /// Why the published map is not (yet) exactly graph `b` of the mapper, or
@@ -176,7 +165,11 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     let a_likelihoods = fetch_likelihoods(&hub, &robot).await;
     assert!(!a_likelihoods.is_empty());
     for svc in ["place-worker", "aggregator"] {
-        assert_eq!(count(&hub, &robot, svc, "graph_restarts").await, 0, "{svc}");
+        assert_eq!(
+            health_count(&hub, &robot, svc, "graph_restarts").await,
+            0,
+            "{svc}"
+        );
     }
 
     // 2. The mapper restarts without a graph log: graph B, numbered from 1,
@@ -222,7 +215,7 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     assert_ne!(b.graph_epoch, a.graph_epoch);
     for svc in ["place-worker", "aggregator"] {
         assert_eq!(
-            count(&hub, &robot, svc, "graph_restarts").await,
+            health_count(&hub, &robot, svc, "graph_restarts").await,
             1,
             "{svc}: one new graph, counted once"
         );
@@ -231,10 +224,10 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     // 3. A's deltas and likelihoods again, late: dropped and counted, and
     // the map stays B's.
     let (pw, ag) = (
-        count(&hub, &robot, "place-worker", "deltas_other_graph").await,
-        count(&hub, &robot, "aggregator", "deltas_other_graph").await,
+        health_count(&hub, &robot, "place-worker", "deltas_other_graph").await,
+        health_count(&hub, &robot, "aggregator", "deltas_other_graph").await,
     );
-    let lik = count(&hub, &robot, "aggregator", "likelihoods_other_graph").await;
+    let lik = health_count(&hub, &robot, "aggregator", "likelihoods_other_graph").await;
     for d in [&a_deltas[0], a_deltas.last().unwrap()] {
         put(&hub, &keys::graph_delta(&robot), encode(d), false).await;
     }
@@ -243,9 +236,9 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     let give_up = Instant::now() + GIVE_UP;
     loop {
         let now = (
-            count(&hub, &robot, "place-worker", "deltas_other_graph").await,
-            count(&hub, &robot, "aggregator", "deltas_other_graph").await,
-            count(&hub, &robot, "aggregator", "likelihoods_other_graph").await,
+            health_count(&hub, &robot, "place-worker", "deltas_other_graph").await,
+            health_count(&hub, &robot, "aggregator", "deltas_other_graph").await,
+            health_count(&hub, &robot, "aggregator", "likelihoods_other_graph").await,
         );
         if now == (pw + 2, ag + 2, lik + 1) {
             break;
@@ -261,7 +254,11 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
         panic!("after graph A's late messages: {why}");
     }
     for svc in ["place-worker", "aggregator"] {
-        assert_eq!(count(&hub, &robot, svc, "graph_restarts").await, 1, "{svc}");
+        assert_eq!(
+            health_count(&hub, &robot, svc, "graph_restarts").await,
+            1,
+            "{svc}"
+        );
     }
     pipeline.stop().await.unwrap();
     let _ = std::fs::remove_dir_all(&dir);

@@ -53,6 +53,18 @@ pub async fn health(hub: &zenoh::Session, robot: &Name) -> BTreeMap<String, Heal
     out
 }
 
+/// A counter of `service`'s health report (its counters, then its
+/// rejections), 0 if it has none or does not answer.
+pub async fn health_count(hub: &zenoh::Session, robot: &Name, service: &str, name: &str) -> u64 {
+    health(hub, robot).await.get(service).map_or(0, |h| {
+        h.counters
+            .get(name)
+            .or_else(|| h.rejected.get(name))
+            .copied()
+            .unwrap_or(0)
+    })
+}
+
 /// Whether two nodes' semantics agree: kind, MPE label, and every
 /// posterior probability within 1e-9.
 pub fn close(a: &NodeSemantics, b: &NodeSemantics) -> bool {

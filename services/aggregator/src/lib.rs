@@ -64,6 +64,16 @@ pub const SERVICE: &str = "aggregator";
 /// them good ([`toponet_runtime::inbox`]).
 pub const INBOX: Bounds = Bounds::new(4096, 256 << 20);
 
+/// What the `semantic/<robot>/**` queryable holds while the aggregator is
+/// busy; past it the oldest query is answered with nothing
+/// (`queries_dropped`).
+pub const QUERY_INBOX: Bounds = Bounds::new(1024, 16 << 20);
+
+/// Most samples taken in one pass before the aggregator plans, publishes
+/// and answers queries again: a steady stream of samples does not keep it
+/// from the rest of its work.
+pub const DRAIN_BATCH: usize = 256;
+
 /// Settings of the aggregator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -208,10 +218,14 @@ pub async fn run(
         "likelihoods_dropped",
     )
     .await?;
-    let queryable = session
-        .declare_queryable(keys::semantic_all(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    let queryable = Inbox::queryable(
+        &session,
+        &keys::semantic_all(&robot),
+        QUERY_INBOX,
+        &health,
+        "queries_dropped",
+    )
+    .await?;
     // A restarted aggregator replays the mapper's history: the same deltas
     // in the same order give the same decompositions as an undisturbed run.
     if catch_up(&session, &robot, &mut state, &health).await {
@@ -242,8 +256,7 @@ pub async fn run(
                 s = likelihoods.recv() => {
                     dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
                 }
-                q = queryable.recv_async() => {
-                    let Ok(q) = q else { break };
+                q = queryable.recv() => {
                     health.incr("queries");
                     published.answer(q).await;
                 }
@@ -256,7 +269,7 @@ pub async fn run(
                 () = &mut shutdown => break,
             }
         }
-        loop {
+        for _ in 0..DRAIN_BATCH {
             if let Some(s) = deltas.try_recv() {
                 dirty |= on_delta(
                     &session,
@@ -272,6 +285,10 @@ pub async fn run(
             } else {
                 break;
             }
+        }
+        if deltas.take_dropped() > 0 {
+            // What the dropped deltas carried comes with a resync.
+            snapshots.owe();
         }
         if snapshots
             .resync_due()
@@ -318,8 +335,7 @@ pub async fn run(
             let results = loop {
                 tokio::select! {
                     r = &mut evaluation => break r,
-                    q = queryable.recv_async() => {
-                        let Ok(q) = q else { break 'outer };
+                    q = queryable.recv() => {
                         health.incr("queries");
                         published.answer(q).await;
                     }
@@ -358,8 +374,7 @@ pub async fn run(
                     loop {
                         tokio::select! {
                             () = &mut again => break,
-                            q = queryable.recv_async() => {
-                                let Ok(q) = q else { break 'outer };
+                            q = queryable.recv() => {
                                 health.incr("queries");
                                 published.answer(q).await;
                             }
@@ -454,7 +469,8 @@ async fn resync(
         Ok(_) => changed,
         Err(e) => {
             health.incr("snapshot_failed");
-            tracing::warn!("resync: snapshot failed: {e}");
+            tracing::warn!("resync: snapshot failed: {e}; trying again");
+            snapshots.owe();
             changed
         }
     }
@@ -533,6 +549,12 @@ async fn on_delta(
     // would have; failing that, or for a removal, start again from a
     // snapshot, if the mapper's graph has this delta at all.
     let gap = delta.seq > state.seq().saturating_add(1);
+    if snapshots.owed() {
+        // The resync owed replays the history and reads the snapshot: this
+        // delta, whatever it is, waits for it (and costs nothing here).
+        health.incr("snapshot_deferred");
+        return false;
+    }
     if gap && delta.removed.is_empty() {
         let before = state.seq();
         catch_up(session, robot, state, health).await;

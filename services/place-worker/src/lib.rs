@@ -102,10 +102,14 @@ pub async fn run(
         "deltas_dropped",
     )
     .await?;
-    let served = session
-        .declare_queryable(keys::likelihood_all(&robot))
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    let served = Inbox::queryable(
+        &session,
+        &keys::likelihood_all(&robot),
+        Bounds::new(1024, 16 << 20),
+        &health,
+        "likelihood_queries_dropped",
+    )
+    .await?;
     tracing::info!(%robot, classes = model.setup().num_classes(), "place-worker up");
     let mut done = Done::new();
     // The graph followed (its epoch, 0 before any), how far, and every
@@ -134,6 +138,10 @@ pub async fn run(
     // Snapshots fetched on a delta's word (`SnapshotBudget`).
     let mut snapshots = SnapshotBudget::new(std::time::Instant::now());
     loop {
+        if deltas.take_dropped() > 0 {
+            // What the dropped deltas carried comes with a resync.
+            snapshots.owe();
+        }
         let resync_due = snapshots.resync_due();
         tokio::select! {
             () = tokio::time::sleep_until(resync_due.unwrap_or_else(tokio::time::Instant::now)), if resync_due.is_some() => {
@@ -155,7 +163,8 @@ pub async fn run(
                     Ok(_) => {}
                     Err(e) => {
                         health.incr("snapshot_failed");
-                        tracing::warn!("resync: snapshot failed: {e}");
+                        tracing::warn!("resync: snapshot failed: {e}; trying again");
+                        snapshots.owe();
                     }
                 }
             }
@@ -246,8 +255,7 @@ pub async fn run(
                 graph.known.extend(nodes.iter().map(|n| n.id));
                 evaluate(&session, &robot, &model, &health, &mut done, nodes, graph.epoch, at).await;
             }
-            q = served.recv_async() => {
-                let Ok(q) = q else { break };
+            q = served.recv() => {
                 health.incr("likelihood_queries");
                 for (id, (_, msg)) in &done {
                     let key = keys::likelihood(&robot, *id);

@@ -211,10 +211,11 @@ impl SnapshotBudget {
     }
 
     /// Spends a fetch now for `delta`, which wants the mapper's snapshot;
-    /// without one left, counts the delta as `snapshot_deferred` and owes a
-    /// resync.
+    /// without one left, or while a resync is owed (which settles this
+    /// delta too, and gets the next fetch), counts the delta as
+    /// `snapshot_deferred` and owes a resync.
     pub fn allow(&mut self, health: &crate::Health, delta: &toponet_proto::GraphDelta) -> bool {
-        if self.take(std::time::Instant::now()) {
+        if !self.owed && self.take(std::time::Instant::now()) {
             return true;
         }
         health.incr("snapshot_deferred");
@@ -227,6 +228,17 @@ impl SnapshotBudget {
         false
     }
 
+    /// Owes a resync: something the mapper sent was lost (a delta dropped
+    /// by a full inbox, a resync whose snapshot failed).
+    pub fn owe(&mut self) {
+        self.owed = true;
+    }
+
+    /// Whether a resync is owed.
+    pub fn owed(&self) -> bool {
+        self.owed
+    }
+
     /// When the resync owed is due, if one is.
     pub fn resync_due(&self) -> Option<tokio::time::Instant> {
         self.owed
@@ -234,7 +246,8 @@ impl SnapshotBudget {
     }
 
     /// Begins the resync owed, spending a fetch (counted as `resyncs`):
-    /// `false` if none is owed or none is left yet.
+    /// `false` if none is owed or none is left yet. A resync that then
+    /// fails owes another ([`SnapshotBudget::owe`]).
     pub fn begin_resync(&mut self, health: &crate::Health) -> bool {
         if !self.owed || !self.take(std::time::Instant::now()) {
             return false;

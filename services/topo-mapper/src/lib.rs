@@ -427,15 +427,25 @@ pub async fn run(
     )
     .await?;
     let snapshot_key = keys::graph_snapshot(&robot);
-    let snapshots = session
-        .declare_queryable(snapshot_key.clone())
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    // Queries wait here while the mapper waits for a polar reply
+    // (`toponet_runtime::inbox`), past the bound answered with nothing.
+    let snapshots = Inbox::queryable(
+        &session,
+        &snapshot_key,
+        Bounds::new(1024, 16 << 20),
+        &health,
+        "snapshot_queries_dropped",
+    )
+    .await?;
     let history_key = keys::graph_history(&robot);
-    let histories = session
-        .declare_queryable(history_key.clone())
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    let histories = Inbox::queryable(
+        &session,
+        &history_key,
+        Bounds::new(1024, 16 << 20),
+        &health,
+        "history_queries_dropped",
+    )
+    .await?;
     let deltas = session
         .declare_publisher(keys::graph_delta(&robot))
         .encoding(Encoding::APPLICATION_OCTET_STREAM)
@@ -534,12 +544,10 @@ pub async fn run(
             _ = retry.tick(), if mapper.holding() => {
                 publish(&deltas, mapper.release(&health)).await;
             }
-            q = snapshots.recv_async() => {
-                let Ok(q) = q else { break };
+            q = snapshots.recv() => {
                 served.snapshot(q, &mapper, &mut cached).await;
             }
-            q = histories.recv_async() => {
-                let Ok(q) = q else { break };
+            q = histories.recv() => {
                 served.history(q, &mapper).await;
             }
             () = &mut shutdown => break,
