@@ -435,11 +435,13 @@ pub async fn run(
     Ok(())
 }
 
-/// What deltas deferred by the snapshot budget wanted, once it allows:
-/// the missed history, then the mapper's snapshot, which says whether it
-/// began a new graph (start over from it) or is ahead of the state (start
-/// again from it, as after a gap the history could not fill); `true` if
-/// the state changed.
+/// What deltas deferred by the snapshot budget (or dropped by the inbox)
+/// wanted, once the budget allows: the mapper's snapshot says whether it
+/// began a new graph (start over from it) or is ahead of the state (replay
+/// the history, as after a gap; failing that, start again from the
+/// snapshot); `true` if the state changed. The snapshot comes first, so a
+/// mapper that is down costs one fetch's wait, and the resync is tried
+/// again later.
 async fn resync(
     session: &zenoh::Session,
     robot: &Name,
@@ -450,27 +452,35 @@ async fn resync(
     if !snapshots.begin_resync(health) {
         return false;
     }
-    let changed = catch_up(session, robot, state, health).await;
-    match toponet_runtime::wire::fetch_snapshot(session, robot).await {
-        Ok(s) if follow(state.graph_epoch(), s.graph_epoch) == Follow::Other => {
-            begin_new_graph(session, robot, state, health, s).await
-        }
-        Ok(s) if s.seq > state.seq() => match state.reset(&s) {
-            Ok(()) => {
-                health.incr("delta_gaps");
-                absorb_served_likelihoods(session, robot, state, health, None).await;
-                true
-            }
-            Err(e) => {
-                health.reject("snapshot_invalid", e);
-                changed
-            }
-        },
-        Ok(_) => changed,
+    let s = match toponet_runtime::wire::fetch_snapshot(session, robot).await {
+        Ok(s) => s,
         Err(e) => {
             health.incr("snapshot_failed");
-            tracing::warn!("resync: snapshot failed: {e}; trying again");
-            snapshots.owe();
+            tracing::warn!("resync: snapshot failed: {e}; trying again later");
+            snapshots.resync_failed();
+            return false;
+        }
+    };
+    snapshots.resync_done();
+    if follow(state.graph_epoch(), s.graph_epoch) == Follow::Other {
+        return begin_new_graph(session, robot, state, health, s).await;
+    }
+    if s.seq <= state.seq() {
+        return false;
+    }
+    let changed = catch_up(session, robot, state, health).await;
+    if state.seq() >= s.seq {
+        health.incr("delta_gaps");
+        return true;
+    }
+    match state.reset(&s) {
+        Ok(()) => {
+            health.incr("delta_gaps");
+            absorb_served_likelihoods(session, robot, state, health, None).await;
+            true
+        }
+        Err(e) => {
+            health.reject("snapshot_invalid", e);
             changed
         }
     }

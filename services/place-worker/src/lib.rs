@@ -149,7 +149,11 @@ pub async fn run(
                     continue;
                 }
                 // What the deferred deltas wanted: the snapshot says it.
-                match toponet_runtime::wire::fetch_snapshot(&session, &robot).await {
+                let snapshot = toponet_runtime::wire::fetch_snapshot(&session, &robot).await;
+                if snapshot.is_ok() {
+                    snapshots.resync_done();
+                }
+                match snapshot {
                     Ok(s) if follow(graph.epoch, s.graph_epoch) != Follow::Same => {
                         graph.restart(&s, &health, &mut done);
                         evaluate(&session, &robot, &model, &health, &mut done, s.nodes, graph.epoch, s.seq).await;
@@ -163,8 +167,8 @@ pub async fn run(
                     Ok(_) => {}
                     Err(e) => {
                         health.incr("snapshot_failed");
-                        tracing::warn!("resync: snapshot failed: {e}; trying again");
-                        snapshots.owe();
+                        tracing::warn!("resync: snapshot failed: {e}; trying again later");
+                        snapshots.resync_failed();
                     }
                 }
             }

@@ -165,6 +165,9 @@ pub struct SnapshotBudget {
     at: std::time::Instant,
     /// A delta wanted a fetch the budget did not have.
     owed: bool,
+    /// Resyncs failed in a row, and no resync before this.
+    failures: u32,
+    not_before: std::time::Instant,
 }
 
 impl SnapshotBudget {
@@ -182,6 +185,8 @@ impl SnapshotBudget {
             credit_ns: Self::FULL_NS,
             at: now,
             owed: false,
+            failures: 0,
+            not_before: now,
         }
     }
 
@@ -228,10 +233,29 @@ impl SnapshotBudget {
         false
     }
 
+    /// Longest wait between resyncs that keep failing.
+    pub const MAX_BACKOFF: std::time::Duration = std::time::Duration::from_secs(30);
+
+    /// The resync begun got its snapshot: the next failure waits 1 s again.
+    pub fn resync_done(&mut self) {
+        self.failures = 0;
+    }
+
     /// Owes a resync: something the mapper sent was lost (a delta dropped
-    /// by a full inbox, a resync whose snapshot failed).
+    /// by a full inbox).
     pub fn owe(&mut self) {
         self.owed = true;
+    }
+
+    /// The resync begun failed (no snapshot came): another is owed, after
+    /// 1, 2, 4, ... seconds as failures go on, at most
+    /// [`SnapshotBudget::MAX_BACKOFF`], so a mapper that is down costs a
+    /// waiting fetch now and then, not every second.
+    pub fn resync_failed(&mut self) {
+        self.owed = true;
+        let wait = std::time::Duration::from_secs(1u64 << self.failures.min(5));
+        self.failures = self.failures.saturating_add(1);
+        self.not_before = std::time::Instant::now() + wait.min(Self::MAX_BACKOFF);
     }
 
     /// Whether a resync is owed.
@@ -241,15 +265,19 @@ impl SnapshotBudget {
 
     /// When the resync owed is due, if one is.
     pub fn resync_due(&self) -> Option<tokio::time::Instant> {
-        self.owed
-            .then(|| tokio::time::Instant::from_std(self.ready_at(std::time::Instant::now())))
+        let at = self
+            .ready_at(std::time::Instant::now())
+            .max(self.not_before);
+        self.owed.then(|| tokio::time::Instant::from_std(at))
     }
 
     /// Begins the resync owed, spending a fetch (counted as `resyncs`):
-    /// `false` if none is owed or none is left yet. A resync that then
-    /// fails owes another ([`SnapshotBudget::owe`]).
+    /// `false` if none is owed or it is not due yet. A resync that then
+    /// fails says so ([`SnapshotBudget::resync_failed`]); one that got its
+    /// snapshot, [`SnapshotBudget::resync_done`].
     pub fn begin_resync(&mut self, health: &crate::Health) -> bool {
-        if !self.owed || !self.take(std::time::Instant::now()) {
+        let now = std::time::Instant::now();
+        if !self.owed || now < self.not_before || !self.take(now) {
             return false;
         }
         self.owed = false;
@@ -412,5 +440,34 @@ mod tests {
         assert_eq!((0..10).filter(|_| b.take(later)).count(), burst);
         // Instants before the last one asked (another clock) spend nothing new.
         assert!(!b.take(t0));
+    }
+
+    /// Resyncs that keep failing wait longer each time, up to the cap;
+    /// one that succeeds starts the waits over.
+    #[test]
+    fn failing_resyncs_back_off() {
+        let health = crate::Health::new("test", "t");
+        let mut b = SnapshotBudget::new(Instant::now());
+        assert_eq!(b.resync_due(), None);
+        b.owe();
+        assert!(b.begin_resync(&health));
+        let mut waits = Vec::new();
+        for _ in 0..8 {
+            b.resync_failed();
+            let now = tokio::time::Instant::now();
+            let due = b.resync_due().expect("owed");
+            waits.push((due - now).as_secs_f64().round() as u64);
+            // Not before it is due.
+            assert!(!b.begin_resync(&health));
+            b.not_before = Instant::now();
+            b.credit_ns = SnapshotBudget::FULL_NS;
+            assert!(b.begin_resync(&health));
+        }
+        assert_eq!(waits, [1, 2, 4, 8, 16, 30, 30, 30]);
+        b.resync_done();
+        b.resync_failed();
+        let due = b.resync_due().unwrap() - tokio::time::Instant::now();
+        assert_eq!(due.as_secs_f64().round() as u64, 1);
+        assert_eq!(health.counter("resyncs"), 9);
     }
 }
