@@ -17,8 +17,7 @@ use std::time::{Duration, Instant};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toponet_e2e::{
-    Collected, Collector, Pipeline, Replayer, Route, close, health, offline, put, test_models,
-    test_pipeline,
+    Collected, Collector, Replayer, Route, close, health, offline, put, start_test_pipeline,
 };
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::template::Template;
@@ -409,17 +408,10 @@ async fn expect_refused(
 #[tokio::test(flavor = "multi_thread")]
 async fn garbage_on_every_key_is_rejected_and_the_map_stays_correct() {
     toponet_runtime::cli::init_tracing();
-    let (_, place_model, topo_model, topo) = test_models("bad-input").unwrap();
+    let (_, topo, pipeline) = start_test_pipeline("bad-input", DECOMPOSITIONS)
+        .await
+        .unwrap();
     let templates: Vec<Template> = topo.templates().to_vec();
-    let pipeline = Pipeline::start(test_pipeline(
-        place_model,
-        topo_model,
-        topo.template_names(),
-        1,
-        DECOMPOSITIONS,
-    ))
-    .await
-    .unwrap();
     let robot = pipeline.robot.clone();
     let hub = pipeline.hub.clone();
     let mut ledger = Ledger::default();

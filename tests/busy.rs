@@ -16,7 +16,7 @@
 use std::time::{Duration, Instant};
 
 use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, health, offline};
-use toponet_e2e::{health_count, put, test_models, test_pipeline};
+use toponet_e2e::{health_count, put, start_test_pipeline};
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_proto::{GraphDelta, Name, PlaceLikelihoods, encode, keys};
 use toponet_runtime::wire::{SnapshotBudget, fetch_history, fetch_likelihoods};
@@ -64,16 +64,7 @@ struct Mapped {
 /// first sequence, settled.
 async fn mapped(tag: &str) -> Mapped {
     toponet_runtime::cli::init_tracing_or("warn");
-    let (dir, place_model, topo_model, topo) = test_models(tag).unwrap();
-    let pipeline = Pipeline::start(test_pipeline(
-        place_model,
-        topo_model,
-        topo.template_names(),
-        1,
-        DECOMPOSITIONS,
-    ))
-    .await
-    .unwrap();
+    let (dir, topo, pipeline) = start_test_pipeline(tag, DECOMPOSITIONS).await.unwrap();
     let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
     let (collector, sub) = Collector::start(&hub, &robot).await.unwrap();
     let route = Route::first_of_floor(4).unwrap();

@@ -13,8 +13,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
-use toponet_e2e::{Collector, Pipeline, Replayer, Route, close, offline};
-use toponet_e2e::{health_count, put, test_models, test_pipeline};
+use toponet_e2e::{Collector, Replayer, Route, close, offline};
+use toponet_e2e::{health_count, put, start_test_pipeline};
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_proto::{
     GraphSnapshot, GraphView, Name, NodeKind, NodeSemantics, decode_json, encode, keys,
@@ -129,16 +129,9 @@ async fn not_yet_b(
 #[tokio::test(flavor = "multi_thread")]
 async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     toponet_runtime::cli::init_tracing_or("warn");
-    let (dir, place_model, topo_model, topo) = test_models("graph-restart").unwrap();
-    let mut pipeline = Pipeline::start(test_pipeline(
-        place_model,
-        topo_model,
-        topo.template_names(),
-        1,
-        DECOMPOSITIONS,
-    ))
-    .await
-    .unwrap();
+    let (dir, topo, mut pipeline) = start_test_pipeline("graph-restart", DECOMPOSITIONS)
+        .await
+        .unwrap();
     let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
     let (collector, _sub) = Collector::start(&hub, &robot).await.unwrap();
     let route = Route::first_of_floor(4).unwrap();

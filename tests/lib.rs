@@ -137,6 +137,26 @@ pub fn offline_with(
     state.semantics(&inference)
 }
 
+/// The end-to-end tests' models of `tag` ([`test_models`]) and the
+/// pipeline on them ([`test_pipeline`]: one worker per template family,
+/// `decompositions` decompositions), started: (the models' directory, the
+/// TopoNet, the pipeline).
+pub async fn start_test_pipeline(
+    tag: &str,
+    decompositions: usize,
+) -> anyhow::Result<(PathBuf, TopoNet, Pipeline)> {
+    let (dir, place_model, topo_model, topo) = test_models(tag)?;
+    let pipeline = Pipeline::start(test_pipeline(
+        place_model,
+        topo_model,
+        topo.template_names(),
+        1,
+        decompositions,
+    ))
+    .await?;
+    Ok((dir, topo, pipeline))
+}
+
 /// The end-to-end tests' models: [`tiny_models`] of floors 5 and 6 (seed
 /// 7) in a temporary directory named by `tag` and the process, and the
 /// TopoNet read back from its file: (directory, place model file, TopoNet

@@ -11,7 +11,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use toponet_e2e::{Collector, Pipeline, health, test_models, test_pipeline};
+use toponet_e2e::{Collector, health, start_test_pipeline};
 use toponet_proto::{GraphDelta, Health, Name, NodeKind, NodeRecord, POLAR_CELLS, encode, keys};
 use toponet_runtime::wire::fetch_likelihoods;
 use zenoh::bytes::Encoding;
@@ -30,16 +30,7 @@ async fn put_delta(hub: &zenoh::Session, robot: &Name, delta: &GraphDelta) {
 #[tokio::test(flavor = "multi_thread")]
 async fn lost_likelihoods_and_values_are_asked_for_again() {
     toponet_runtime::cli::init_tracing();
-    let (dir, place_model, topo_model, topo) = test_models("lost").unwrap();
-    let mut pipeline = Pipeline::start(test_pipeline(
-        place_model,
-        topo_model,
-        topo.template_names(),
-        1,
-        4,
-    ))
-    .await
-    .unwrap();
+    let (dir, topo, mut pipeline) = start_test_pipeline("lost", 4).await.unwrap();
     let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
     // The test is the mapper: no robot, no history to catch up from.
     for s in ["scan-integrator", "topo-mapper", "aggregator"] {

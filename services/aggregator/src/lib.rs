@@ -559,10 +559,8 @@ async fn on_delta(
     // would have; failing that, or for a removal, start again from a
     // snapshot, if the mapper's graph has this delta at all.
     let gap = delta.seq > state.seq().saturating_add(1);
-    if snapshots.owed() {
-        // The resync owed replays the history and reads the snapshot: this
-        // delta, whatever it is, waits for it (and costs nothing here).
-        health.incr("snapshot_deferred");
+    if snapshots.defers(health, &delta) {
+        // The resync owed reads the snapshot and replays the history.
         return false;
     }
     if gap && delta.removed.is_empty() {

@@ -216,21 +216,37 @@ impl SnapshotBudget {
     }
 
     /// Spends a fetch now for `delta`, which wants the mapper's snapshot;
-    /// without one left, or while a resync is owed (which settles this
-    /// delta too, and gets the next fetch), counts the delta as
-    /// `snapshot_deferred` and owes a resync.
+    /// without one left, or while a resync is owed, defers it
+    /// ([`SnapshotBudget::defers`]).
     pub fn allow(&mut self, health: &crate::Health, delta: &toponet_proto::GraphDelta) -> bool {
-        if !self.owed && self.take(std::time::Instant::now()) {
+        if self.defers(health, delta) {
+            return false;
+        }
+        if self.take(std::time::Instant::now()) {
             return true;
         }
+        self.owed = true;
+        self.count_deferred(health, delta);
+        false
+    }
+
+    /// Whether a resync is owed, which settles `delta` too (and gets the
+    /// next fetch): then the delta is counted as `snapshot_deferred` and
+    /// the caller does no work for it, no fetch and no history query.
+    pub fn defers(&self, health: &crate::Health, delta: &toponet_proto::GraphDelta) -> bool {
+        if self.owed {
+            self.count_deferred(health, delta);
+        }
+        self.owed
+    }
+
+    fn count_deferred(&self, health: &crate::Health, delta: &toponet_proto::GraphDelta) {
         health.incr("snapshot_deferred");
         tracing::debug!(
-            "delta {} of graph {:016x} wants a snapshot and the budget has none left: resync owed",
+            "delta {} of graph {:016x} wants a snapshot: deferred to the resync owed",
             delta.seq,
             delta.graph_epoch
         );
-        self.owed = true;
-        false
     }
 
     /// Longest wait between resyncs that keep failing.
@@ -256,11 +272,6 @@ impl SnapshotBudget {
         let wait = std::time::Duration::from_secs(1u64 << self.failures.min(5));
         self.failures = self.failures.saturating_add(1);
         self.not_before = std::time::Instant::now() + wait.min(Self::MAX_BACKOFF);
-    }
-
-    /// Whether a resync is owed.
-    pub fn owed(&self) -> bool {
-        self.owed
     }
 
     /// When the resync owed is due, if one is.
