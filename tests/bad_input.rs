@@ -196,9 +196,10 @@ impl PublicCheck {
                 }
                 let key = s.key_expr().as_str().to_string();
                 let bytes = s.payload().to_bytes();
-                let ok = if key.contains("/places/") || key.contains("/placeholders/") {
+                let ok = if let Some((kind, id)) = keys::parse_semantic_node(&key) {
                     decode_json::<NodeSemantics>(&bytes).is_ok_and(|n| {
-                        (n.kind == NodeKind::Place) == key.contains("/places/")
+                        n.kind == kind
+                            && n.id == id
                             && (n.kind == NodeKind::Place || n.local.is_none())
                     })
                 } else if key.ends_with("/novelty") {

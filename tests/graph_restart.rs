@@ -46,11 +46,7 @@ async fn answers(
         let Ok(s) = r.into_result() else { continue };
         let key = s.key_expr().as_str().to_string();
         let bytes = s.payload().to_bytes();
-        let kind = if key.contains("/places/") {
-            NodeKind::Place
-        } else if key.contains("/placeholders/") {
-            NodeKind::Placeholder
-        } else {
+        let Some((kind, _)) = keys::parse_semantic_node(&key) else {
             if key.ends_with("/graph") {
                 graph = decode_json::<GraphView>(&bytes).ok();
             }

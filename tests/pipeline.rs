@@ -9,7 +9,7 @@ use toponet_e2e::score::{
 };
 use toponet_e2e::{
     Collector, Pipeline, Replayer, Route, close, latencies_ms, offline, offline_with, quantile,
-    test_models, test_pipeline, test_pipeline_with,
+    start_test_pipeline, test_models, test_pipeline_with,
 };
 use toponet_mapping::{ClassSetup, Dataset, LaserConfig, LaserSimulator, ViewRing};
 use toponet_model::PlaceModel;
@@ -266,17 +266,7 @@ async fn a_worker_killed_half_way_changes_nothing() {
 #[tokio::test(flavor = "multi_thread")]
 async fn two_robots_share_the_template_workers() {
     toponet_runtime::cli::init_tracing();
-    let (_, place_model, topo_model, topo) = test_models("robots").unwrap();
-    let templates = topo.template_names();
-    let mut pipeline = Pipeline::start(test_pipeline(
-        place_model,
-        topo_model,
-        templates,
-        1,
-        DECOMPOSITIONS,
-    ))
-    .await
-    .unwrap();
+    let (_, topo, mut pipeline) = start_test_pipeline("robots", DECOMPOSITIONS).await.unwrap();
     let r2 = pipeline.add_robot("r2").await.unwrap();
     let robots = [pipeline.robot.clone(), r2];
     let hub = pipeline.hub.clone();

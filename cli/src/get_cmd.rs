@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use clap::builder::ArgPredicate;
-use toponet_proto::NodeSemantics;
+use toponet_proto::{NodeSemantics, keys};
 use toponet_runtime::{SessionConfig, open_session};
 use zenoh::query::ConsolidationMode;
 
@@ -298,7 +298,7 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
             Some(p) => {
                 let mut nodes: BTreeMap<u64, NodeSemantics> = BTreeMap::new();
                 for (k, v) in &values {
-                    if k.contains("/places/") || k.contains("/placeholders/") {
+                    if keys::parse_semantic_node(k).is_some() {
                         let n: NodeSemantics = toponet_proto::decode_json(v)
                             .with_context(|| format!("{k} is not a node's semantics"))?;
                         nodes.insert(n.id, n);

@@ -6,6 +6,8 @@
 
 use std::fmt;
 
+use crate::NodeKind;
+
 /// A validated key segment: a robot, template, worker or service name.
 /// Non-empty, at most 64 bytes of ASCII letters, digits, `-` and `_`.
 #[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -142,6 +144,21 @@ pub fn semantic_placeholder(robot: &Name, id: u64) -> String {
     format!("semantic/{robot}/placeholders/{id}")
 }
 
+/// Reads a node back from a [`semantic_place`] or [`semantic_placeholder`]
+/// key (of any robot): its kind and id. Other `semantic/` keys (the
+/// graph, novelty, health, even of a robot named `places`) give `None`.
+pub fn parse_semantic_node(key: &str) -> Option<(NodeKind, u64)> {
+    let rest = key.strip_prefix("semantic/")?;
+    let (_, node) = rest.split_once('/')?;
+    let (kind, id) = node.split_once('/')?;
+    let kind = match kind {
+        "places" => NodeKind::Place,
+        "placeholders" => NodeKind::Placeholder,
+        _ => return None,
+    };
+    Some((kind, id.parse().ok()?))
+}
+
 /// `semantic/<robot>/novelty`: how likely the map is under the model.
 pub fn semantic_novelty(robot: &Name) -> String {
     format!("semantic/{robot}/novelty")
@@ -193,5 +210,27 @@ mod tests {
         assert_eq!(parse_likelihood("toponet/r1/likelihood/x"), None);
         assert_eq!(parse_likelihood("toponet/r1/graph/delta"), None);
         assert_eq!(parse_likelihood("semantic/r1/likelihood/3"), None);
+    }
+
+    #[test]
+    fn semantic_node_keys_round_trip() {
+        for robot in ["r1", "places", "placeholders"] {
+            let r = Name::new(robot).unwrap();
+            assert_eq!(
+                parse_semantic_node(&semantic_place(&r, 7)),
+                Some((NodeKind::Place, 7))
+            );
+            assert_eq!(
+                parse_semantic_node(&semantic_placeholder(&r, 9)),
+                Some((NodeKind::Placeholder, 9))
+            );
+            let health = semantic_health(&r, &Name::new("places").unwrap());
+            for other in [semantic_novelty(&r), semantic_graph(&r), health] {
+                assert_eq!(parse_semantic_node(&other), None, "{other}");
+            }
+        }
+        assert_eq!(parse_semantic_node("semantic/r1/places/x"), None);
+        assert_eq!(parse_semantic_node("semantic/r1/places/3/4"), None);
+        assert_eq!(parse_semantic_node("toponet/r1/places/3"), None);
     }
 }

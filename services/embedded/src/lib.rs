@@ -438,7 +438,7 @@ impl Collected {
             }
             return false;
         }
-        if !(key.contains("/places/") || key.contains("/placeholders/")) {
+        if keys::parse_semantic_node(key).is_none() {
             return false;
         }
         let Ok(n) = toponet_proto::decode_json::<NodeSemantics>(&s.payload().to_bytes()) else {
@@ -474,18 +474,10 @@ impl Collected {
             self.novelty = None;
             return;
         }
-        let place = key.contains("/places/");
-        if !(place || key.contains("/placeholders/")) {
-            return;
-        }
-        let Some(id) = key.rsplit('/').next().and_then(|i| i.parse::<u64>().ok()) else {
+        let Some((kind, id)) = keys::parse_semantic_node(key) else {
             return;
         };
-        if self
-            .nodes
-            .get(&id)
-            .is_some_and(|n| (n.kind == NodeKind::Place) == place)
-        {
+        if self.nodes.get(&id).is_some_and(|n| n.kind == kind) {
             self.nodes.remove(&id);
             self.updated.remove(&id);
             self.first_complete.remove(&id);
