@@ -19,7 +19,7 @@ use toponet_e2e::{
 use toponet_mapping::{LaserConfig, LaserSimulator};
 use toponet_model::topo::TopoNet;
 use toponet_proto::{GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods};
-use toponet_runtime::wire::{fetch_history, fetch_likelihoods, fetch_snapshot};
+use toponet_runtime::wire::{fetch_history, fetch_likelihoods, fetch_snapshot, wait_for_queryable};
 
 const DECOMPOSITIONS: usize = 8;
 /// Places of the floor-4 sequence replayed.
@@ -336,5 +336,92 @@ async fn killed_services_come_back_and_the_map_is_whole() {
             recovery.map_or(f64::NAN, |r| r.as_secs_f64() * 1e3),
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A topo-mapper restored from its log answers for its graph while the
+/// scan-integrator is still down: it grows nothing until the integrator is
+/// back, but a consumer starting meanwhile gets the whole graph and its
+/// history at once instead of waiting out every fetch.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_restored_mapper_serves_its_graph_before_the_integrator_is_up() {
+    toponet_runtime::cli::init_tracing_or("warn");
+    let (dir, place, topo, net) = test_models("faults-restore").unwrap();
+    let log_dir = dir.join("log");
+    let mut pipeline = Pipeline::start(PipelineConfig {
+        graph_log: Some(log_dir.join("graph.log")),
+        ..test_pipeline(place, topo, net.template_names(), 1, DECOMPOSITIONS)
+    })
+    .await
+    .unwrap();
+    let (hub, robot) = (pipeline.hub.clone(), pipeline.robot.clone());
+    let route = Route::first_of_floor(4).unwrap();
+    let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
+    let mut replayer = Replayer::new(&hub, &robot).await.unwrap();
+    for i in 0..route.visit(8) {
+        replayer
+            .publish(&route.map, &mut laser, &route.trajectory, i)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // Whatever the mapper has grown by now, once it has stopped growing.
+    let mut before = fetch_snapshot(&hub, &robot).await.unwrap();
+    loop {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let now = fetch_snapshot(&hub, &robot).await.unwrap();
+        if now.seq == before.seq {
+            break;
+        }
+        before = now;
+    }
+    assert!(before.nodes.len() > 4, "too little grown to mean anything");
+
+    pipeline.kill("scan-integrator").await.unwrap();
+    pipeline.kill("topo-mapper").await.unwrap();
+    pipeline.start_service("topo-mapper").await.unwrap();
+    // Declared once the graph is restored from the log.
+    wait_for_queryable(
+        &hub,
+        &toponet_proto::keys::graph_snapshot(&robot),
+        std::future::pending(),
+    )
+    .await
+    .unwrap();
+    let restored = fetch_snapshot(&hub, &robot)
+        .await
+        .expect("the restored mapper answers without an integrator");
+    assert_eq!(
+        toponet_proto::encode(&restored),
+        toponet_proto::encode(&before),
+        "the restored graph is the one it had"
+    );
+    let history = fetch_history(&hub, &robot, 1).await.unwrap();
+    assert_eq!(history.len() as u64, before.seq, "the whole history");
+
+    // And it grows on once the integrator is back.
+    pipeline.start_service("scan-integrator").await.unwrap();
+    let end = route.visit(12);
+    let give_up = Instant::now() + Duration::from_secs(60);
+    let mut i = route.visit(8);
+    loop {
+        if i < end {
+            replayer
+                .publish(&route.map, &mut laser, &route.trajectory, i)
+                .await
+                .unwrap();
+            i += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        if i == end {
+            let now = fetch_snapshot(&hub, &robot).await.unwrap();
+            if now.seq > before.seq {
+                break;
+            }
+            assert!(Instant::now() < give_up, "nothing grown after the restart");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+    pipeline.stop().await.unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -462,10 +462,6 @@ pub async fn run(
         graph_epoch = %format!("{:016x}", mapper.graph_epoch),
         "topo-mapper up; waiting for the scan-integrator"
     );
-    tokio::select! {
-        r = wait_for_queryable(&session, &polar_key, std::future::pending()) => { r?; }
-        () = &mut shutdown => return Ok(()),
-    }
     // The encoded snapshot, as of the released delta it was made at.
     let mut cached: Option<(u64, zenoh::bytes::ZBytes)> = None;
     let served = Served {
@@ -473,6 +469,18 @@ pub async fn run(
         history_key: &history_key,
         health: &health,
     };
+    // A graph restored from the log is served while the scan-integrator
+    // is not up yet: no place is being grown, so what is answered is whole.
+    let integrator = wait_for_queryable(&session, &polar_key, std::future::pending());
+    tokio::pin!(integrator);
+    loop {
+        tokio::select! {
+            r = &mut integrator => { r?; break; }
+            q = snapshots.recv() => served.snapshot(q, &mapper, &mut cached).await,
+            q = histories.recv() => served.history(q, &mapper).await,
+            () = &mut shutdown => return Ok(()),
+        }
+    }
     loop {
         tokio::select! {
             s = poses.recv() => {
@@ -663,13 +671,22 @@ async fn ask_polar(
                 // The integrator echoes the point it raytraced from; a reply
                 // for another point (another integrator's, a stale one) is
                 // not this place's grid.
-                Ok(r) if (r.x, r.y) == (request.x, request.y) => return Ok(r),
-                Ok(r) => {
+                Ok(r) if (r.x, r.y) != (request.x, request.y) => {
                     last = format!(
                         "a reply for ({}, {}), asked ({}, {})",
                         r.x, r.y, request.x, request.y
                     )
                 }
+                // Fewer views than asked is normal (a point the place does
+                // not see is left out), more is not an answer to this request.
+                Ok(r) if r.views.len() > request.view_count as usize => {
+                    last = format!(
+                        "a reply with {} views, asked {}",
+                        r.views.len(),
+                        request.view_count
+                    )
+                }
+                Ok(r) => return Ok(r),
                 Err(e) => last = e.to_string(),
             },
             Err(e) => last = format!("error reply: {:?}", e.payload().to_bytes()),
