@@ -117,7 +117,11 @@ pub async fn run(
     let mut graph = Followed::default();
     // A restarted worker evaluates the places the graph already has (a
     // fresh one finds no mapper or an empty graph: nothing to do).
-    if let Ok(s) = toponet_runtime::wire::fetch_snapshot(&session, &robot).await
+    let start = toponet_runtime::wire::fetch_snapshot(&session, &robot).await;
+    if let Err(e) = &start {
+        tracing::info!(%robot, "no graph to catch up with at start ({e}); following the deltas");
+    }
+    if let Ok(s) = start
         && s.seq > 0
     {
         tracing::info!(%robot, seq = s.seq, nodes = s.nodes.len(), "catching up with the mapper's graph");

@@ -134,14 +134,27 @@ pub async fn fetch_snapshot(
         .timeout(std::time::Duration::from_secs(5))
         .await
         .map_err(crate::zenoh_message)?;
+    // Any session can answer on the key: a reply that does not decode (a
+    // mapper of another version, junk) does not hide the real mapper's.
+    let mut last = "no snapshot".to_string();
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.result() {
-            return read_binary::<toponet_proto::GraphSnapshot>(s.payload())
-                .map_err(|e| e.to_string());
+            match read_binary::<toponet_proto::GraphSnapshot>(s.payload()) {
+                Ok(snapshot) => return Ok(snapshot),
+                Err(e) => last = e.to_string(),
+            }
         }
     }
-    Err("no snapshot".into())
+    Err(last)
 }
+
+/// At most this many replies to one history or likelihood fetch are read,
+/// and at most [`MAX_FETCH_BYTES`] of their payloads: what a fetch holds
+/// is bounded whoever answers (a graph of 65,536 places, about 10 KB
+/// each, is far past a building's).
+pub const MAX_FETCH_REPLIES: usize = 1 << 16;
+/// See [`MAX_FETCH_REPLIES`].
+pub const MAX_FETCH_BYTES: usize = 1 << 30;
 
 /// How often a consumer of the topo-mapper's deltas may fetch its
 /// snapshot on a delta's word: a token bucket of [`SnapshotBudget::BURST`]
@@ -348,12 +361,22 @@ pub async fn fetch_history(
         .await
         .map_err(crate::zenoh_message)?;
     let mut out = Vec::new();
+    let mut bytes = 0usize;
     while let Ok(r) = replies.recv_async().await {
         match r.result() {
-            Ok(s) => out.push(
-                read_binary::<toponet_proto::GraphDelta>(s.payload())
-                    .map_err(|e| format!("history: {e}"))?,
-            ),
+            Ok(s) => {
+                bytes = bytes.saturating_add(s.payload().len());
+                if out.len() == MAX_FETCH_REPLIES || bytes > MAX_FETCH_BYTES {
+                    return Err(format!(
+                        "history from {from}: over {MAX_FETCH_REPLIES} replies or \
+                         {MAX_FETCH_BYTES} bytes"
+                    ));
+                }
+                out.push(
+                    read_binary::<toponet_proto::GraphDelta>(s.payload())
+                        .map_err(|e| format!("history: {e}"))?,
+                );
+            }
             Err(e) => {
                 return Err(format!(
                     "history refused: {}",
@@ -377,7 +400,8 @@ pub async fn fetch_history(
 /// Every place's likelihoods as the place-worker serves them
 /// (`toponet/<robot>/likelihood/**`), as the samples arrived (key and
 /// payload), for the receiver to decode, check and count like a live
-/// sample; empty if nobody answers in 5 s. Error replies are skipped.
+/// sample; empty if nobody answers in 5 s. Error replies are skipped, and
+/// replies past [`MAX_FETCH_REPLIES`] or [`MAX_FETCH_BYTES`] (logged).
 pub async fn fetch_likelihood_samples(
     session: &zenoh::Session,
     robot: &toponet_proto::Name,
@@ -391,10 +415,23 @@ pub async fn fetch_likelihood_samples(
         return Vec::new();
     };
     let mut out = Vec::new();
+    let (mut bytes, mut skipped) = (0usize, 0usize);
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.into_result() {
-            out.push(s);
+            bytes = bytes.saturating_add(s.payload().len());
+            if out.len() == MAX_FETCH_REPLIES || bytes > MAX_FETCH_BYTES {
+                skipped += 1;
+            } else {
+                out.push(s);
+            }
         }
+    }
+    if skipped > 0 {
+        tracing::warn!(
+            kept = out.len(),
+            skipped,
+            "likelihood fetch: replies past {MAX_FETCH_REPLIES} or {MAX_FETCH_BYTES} bytes skipped"
+        );
     }
     out
 }
@@ -451,6 +488,57 @@ mod tests {
         assert_eq!((0..10).filter(|_| b.take(later)).count(), burst);
         // Instants before the last one asked (another clock) spend nothing new.
         assert!(!b.take(t0));
+    }
+
+    /// A reply on the snapshot key that does not decode, first to arrive,
+    /// does not hide the mapper's; with only junk the error says why.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_junk_snapshot_reply_does_not_hide_the_real_one() {
+        let session = crate::open_session(&crate::SessionConfig::default())
+            .await
+            .unwrap();
+        let robot = toponet_proto::Name::new("r1").unwrap();
+        let key = toponet_proto::keys::graph_snapshot(&robot);
+        let junk = session
+            .declare_queryable(key.clone())
+            .callback({
+                let key = key.clone();
+                move |q| {
+                    let key = key.clone();
+                    tokio::spawn(async move { q.reply(key, vec![0xff; 7]).await.unwrap() });
+                }
+            })
+            .await
+            .unwrap();
+        let fetched = super::fetch_snapshot(&session, &robot).await;
+        assert!(
+            fetched.as_ref().is_err_and(|e| e != "no snapshot"),
+            "{fetched:?}"
+        );
+        let real = toponet_proto::GraphSnapshot::new(0x5eed, 3, 1.5, Vec::new(), Vec::new());
+        let bytes = toponet_proto::encode(&real);
+        let _mapper = session
+            .declare_queryable(key.clone())
+            .callback({
+                let key = key.clone();
+                move |q| {
+                    let (key, bytes) = (key.clone(), bytes.clone());
+                    tokio::spawn(async move {
+                        // After the junk.
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                        q.reply(key, bytes).await.unwrap()
+                    });
+                }
+            })
+            .await
+            .unwrap();
+        let fetched = super::fetch_snapshot(&session, &robot).await.unwrap();
+        assert_eq!(
+            toponet_proto::encode(&fetched),
+            toponet_proto::encode(&real)
+        );
+        junk.undeclare().await.unwrap();
+        session.close().await.unwrap();
     }
 
     /// Resyncs that keep failing wait longer each time, up to the cap;

@@ -55,6 +55,10 @@ use zenoh::query::Query;
 /// The service's name in health keys.
 pub const SERVICE: &str = "scan-integrator";
 
+/// Polar queries answered at most in one pass of the service's loop (a
+/// topo-mapper asks one at a time; more come only from several askers).
+const ANSWERS_PER_PASS: usize = 8;
+
 /// Settings of the scan-integrator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -584,10 +588,18 @@ pub async fn run(
     )
     .await?;
     let polar_key = keys::polar(&robot);
-    let queryable = session
-        .declare_queryable(polar_key.clone())
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    // An inbox like the robot input's: queries sent faster than this loop
+    // answers them (each answer raytraces, a replayed one re-integrates
+    // scans) wait here, not in Zenoh's channel, whose full sender would
+    // hold the session's receive path, scans and poses included.
+    let queries = Inbox::queryable(
+        &session,
+        &polar_key,
+        Bounds::new(256, 4 << 20),
+        &health,
+        "polar_queries_dropped",
+    )
+    .await?;
     tracing::info!(%robot, "scan-integrator up");
     let deadline = Duration::from_millis(config.query_deadline_ms);
     let lag = config.integration_lag_s;
@@ -644,8 +656,7 @@ pub async fn run(
                     Err(e) => health.reject("scan_decode", e),
                 }
             }
-            q = queryable.recv_async() => {
-                let Ok(q) = q else { break };
+            q = queries.recv() => {
                 let request = q.payload().map(read_binary::<PolarRequest>);
                 match request {
                     Some(Ok(_)) if waiting.len() >= config.max_waiting_queries => {
@@ -683,12 +694,17 @@ pub async fn run(
         // up to its stamp, once a scan that new is paired (or on its
         // deadline). A later query never jumps an earlier one, whose
         // answer would then include scans it must not see.
+        // At most ANSWERS_PER_PASS a pass, so that scans and poses are
+        // taken in between; the rest are answered on the next pass (the
+        // tick comes round within 20 ms).
         waiting.sort_by(|a, b| a.1.min_stamp.total_cmp(&b.1.min_stamp));
+        let mut answers = 0;
         while let Some((_, r, since)) = waiting.first() {
             let due = integrator.newest() >= r.min_stamp;
-            if !due && since.elapsed() < deadline {
+            if (!due && since.elapsed() < deadline) || answers == ANSWERS_PER_PASS {
                 break;
             }
+            answers += 1;
             let (q, r, _) = waiting.remove(0);
             if !due {
                 health.incr("polar_answered_late");
