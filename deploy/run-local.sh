@@ -100,7 +100,8 @@ start aggregator "$bin/toponet-aggregator" --model "$TOPONET_MODEL" \
     --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
     --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}" \
     --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}" \
-    --context-rounds "${TOPONET_CONTEXT_ROUNDS:-1}"
+    --context-rounds "${TOPONET_CONTEXT_ROUNDS:-1}" \
+    --context-damping "${TOPONET_CONTEXT_DAMPING:-0.5}"
 
 sleep 1
 for i in "${!pids[@]}"; do

@@ -47,7 +47,7 @@ pub struct BenchArgs {
     pub repeats: usize,
     /// Besides the largest map, the maps closest to these node counts
     /// (comma-separated; the paper timed 105 and 155 nodes).
-    #[arg(long, value_delimiter = ',', default_values_t = [155usize, 105])]
+    #[arg(long, value_delimiter = ',', default_value = "155,105")]
     pub near: Vec<usize>,
     /// Rounds of context propagation timed besides the exact marginals
     /// (`propagated_s`: log-linear pooling, temperature 0, as `toponet
@@ -159,6 +159,18 @@ fn inference_only(a: &BenchArgs, map: &Path, model: &Path) -> anyhow::Result<()>
 }
 
 pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
+    let t = &a.toponet;
+    if t.place_value_scale != 1.0
+        || t.decomposition_temperature != 1.0
+        || t.decomposition_pooling != Pooling::Linear
+        || t.context_rounds != 1
+    {
+        bail!(
+            "bench times the model as trained: --place-value-scale, --decomposition-temperature, \
+             --decomposition-pooling and --context-rounds do not apply to it \
+             (--propagation-rounds sets the context rounds it times)"
+        );
+    }
     if let (Some(map), Some(model)) = (&a.inference_map, &a.inference_model) {
         return inference_only(a, map, model);
     }
@@ -166,6 +178,9 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     // Tried before the benchmark, not found unwritable after it.
     if let Some(p) = &a.json {
         check::output_file("--json", p)?;
+    }
+    if let Some(d) = &a.maps_dir {
+        check::output_dir("--maps-dir", d)?;
     }
     a.cache.check()?;
     let data = a.data.open()?;

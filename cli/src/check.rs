@@ -6,6 +6,7 @@
 use std::fs::OpenOptions;
 use std::io::ErrorKind;
 use std::path::Path;
+use std::str::FromStr;
 
 use anyhow::{Context, bail};
 
@@ -46,6 +47,37 @@ pub fn share(s: &str) -> Result<f64, String> {
     number(s, |x| (0.0..1.0).contains(&x), "in [0, 1)")
 }
 
+/// A Zenoh endpoint (`--listen`, `--connect`), checked before any work,
+/// with a message that says what one looks like.
+pub fn endpoint(flag: &str, s: &str) -> anyhow::Result<()> {
+    match zenoh::config::EndPoint::from_str(s) {
+        Ok(_) => Ok(()),
+        Err(_) => bail!(
+            "{flag} {s:?} is not a Zenoh endpoint: write <protocol>/<address>, e.g. \
+             tcp/127.0.0.1:7447"
+        ),
+    }
+}
+
+/// A Zenoh endpoint to listen on: [`endpoint`], and a TCP address that can
+/// be bound now (bound and let go), so that a port in use or an address
+/// not of this host fails in the first second, not after the training.
+pub fn listenable(flag: &str, s: &str) -> anyhow::Result<()> {
+    endpoint(flag, s)?;
+    let Some(address) = s.strip_prefix("tcp/") else {
+        return Ok(());
+    };
+    let address = address.split(['?', '#']).next().unwrap_or(address);
+    match std::net::TcpListener::bind(address) {
+        Ok(_) => Ok(()),
+        Err(e) if e.kind() == ErrorKind::AddrInUse => bail!(
+            "{flag} {s}: the address is in use (is another demo running?); pass another \
+             --listen, e.g. tcp/127.0.0.1:7448"
+        ),
+        Err(e) => bail!("{flag} {s}: cannot listen there: {e}"),
+    }
+}
+
 /// Fails now, naming `flag`, where `path` could not be written as a file
 /// later: makes its parent directories (as writing it would), refuses a
 /// directory, and opens it for writing without changing it. An existing
@@ -57,6 +89,9 @@ pub fn output_file(flag: &str, path: &Path) -> anyhow::Result<()> {
         bail!("{}: is a directory, not a file", what());
     }
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if let Some(file) = d.ancestors().find(|p| p.is_file()) {
+            bail!("{}: {} is a file, not a directory", what(), file.display());
+        }
         std::fs::create_dir_all(d)
             .with_context(|| format!("{}: creating {}", what(), d.display()))?;
     }
@@ -72,8 +107,11 @@ pub fn output_dir(flag: &str, dir: &Path) -> anyhow::Result<()> {
 
 /// [`output_dir`] without the flag: the error says what failed.
 pub fn writable_dir(dir: &Path) -> anyhow::Result<()> {
-    if dir.exists() && !dir.is_dir() {
-        bail!("not a directory");
+    if let Some(file) = dir.ancestors().find(|p| p.is_file()) {
+        if file == dir {
+            bail!("a file, not a directory");
+        }
+        bail!("{} is a file, not a directory", file.display());
     }
     std::fs::create_dir_all(dir).context("cannot be created")?;
     let probe = dir.join(format!(".toponet-write-test-{}", std::process::id()));

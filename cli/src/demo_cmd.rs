@@ -78,7 +78,7 @@ pub struct DemoModelArgs {
     /// 58.38% with it. The online local model gets 91.84% and 70.04%. The
     /// fold models it trains cost about 80 s the first time. See
     /// --calibrate-on for knobs chosen on online replays.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["place_value_scale", "decomposition_temperature", "decomposition_pooling", "context_rounds"])]
     pub calibrate: bool,
     /// Calibrate as --calibrate does, but on recorded online replays of
     /// the held-out training floors instead of their COLD maps: for split
@@ -92,7 +92,7 @@ pub struct DemoModelArgs {
     /// 91.74% / 93.50% (the online local model: 91.84%); 10 classes
     /// 71.37% / 48.96%, 72.47% / 58.38% and 71.82% / 57.45% (local
     /// 70.04%).
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["place_value_scale", "decomposition_temperature", "decomposition_pooling", "context_rounds"])]
     pub calibrate_on: Option<PathBuf>,
 }
 
@@ -121,7 +121,12 @@ pub struct DemoArgs {
     #[arg(long, default_value = "r1")]
     pub robot: String,
     /// Endpoint the demo's Zenoh session listens on (any Zenoh client connects here).
-    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    #[arg(
+        long,
+        value_name = "ENDPOINT",
+        default_value = "tcp/127.0.0.1:7447",
+        conflicts_with = "connect"
+    )]
     pub listen: String,
     /// Start no services: replay into services already running and
     /// reachable at ENDPOINT (e.g. started by deploy/run-local.sh, with the
@@ -207,6 +212,18 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
                 "--calibrate holds out one training floor at a time, so split '{}' needs at least two training floors",
                 a.split
             );
+        }
+        // A recording is checked before minutes of training.
+        if let Some(dir) = &a.calibrate_on {
+            if !dir.is_dir() {
+                bail!(
+                    "--calibrate-on {}: not a directory (deploy/record-calibration.sh records one)",
+                    dir.display()
+                );
+            }
+            for (held, inner) in eval_cmd::calibration_folds(&train, eval_cmd::CALIBRATION_FOLDS) {
+                crate::recorded::check_fold(dir, held, &inner, a.classes)?;
+            }
         }
     }
     let data: Dataset = a.data.open()?;
@@ -310,6 +327,7 @@ pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
         p.knobs.decomposition_pooling
     );
     println!("TOPONET_CONTEXT_ROUNDS={}", p.knobs.context_rounds);
+    println!("TOPONET_CONTEXT_DAMPING={}", p.knobs.context_damping);
     Ok(())
 }
 
@@ -320,6 +338,12 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     }
     if a.workers == 0 {
         bail!("--workers must be at least 1");
+    }
+    // The network options, before any work.
+    Name::new(a.robot.clone()).map_err(|e| anyhow::anyhow!("--robot: {e}"))?;
+    match &a.connect {
+        Some(endpoint) => check::endpoint("--connect", endpoint)?,
+        None => check::listenable("--listen", &a.listen)?,
     }
     let every = a.sequence.as_deref() == Some("all");
     if every && a.connect.is_some() {
@@ -386,8 +410,20 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
 /// The sequences of the test floor `--sequence` names (all of them for
 /// `all`, the first by name by default), from the data directory alone.
 fn sequences_to_replay(a: &DemoArgs) -> anyhow::Result<Vec<String>> {
-    let (_, test) = crate::places::parse_split(&a.models.split)?;
+    let (train, test) = crate::places::parse_split(&a.models.split)?;
     let data: Dataset = a.models.data.open()?;
+    if let Some(f) = train
+        .iter()
+        .chain([&test])
+        .find(|f| !data.floors().contains(f))
+    {
+        bail!(
+            "--split {}: floor {f} is not in the dataset at {} (it has {:?})",
+            a.models.split,
+            data.root().display(),
+            data.floors()
+        );
+    }
     let mut on_floor: Vec<&str> = data
         .sequences_of_floor(test)
         .map(|s| s.name.as_str())
@@ -516,10 +552,7 @@ fn run_sequence(
                 })
                 .await
                 .with_context(|| {
-                    format!(
-                        "starting the services listening on {} (is another demo running? pass --listen)",
-                        a.listen
-                    )
+                    format!("starting the services listening on {}", a.listen)
                 })?;
                 eprintln!(
                     "services up on {} ({} template families x {} workers, {} decompositions)",

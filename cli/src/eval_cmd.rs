@@ -28,8 +28,8 @@ use toponet_spn::learn::EmConfig;
 
 use crate::check;
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, print_confusion,
-    training_set, with_coarse_expert, write_json,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, print_confusion, training_set,
+    with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render;
@@ -231,10 +231,10 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub cache: CacheArgs,
     /// Class setups to evaluate (comma-separated).
-    #[arg(long, value_delimiter = ',', default_values_t = [6usize, 10])]
+    #[arg(long, value_delimiter = ',', default_value = "6,10")]
     pub classes: Vec<usize>,
     /// Leave-one-floor-out splits TRAIN-TEST (comma-separated).
-    #[arg(long, value_delimiter = ',', default_values_t = PAPER_SPLITS.map(String::from))]
+    #[arg(long, value_delimiter = ',', default_value = "456-7,457-6,467-5,567-4")]
     pub splits: Vec<String>,
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
@@ -277,17 +277,17 @@ pub struct CalibrationArgs {
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own),
     /// comma-separated: `--scale-grid 0.1,0.2,0.5`.
-    #[arg(long, value_delimiter = ',', default_values_t = SCALE_GRID,
+    #[arg(long, value_delimiter = ',', default_value = "0.05,0.1,0.15,0.2,0.3,0.5,0.75,1",
           value_parser = check::positive, allow_negative_numbers = true)]
     pub scale_grid: Vec<f64>,
     /// Decomposition temperatures tried by the calibration (TopoNet only),
     /// comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = TEMPERATURE_GRID,
+    #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.3,1",
           value_parser = check::non_negative, allow_negative_numbers = true)]
     pub temperature_grid: Vec<f64>,
     /// Poolings of the decompositions' marginals tried by the calibration
     /// (TopoNet only; see --decomposition-pooling), comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = Pooling::ALL)]
+    #[arg(long, value_delimiter = ',', default_value = "linear,log-linear")]
     pub pooling_grid: Vec<Pooling>,
     /// Rounds of context propagation tried with log-linear pooling (see
     /// --context-rounds), comma-separated. Measured over the four splits on the same models
@@ -299,7 +299,7 @@ pub struct CalibrationArgs {
     /// 96.80% / 72.92%; adding 32 rounds, chosen in two cells, gives 97.42%
     /// / 77.33% and the same placeholders, so the messages have settled by
     /// 16.
-    #[arg(long, value_delimiter = ',', default_values_t = ROUNDS_GRID,
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16",
           value_parser = clap::value_parser!(u16).range(1..), allow_negative_numbers = true)]
     pub rounds_grid: Vec<u16>,
     /// How far the calibration looks around each grid point: a point's
@@ -880,12 +880,7 @@ pub(crate) fn calibrate(
     // Per fold: TopoNet's summed scores of every grid point, and its maps.
     let mut per_fold: Vec<(Vec<f64>, usize)> = Vec::new();
     // Each fold: the held-out floor and the floors it trains on.
-    let folds: Vec<(u8, Vec<u8>)> = train
-        .iter()
-        .rev()
-        .take(c.calibration_folds)
-        .map(|&held| (held, train.iter().copied().filter(|&f| f != held).collect()))
-        .collect();
+    let folds = calibration_folds(train, c.calibration_folds);
     // A recording is checked before minutes of training.
     if let Some(dir) = a.recorded {
         for (held, inner) in &folds {
@@ -1084,6 +1079,17 @@ fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8, u16)) -> usi
         }
     }
     best
+}
+
+/// The calibration's folds of training floors `train`: the last `n`, each
+/// held out in turn, with the floors it trains on.
+pub(crate) fn calibration_folds(train: &[u8], n: usize) -> Vec<(u8, Vec<u8>)> {
+    train
+        .iter()
+        .rev()
+        .take(n)
+        .map(|&held| (held, train.iter().copied().filter(|&f| f != held).collect()))
+        .collect()
 }
 
 /// The name of a calibration fold, and the split its online recording

@@ -69,8 +69,8 @@ pub struct PutArgs {
     /// --connect, where given, replaces its endpoints.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
-    /// Put it this many times.
-    #[arg(long, default_value_t = 1)]
+    /// Put it this many times (at least 1).
+    #[arg(long, default_value_t = 1, value_parser = check::at_least_one)]
     pub repeat: usize,
 }
 
@@ -91,6 +91,32 @@ fn session_config(
         zenoh_config: zenoh_config.clone(),
         ..SessionConfig::default()
     }
+}
+
+/// The key expression and the endpoint, checked before connecting: a
+/// malformed one is refused with what one looks like, not with Zenoh's
+/// internal error after a connection attempt.
+fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
+    if zenoh::key_expr::KeyExpr::try_from(key).is_err() {
+        bail!(
+            "{key:?} is not a Zenoh key expression: chunks separated by '/', none empty, \
+             '*' and '**' as whole chunks, no trailing '/' (e.g. 'semantic/r1/**')"
+        );
+    }
+    if let Some(c) = connect {
+        check::endpoint("--connect", c)?;
+    }
+    Ok(())
+}
+
+/// What a session of `get` or `put` that could not connect says.
+fn unreachable(connect: &Option<String>, zenoh_config: &Option<PathBuf>, mode: &str) -> String {
+    format!(
+        "connecting to {} ({}): nothing accepted the connection. Is a TopoNet session or \
+         router listening there (e.g. `toponet demo --linger`, `deploy/run-local.sh`)?",
+        destination(connect, zenoh_config),
+        mode_of(mode, zenoh_config)
+    )
 }
 
 /// Where a session of `get` or `put` goes, for messages.
@@ -149,12 +175,16 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
         Some(f) => std::fs::read(f).with_context(|| format!("reading {f}"))?,
         None => a.payload.clone().into_bytes(),
     };
+    check_target(&a.key, &a.connect)?;
     runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .with_context(|| {
-                format!("connecting to {}", destination(&a.connect, &a.zenoh_config))
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "{} (Zenoh: {e})",
+                    unreachable(&a.connect, &a.zenoh_config, &a.mode)
+                )
             })?;
         let publisher = session
             .declare_publisher(&a.key)
@@ -238,12 +268,16 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
     if let Some(p) = &a.nodes_out {
         check::output_file("--nodes-out", p)?;
     }
+    check_target(&a.key, &a.connect)?;
     runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .with_context(|| {
-                format!("connecting to {}", destination(&a.connect, &a.zenoh_config))
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "{} (Zenoh: {e})",
+                    unreachable(&a.connect, &a.zenoh_config, &a.mode)
+                )
             })?;
         let asked = Instant::now();
         let replies = session

@@ -84,6 +84,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
         // Tried before the models and the replay, not found unwritable after them.
         crate::check::output_file("--json", p)?;
     }
+    crate::check::listenable("--listen", &a.listen)?;
     let t0 = Instant::now();
     let Prepared {
         data,

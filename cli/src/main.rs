@@ -102,7 +102,38 @@ fn run_command(command: Command) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Output piped into a reader that stops early (`toponet eval | head`):
+/// `println!` panics on the closed pipe, since Rust ignores SIGPIPE. That
+/// is no error of the command, so the process ends quietly, with the
+/// status a shell gives a command SIGPIPE ends (128 + 13), as other Unix
+/// tools do. Every other panic reports as before. (A panic hook rather than
+/// restoring SIGPIPE's default action, which would need `unsafe`.)
+fn quiet_on_closed_pipe() {
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let message = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if is_closed_pipe(message) {
+            std::process::exit(141);
+        }
+        report(info)
+    }));
+}
+
+/// Whether a panic message is the standard library's on a write to a
+/// closed stdout or stderr (EPIPE, 32 on Linux and the BSDs).
+fn is_closed_pipe(message: &str) -> bool {
+    (message.starts_with("failed printing to stdout")
+        || message.starts_with("failed printing to stderr"))
+        && message.ends_with("(os error 32)")
+}
+
 fn main() -> ExitCode {
+    quiet_on_closed_pipe();
     match run() {
         Ok(code) => code,
         Err(e) => {
@@ -115,6 +146,72 @@ fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// List defaults are shown as they are typed (comma-separated, so the
+    /// help's default can be copied) and parse to the constants the code
+    /// uses where no command line is parsed (`CalibrationArgs::with_folds`).
+    #[test]
+    fn list_defaults_read_as_typed_and_equal_the_constants() {
+        let Ok(Cli {
+            command: Command::Eval(e),
+        }) = parse("eval")
+        else {
+            panic!("eval parses");
+        };
+        let fixed = eval_cmd::CalibrationArgs::with_folds(e.calibration.calibration_folds);
+        assert_eq!(e.calibration.scale_grid, fixed.scale_grid);
+        assert_eq!(e.calibration.temperature_grid, fixed.temperature_grid);
+        assert_eq!(e.calibration.pooling_grid, fixed.pooling_grid);
+        assert_eq!(e.calibration.rounds_grid, fixed.rounds_grid);
+        assert_eq!(e.splits, place_cmd::PAPER_SPLITS);
+        assert_eq!(e.classes, [6, 10]);
+        let Ok(Cli {
+            command: Command::Place(PlaceCommand::Eval(p)),
+        }) = parse("place eval")
+        else {
+            panic!("place eval parses");
+        };
+        assert_eq!((p.splits, p.classes), (e.splits, e.classes));
+        let Ok(Cli {
+            command: Command::Bench(b),
+        }) = parse("bench")
+        else {
+            panic!("bench parses");
+        };
+        assert_eq!(b.near, [155, 105]);
+        use clap::CommandFactory;
+        let help = Cli::command()
+            .find_subcommand_mut("eval")
+            .unwrap()
+            .render_long_help()
+            .to_string();
+        for shown in [
+            "[default: 456-7,457-6,467-5,567-4]",
+            "[default: 6,10]",
+            "[default: linear,log-linear]",
+            "[default: 1,2,4,8,16]",
+        ] {
+            assert!(help.contains(shown), "{shown} not in the help");
+        }
+    }
+
+    /// The standard library's message on a closed pipe is recognised, and
+    /// nothing else is (another write error, another panic).
+    #[test]
+    fn only_a_closed_pipe_ends_quietly() {
+        let closed = std::io::Error::from_raw_os_error(32);
+        assert!(is_closed_pipe(&format!(
+            "failed printing to stdout: {closed}"
+        )));
+        assert!(is_closed_pipe(&format!(
+            "failed printing to stderr: {closed}"
+        )));
+        let full = std::io::Error::from_raw_os_error(28);
+        assert!(!is_closed_pipe(&format!(
+            "failed printing to stdout: {full}"
+        )));
+        assert!(!is_closed_pipe(&format!("index out of bounds: {closed}")));
+    }
 
     fn parse(args: &str) -> Result<Cli, clap::Error> {
         Cli::try_parse_from(std::iter::once("toponet").chain(args.split_whitespace()))

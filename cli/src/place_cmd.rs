@@ -58,11 +58,20 @@ impl DataArgs {
             }
             None => {
                 let d = toponet_mapping::cold::default_data_dir();
+                let from_env = std::env::var_os("TOPONET_DATA").is_some_and(|v| !v.is_empty());
                 Dataset::open(&d).with_context(|| {
-                    format!(
-                        "opening the default dataset at {} (pass --data DIR or set TOPONET_DATA)",
-                        d.display()
-                    )
+                    if from_env {
+                        format!(
+                            "opening the dataset at {}, which TOPONET_DATA names (unset it for \
+                             the vendored copy, or pass --data DIR)",
+                            d.display()
+                        )
+                    } else {
+                        format!(
+                            "opening the default dataset at {} (pass --data DIR or set TOPONET_DATA)",
+                            d.display()
+                        )
+                    }
                 })
             }
         }
@@ -355,10 +364,10 @@ pub struct PlaceEvalArgs {
     #[command(flatten)]
     pub cache: CacheArgs,
     /// Class setups to evaluate (comma-separated).
-    #[arg(long, value_delimiter = ',', default_values_t = [6usize, 10])]
+    #[arg(long, value_delimiter = ',', default_value = "6,10")]
     pub classes: Vec<usize>,
     /// Leave-one-floor-out splits TRAIN-TEST (comma-separated).
-    #[arg(long, value_delimiter = ',', default_values_t = PAPER_SPLITS.map(String::from))]
+    #[arg(long, value_delimiter = ',', default_value = "456-7,457-6,467-5,567-4")]
     pub splits: Vec<String>,
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]

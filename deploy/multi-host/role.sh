@@ -14,7 +14,7 @@
 #   TOPONET_WORKER_ID    worker id suffix of this host's template workers [hostname]
 #   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS,
 #   TOPONET_PLACE_VALUE_SCALE, TOPONET_DECOMPOSITION_TEMPERATURE,
-#   TOPONET_DECOMPOSITION_POOLING, TOPONET_CONTEXT_ROUNDS
+#   TOPONET_DECOMPOSITION_POOLING, TOPONET_CONTEXT_ROUNDS, TOPONET_CONTEXT_DAMPING
 #                        the model files and settings; default: what `toponet models` prints
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
@@ -143,7 +143,8 @@ case "$role" in
             --place-value-scale "${TOPONET_PLACE_VALUE_SCALE:-1}" \
             --decomposition-temperature "${TOPONET_DECOMPOSITION_TEMPERATURE:-1}" \
             --decomposition-pooling "${TOPONET_DECOMPOSITION_POOLING:-linear}" \
-            --context-rounds "${TOPONET_CONTEXT_ROUNDS:-1}"
+            --context-rounds "${TOPONET_CONTEXT_ROUNDS:-1}" \
+            --context-damping "${TOPONET_CONTEXT_DAMPING:-0.5}"
         ;;
 esac
 
