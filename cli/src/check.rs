@@ -109,7 +109,7 @@ pub fn output_dir(flag: &str, dir: &Path) -> anyhow::Result<()> {
 pub fn writable_dir(dir: &Path) -> anyhow::Result<()> {
     if let Some(file) = dir.ancestors().find(|p| p.is_file()) {
         if file == dir {
-            bail!("a file, not a directory");
+            bail!("not a directory");
         }
         bail!("{} is a file, not a directory", file.display());
     }
@@ -203,9 +203,10 @@ mod tests {
             e.starts_with("--json ") && e.contains("is a directory"),
             "{e}"
         );
-        // Under a file: its directory cannot be made.
+        // Under a file: its directory cannot be made, and the file is named.
         let e = format!("{:#}", output_file("-o", &old.join("x.tplc")).unwrap_err());
-        assert!(e.starts_with("-o ") && e.contains("creating"), "{e}");
+        let named = format!("{} is a file, not a directory", old.display());
+        assert!(e.starts_with("-o ") && e.ends_with(&named), "{e}");
         // Where nothing can be created (procfs).
         let e = format!(
             "{:#}",
@@ -230,7 +231,8 @@ mod tests {
         let e = format!("{:#}", output_dir("--out", &file).unwrap_err());
         assert!(e.contains("--out ") && e.contains("not a directory"), "{e}");
         let e = format!("{:#}", output_dir("--out", &file.join("sub")).unwrap_err());
-        assert!(e.contains("cannot be created"), "{e}");
+        let named = format!("{} is a file, not a directory", file.display());
+        assert!(e.ends_with(&named), "{e}");
         let e = format!(
             "{:#}",
             output_dir("--out", Path::new("/proc/c")).unwrap_err()

@@ -415,6 +415,13 @@ impl Protocol {
             .iter()
             .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
             .collect::<anyhow::Result<_>>()?;
+        if let Some(twice) = classes
+            .iter()
+            .enumerate()
+            .find_map(|(i, c)| classes[..i].contains(c).then_some(c))
+        {
+            bail!("--classes: {twice} is given twice");
+        }
         let mut floors: Vec<u8> = splits
             .iter()
             .flat_map(|s| s.train.iter().copied().chain([s.test]))

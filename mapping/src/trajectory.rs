@@ -680,7 +680,13 @@ mod tests {
                 s
             })
             .collect();
-        TopoMap::parse(&nodes.join("\n"), Path::new("n"), "", Path::new("r")).unwrap()
+        TopoMap::parse(
+            &nodes.join("\n"),
+            Path::new("n"),
+            "0 4-CR-1\n",
+            Path::new("r"),
+        )
+        .unwrap()
     }
 
     #[test]

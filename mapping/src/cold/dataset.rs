@@ -1,9 +1,10 @@
 //! A COLD-format directory: `floors/floorF/` maps and outlines and
 //! `topomaps/floorF_<name>/` sequences.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::floor_map::yaml_of;
+use super::floor_map::{check_floor_map_files, yaml_of};
 use super::{ColdError, FloorMap, RoomOutlines, TopoMap};
 
 /// Where the dataset is when nobody says: `$TOPONET_DATA` if set; else the
@@ -28,10 +29,12 @@ pub fn default_data_dir() -> PathBuf {
     {
         return d;
     }
-    PathBuf::from(concat!(
+    let built = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../data/cold-stockholm"
-    ))
+    ));
+    // Without the `mapping/..` in messages, where it exists.
+    std::fs::canonicalize(&built).unwrap_or(built)
 }
 
 /// One recorded sequence: its topological map on one floor.
@@ -51,27 +54,35 @@ pub struct Sequence {
 pub struct Dataset {
     root: PathBuf,
     floors: Vec<u8>,
+    /// Each floor's `labels.json`, loaded at open (a few kB each).
+    outlines: BTreeMap<u8, RoomOutlines>,
     sequences: Vec<Sequence>,
 }
 
 impl Dataset {
-    /// Opens a directory holding `floors/` and `topomaps/`; loads every
-    /// sequence and checks that each floor has `map.yaml` and `labels.json`.
+    /// Opens a directory holding `floors/` and `topomaps/`, so that every
+    /// malformed file fails here rather than when first used: loads every
+    /// sequence (`nodes.dat`, `rooms.dat`) and each floor's `labels.json`,
+    /// and checks each floor's `map.yaml` and the header of the image it
+    /// names (the pixels are decoded by [`Dataset::floor_map`]).
     pub fn open(dir: impl AsRef<Path>) -> Result<Self, ColdError> {
         let root = dir.as_ref().to_path_buf();
         let floors_dir = root.join("floors");
-        let mut floors = Vec::new();
+        let mut outlines = BTreeMap::new();
         for (name, path) in list_dirs(&floors_dir)? {
+            // `floor04` would hide from `floor_dir`, which looks for `floor4`.
             let floor = parse_floor(&name, "")
+                .filter(|f| name == format!("floor{f}"))
                 .ok_or_else(|| ColdError::invalid(&path, "floor directory is not named floorF"))?;
             for file in ["map.yaml", "labels.json"] {
                 if !path.join(file).is_file() {
                     return Err(ColdError::invalid(&path.join(file), "missing"));
                 }
             }
-            floors.push(floor);
+            check_floor_map_files(&yaml_of(&path))?;
+            outlines.insert(floor, RoomOutlines::load(path.join("labels.json"))?);
         }
-        floors.sort_unstable();
+        let floors: Vec<u8> = outlines.keys().copied().collect();
         if floors.is_empty() {
             return Err(ColdError::invalid(&floors_dir, "no floors"));
         }
@@ -98,6 +109,7 @@ impl Dataset {
         Ok(Dataset {
             root,
             floors,
+            outlines,
             sequences,
         })
     }
@@ -137,9 +149,11 @@ impl Dataset {
         FloorMap::load(yaml_of(&self.floor_dir(floor)?))
     }
 
-    /// Loads the ground-truth room outlines of floor `floor`.
+    /// The ground-truth room outlines of floor `floor` (its `labels.json`,
+    /// loaded when the dataset was opened).
     pub fn rooms(&self, floor: u8) -> Result<RoomOutlines, ColdError> {
-        RoomOutlines::load(self.floor_dir(floor)?.join("labels.json"))
+        self.floor_dir(floor)?;
+        Ok(self.outlines[&floor].clone())
     }
 
     fn floor_dir(&self, floor: u8) -> Result<PathBuf, ColdError> {
@@ -196,21 +210,98 @@ mod tests {
         assert_eq!(parse_floor("level4", ""), None);
     }
 
-    #[test]
-    fn malformed_sequence_in_a_dataset_names_its_file() {
-        let dir = test_dir::fresh("dataset");
-        std::fs::create_dir_all(dir.join("floors/floor4")).unwrap();
-        std::fs::write(dir.join("floors/floor4/map.yaml"), "").unwrap();
-        std::fs::write(dir.join("floors/floor4/labels.json"), "").unwrap();
+    const LABELS: &str = "{\"rooms\": {\n\"4-CR-1\": {\"outline\": [[[0,0,0],[1,0,0]], [[1,0,0],[1,1,0]], [[1,1,0],[0,0,0]]]}}}";
+
+    /// A dataset directory with one valid floor 4 and one valid sequence.
+    fn valid_dataset(tag: &str) -> PathBuf {
+        let dir = test_dir::fresh(tag);
+        let floor = dir.join("floors/floor4");
+        std::fs::create_dir_all(&floor).unwrap();
+        std::fs::write(
+            floor.join("map.yaml"),
+            "image: map.pgm\nresolution: 0.5\norigin: [0, 0, 0]\n",
+        )
+        .unwrap();
+        image::GrayImage::from_raw(2, 1, vec![254, 0])
+            .unwrap()
+            .save(floor.join("map.png"))
+            .unwrap();
+        std::fs::write(floor.join("labels.json"), LABELS).unwrap();
         let seq = dir.join("topomaps/floor4_test");
         std::fs::create_dir_all(&seq).unwrap();
+        let mut node = "1 0 0.25 0.25 0.25 0.25 0.25 0.25 CR 1".to_string();
+        for v in 0..8 {
+            node += &format!(" -1 0.5 {v}");
+        }
+        std::fs::write(seq.join("nodes.dat"), node + "\n").unwrap();
+        std::fs::write(seq.join("rooms.dat"), "1 4-CR-1\n").unwrap();
+        dir
+    }
+
+    #[test]
+    fn malformed_sequence_in_a_dataset_names_its_file() {
+        let dir = valid_dataset("dataset");
+        let seq = dir.join("topomaps/floor4_test");
         std::fs::write(seq.join("nodes.dat"), "0 0 1 2\n").unwrap();
-        std::fs::write(seq.join("rooms.dat"), "").unwrap();
         let err = Dataset::open(&dir).unwrap_err();
         assert_eq!(err.line(), Some(1));
         assert!(err.path().ends_with("floor4_test/nodes.dat"), "{err}");
         std::fs::create_dir_all(dir.join("topomaps/floor9_x")).unwrap();
         assert!(Dataset::open(&dir).is_err());
         assert!(Dataset::open(dir.join("nope")).is_err());
+    }
+
+    #[test]
+    fn malformed_floor_files_fail_when_the_dataset_opens() {
+        let dir = valid_dataset("dataset-floor");
+        let data = Dataset::open(&dir).unwrap();
+        assert_eq!(data.floors(), &[4]);
+        assert_eq!(data.rooms(4).unwrap().rooms()[0].id, "4-CR-1");
+        assert!(data.rooms(5).is_err());
+        assert_eq!(data.floor_map(4).unwrap().width(), 2);
+        let floor = dir.join("floors/floor4");
+
+        // labels.json: the same error (file and line) as loading it alone.
+        let labels = floor.join("labels.json");
+        std::fs::write(&labels, LABELS.replace("[[1,1,0],[0,0,0]]", "[[1,1,0]]")).unwrap();
+        let alone = RoomOutlines::load(&labels).unwrap_err().to_string();
+        let err = Dataset::open(&dir).unwrap_err();
+        assert_eq!(err.line(), Some(2), "{err}");
+        assert_eq!(err.to_string(), alone);
+        assert!(
+            err.to_string().contains("labels.json:2: room 4-CR-1"),
+            "{err}"
+        );
+        std::fs::write(&labels, LABELS).unwrap();
+
+        // map.yaml and the image it names.
+        let yaml = floor.join("map.yaml");
+        std::fs::write(
+            &yaml,
+            "image: map.pgm\nresolution: none\norigin: [0, 0, 0]\n",
+        )
+        .unwrap();
+        let err = Dataset::open(&dir).unwrap_err();
+        assert_eq!(err.line(), Some(2), "{err}");
+        assert!(err.path().ends_with("floor4/map.yaml"), "{err}");
+        std::fs::write(
+            &yaml,
+            "image: map.pgm\nresolution: 0.5\norigin: [0, 0, 0]\n",
+        )
+        .unwrap();
+        std::fs::write(floor.join("map.png"), b"not a png").unwrap();
+        let err = Dataset::open(&dir).unwrap_err();
+        assert!(err.path().ends_with("floor4/map.png"), "{err}");
+        std::fs::remove_file(floor.join("map.png")).unwrap();
+        let err = Dataset::open(&dir).unwrap_err();
+        assert!(err.to_string().contains("not found"), "{err}");
+    }
+
+    #[test]
+    fn floor_directories_must_be_named_as_they_are_looked_up() {
+        let dir = valid_dataset("dataset-floor04");
+        std::fs::rename(dir.join("floors/floor4"), dir.join("floors/floor04")).unwrap();
+        let err = Dataset::open(&dir).unwrap_err();
+        assert!(err.path().ends_with("floors/floor04"), "{err}");
     }
 }

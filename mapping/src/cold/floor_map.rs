@@ -192,24 +192,7 @@ impl FloorMap {
     pub fn load(yaml_path: impl AsRef<Path>) -> Result<Self, ColdError> {
         let yaml_path = yaml_path.as_ref();
         let meta = MapMetadata::parse(&read_text(yaml_path)?, yaml_path)?;
-        let dir = yaml_path.parent().unwrap_or(Path::new("."));
-        let named = dir.join(&meta.image);
-        let image_path = if named.is_file() {
-            named
-        } else {
-            let fallback = dir.join("map.png");
-            if !fallback.is_file() {
-                return Err(ColdError::invalid(
-                    yaml_path,
-                    format!(
-                        "image {} not found, nor {}",
-                        named.display(),
-                        fallback.display()
-                    ),
-                ));
-            }
-            fallback
-        };
+        let image_path = image_path_of(yaml_path, &meta)?;
         let (width, height, grey) = read_grey_image(&image_path)?;
         let mut cells = vec![CellState::Unknown as u8; width * height];
         for r in 0..height {
@@ -377,12 +360,59 @@ impl OccupancyMap for FloorMap {
     }
 }
 
+/// The image a map_server YAML file names, looked up beside it, or
+/// `map.png` beside it when the named file is missing.
+fn image_path_of(yaml_path: &Path, meta: &MapMetadata) -> Result<PathBuf, ColdError> {
+    let dir = yaml_path.parent().unwrap_or(Path::new("."));
+    let named = dir.join(&meta.image);
+    if named.is_file() {
+        return Ok(named);
+    }
+    let fallback = dir.join("map.png");
+    if !fallback.is_file() {
+        return Err(ColdError::invalid(
+            yaml_path,
+            format!(
+                "image {} not found, nor {}",
+                named.display(),
+                fallback.display()
+            ),
+        ));
+    }
+    Ok(fallback)
+}
+
+/// Checks a floor map's files without decoding its pixels: the YAML
+/// parses, its image exists, and the image's header reads (PNG) or its
+/// header reads and its pixel data is complete (PGM). Returns the image's
+/// (width, height). A PNG whose compressed pixel data is damaged passes
+/// here and fails in [`FloorMap::load`].
+pub(crate) fn check_floor_map_files(yaml_path: &Path) -> Result<(usize, usize), ColdError> {
+    let meta = MapMetadata::parse(&read_text(yaml_path)?, yaml_path)?;
+    let path = image_path_of(yaml_path, &meta)?;
+    let bytes = std::fs::read(&path).map_err(|e| ColdError::io(&path, e))?;
+    if bytes.starts_with(b"P5") {
+        let (w, h, _) = pgm_header(&bytes, &path)?;
+        return Ok((w, h));
+    }
+    let (w, h) = image::ImageReader::new(std::io::Cursor::new(&bytes))
+        .with_guessed_format()
+        .map_err(|e| ColdError::io(&path, e))?
+        .into_dimensions()
+        .map_err(|e| ColdError::invalid(&path, format!("cannot decode image: {e}")))?;
+    if w == 0 || h == 0 {
+        return Err(ColdError::invalid(&path, "image is empty"));
+    }
+    Ok((w as usize, h as usize))
+}
+
 /// Reads an 8-bit grey image (PNG of any colour type, or binary PGM) as
 /// (width, height, row-major bytes with row 0 at the top).
 fn read_grey_image(path: &Path) -> Result<(usize, usize, Vec<u8>), ColdError> {
     let bytes = std::fs::read(path).map_err(|e| ColdError::io(path, e))?;
     if bytes.starts_with(b"P5") {
-        return read_pgm(&bytes, path);
+        let (w, h, pos) = pgm_header(&bytes, path)?;
+        return Ok((w, h, bytes[pos..pos + w * h].to_vec()));
     }
     let img = image::load_from_memory(&bytes)
         .map_err(|e| ColdError::invalid(path, format!("cannot decode image: {e}")))?;
@@ -394,8 +424,10 @@ fn read_grey_image(path: &Path) -> Result<(usize, usize, Vec<u8>), ColdError> {
     Ok((w, h, grey.into_raw()))
 }
 
-/// Binary PGM (P5) with maxval 255.
-fn read_pgm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<u8>), ColdError> {
+/// The header of a binary PGM (P5) with maxval 255: (width, height, offset
+/// of the pixel data), checking that the file holds all `width * height`
+/// pixel bytes.
+fn pgm_header(bytes: &[u8], path: &Path) -> Result<(usize, usize, usize), ColdError> {
     let mut pos = 2;
     let mut fields = [0usize; 3];
     for field in &mut fields {
@@ -428,10 +460,11 @@ fn read_pgm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<u8>), ColdEr
         ));
     }
     pos += 1; // the single whitespace byte after maxval
-    let data = bytes
-        .get(pos..pos + w * h)
-        .ok_or_else(|| ColdError::invalid(path, "PGM pixel data is truncated"))?;
-    Ok((w, h, data.to_vec()))
+    let end = w.checked_mul(h).and_then(|n| n.checked_add(pos));
+    if end.is_none_or(|end| end > bytes.len()) {
+        return Err(ColdError::invalid(path, "PGM pixel data is truncated"));
+    }
+    Ok((w, h, pos))
 }
 
 /// The YAML path of a floor directory.
@@ -521,6 +554,31 @@ mod tests {
         std::fs::write(dir.join("map.pgm"), b"P5\n2 2\n255\n\x00").unwrap();
         let err = FloorMap::load(&path).unwrap_err();
         assert!(err.to_string().contains("truncated"), "{err}");
+    }
+
+    #[test]
+    fn checking_map_files_reads_the_yaml_and_the_image_header() {
+        let dir = test_dir::fresh("checkmap");
+        let path = dir.join("map.yaml");
+        std::fs::write(&path, YAML).unwrap();
+        let err = check_floor_map_files(&path).unwrap_err();
+        assert!(err.to_string().contains("not found"), "{err}");
+        write_png(&dir.join("map.png"), 3, 2, &[0, 254, 205, 100, 250, 30]);
+        assert_eq!(check_floor_map_files(&path).unwrap(), (3, 2));
+        std::fs::write(dir.join("map.pgm"), b"not an image").unwrap();
+        let err = check_floor_map_files(&path).unwrap_err();
+        assert!(
+            err.to_string().contains("map.pgm: cannot decode image"),
+            "{err}"
+        );
+        std::fs::write(dir.join("map.pgm"), b"P5\n2 2\n255\n\x00").unwrap();
+        let err = check_floor_map_files(&path).unwrap_err();
+        assert!(err.to_string().contains("truncated"), "{err}");
+        std::fs::write(dir.join("map.pgm"), b"P5\n2 1\n255\n\x00\xfe").unwrap();
+        assert_eq!(check_floor_map_files(&path).unwrap(), (2, 1));
+        std::fs::write(&path, YAML.replace("resolution: 0.5", "resolution: x")).unwrap();
+        let err = check_floor_map_files(&path).unwrap_err();
+        assert_eq!(err.line(), Some(2), "{err}");
     }
 
     #[test]

@@ -108,6 +108,21 @@ pub(crate) fn room_id_class(room_id: &str) -> Option<&str> {
     Some(class)
 }
 
+/// `Err` with what is wrong when `code` is not one of the COLD room class
+/// codes of the data README (the one table in [`crate::classes`]). Codes
+/// that map to no class of a setup (`EV`, `UN`, ...) are valid: they mark a
+/// node of unknown class.
+pub(crate) fn check_room_code(code: &str) -> Result<(), String> {
+    if crate::classes::is_room_code(code) {
+        return Ok(());
+    }
+    let known: Vec<&str> = crate::classes::room_codes().collect();
+    Err(format!(
+        "class code {code:?} is not a COLD code (known: {})",
+        known.join(", ")
+    ))
+}
+
 #[cfg(test)]
 pub(crate) mod test_dir {
     //! Unique scratch directories for tests that write malformed files.
@@ -139,5 +154,20 @@ mod tests {
         assert_eq!(room_id_class("4-1PO"), None);
         assert_eq!(room_id_class("4-1PO-2-3"), None);
         assert_eq!(room_id_class("4--2"), None);
+    }
+
+    #[test]
+    fn room_codes_are_checked_against_the_one_table() {
+        for code in ["DW", "1PO", "LMR", "EV", "ST", "UN", "KT"] {
+            assert_eq!(check_room_code(code), Ok(()), "{code}");
+        }
+        for code in ["XYZ", "cr", ""] {
+            let m = check_room_code(code).unwrap_err();
+            assert!(m.contains(&format!("{code:?}")), "{m}");
+            assert!(
+                m.contains("known: DW, CR, 1PO,") && m.ends_with("ST, UN)"),
+                "{m}"
+            );
+        }
     }
 }

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::{ColdError, read_text, room_id_class};
+use super::{ColdError, check_room_code, read_text, room_id_class};
 
 /// Largest gap (m) tolerated between the end of one outline segment and
 /// the start of the next; the COLD outlines leave gaps of up to 0.14 m.
@@ -146,9 +146,10 @@ impl RoomOutlines {
         for (id, room) in raw.rooms {
             let line = line_of(text, &id);
             let fail = |m: String| ColdError::parse(path, line, format!("room {id}: {m}"));
-            if room_id_class(&id).is_none() {
+            let Some(code) = room_id_class(&id) else {
                 return Err(fail("id is not floor-CLASS-n".into()));
-            }
+            };
+            check_room_code(code).map_err(&fail)?;
             let mut segments = Vec::with_capacity(room.outline.len());
             for (k, seg) in room.outline.iter().enumerate() {
                 let point = |p: &Vec<f64>| -> Option<(f64, f64)> {
@@ -291,5 +292,28 @@ mod tests {
             assert_eq!(err.line(), Some(line), "{text}: {err}");
             assert!(err.to_string().contains("labels.json:"), "{err}");
         }
+    }
+
+    #[test]
+    fn room_ids_with_codes_cold_does_not_define_are_errors() {
+        let dir = test_dir::fresh("labels-code");
+        let path = dir.join("labels.json");
+        let room = |id: &str| {
+            format!(
+                "{{\"rooms\": {{\n\"{id}\": {{\"outline\": [[[0,0,0],[1,0,0]], [[1,0,0],[1,1,0]], [[1,1,0],[0,0,0]]]}}}}}}"
+            )
+        };
+        for id in ["4-XYZ-1", "4-cr-1"] {
+            std::fs::write(&path, room(id)).unwrap();
+            let err = RoomOutlines::load(&path).unwrap_err();
+            assert_eq!(err.line(), Some(2), "{err}");
+            assert!(err.to_string().contains("labels.json:2: room"), "{err}");
+            assert!(err.to_string().contains("known: DW, CR"), "{err}");
+        }
+        std::fs::write(&path, room("4-EV-1")).unwrap();
+        assert_eq!(
+            RoomOutlines::load(&path).unwrap().rooms()[0].class_code,
+            "EV"
+        );
     }
 }

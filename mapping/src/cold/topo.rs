@@ -5,7 +5,7 @@
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
-use super::{ColdError, read_text, room_id_class};
+use super::{ColdError, check_room_code, read_text, room_id_class};
 
 /// Fields per `nodes.dat` line.
 const NODE_FIELDS: usize = 34;
@@ -93,6 +93,9 @@ impl TopoMap {
     /// Field 8 of `nodes.dat` holds the same class code as the middle token
     /// of the node's `rooms.dat` room id (true of all 4,899 vendored nodes);
     /// the `rooms.dat` code is used, field 8 only for nodes it does not list.
+    /// Both must be codes of the data README (`EV`, `UN` and the like are
+    /// valid and mark a node of unknown class); `rooms.dat` must list at
+    /// least one node.
     pub fn parse(
         nodes_text: &str,
         nodes_path: &Path,
@@ -127,6 +130,27 @@ impl TopoMap {
             ..TopoMapStats::default()
         };
 
+        let mut listed = BTreeSet::new();
+        for (i, node) in nodes.iter().enumerate() {
+            for nb in node.listed_neighbours.iter().flatten() {
+                let &j = index.get(nb).ok_or_else(|| {
+                    ColdError::parse(
+                        nodes_path,
+                        lines[i],
+                        format!("neighbour {nb} is not a node"),
+                    )
+                })?;
+                if j == i {
+                    return Err(ColdError::parse(
+                        nodes_path,
+                        lines[i],
+                        format!("node {} lists itself as neighbour", node.id),
+                    ));
+                }
+                listed.insert((i, j));
+            }
+        }
+
         let mut seen_rooms = vec![false; nodes.len()];
         for (k, line) in rooms_text.lines().enumerate() {
             let fields: Vec<&str> = line.split_whitespace().collect();
@@ -152,34 +176,18 @@ impl TopoMap {
             seen_rooms[i] = true;
             let class = room_id_class(room)
                 .ok_or_else(|| fail(format!("room id {room:?} is not floor-CLASS-n")))?;
+            check_room_code(class).map_err(|m| fail(format!("room id {room:?}: {m}")))?;
             if class != nodes[i].class_code {
                 stats.class_disagreements += 1;
                 nodes[i].class_code = class.to_string();
             }
             nodes[i].room_id = Some(room.to_string());
         }
+        if !seen_rooms.contains(&true) {
+            return Err(ColdError::invalid(rooms_path, "no rooms"));
+        }
         stats.missing_room_entries = seen_rooms.iter().filter(|s| !**s).count();
 
-        let mut listed = BTreeSet::new();
-        for (i, node) in nodes.iter().enumerate() {
-            for nb in node.listed_neighbours.iter().flatten() {
-                let &j = index.get(nb).ok_or_else(|| {
-                    ColdError::parse(
-                        nodes_path,
-                        lines[i],
-                        format!("neighbour {nb} is not a node"),
-                    )
-                })?;
-                if j == i {
-                    return Err(ColdError::parse(
-                        nodes_path,
-                        lines[i],
-                        format!("node {} lists itself as neighbour", node.id),
-                    ));
-                }
-                listed.insert((i, j));
-            }
-        }
         stats.listed_ends = listed.len();
         stats.one_sided_ends = listed
             .iter()
@@ -353,9 +361,7 @@ fn parse_node(line: &str, path: &Path, line_no: usize) -> Result<TopoNode, ColdE
         real(k)?;
     }
     let code = f[8];
-    if code.is_empty() || !code.chars().all(|c| c.is_ascii_alphanumeric()) {
-        return Err(fail(format!("field 8: {code:?} is not a class code")));
-    }
+    check_room_code(code).map_err(|m| fail(format!("field 8: {m}")))?;
     let mut listed_neighbours = [None; 8];
     let mut views_seen = [false; 8];
     for t in 0..8 {
@@ -366,7 +372,7 @@ fn parse_node(line: &str, path: &Path, line_no: usize) -> Result<TopoNode, ColdE
         let v = usize::try_from(view)
             .ok()
             .filter(|v| *v < 8)
-            .ok_or_else(|| fail(format!("field {}: view {view} is not in 0..8", base + 2)))?;
+            .ok_or_else(|| fail(format!("field {}: view {view} is not in 0 to 7", base + 2)))?;
         if views_seen[v] {
             return Err(fail(format!("field {}: view {v} listed twice", base + 2)));
         }
@@ -476,5 +482,102 @@ mod tests {
         }
         std::fs::write(dir.join("nodes.dat"), "\n\n").unwrap();
         assert!(TopoMap::load(dir.join("nodes.dat"), dir.join("rooms.dat")).is_err());
+    }
+
+    /// Writes the two files to a fresh directory and loads them.
+    fn load(nodes: &str, rooms: &str) -> Result<TopoMap, ColdError> {
+        let dir = test_dir::fresh("topo");
+        std::fs::write(dir.join("nodes.dat"), nodes).unwrap();
+        std::fs::write(dir.join("rooms.dat"), rooms).unwrap();
+        TopoMap::load(dir.join("nodes.dat"), dir.join("rooms.dat"))
+    }
+
+    #[test]
+    fn room_ids_with_codes_cold_does_not_define_are_errors() {
+        let nodes = [
+            line(1, 0, 0.0, "CR", 1.0, &[(2, 0)]),
+            line(2, 0, 0.8, "CR", 2.0, &[(3, 0)]),
+            line(3, 0, 1.6, "CR", 3.0, &[]),
+        ]
+        .join("\n");
+        for room in ["7-XYZ-1", "7-cr-1", "7-OFFICE-1"] {
+            let rooms = format!("1 7-CR-1\n\n3 {room}\n");
+            let err = load(&nodes, &rooms).unwrap_err();
+            assert_eq!(err.line(), Some(3), "{room}: {err}");
+            assert!(err.path().ends_with("rooms.dat"), "{err}");
+            let code = room.split('-').nth(1).unwrap();
+            let msg = err.to_string();
+            assert!(msg.contains("rooms.dat:3: "), "{msg}");
+            assert!(msg.contains(&format!("class code {code:?}")), "{msg}");
+            assert!(msg.contains("known: DW, CR, 1PO"), "{msg}");
+        }
+        // Known codes outside a class setup stay valid: unknown class.
+        let rooms = "1 7-EV-1\n2 7-UN-1\n3 7-KT-1\n";
+        let map = load(&nodes, rooms).unwrap();
+        for node in map.nodes() {
+            assert_eq!(crate::ClassSetup::Six.class_of_code(&node.class_code), None);
+        }
+        assert_eq!(map.nodes()[2].class_code, "KT");
+    }
+
+    #[test]
+    fn field_8_with_a_code_cold_does_not_define_is_an_error() {
+        let good = line(1, 0, 0.0, "CR", 1.0, &[]);
+        let bad = line(2, 0, 0.0, "XYZ", 1.0, &[]);
+        let err = load(&format!("{good}\n{bad}"), "1 4-CR-1\n").unwrap_err();
+        assert_eq!(err.line(), Some(2), "{err}");
+        assert!(err.path().ends_with("nodes.dat"), "{err}");
+        assert!(
+            err.to_string().contains("field 8: class code \"XYZ\""),
+            "{err}"
+        );
+        let unknown = line(2, 0, 0.0, "UN", 1.0, &[]);
+        assert!(load(&format!("{good}\n{unknown}"), "1 4-CR-1\n").is_ok());
+    }
+
+    #[test]
+    fn empty_rooms_dat_is_an_error_like_empty_nodes_dat() {
+        let good = line(1, 0, 0.0, "CR", 1.0, &[]);
+        for rooms in ["", "\n  \n"] {
+            let err = load(&good, rooms).unwrap_err();
+            assert_eq!(err.line(), None, "{err}");
+            assert!(err.path().ends_with("rooms.dat"), "{err}");
+            assert!(err.to_string().ends_with("rooms.dat: no rooms"), "{err}");
+        }
+        let err = load("\n", "1 4-CR-1\n").unwrap_err();
+        assert!(err.to_string().ends_with("nodes.dat: no nodes"), "{err}");
+    }
+
+    #[test]
+    fn a_view_listed_twice_names_file_line_and_field() {
+        let good = line(1, 0, 0.0, "CR", 1.0, &[]);
+        // The second triple (fields 13..15) repeats view 0.
+        let dup = line(2, 0, 0.0, "CR", 1.0, &[]).replacen(" 0.5 1", " 0.5 0", 1);
+        let err = load(&format!("{good}\n{dup}"), "1 4-CR-1\n").unwrap_err();
+        assert_eq!(err.line(), Some(2), "{err}");
+        assert!(err.path().ends_with("nodes.dat"), "{err}");
+        assert!(
+            err.to_string()
+                .ends_with("nodes.dat:2: field 15: view 0 listed twice"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_view_out_of_range_says_0_to_7() {
+        for view in ["8", "9", "-1"] {
+            let bad = line(1, 0, 0.0, "CR", 1.0, &[]).replacen(
+                " -1 0.5 0 ",
+                &format!(" -1 0.5 {view} "),
+                1,
+            );
+            let err = load(&bad, "1 4-CR-1\n").unwrap_err();
+            assert_eq!(err.line(), Some(1), "{err}");
+            assert!(
+                err.to_string()
+                    .ends_with(&format!("field 12: view {view} is not in 0 to 7")),
+                "{err}"
+            );
+        }
     }
 }

@@ -819,6 +819,10 @@ fn on_likelihood(
         Ok(false) => {
             // Not a place (yet): kept until a delta makes it one.
             health.incr("likelihoods_deferred");
+            let evicted = state.take_evicted();
+            if evicted > 0 {
+                health.add("likelihoods_pending_evicted", evicted);
+            }
             false
         }
         Err(e) => {

@@ -136,7 +136,12 @@ pub struct MapState {
     graph: SemanticGraph,
     decompositions: Vec<Decomposition>,
     cache: HashMap<PartKey, Cached>,
-    pending: HashMap<u64, (Vec<f64>, f64)>,
+    /// Likelihoods waiting for their node to be a place: values, stamp and
+    /// arrival number (the oldest goes first past [`MAX_PENDING`]).
+    pending: HashMap<u64, (Vec<f64>, f64, u64)>,
+    arrivals: u64,
+    /// Waiting likelihoods pushed out by newer ones since last taken.
+    evicted: u64,
     /// The graph followed (the mapper's epoch of it; 0: none yet).
     graph_epoch: u64,
     seq: u64,
@@ -171,6 +176,8 @@ impl MapState {
             decompositions: Vec::new(),
             cache: HashMap::new(),
             pending: HashMap::new(),
+            arrivals: 0,
+            evicted: 0,
             graph_epoch: 0,
             seq: 0,
             stamp: 0.0,
@@ -328,12 +335,12 @@ impl MapState {
     /// apply leaves the state as it was.
     pub fn reset(&mut self, snapshot: &GraphSnapshot) -> Result<(), String> {
         let same_graph = snapshot.graph_epoch == self.graph_epoch;
-        let mut known: HashMap<u64, (Vec<f64>, f64)> = HashMap::new();
+        let mut known: HashMap<u64, (Vec<f64>, f64, u64)> = HashMap::new();
         if same_graph {
             known.clone_from(&self.pending);
             for n in &self.nodes {
                 if let Some(l) = &n.likelihoods {
-                    known.insert(n.id, (l.clone(), n.stamp));
+                    known.insert(n.id, (l.clone(), n.stamp, 0));
                 }
             }
         }
@@ -341,6 +348,7 @@ impl MapState {
         let mut fresh = MapState {
             cache: std::mem::take(&mut self.cache),
             pending: known,
+            arrivals: self.arrivals,
             ..self.blank(snapshot.graph_epoch)
         };
         if let Err(e) = fresh.apply(&snapshot.nodes, &snapshot.edges) {
@@ -405,7 +413,7 @@ impl MapState {
                 }
             }
             if r.kind == NodeKind::Place
-                && let Some((lv, stamp)) = self.pending.remove(&r.id)
+                && let Some((lv, stamp, _)) = self.pending.remove(&r.id)
             {
                 self.set_likelihoods(r.id, lv, stamp)?;
             }
@@ -443,6 +451,11 @@ impl MapState {
         Ok(())
     }
 
+    /// How many waiting likelihoods newer ones pushed out since last asked.
+    pub fn take_evicted(&mut self) -> u64 {
+        std::mem::take(&mut self.evicted)
+    }
+
     /// Sets a place's likelihoods: `Ok(true)` once applied, `Ok(false)`
     /// if kept until a delta makes node `id` a place (it is not known yet,
     /// or still a placeholder: only places carry observations).
@@ -460,12 +473,22 @@ impl MapState {
             .copied()
             .filter(|&i| self.nodes[i].kind == NodeKind::Place);
         let Some(i) = place else {
-            if self.pending.len() >= MAX_PENDING && !self.pending.contains_key(&id) {
-                return Err(format!(
-                    "{MAX_PENDING} likelihoods already wait for their nodes"
-                ));
+            // Full: the oldest waiting goes (likelihoods for ids no delta
+            // names would otherwise keep every later one out for good; a
+            // real one pushed out is asked for again by the repair).
+            if self.pending.len() >= MAX_PENDING
+                && !self.pending.contains_key(&id)
+                && let Some(oldest) = self
+                    .pending
+                    .iter()
+                    .min_by_key(|(_, (_, _, arrival))| *arrival)
+                    .map(|(&k, _)| k)
+            {
+                self.pending.remove(&oldest);
+                self.evicted += 1;
             }
-            self.pending.insert(id, (lv, stamp));
+            self.arrivals += 1;
+            self.pending.insert(id, (lv, stamp, self.arrivals));
             return Ok(false);
         };
         let scaled = lv.iter().map(|v| v * self.scale).collect();
@@ -1035,13 +1058,21 @@ pub(crate) mod tests {
         let before = state.nodes().len();
         assert!(state.apply_delta(&demote).is_err());
         assert_eq!((state.seq(), state.nodes().len()), (2, before));
-        // Values for nodes never seen are kept, but not without bound.
+        // Values for nodes never seen are kept, but not without bound: past
+        // it the oldest goes, counted, so a burst of them for ids no delta
+        // names does not keep every later one out.
         for id in 0..MAX_PENDING as u64 {
             state
                 .set_likelihoods(1_000 + id, vec![-1.0; 6], 0.0)
                 .unwrap();
         }
-        assert!(state.set_likelihoods(99_999, vec![-1.0; 6], 0.0).is_err());
+        assert_eq!(state.take_evicted(), 0);
+        assert_eq!(state.set_likelihoods(99_999, vec![-1.0; 6], 0.0), Ok(false));
+        assert_eq!(state.take_evicted(), 1);
+        assert_eq!(state.pending.len(), MAX_PENDING);
+        assert!(!state.pending.contains_key(&1_000), "the oldest went");
+        assert!(state.pending.contains_key(&1_001));
+        assert!(state.pending.contains_key(&99_999));
     }
 
     /// With context propagation the state asks for one more evaluation per
