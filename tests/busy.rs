@@ -367,3 +367,62 @@ async fn deltas_asking_for_snapshots_cost_the_mapper_few() {
     pipeline.stop().await.unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A pose stream cannot grow the graph past the mapper's `max_places`:
+/// poses that reach new lattice points past it are counted and grow
+/// nothing, and the mapper goes on serving its graph.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_mapper_grows_no_more_than_max_places() {
+    toponet_runtime::cli::init_tracing_or("warn");
+    const MAX: usize = 3;
+    let session = toponet_runtime::open_session(&toponet_runtime::SessionConfig {
+        listen: vec![format!("tcp/127.0.0.1:{}", toponet_e2e::free_port())],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let robot = Name::new("r1").unwrap();
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let integrator = tokio::spawn(toponet_scan_integrator::run(
+        session.clone(),
+        toponet_scan_integrator::Config::default(),
+        toponet_runtime::wire::shutdown_of(stopped.clone()),
+    ));
+    let mapper = tokio::spawn(toponet_topo_mapper::run(
+        session.clone(),
+        toponet_topo_mapper::Config {
+            max_places: MAX,
+            ..Default::default()
+        },
+        toponet_runtime::wire::shutdown_of(stopped),
+    ));
+    let route = Route::first_of_floor(4).unwrap();
+    let mut laser = LaserSimulator::new(LaserConfig::default()).unwrap();
+    let mut replayer = Replayer::new(&session, &robot).await.unwrap();
+    for i in 0..route.visit(3 * MAX) {
+        replayer
+            .publish(&route.map, &mut laser, &route.trajectory, i)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    wait_until("the mapper stops at max_places", || async {
+        let skipped = health_count(&session, &robot, "topo-mapper", "places_skipped_limit").await;
+        let graph = toponet_runtime::wire::fetch_snapshot(&session, &robot).await?;
+        let places = graph
+            .nodes
+            .iter()
+            .filter(|n| n.kind == toponet_proto::NodeKind::Place)
+            .count();
+        match (places, skipped) {
+            (MAX, 1..) => Ok(()),
+            (p, _) if p > MAX => panic!("{p} places grown, at most {MAX} allowed"),
+            _ => Err(format!("{places} places, {skipped} skipped")),
+        }
+    })
+    .await;
+    stop.send(true).unwrap();
+    integrator.await.unwrap().unwrap();
+    mapper.await.unwrap().unwrap();
+    session.close().await.unwrap();
+}

@@ -381,13 +381,12 @@ async fn a_restored_mapper_serves_its_graph_before_the_integrator_is_up() {
     pipeline.kill("topo-mapper").await.unwrap();
     pipeline.start_service("topo-mapper").await.unwrap();
     // Declared once the graph is restored from the log.
-    wait_for_queryable(
-        &hub,
-        &toponet_proto::keys::graph_snapshot(&robot),
-        std::future::pending(),
-    )
-    .await
-    .unwrap();
+    let snapshot_key = toponet_proto::keys::graph_snapshot(&robot);
+    let declared = wait_for_queryable(&hub, &snapshot_key, std::future::pending());
+    tokio::time::timeout(Duration::from_secs(60), declared)
+        .await
+        .expect("the restarted mapper declares its snapshot queryable")
+        .unwrap();
     let restored = fetch_snapshot(&hub, &robot)
         .await
         .expect("the restored mapper answers without an integrator");

@@ -107,10 +107,10 @@ pub fn output_dir(flag: &str, dir: &Path) -> anyhow::Result<()> {
 
 /// [`output_dir`] without the flag: the error says what failed.
 pub fn writable_dir(dir: &Path) -> anyhow::Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        bail!("not a directory");
+    }
     if let Some(file) = dir.ancestors().find(|p| p.is_file()) {
-        if file == dir {
-            bail!("not a directory");
-        }
         bail!("{} is a file, not a directory", file.display());
     }
     std::fs::create_dir_all(dir).context("cannot be created")?;

@@ -97,7 +97,9 @@ fn session_config(
 /// malformed one is refused with what one looks like, not with Zenoh's
 /// internal error after a connection attempt.
 fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
-    if zenoh::key_expr::KeyExpr::try_from(key).is_err() {
+    // A selector's parameters (`...?from=3`) are not part of the key.
+    let expression = key.split_once('?').map_or(key, |(k, _)| k);
+    if zenoh::key_expr::KeyExpr::try_from(expression).is_err() {
         bail!(
             "{key:?} is not a Zenoh key expression: chunks separated by '/', none empty, \
              '*' and '**' as whole chunks, no trailing '/' (e.g. 'semantic/r1/**')"
@@ -109,14 +111,28 @@ fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// What a session of `get` or `put` that could not connect says.
-fn unreachable(connect: &Option<String>, zenoh_config: &Option<PathBuf>, mode: &str) -> String {
-    format!(
-        "connecting to {} ({}): nothing accepted the connection. Is a TopoNet session or \
-         router listening there (e.g. `toponet demo --linger`, `deploy/run-local.sh`)?",
+/// What a session of `get` or `put` that could not be opened says: where
+/// nothing accepted the connection, what to look for.
+fn unreachable(
+    e: &dyn std::fmt::Display,
+    connect: &Option<String>,
+    zenoh_config: &Option<PathBuf>,
+    mode: &str,
+) -> String {
+    let (destination, mode) = (
         destination(connect, zenoh_config),
-        mode_of(mode, zenoh_config)
-    )
+        mode_of(mode, zenoh_config),
+    );
+    let e = e.to_string();
+    if e.contains("Unable to connect") {
+        format!(
+            "connecting to {destination} ({mode}): nothing accepted the connection. Is a \
+             TopoNet session or router listening there (e.g. `toponet demo --linger`, \
+             `deploy/run-local.sh`)? (Zenoh: {e})"
+        )
+    } else {
+        format!("opening a Zenoh session to {destination} ({mode}): {e}")
+    }
 }
 
 /// Where a session of `get` or `put` goes, for messages.
@@ -180,12 +196,7 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "{} (Zenoh: {e})",
-                    unreachable(&a.connect, &a.zenoh_config, &a.mode)
-                )
-            })?;
+            .map_err(|e| anyhow::anyhow!(unreachable(&e, &a.connect, &a.zenoh_config, &a.mode)))?;
         let publisher = session
             .declare_publisher(&a.key)
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
@@ -273,12 +284,7 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
         let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
             .await
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "{} (Zenoh: {e})",
-                    unreachable(&a.connect, &a.zenoh_config, &a.mode)
-                )
-            })?;
+            .map_err(|e| anyhow::anyhow!(unreachable(&e, &a.connect, &a.zenoh_config, &a.mode)))?;
         let asked = Instant::now();
         let replies = session
             .get(&a.key)

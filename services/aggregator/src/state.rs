@@ -10,7 +10,7 @@
 //! likelihoods change, and the answer equals a from-scratch evaluation of
 //! the same decompositions.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -139,6 +139,9 @@ pub struct MapState {
     /// Likelihoods waiting for their node to be a place: values, stamp and
     /// arrival number (the oldest goes first past [`MAX_PENDING`]).
     pending: HashMap<u64, (Vec<f64>, f64, u64)>,
+    /// `(arrival, id)` of the waiting ones, oldest first; an entry whose
+    /// id has gone, or come again later, is stale and skipped.
+    pending_order: VecDeque<(u64, u64)>,
     arrivals: u64,
     /// Waiting likelihoods pushed out by newer ones since last taken.
     evicted: u64,
@@ -176,6 +179,7 @@ impl MapState {
             decompositions: Vec::new(),
             cache: HashMap::new(),
             pending: HashMap::new(),
+            pending_order: VecDeque::new(),
             arrivals: 0,
             evicted: 0,
             graph_epoch: 0,
@@ -347,6 +351,11 @@ impl MapState {
         // Fresh graph and decompositions; settings, part cache and counters kept.
         let mut fresh = MapState {
             cache: std::mem::take(&mut self.cache),
+            pending_order: {
+                let mut order: Vec<(u64, u64)> = known.iter().map(|(&id, p)| (p.2, id)).collect();
+                order.sort_unstable();
+                order.into()
+            },
             pending: known,
             arrivals: self.arrivals,
             ..self.blank(snapshot.graph_epoch)
@@ -476,19 +485,23 @@ impl MapState {
             // Full: the oldest waiting goes (likelihoods for ids no delta
             // names would otherwise keep every later one out for good; a
             // real one pushed out is asked for again by the repair).
-            if self.pending.len() >= MAX_PENDING
-                && !self.pending.contains_key(&id)
-                && let Some(oldest) = self
-                    .pending
-                    .iter()
-                    .min_by_key(|(_, (_, _, arrival))| *arrival)
-                    .map(|(&k, _)| k)
-            {
-                self.pending.remove(&oldest);
-                self.evicted += 1;
+            if self.pending.len() >= MAX_PENDING && !self.pending.contains_key(&id) {
+                while let Some((arrival, oldest)) = self.pending_order.pop_front() {
+                    if self.pending.get(&oldest).is_some_and(|p| p.2 == arrival) {
+                        self.pending.remove(&oldest);
+                        self.evicted += 1;
+                        break;
+                    }
+                }
             }
             self.arrivals += 1;
             self.pending.insert(id, (lv, stamp, self.arrivals));
+            self.pending_order.push_back((self.arrivals, id));
+            if self.pending_order.len() > 2 * MAX_PENDING {
+                let pending = &self.pending;
+                self.pending_order
+                    .retain(|(arrival, id)| pending.get(id).is_some_and(|p| p.2 == *arrival));
+            }
             return Ok(false);
         };
         let scaled = lv.iter().map(|v| v * self.scale).collect();
@@ -1073,6 +1086,23 @@ pub(crate) mod tests {
         assert!(!state.pending.contains_key(&1_000), "the oldest went");
         assert!(state.pending.contains_key(&1_001));
         assert!(state.pending.contains_key(&99_999));
+        // One sent again is as new as its last arrival: the next oldest goes.
+        state.set_likelihoods(1_001, vec![-2.0; 6], 0.0).unwrap();
+        state.set_likelihoods(99_998, vec![-1.0; 6], 0.0).unwrap();
+        assert_eq!(state.take_evicted(), 1);
+        assert!(state.pending.contains_key(&1_001));
+        assert!(!state.pending.contains_key(&1_002));
+        // However many come, the waiting ones and their order stay bounded.
+        for id in 0..5 * MAX_PENDING as u64 {
+            state
+                .set_likelihoods(50_000 + id % 7, vec![-1.0; 6], 0.0)
+                .unwrap();
+            state
+                .set_likelihoods(200_000 + id, vec![-1.0; 6], 0.0)
+                .unwrap();
+        }
+        assert_eq!(state.pending.len(), MAX_PENDING);
+        assert!(state.pending_order.len() <= 2 * MAX_PENDING + 1);
     }
 
     /// With context propagation the state asks for one more evaluation per

@@ -345,7 +345,8 @@ pub async fn new_graph_of(
 /// Reads the topo-mapper's deltas numbered `from` and later
 /// (`toponet/<robot>/graph/history`), in order. `Ok` only when they are
 /// consecutive from `from` on; empty when the mapper has no newer ones or
-/// nobody answers; `Err` when a reply is bad or the answer has holes.
+/// nobody answers; `Err` when an error reply comes or the answer has holes
+/// (a reply that does not decode is passed over, and named if it made one).
 pub async fn fetch_history(
     session: &zenoh::Session,
     robot: &toponet_proto::Name,
@@ -362,6 +363,10 @@ pub async fn fetch_history(
         .map_err(crate::zenoh_message)?;
     let mut out = Vec::new();
     let mut bytes = 0usize;
+    // A reply that does not decode (anyone can answer on the key) is
+    // passed over; if the mapper's own answer then has holes, the error
+    // says why.
+    let mut undecodable: Option<String> = None;
     while let Ok(r) = replies.recv_async().await {
         match r.result() {
             Ok(s) => {
@@ -372,10 +377,10 @@ pub async fn fetch_history(
                          {MAX_FETCH_BYTES} bytes"
                     ));
                 }
-                out.push(
-                    read_binary::<toponet_proto::GraphDelta>(s.payload())
-                        .map_err(|e| format!("history: {e}"))?,
-                );
+                match read_binary::<toponet_proto::GraphDelta>(s.payload()) {
+                    Ok(d) => out.push(d),
+                    Err(e) => undecodable = Some(e.to_string()),
+                }
             }
             Err(e) => {
                 return Err(format!(
@@ -392,7 +397,10 @@ pub async fn fetch_history(
         .enumerate()
         .any(|(k, d)| from.checked_add(k as u64) != Some(d.seq))
     {
-        return Err(format!("history from {from} has holes"));
+        return Err(match undecodable {
+            Some(e) => format!("history from {from} has holes (a reply did not decode: {e})"),
+            None => format!("history from {from} has holes"),
+        });
     }
     Ok(out)
 }

@@ -595,7 +595,7 @@ pub async fn run(
     let queries = Inbox::queryable(
         &session,
         &polar_key,
-        Bounds::new(256, 4 << 20),
+        Bounds::new(256, 16 << 20),
         &health,
         "polar_queries_dropped",
     )

@@ -148,6 +148,12 @@ pub struct Config {
     /// graph lives in memory only and a restart begins a new one, with a
     /// new graph epoch).
     pub graph_log: Option<PathBuf>,
+    /// Places grown at most: past it poses that reach a new lattice point
+    /// are counted (`places_skipped_limit`) and grow nothing. A bound on
+    /// what a pose stream can make the mapper (and every consumer of its
+    /// graph) hold; 50,000 places at the default 0.8 m lattice cover about
+    /// 32,000 m2 of free floor, far more than one floor of a building.
+    pub max_places: usize,
 }
 
 toponet_runtime::service_config!(Config);
@@ -164,6 +170,7 @@ impl Default for Config {
             pose_gate: PoseGateConfig::default(),
             health_interval_ms: 1000,
             graph_log: None,
+            max_places: 50_000,
         }
     }
 }
@@ -387,6 +394,13 @@ pub async fn run(
         .place_views
         .validate()
         .map_err(|e| RuntimeError::Config(format!("place_views: {e}")))?;
+    // A history past what one fetch holds could no longer be replayed.
+    if !(1..=toponet_runtime::wire::MAX_FETCH_REPLIES).contains(&config.max_places) {
+        return Err(RuntimeError::Config(format!(
+            "max_places must be 1 to {}",
+            toponet_runtime::wire::MAX_FETCH_REPLIES
+        )));
+    }
     let mut mapper = Mapper::new(growth, new_graph_epoch());
     if let Some(path) = &config.graph_log {
         let (log, records) = log::GraphLog::open(path, robot.as_str(), config.growth)
@@ -504,6 +518,16 @@ pub async fn run(
                 }
                 health.incr("poses");
                 let Some(p) = mapper.growth.reached(pose.x, pose.y) else { continue };
+                if mapper.seen.len() >= config.max_places {
+                    if health.counter("places_skipped_limit") == 0 {
+                        tracing::warn!(
+                            places = mapper.seen.len(),
+                            "the graph has max_places places: it grows no more"
+                        );
+                    }
+                    health.incr("places_skipped_limit");
+                    continue;
+                }
                 if mapper.held.len() >= MAX_HELD {
                     // The log has refused the last MAX_HELD places (the
                     // failure was logged when it began); grow no more.

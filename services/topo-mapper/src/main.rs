@@ -27,6 +27,10 @@ struct Args {
     /// Radius (m) of the circle of --place-views (default 0.2).
     #[arg(long, value_name = "M")]
     place_view_radius: Option<f64>,
+    /// Places grown at most; past it the graph grows no more (counted as
+    /// places_skipped_limit; default 50000).
+    #[arg(long, value_name = "N")]
+    max_places: Option<usize>,
 }
 
 #[tokio::main]
@@ -46,6 +50,9 @@ async fn main() -> anyhow::Result<()> {
             }
             if let Some(r) = args.place_view_radius {
                 config.place_views.radius = r;
+            }
+            if let Some(n) = args.max_places {
+                config.max_places = n;
             }
         },
         run,
