@@ -204,6 +204,10 @@ impl TopoNetArgs {
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
+        if templates.is_empty() {
+            let known: Vec<&str> = Template::ALL.iter().map(|t| t.name()).collect();
+            bail!("--templates: none given (known: {})", known.join(", "));
+        }
         Ok(TopoNetConfig {
             templates,
             train_decompositions: self.train_decompositions,
@@ -1239,6 +1243,28 @@ fn pct(m: &MeanStd) -> String {
 
 pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    // The calibration's folds, before any work: each holds out one
+    // training floor of each split.
+    let folds = a.calibration.calibration_folds;
+    if folds > 0 {
+        for s in &a.splits {
+            let (train, _) = crate::places::parse_split(s)?;
+            if train.len() < 2 {
+                bail!(
+                    "--calibration-folds {folds}: split {s} has one training floor, and a \
+                     fold holds one out of at least two (pass --calibration-folds 0)"
+                );
+            }
+            if folds > train.len() {
+                bail!(
+                    "--calibration-folds {folds}: split {s} has {} training floors to hold \
+                     out (1 to {} folds, or 0 for none)",
+                    train.len(),
+                    train.len()
+                );
+            }
+        }
+    }
     // Every output is tried before the evaluation, not found unwritable after it.
     if let Some(p) = &a.json {
         check::output_file("--json", p)?;
