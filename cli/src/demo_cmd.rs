@@ -206,13 +206,8 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
     a.cache.check()?;
     let calibrate = a.calibrate || a.calibrate_on.is_some();
     if calibrate {
-        let (train, _) = crate::places::parse_split(&a.split)?;
-        if train.len() < 2 {
-            bail!(
-                "--calibrate holds out one training floor at a time, so split '{}' needs at least two training floors",
-                a.split
-            );
-        }
+        let train =
+            eval_cmd::calibration_floors(&a.split, eval_cmd::CALIBRATION_FOLDS, "--calibrate")?;
         // A recording is checked before minutes of training.
         if let Some(dir) = &a.calibrate_on {
             if !dir.is_dir() {
@@ -412,18 +407,9 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
 fn sequences_to_replay(a: &DemoArgs) -> anyhow::Result<Vec<String>> {
     let (train, test) = crate::places::parse_split(&a.models.split)?;
     let data: Dataset = a.models.data.open()?;
-    if let Some(f) = train
-        .iter()
-        .chain([&test])
-        .find(|f| !data.floors().contains(f))
-    {
-        bail!(
-            "--split {}: floor {f} is not in the dataset at {} (it has {:?})",
-            a.models.split,
-            data.root().display(),
-            data.floors()
-        );
-    }
+    let floors: Vec<u8> = train.iter().copied().chain([test]).collect();
+    crate::places::check_floors(&data, &floors)
+        .with_context(|| format!("--split {}", a.models.split))?;
     let mut on_floor: Vec<&str> = data
         .sequences_of_floor(test)
         .map(|s| s.name.as_str())

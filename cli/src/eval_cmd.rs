@@ -815,7 +815,8 @@ pub(crate) struct CalibrationInputs<'a> {
 /// maps by [`objective`], averaged over maps and folds. A point is chosen
 /// by the mean score of its neighbours within `--calibration-smoothing`
 /// grid steps, and reports its own score. Ties go to the larger scale and
-/// temperature (closer to the models as trained).
+/// temperature (closer to the models as trained). `train` is a split's
+/// training floors as [`calibration_floors`] checked them.
 pub(crate) fn calibrate(
     data: &Dataset,
     all: &BTreeMap<String, SequencePlaces>,
@@ -827,9 +828,6 @@ pub(crate) fn calibrate(
 ) -> anyhow::Result<Calibration> {
     let c = a.calibration;
     let nc = setup.num_classes();
-    if train.len() < 2 {
-        bail!("calibration needs at least two training floors (or --calibration-folds 0)");
-    }
     let bad = |x: &f64| !(x.is_finite() && *x > 0.0);
     if c.scale_grid.is_empty() || c.scale_grid.iter().any(bad) {
         bail!("--scale-grid needs finite scales > 0");
@@ -1085,6 +1083,29 @@ fn best_point(scores: &[f64], key: impl Fn(usize) -> (f64, f64, u8, u16)) -> usi
     best
 }
 
+/// The training floors of `split`, checked for a calibration that holds
+/// out `folds` of them one at a time (at least two floors, at most all of
+/// them held out), else an error naming `what` asked for it: commands
+/// check this before any work, and [`calibrate`] relies on it.
+pub(crate) fn calibration_floors(split: &str, folds: usize, what: &str) -> anyhow::Result<Vec<u8>> {
+    let (train, _) = crate::places::parse_split(split)?;
+    if train.len() < 2 {
+        bail!(
+            "{what} holds out one training floor at a time, so split '{split}' needs at least \
+             two training floors"
+        );
+    }
+    if folds > train.len() {
+        bail!(
+            "{what}: split '{split}' has {} training floors to hold out (1 to {} folds, or 0 \
+             for none)",
+            train.len(),
+            train.len()
+        );
+    }
+    Ok(train)
+}
+
 /// The calibration's folds of training floors `train`: the last `n`, each
 /// held out in turn, with the floors it trains on.
 pub(crate) fn calibration_folds(train: &[u8], n: usize) -> Vec<(u8, Vec<u8>)> {
@@ -1248,21 +1269,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     let folds = a.calibration.calibration_folds;
     if folds > 0 {
         for s in &a.splits {
-            let (train, _) = crate::places::parse_split(s)?;
-            if train.len() < 2 {
-                bail!(
-                    "--calibration-folds {folds}: split {s} has one training floor, and a \
-                     fold holds one out of at least two (pass --calibration-folds 0)"
-                );
-            }
-            if folds > train.len() {
-                bail!(
-                    "--calibration-folds {folds}: split {s} has {} training floors to hold \
-                     out (1 to {} folds, or 0 for none)",
-                    train.len(),
-                    train.len()
-                );
-            }
+            calibration_floors(s, folds, &format!("--calibration-folds {folds}"))?;
         }
     }
     // Every output is tried before the evaluation, not found unwritable after it.

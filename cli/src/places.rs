@@ -152,6 +152,18 @@ impl SequencePlaces {
     }
 }
 
+/// Fails where one of `floors` is not in `data`, saying which it has.
+pub fn check_floors(data: &Dataset, floors: &[u8]) -> anyhow::Result<()> {
+    if let Some(f) = floors.iter().find(|f| !data.floors().contains(f)) {
+        bail!(
+            "floor {f} is not in the dataset at {} (it has {:?})",
+            data.root().display(),
+            data.floors()
+        );
+    }
+    Ok(())
+}
+
 /// Parses a split such as `456-7` into (training floors, test floor).
 pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
     let (train, test) = s
@@ -197,13 +209,7 @@ pub fn load(
     view_floors: &[u8],
     cache: &CacheArgs,
 ) -> anyhow::Result<BTreeMap<String, SequencePlaces>> {
-    if let Some(f) = floors.iter().find(|f| !data.floors().contains(f)) {
-        bail!(
-            "floor {f} is not in the dataset at {} (it has {:?})",
-            data.root().display(),
-            data.floors()
-        );
-    }
+    check_floors(data, floors)?;
     let mut out = BTreeMap::new();
     for &f in floors {
         let map = data

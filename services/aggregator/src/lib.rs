@@ -150,7 +150,10 @@ struct Published {
 }
 
 impl Published {
-    async fn answer(&self, q: Query) {
+    /// Answers a `semantic/<robot>/**` query (counted as `queries`) with
+    /// every value published under its key expression.
+    async fn answer(&self, q: Query, health: &Health) {
+        health.incr("queries");
         for (key, json) in &self.values {
             let hit = zenoh::key_expr::KeyExpr::try_from(key.as_str())
                 .is_ok_and(|k| k.intersects(q.key_expr()));
@@ -257,8 +260,7 @@ pub async fn run(
                     dirty |= on_likelihood(&mut state, &health, s.key_expr().as_str(), s.payload());
                 }
                 q = queryable.recv() => {
-                    health.incr("queries");
-                    published.answer(q).await;
+                    published.answer(q, &health).await;
                 }
                 _ = repair_tick.tick(), if !repair_after.is_zero() => {
                     dirty |= repair_likelihoods(&session, &robot, &mut state, &health, &mut owed, repair_after).await;
@@ -336,8 +338,7 @@ pub async fn run(
                 tokio::select! {
                     r = &mut evaluation => break r,
                     q = queryable.recv() => {
-                        health.incr("queries");
-                        published.answer(q).await;
+                        published.answer(q, &health).await;
                     }
                     () = &mut shutdown => break 'outer,
                 }
@@ -375,8 +376,7 @@ pub async fn run(
                         tokio::select! {
                             () = &mut again => break,
                             q = queryable.recv() => {
-                                health.incr("queries");
-                                published.answer(q).await;
+                                published.answer(q, &health).await;
                             }
                             // The repair tick would otherwise never fire while
                             // updates keep failing.
@@ -473,15 +473,31 @@ async fn resync(
         health.incr("delta_gaps");
         return true;
     }
-    match state.reset(&s) {
+    reset_to(session, robot, state, health, &s, true).await || changed
+}
+
+/// Starts again from the mapper's snapshot `s` of the graph followed, with
+/// the likelihoods the place-worker serves (counted as a gap where `gap`);
+/// `true` if the state changed, else the snapshot is counted as invalid.
+async fn reset_to(
+    session: &zenoh::Session,
+    robot: &Name,
+    state: &mut MapState,
+    health: &Health,
+    s: &GraphSnapshot,
+    gap: bool,
+) -> bool {
+    match state.reset(s) {
         Ok(()) => {
-            health.incr("delta_gaps");
+            if gap {
+                health.incr("delta_gaps");
+            }
             absorb_served_likelihoods(session, robot, state, health, None).await;
             true
         }
         Err(e) => {
             health.reject("snapshot_invalid", e);
-            changed
+            false
         }
     }
 }
@@ -596,19 +612,7 @@ async fn on_delta(
             );
             false
         }
-        Ok(s) => match state.reset(&s) {
-            Ok(()) => {
-                if gap {
-                    health.incr("delta_gaps");
-                }
-                absorb_served_likelihoods(session, robot, state, health, None).await;
-                true
-            }
-            Err(e) => {
-                health.reject("snapshot_invalid", e);
-                false
-            }
-        },
+        Ok(s) => reset_to(session, robot, state, health, &s, gap).await,
         Err(e) => {
             // The delta is dropped (the next one after a gap tries again).
             health.incr("snapshot_failed");
@@ -660,12 +664,7 @@ async fn begin_new_graph(
     state.begin_graph(s.graph_epoch);
     catch_up(session, robot, state, health).await;
     if state.seq() < s.seq {
-        match state.reset(&s) {
-            Ok(()) => {
-                absorb_served_likelihoods(session, robot, state, health, None).await;
-            }
-            Err(e) => health.reject("snapshot_invalid", e),
-        }
+        reset_to(session, robot, state, health, &s, false).await;
     }
     true
 }
