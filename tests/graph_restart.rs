@@ -8,7 +8,10 @@
 //! new graph's likelihoods, equal to the offline model on the new graph;
 //! the place-worker must serve the new graph's values only; both count the
 //! restart once; and the old graph's deltas and likelihoods, sent again
-//! late, are dropped and counted.
+//! late, are dropped and counted. The consumers learn of the new graph
+//! from the mapper's liveliness token, before any delta of it: while the
+//! robot stands still after the restart, the published map is already the
+//! new, empty graph's.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
@@ -165,6 +168,35 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     // while the robot drives on.
     pipeline.kill("topo-mapper").await.unwrap();
     pipeline.start_service("topo-mapper").await.unwrap();
+    // The robot stands still: no delta comes, and the consumers still
+    // move to graph B (empty) when they see the mapper come back.
+    let give_up = Instant::now() + GIVE_UP;
+    loop {
+        let (got, graph) = answers(&hub, &robot).await;
+        let served = fetch_likelihoods(&hub, &robot).await;
+        let restarts = (
+            health_count(&hub, &robot, "place-worker", "graph_restarts").await,
+            health_count(&hub, &robot, "aggregator", "graph_restarts").await,
+        );
+        let empty = graph.is_none_or(|g| g.nodes.is_empty());
+        if got.is_empty() && empty && served.is_empty() && restarts == (1, 1) {
+            break;
+        }
+        assert!(
+            Instant::now() < give_up,
+            "with no delta of graph B, the consumers still show graph A: {} nodes answered, \
+             {} likelihoods served, graph restarts (place-worker, aggregator) {restarts:?}",
+            got.len(),
+            served.len()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    for svc in ["place-worker", "aggregator"] {
+        assert!(
+            health_count(&hub, &robot, svc, "mapper_up").await >= 1,
+            "{svc}"
+        );
+    }
     for i in mid..end {
         replayer
             .publish(&route.map, &mut laser, &route.trajectory, i)

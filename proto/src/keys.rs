@@ -112,6 +112,12 @@ pub fn likelihood_all(robot: &Name) -> String {
     format!("toponet/{robot}/likelihood/*")
 }
 
+/// `toponet/<robot>/graph/mapper`: the topo-mapper's liveliness token, held
+/// while it serves the robot's graph.
+pub fn mapper_token(robot: &Name) -> String {
+    format!("toponet/{robot}/graph/mapper")
+}
+
 /// `toponet/eval/<template>/<worker>`: one template worker's part-batch queryable.
 pub fn eval(template: &Name, worker: &Name) -> String {
     format!("toponet/eval/{template}/{worker}")

@@ -45,6 +45,7 @@ use toponet_proto::{
     Follow, GraphDelta, GraphSnapshot, Name, NodeKind, PlaceLikelihoods, Public, follow, keys,
 };
 use toponet_runtime::inbox::Bounds;
+use toponet_runtime::watch::{MapperWatch, on_mapper};
 use toponet_runtime::wire::{SnapshotBudget, read_binary};
 use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -229,6 +230,7 @@ pub async fn run(
         "queries_dropped",
     )
     .await?;
+    let mut mapper = MapperWatch::start(&session, &robot).await?;
     // A restarted aggregator replays the mapper's history: the same deltas
     // in the same order give the same decompositions as an undisturbed run.
     if catch_up(&session, &robot, &mut state, &health).await {
@@ -253,6 +255,7 @@ pub async fn run(
         if !dirty {
             let resync_due = snapshots.resync_due();
             tokio::select! {
+                m = mapper.changed() => on_mapper(m, &mut snapshots, &health),
                 s = deltas.recv() => {
                     dirty |= on_delta(&session, &robot, &mut state, &health, &mut snapshots, s.payload()).await;
                 }

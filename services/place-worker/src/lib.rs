@@ -45,6 +45,7 @@ use toponet_proto::{
     Follow, GraphDelta, GraphSnapshot, NodeKind, NodeRecord, PlaceLikelihoods, follow, keys,
 };
 use toponet_runtime::inbox::Bounds;
+use toponet_runtime::watch::{MapperWatch, on_mapper};
 use toponet_runtime::wire::{SnapshotBudget, read_binary};
 use toponet_runtime::{Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
@@ -117,6 +118,7 @@ pub async fn run(
     let mut graph = Followed::default();
     // A restarted worker evaluates the places the graph already has (a
     // fresh one finds no mapper or an empty graph: nothing to do).
+    let mut mapper = MapperWatch::start(&session, &robot).await?;
     let start = toponet_runtime::wire::fetch_snapshot(&session, &robot).await;
     if let Err(e) = &start {
         tracing::info!(%robot, "no graph to catch up with at start ({e}); following the deltas");
@@ -148,6 +150,7 @@ pub async fn run(
         }
         let resync_due = snapshots.resync_due();
         tokio::select! {
+            m = mapper.changed() => on_mapper(m, &mut snapshots, &health),
             () = tokio::time::sleep_until(resync_due.unwrap_or_else(tokio::time::Instant::now)), if resync_due.is_some() => {
                 if !snapshots.begin_resync(&health) {
                     continue;

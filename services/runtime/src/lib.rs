@@ -17,6 +17,7 @@
 //!   matching subscribers or queryables before the first put.
 //! - [`inbox`]: subscriptions whose samples never hold Zenoh's receive
 //!   path up, bounded and counted.
+//! - [`watch`]: the topo-mapper's liveliness token, declared and watched.
 //! - [`cli`]: flags every binary has, and logging set-up.
 //! - [`heap`]: the allocator policy every binary sets first: freed memory
 //!   is kept for the next evaluation.
@@ -29,6 +30,7 @@ pub mod health;
 pub mod heap;
 pub mod inbox;
 pub mod session;
+pub mod watch;
 pub mod wire;
 
 pub use config::{SessionConfig, load_toml};

@@ -276,6 +276,15 @@ impl SnapshotBudget {
         self.owed = true;
     }
 
+    /// The topo-mapper came (back) up ([`crate::watch::MapperWatch`]): a
+    /// resync is owed, due as soon as the budget has a fetch, whatever the
+    /// backoff of the resyncs that failed while it was down.
+    pub fn mapper_up(&mut self) {
+        self.owed = true;
+        self.failures = 0;
+        self.not_before = std::time::Instant::now();
+    }
+
     /// The resync begun failed (no snapshot came): another is owed, after
     /// 1, 2, 4, ... seconds as failures go on, at most
     /// [`SnapshotBudget::MAX_BACKOFF`], so a mapper that is down costs a
@@ -576,5 +585,40 @@ mod tests {
         let due = b.resync_due().unwrap() - tokio::time::Instant::now();
         assert_eq!(due.as_secs_f64().round() as u64, 1);
         assert_eq!(health.counter("resyncs"), 9);
+    }
+
+    #[test]
+    fn a_mapper_back_up_ends_the_backoff() {
+        let health = crate::Health::new("test", "t");
+        let mut b = SnapshotBudget::new(Instant::now());
+        // Up with nothing owed: a resync is owed, due now.
+        b.mapper_up();
+        assert!(b.begin_resync(&health));
+        for _ in 0..6 {
+            b.resync_failed();
+            b.not_before = Instant::now();
+            b.credit_ns = SnapshotBudget::FULL_NS;
+            assert!(b.begin_resync(&health));
+        }
+        b.resync_failed();
+        let due = b.resync_due().unwrap() - tokio::time::Instant::now();
+        assert!(due > std::time::Duration::from_secs(29), "{due:?}");
+        assert!(!b.begin_resync(&health));
+        b.mapper_up();
+        assert!(b.resync_due().unwrap() <= tokio::time::Instant::now());
+        assert!(b.begin_resync(&health));
+        // And the next failure waits 1 s again.
+        b.resync_failed();
+        let due = b.resync_due().unwrap() - tokio::time::Instant::now();
+        assert_eq!(due.as_secs_f64().round() as u64, 1);
+        // The budget still bounds it: a mapper flapping up costs at most
+        // the burst at once.
+        b.not_before = Instant::now();
+        let mut begun = 0;
+        for _ in 0..20 {
+            b.mapper_up();
+            begun += u32::from(b.begin_resync(&health));
+        }
+        assert!(begun <= SnapshotBudget::BURST, "{begun}");
     }
 }

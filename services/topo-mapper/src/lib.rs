@@ -466,6 +466,9 @@ pub async fn run(
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(RuntimeError::zenoh)?;
+    // Held while the graph is served (from here on): consumers that see it
+    // come up ask for the snapshot at once (`toponet_runtime::watch`).
+    let _token = toponet_runtime::watch::declare_mapper(&session, &robot).await?;
     let polar_key = keys::polar(&robot);
     let mut gate = PoseGate::new(config.pose_gate);
     let mut retry = tokio::time::interval(LOG_RETRY);
