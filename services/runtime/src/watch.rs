@@ -120,7 +120,9 @@ pub fn on_mapper(m: Mapper, snapshots: &mut SnapshotBudget, health: &Health) {
         }
         Mapper::Down => {
             health.incr("mapper_down");
-            tracing::warn!("topo-mapper gone: serving the graph as it was");
+            // Info, not a warning: an orderly shutdown stops the mapper
+            // first. The count tells `toponet status`.
+            tracing::info!("topo-mapper gone (stopped or out of reach): serving the graph as it was");
         }
     }
 }
