@@ -168,6 +168,7 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
     // while the robot drives on.
     pipeline.kill("topo-mapper").await.unwrap();
     pipeline.start_service("topo-mapper").await.unwrap();
+    let restarted = Instant::now();
     // The robot stands still: no delta comes, and the consumers still
     // move to graph B (empty) when they see the mapper come back.
     let give_up = Instant::now() + GIVE_UP;
@@ -180,6 +181,10 @@ async fn a_new_graph_of_the_mapper_replaces_the_old_one_everywhere() {
         );
         let empty = graph.is_none_or(|g| g.nodes.is_empty());
         if got.is_empty() && empty && served.is_empty() && restarts == (1, 1) {
+            eprintln!(
+                "consumers on the restarted mapper's new graph {:.0} ms after its start, no delta sent",
+                restarted.elapsed().as_secs_f64() * 1e3
+            );
             break;
         }
         assert!(
