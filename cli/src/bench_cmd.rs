@@ -23,8 +23,8 @@ use toponet_model::topo::TopoNet;
 use crate::check;
 use crate::eval_cmd::{TopoNetArgs, cached_toponet, floor_graphs, name_seed, sequence_graph};
 use crate::place_cmd::{
-    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, cached_place_model, training_set,
-    with_coarse_expert, write_json,
+    CacheArgs, DataArgs, PAPER_SPLITS, PlaceModelArgs, ViewRingArgs, cached_place_model,
+    training_set, with_coarse_expert, write_json,
 };
 use crate::places::{self, parse_split};
 
@@ -34,6 +34,8 @@ pub struct BenchArgs {
     pub data: DataArgs,
     #[command(flatten)]
     pub model: PlaceModelArgs,
+    #[command(flatten)]
+    pub ring: ViewRingArgs,
     #[command(flatten)]
     pub toponet: TopoNetArgs,
     #[command(flatten)]
@@ -47,8 +49,9 @@ pub struct BenchArgs {
     pub repeats: usize,
     /// Besides the largest map, the maps closest to these node counts
     /// (comma-separated; the paper timed 105 and 155 nodes).
-    #[arg(long, value_delimiter = ',', default_value = "155,105")]
-    pub near: Vec<usize>,
+    #[arg(long, default_value = "155,105",
+          value_parser = check::comma_list(str::parse::<usize>, "node counts"))]
+    pub near: check::List<usize>,
     /// Rounds of context propagation timed besides the exact marginals
     /// (`propagated_s`: log-linear pooling, temperature 0, as `toponet
     /// eval` calibrates it; 16 is the largest count of its grid).
@@ -225,7 +228,8 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         eprintln!("{name}: {nodes} nodes, split {split}");
         let mut floors = train.clone();
         floors.push(floor);
-        let all = places::load(&data, &floors, a.model.views(), &train, &a.cache)?;
+        let views = a.model.views(a.ring.ring());
+        let all = places::load(&data, &floors, views, &train, &a.cache)?;
         let (grids, labels) = training_set(&all, &train, setup);
         let what = format!("{}cls {split} place", a.classes);
         let place = cached_place_model(setup, &a.model, &a.cache, &grids, &labels, &what)?;

@@ -1,14 +1,17 @@
 //! Checks made before any work, so that a bad option fails in its first
 //! second rather than after minutes of training: range checks for clap's
 //! `value_parser` (clap's message names the option, these name the range),
-//! and output paths tried for writing ([`output_file`], [`output_dir`]).
+//! comma lists without empty items ([`comma_items`], [`comma_list`]), and
+//! output paths tried for writing ([`output_file`], [`output_dir`]).
 
+use std::ffi::OsStr;
 use std::fs::OpenOptions;
 use std::io::ErrorKind;
 use std::path::Path;
 use std::str::FromStr;
 
 use anyhow::{Context, bail};
+use clap::builder::TypedValueParser;
 
 /// A count of at least 1 (`--epochs`, `--batch-size`, `--max-places`, ...).
 pub fn at_least_one(s: &str) -> Result<usize, String> {
@@ -45,6 +48,72 @@ pub fn positive(s: &str) -> Result<f64, String> {
 /// A share in [0, 1) (`--cell-dropout`, `--label-smoothing`).
 pub fn share(s: &str) -> Result<f64, String> {
     number(s, |x| (0.0..1.0).contains(&x), "in [0, 1)")
+}
+
+/// The items of a comma-separated list. An empty or blank item (`4,,5`,
+/// `4,`, `,4`, or nothing at all) is refused, saying what `expected`
+/// items are; every list of the command line goes through here.
+pub fn comma_items<'a>(s: &'a str, expected: &str) -> Result<Vec<&'a str>, String> {
+    if s.trim().is_empty() {
+        return Err(format!("empty; expected {expected}"));
+    }
+    let items: Vec<&str> = s.split(',').collect();
+    if items.iter().any(|i| i.trim().is_empty()) {
+        return Err(format!(
+            "an item is empty (a comma at an end, or two in a row); expected {expected}"
+        ));
+    }
+    Ok(items)
+}
+
+/// A comma-separated list option, parsed whole by [`comma_list`]. An
+/// alias rather than `Vec` itself: clap's derive splits a `Vec` field into
+/// single values, and would hide the value an empty item is in.
+pub type List<T> = Vec<T>;
+
+/// The value parser of a [`List`] option: [`comma_items`], then `item` on
+/// each item (with its own message). `what` names the items; the
+/// option's default serves as the example.
+pub fn comma_list<P: TypedValueParser>(item: P, what: &'static str) -> CommaList<P> {
+    CommaList { item, what }
+}
+
+/// See [`comma_list`].
+#[derive(Clone)]
+pub struct CommaList<P> {
+    item: P,
+    what: &'static str,
+}
+
+impl<P> TypedValueParser for CommaList<P>
+where
+    P: TypedValueParser,
+    P::Value: Clone + Send + Sync + 'static,
+{
+    type Value = List<P::Value>;
+
+    fn parse_ref(
+        &self,
+        cmd: &clap::Command,
+        arg: Option<&clap::Arg>,
+        value: &OsStr,
+    ) -> Result<Self::Value, clap::Error> {
+        let example = arg
+            .and_then(|a| a.get_default_values().first())
+            .map(|d| format!(", e.g. {}", d.to_string_lossy()))
+            .unwrap_or_default();
+        let expected = format!("{} separated by commas{example}", self.what);
+        // Through a closure parser, so that clap's message names the
+        // option and the whole value.
+        let items = move |s: &str| {
+            comma_items(s, &expected).map(|v| v.into_iter().map(String::from).collect::<Vec<_>>())
+        };
+        items
+            .parse_ref(cmd, arg, value)?
+            .iter()
+            .map(|i| self.item.parse_ref(cmd, arg, OsStr::new(i)))
+            .collect()
+    }
 }
 
 /// A Zenoh endpoint (`--listen`, `--connect`), checked before any work,

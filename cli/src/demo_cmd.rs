@@ -40,7 +40,7 @@ use crate::eval_cmd::{
     self, CalibrationArgs, TopoNetArgs, cached_toponet, ms, msj, semantic_graph,
 };
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, training_set,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, ViewRingArgs, cached_place_model, training_set,
     with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
@@ -54,6 +54,8 @@ pub struct DemoModelArgs {
     pub data: DataArgs,
     #[command(flatten)]
     pub model: PlaceModelArgs,
+    #[command(flatten)]
+    pub ring: ViewRingArgs,
     #[command(flatten)]
     pub toponet: TopoNetArgs,
     #[command(flatten)]
@@ -230,7 +232,7 @@ pub(crate) fn prepare(a: &DemoModelArgs) -> anyhow::Result<Prepared> {
         &data,
         std::slice::from_ref(&a.split),
         &[a.classes],
-        a.model.views(),
+        a.model.views(a.ring.ring()),
         &a.cache,
     )?;
     let split = splits.remove(0);
@@ -534,7 +536,7 @@ fn run_sequence(
                     separate_sessions: a.separate_sessions,
                     graph_log: None,
                     calibration: knobs,
-                    place_views: a.models.model.views().ring,
+                    place_views: a.models.ring.ring(),
                 })
                 .await
                 .with_context(|| {
@@ -675,13 +677,7 @@ fn run_sequence(
     // model on the same graph (grids raytraced in the floor map).
     let scores = score_online(&graph, &collected, setup, &rooms);
     let same_graph = score_offline(
-        &offline_graph(
-            &graph,
-            &place.model,
-            &map,
-            &rooms,
-            a.models.model.views().ring,
-        )?,
+        &offline_graph(&graph, &place.model, &map, &rooms, a.models.ring.ring())?,
         &toponet.model,
         cfg.decompositions,
         seed,

@@ -28,8 +28,8 @@ use toponet_spn::learn::EmConfig;
 
 use crate::check;
 use crate::place_cmd::{
-    CacheArgs, Cached, DataArgs, PlaceModelArgs, cached_place_model, print_confusion, training_set,
-    with_coarse_expert, write_json,
+    CacheArgs, Cached, DataArgs, PlaceModelArgs, ViewRingArgs, cached_place_model, classes_list,
+    print_confusion, splits_list, training_set, with_coarse_expert, write_json,
 };
 use crate::places::{Protocol, SequencePlaces, Split};
 use crate::render;
@@ -123,8 +123,9 @@ pub struct TopoNetArgs {
     /// Templates, comma-separated, matched largest first and stars before paths
     /// of one size (singletons always added): singleton, pair, three, four
     /// (a path of four), five (a path of five), star3, star4.
-    #[arg(long, value_delimiter = ',', default_value = "star4,star3,three,pair")]
-    pub templates: Vec<String>,
+    #[arg(long, default_value = "star4,star3,three,pair",
+          value_parser = check::comma_list(clap::builder::StringValueParser::new(), "templates"))]
+    pub templates: check::List<String>,
     /// Multiplies every place value log P(x | y) of a test map (a tempering of
     /// the discriminatively trained place model's evidence; 1 = as trained).
     /// Models are always trained on the values as the place model gives them.
@@ -231,15 +232,17 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub model: PlaceModelArgs,
     #[command(flatten)]
+    pub ring: ViewRingArgs,
+    #[command(flatten)]
     pub toponet: TopoNetArgs,
     #[command(flatten)]
     pub cache: CacheArgs,
     /// Class setups to evaluate (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "6,10")]
-    pub classes: Vec<usize>,
+    #[arg(long, default_value = "6,10", value_parser = classes_list())]
+    pub classes: check::List<usize>,
     /// Leave-one-floor-out splits TRAIN-TEST (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "456-7,457-6,467-5,567-4")]
-    pub splits: Vec<String>,
+    #[arg(long, default_value = "456-7,457-6,467-5,567-4", value_parser = splits_list())]
+    pub splits: check::List<String>,
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
@@ -281,18 +284,20 @@ pub struct CalibrationArgs {
     pub calibration_folds: usize,
     /// Place-value scales tried by the calibration (each method gets its own),
     /// comma-separated: `--scale-grid 0.1,0.2,0.5`.
-    #[arg(long, value_delimiter = ',', default_value = "0.05,0.1,0.15,0.2,0.3,0.5,0.75,1",
-          value_parser = check::positive, allow_negative_numbers = true)]
-    pub scale_grid: Vec<f64>,
+    #[arg(long, default_value = "0.05,0.1,0.15,0.2,0.3,0.5,0.75,1",
+          value_parser = check::comma_list(check::positive, "scales"), allow_negative_numbers = true)]
+    pub scale_grid: check::List<f64>,
     /// Decomposition temperatures tried by the calibration (TopoNet only),
     /// comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.3,1",
-          value_parser = check::non_negative, allow_negative_numbers = true)]
-    pub temperature_grid: Vec<f64>,
+    #[arg(long, default_value = "0,0.1,0.3,1",
+          value_parser = check::comma_list(check::non_negative, "temperatures"),
+          allow_negative_numbers = true)]
+    pub temperature_grid: check::List<f64>,
     /// Poolings of the decompositions' marginals tried by the calibration
     /// (TopoNet only; see --decomposition-pooling), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "linear,log-linear")]
-    pub pooling_grid: Vec<Pooling>,
+    #[arg(long, default_value = "linear,log-linear",
+          value_parser = check::comma_list(str::parse::<Pooling>, "poolings"))]
+    pub pooling_grid: check::List<Pooling>,
     /// Rounds of context propagation tried with log-linear pooling (see
     /// --context-rounds), comma-separated. Measured over the four splits on the same models
     /// with one calibration fold, before the coarse expert, the EM prior
@@ -303,9 +308,10 @@ pub struct CalibrationArgs {
     /// 96.80% / 72.92%; adding 32 rounds, chosen in two cells, gives 97.42%
     /// / 77.33% and the same placeholders, so the messages have settled by
     /// 16.
-    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16",
-          value_parser = clap::value_parser!(u16).range(1..), allow_negative_numbers = true)]
-    pub rounds_grid: Vec<u16>,
+    #[arg(long, default_value = "1,2,4,8,16",
+          value_parser = check::comma_list(clap::value_parser!(u16).range(1..), "round counts"),
+          allow_negative_numbers = true)]
+    pub rounds_grid: check::List<u16>,
     /// How far the calibration looks around each grid point: a point's
     /// score is the mean of the scores of the points at most this many grid
     /// steps away in scale and in round count (same temperature and
@@ -1286,7 +1292,13 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views(), &a.cache)?;
+    } = Protocol::load(
+        &data,
+        &a.splits,
+        &a.classes,
+        a.model.views(a.ring.ring()),
+        &a.cache,
+    )?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,

@@ -18,7 +18,7 @@ use crate::place_cmd::write_json;
 /// Log filter of the one-shot client commands when `RUST_LOG` is unset:
 /// warnings, except zenoh's own lines about an endpoint it cannot reach,
 /// which the command's error says once, with the endpoint.
-const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
+pub(crate) const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
 
 #[derive(Args, Debug)]
 pub struct GetArgs {
@@ -75,12 +75,12 @@ pub struct PutArgs {
 }
 
 /// Where `get` and `put` connect without --connect or a configuration file.
-const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
 /// The session of `get` and `put`. `connect` is `None` only beside a
 /// configuration file without --connect (clap's `default_value_if`), and
 /// then the file's own endpoints stand.
-fn session_config(
+pub(crate) fn session_config(
     mode: &str,
     connect: &Option<String>,
     zenoh_config: &Option<PathBuf>,
@@ -96,7 +96,7 @@ fn session_config(
 /// The key expression and the endpoint, checked before connecting: a
 /// malformed one is refused with what one looks like, not with Zenoh's
 /// internal error after a connection attempt.
-fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
+pub(crate) fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
     // A selector's parameters (`...?from=3`) are not part of the key.
     let expression = key.split_once('?').map_or(key, |(k, _)| k);
     if zenoh::key_expr::KeyExpr::try_from(expression).is_err() {
@@ -113,7 +113,7 @@ fn check_target(key: &str, connect: &Option<String>) -> anyhow::Result<()> {
 
 /// What a session of `get` or `put` that could not be opened says: where
 /// nothing accepted the connection, what to look for.
-fn unreachable(
+pub(crate) fn unreachable(
     e: &dyn std::fmt::Display,
     connect: &Option<String>,
     zenoh_config: &Option<PathBuf>,
@@ -136,7 +136,7 @@ fn unreachable(
 }
 
 /// Where a session of `get` or `put` goes, for messages.
-fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> String {
+pub(crate) fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> String {
     match (connect, zenoh_config) {
         (Some(c), _) => c.clone(),
         (None, Some(f)) => format!("the endpoints of {}", f.display()),
@@ -144,7 +144,7 @@ fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> Stri
     }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -152,13 +152,13 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 /// Routers and peers the session is connected to.
-async fn links(session: &zenoh::Session) -> usize {
+pub(crate) async fn links(session: &zenoh::Session) -> usize {
     let info = session.info();
     info.routers_zid().await.count() + info.peers_zid().await.count()
 }
 
 /// The mode of a session of `get` or `put`, for messages.
-fn mode_of(mode: &str, zenoh_config: &Option<PathBuf>) -> String {
+pub(crate) fn mode_of(mode: &str, zenoh_config: &Option<PathBuf>) -> String {
     match zenoh_config {
         Some(_) => "the file's mode".to_string(),
         None => format!("{mode} mode"),
@@ -235,14 +235,14 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
 
 /// Why `get` got no value: how long its query took against the timeout,
 /// error replies, and whether the session reached any router or peer.
-struct Unanswered<'a> {
-    key: &'a str,
-    waited: Duration,
-    timeout: Duration,
-    error_replies: usize,
-    links: usize,
-    destination: String,
-    mode: String,
+pub(crate) struct Unanswered<'a> {
+    pub key: &'a str,
+    pub waited: Duration,
+    pub timeout: Duration,
+    pub error_replies: usize,
+    pub links: usize,
+    pub destination: String,
+    pub mode: String,
 }
 
 impl std::fmt::Display for Unanswered<'_> {

@@ -147,7 +147,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
             separate_sessions: false,
             graph_log: None,
             calibration: Default::default(),
-            place_views: a.models.model.views().ring,
+            place_views: a.models.ring.ring(),
         })
         .await
         .with_context(|| format!("starting the services on {}", a.listen))?;

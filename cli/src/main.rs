@@ -14,6 +14,7 @@ mod recorded;
 mod render;
 mod render_map;
 mod spots;
+mod status_cmd;
 mod values;
 
 use std::process::ExitCode;
@@ -25,10 +26,14 @@ use clap::{Parser, Subcommand};
 #[command(
     name = "toponet",
     version,
+    // Bare `toponet` and `-h` print `about` alone, `--help` prints
+    // `long_about`: both open with the package description.
     about,
-    long_about = "TopoNet: semantic maps from a robot's laser, with sum-product networks.\n\n\
-                  Data defaults to the vendored COLD-Stockholm copy; --data DIR points a \
-                  command that reads data at any directory in the same format.",
+    long_about = concat!(
+        env!("CARGO_PKG_DESCRIPTION"),
+        "\n\nData defaults to the vendored COLD-Stockholm copy; --data DIR points a \
+         command that reads data at any directory in the same format."
+    ),
     propagate_version = true
 )]
 struct Cli {
@@ -45,6 +50,15 @@ enum Command {
     Get(get_cmd::GetArgs),
     /// Publish a payload on a key expression, as any Zenoh client could.
     Put(get_cmd::PutArgs),
+    /// Which of a robot's services answer, how long they have been up, and
+    /// which of their counters tell of trouble (lost, refused, failed).
+    ///
+    /// Asks `semantic/<robot>/health/**`, `semantic/<robot>/graph` and
+    /// `semantic/<robot>/novelty`. Exit status 0 when the four core services
+    /// (scan-integrator, topo-mapper, place-worker, aggregator) and at least
+    /// one template worker answer, 2 when some are missing (they are named),
+    /// 1 when nothing answers. Counters add up from each service's start.
+    Status(status_cmd::StatusArgs),
     /// Train (or load from the cache) the demo's models and print their files
     /// as shell variables, for services started as separate processes.
     Models(demo_cmd::ModelsArgs),
@@ -95,6 +109,12 @@ fn run_command(command: Command) -> anyhow::Result<ExitCode> {
         Command::Models(a) => demo_cmd::models(&a)?,
         Command::Get(a) => get_cmd::get(&a)?,
         Command::Put(a) => get_cmd::put(&a)?,
+        Command::Status(a) => {
+            let code = status_cmd::status(&a)?;
+            if code != 0 {
+                return Ok(ExitCode::from(code as u8));
+            }
+        }
         Command::Eval(a) => eval_cmd::eval(&a)?,
         Command::Bench(a) => bench_cmd::bench(&a)?,
         Command::Load(a) => load_cmd::load(&a)?,
@@ -243,7 +263,8 @@ mod tests {
             (&train, "--label-smoothing", "1", "[0, 1)", "0.1"),
             (&train, "--nearby-radius", "-1", ">= 0", "0"),
             (&train, "--path-views", "-0.5", ">= 0", "0"),
-            (&train, "--place-view-radius", "-1", "0..=2", "0.2"),
+            // Not `place train`, which has no view ring.
+            (&train[1..], "--place-view-radius", "-1", "0..=2", "0.2"),
             (&toponet, "--em-prior", "-1", ">= 0", "0"),
             (&toponet, "--train-decompositions", "0", "at least 1", "10"),
             (&toponet, "--star-mixtures", "0", "at least 1", "8"),
@@ -353,5 +374,116 @@ mod tests {
         let io = std::io::Error::new(std::io::ErrorKind::NotFound, "gone");
         let m = toponet_model::error::ModelError::from(toponet_spn::Error::from(io));
         assert_eq!(format!("{:#}", anyhow::Error::new(m)), "spn: i/o: gone");
+    }
+
+    /// Every comma list of every command refuses an empty item (`a,,b`,
+    /// `a,`, `,a`, nothing) at parse time; the message names the option,
+    /// the whole value and what it should hold. The same list without the
+    /// empty item passes.
+    #[test]
+    fn an_empty_list_item_is_refused_naming_the_value() {
+        let toponet = ["eval", "bench", "models", "demo", "load"];
+        let cases: [(&[&str], &str, &str, &str); 11] = [
+            (&["place train -o m.tplc"], "--floors", "4", "5"),
+            (&["place eval", "eval"], "--classes", "6", "10"),
+            (&["place eval", "eval"], "--splits", "456-7", "457-6"),
+            (&toponet, "--templates", "star4", "pair"),
+            (&["eval"], "--scale-grid", "0.1", "0.2"),
+            (&["eval"], "--temperature-grid", "0", "1"),
+            (&["eval"], "--pooling-grid", "linear", "log-linear"),
+            (&["eval"], "--rounds-grid", "1", "2"),
+            (&["bench"], "--near", "155", "105"),
+            // Blank items count as empty.
+            (&["eval"], "--classes", " ", "6"),
+            (&["place train -o m.tplc"], "--floors", " ", "4"),
+        ];
+        for (commands, flag, a, b) in cases {
+            for cmd in commands {
+                let mut args: Vec<String> = cmd.split_whitespace().map(String::from).collect();
+                args.insert(0, "toponet".into());
+                for bad in [
+                    format!("{a},,{b}"),
+                    format!("{a},"),
+                    format!(",{a}"),
+                    String::new(),
+                ] {
+                    let argv = args.iter().cloned().chain([format!("{flag}={bad}")]);
+                    let msg = match Cli::try_parse_from(argv) {
+                        Ok(_) => panic!("{cmd} {flag}={bad:?}: accepted"),
+                        Err(e) => e.to_string(),
+                    };
+                    assert!(
+                        msg.contains(&format!("'{flag} <"))
+                            && msg.contains(&format!("'{bad}'"))
+                            && msg.contains("empty")
+                            && msg.contains("expected"),
+                        "{cmd} {flag}={bad:?}: {msg}"
+                    );
+                }
+                if a.trim().is_empty() {
+                    continue;
+                }
+                let good = args.iter().cloned().chain([format!("{flag}={a},{b}")]);
+                let parsed = Cli::try_parse_from(good);
+                assert!(parsed.is_ok(), "{cmd} {flag}={a},{b}: {:?}", parsed.err());
+            }
+        }
+    }
+
+    /// A subcommand (`"place train"`) of `toponet`, or `toponet` itself ("").
+    fn subcommand(path: &str) -> clap::Command {
+        use clap::CommandFactory;
+        let mut cmd = Cli::command();
+        for name in path.split_whitespace() {
+            cmd = cmd.find_subcommand(name).expect("a subcommand").clone();
+        }
+        cmd
+    }
+
+    /// Whether a command's `--help` lists the option `--{long}`.
+    fn lists(cmd: &str, long: &str) -> bool {
+        let mut c = subcommand(cmd);
+        let listed = c
+            .get_arguments()
+            .any(|a| a.get_long() == Some(long) && !a.is_hide_set());
+        let line = format!("--{long} <");
+        assert_eq!(listed, c.render_long_help().to_string().contains(&line));
+        listed
+    }
+
+    /// `place train` never reads the view ring (a place value's grids at
+    /// test time): it neither lists nor accepts its options; the commands
+    /// that compute place values do both.
+    #[test]
+    fn place_train_offers_no_option_it_ignores() {
+        for long in ["place-views", "place-view-radius"] {
+            let flag = format!("--{long}");
+            assert!(!lists("place train", long), "place train lists {flag}");
+            let e = parse(&format!("place train -o m.tplc {flag} 1"))
+                .err()
+                .unwrap_or_else(|| panic!("place train accepts {flag}"));
+            assert_eq!(e.kind(), clap::error::ErrorKind::UnknownArgument, "{e}");
+            for cmd in ["place eval", "eval", "bench", "models", "demo", "load"] {
+                assert!(lists(cmd, long), "{cmd} does not list {flag}");
+                let args = format!("{cmd} {flag} 1");
+                assert!(parse(&args).is_ok(), "{args}: {:?}", parse(&args).err());
+            }
+        }
+    }
+
+    /// Bare `toponet` (the short help) opens with the description that
+    /// `toponet --help` opens with.
+    #[test]
+    fn bare_toponet_describes_itself_as_its_help_does() {
+        use clap::CommandFactory;
+        let bare = parse("").unwrap_err();
+        assert_eq!(
+            bare.kind(),
+            clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+        );
+        let first = |s: &str| s.split("\n\n").next().unwrap_or_default().to_string();
+        let long = first(&subcommand("").render_long_help().to_string());
+        assert_eq!(first(&bare.to_string()), long);
+        assert_eq!(first(&Cli::command().render_help().to_string()), long);
     }
 }

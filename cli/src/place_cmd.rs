@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use clap::builder::TypedValueParser;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
@@ -177,12 +178,30 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = check::non_negative,
           allow_negative_numbers = true)]
     pub path_views: f64,
+    /// Weight of a 10-class model's coarse expert: the 6-class model
+    /// trained on the same places (cached like any), whose posterior of
+    /// the six-class group of each class is added to the place values,
+    /// so the coarse decisions (doorway, corridor, office, printer area)
+    /// come from the model trained for them (0: none; 6-class models have
+    /// none). Measured over the four splits (10 classes): 0 gives 72.59%,
+    /// 0.5 73.43%, 1 (the default: an equal product of experts, not tuned
+    /// on the test floors) 73.77%, 2 73.91%, 4 74.12%, 8 74.32%.
+    #[arg(long, default_value_t = 1.0, value_name = "W", value_parser = parse_coarse_weight,
+          allow_negative_numbers = true)]
+    pub coarse_weight: f64,
+}
+
+/// The view ring of every place: which grids its place value is the mean
+/// over. The place model is never trained on them, so `place train` has
+/// no such options and cached models serve any ring.
+#[derive(Args, Clone, Copy, Debug)]
+pub struct ViewRingArgs {
     /// Points around each place of the training and test maps that its
     /// grid is also raytraced from, evenly spaced on a circle of
     /// --place-view-radius and kept where the place sees them through free
     /// space; the place value is the mean over these grids and its own (0:
-    /// its own grid alone). The place model is not trained on them (`place
-    /// train` ignores it): cached models serve any value.
+    /// its own grid alone). The place model is not trained on them:
+    /// cached models serve any value.
     /// Measured over the four splits (6 / 10 classes, --coarse-weight 0):
     /// 0 gives 92.87% / 70.55%, 8 at 0.2 m 94.72% / 72.59%.
     #[arg(long, default_value_t = ViewRing::DEFAULT.count as u16, value_name = "N",
@@ -196,17 +215,16 @@ pub struct PlaceModelArgs {
     #[arg(long, default_value_t = ViewRing::DEFAULT.radius, value_name = "M",
           value_parser = parse_view_radius, allow_negative_numbers = true)]
     pub place_view_radius: f64,
-    /// Weight of a 10-class model's coarse expert: the 6-class model
-    /// trained on the same places (cached like any), whose posterior of
-    /// the six-class group of each class is added to the place values,
-    /// so the coarse decisions (doorway, corridor, office, printer area)
-    /// come from the model trained for them (0: none; 6-class models have
-    /// none). Measured over the four splits (10 classes): 0 gives 72.59%,
-    /// 0.5 73.43%, 1 (the default: an equal product of experts, not tuned
-    /// on the test floors) 73.77%, 2 73.91%, 4 74.12%, 8 74.32%.
-    #[arg(long, default_value_t = 1.0, value_name = "W", value_parser = parse_coarse_weight,
-          allow_negative_numbers = true)]
-    pub coarse_weight: f64,
+}
+
+impl ViewRingArgs {
+    /// The ring these options describe.
+    pub fn ring(&self) -> ViewRing {
+        ViewRing {
+            count: usize::from(self.place_views),
+            radius: self.place_view_radius,
+        }
+    }
 }
 
 fn parse_coarse_weight(s: &str) -> Result<f64, String> {
@@ -228,14 +246,11 @@ fn parse_view_radius(s: &str) -> Result<f64, String> {
 }
 
 impl PlaceModelArgs {
-    /// Which grids the places are seen from: extra training views and
-    /// the view ring of every place.
-    pub fn views(&self) -> Views {
+    /// Which grids the places are seen from: the extra training views of
+    /// these options, and `ring` around every place.
+    pub fn views(&self, ring: ViewRing) -> Views {
         let mut n = Views::NONE;
-        n.ring = ViewRing {
-            count: usize::from(self.place_views),
-            radius: self.place_view_radius,
-        };
+        n.ring = ring;
         if self.nearby > 0 {
             n.count = self.nearby;
             n.radius = self.nearby_radius;
@@ -344,8 +359,8 @@ pub struct PlaceTrainArgs {
     #[arg(long, default_value_t = 6)]
     pub classes: usize,
     /// Floors to train on, e.g. 456 or 4,5,6.
-    #[arg(long, default_value = "456")]
-    pub floors: String,
+    #[arg(long, default_value = "456", value_parser = parse_floors)]
+    pub floors: check::List<u8>,
     /// Where to write the trained model.
     #[arg(long, short, value_name = "PATH")]
     pub output: PathBuf,
@@ -362,13 +377,15 @@ pub struct PlaceEvalArgs {
     #[command(flatten)]
     pub model: PlaceModelArgs,
     #[command(flatten)]
+    pub ring: ViewRingArgs,
+    #[command(flatten)]
     pub cache: CacheArgs,
     /// Class setups to evaluate (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "6,10")]
-    pub classes: Vec<usize>,
+    #[arg(long, default_value = "6,10", value_parser = classes_list())]
+    pub classes: check::List<usize>,
     /// Leave-one-floor-out splits TRAIN-TEST (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "456-7,457-6,467-5,567-4")]
-    pub splits: Vec<String>,
+    #[arg(long, default_value = "456-7,457-6,467-5,567-4", value_parser = splits_list())]
+    pub splits: check::List<String>,
     /// Also write every figure as JSON (accuracies as fractions).
     #[arg(long, value_name = "PATH")]
     pub json: Option<PathBuf>,
@@ -385,25 +402,26 @@ pub struct PlaceEvalArgs {
     pub out: PathBuf,
 }
 
-fn parse_floors(s: &str) -> anyhow::Result<Vec<u8>> {
-    let f: Vec<u8> = s
-        .chars()
-        .filter(|c| *c != ',' && !c.is_whitespace())
-        .map(|c| {
-            c.to_digit(10)
-                .map(|d| d as u8)
-                .with_context(|| format!("'{c}' is not a floor digit"))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    if f.is_empty() {
-        bail!("no floors given");
-    }
+/// `--classes` of the leave-one-floor-out commands.
+pub fn classes_list() -> check::CommaList<impl TypedValueParser<Value = usize>> {
+    check::comma_list(str::parse::<usize>, "class setups (6 or 10)")
+}
+
+/// `--splits` of the leave-one-floor-out commands (each checked by
+/// [`places::parse_split`] when the protocol is loaded).
+pub fn splits_list() -> check::CommaList<impl TypedValueParser<Value = String>> {
+    check::comma_list(clap::builder::StringValueParser::new(), "splits TRAIN-TEST")
+}
+
+/// `--floors`: [`places::floor_digits`], each floor once.
+fn parse_floors(s: &str) -> Result<Vec<u8>, String> {
+    let f = places::floor_digits(s)?;
     if let Some(d) = f
         .iter()
         .enumerate()
         .find_map(|(i, d)| f[..i].contains(d).then_some(d))
     {
-        bail!("floor {d} is given twice in '{s}'");
+        return Err(format!("floor {d} is given twice"));
     }
     Ok(f)
 }
@@ -663,19 +681,16 @@ pub fn with_coarse_expert(
 
 pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
     let setup = ClassSetup::from_count(a.classes).map_err(|e| anyhow::anyhow!("--classes: {e}"))?;
-    let floors = parse_floors(&a.floors)?;
+    let floors = &a.floors;
     // Tried before training, not found unwritable after it.
     check::output_file("--output", &a.output)?;
     a.cache.check()?;
     let data = a.data.open()?;
     let t0 = Instant::now();
-    // Training alone never reads the view ring: no need to raytrace it.
-    let views = Views {
-        ring: ViewRing::NONE,
-        ..a.model.views()
-    };
-    let all = places::load(&data, &floors, views, &floors, &a.cache)?;
-    let (views, labels) = training_set(&all, &floors, setup);
+    // Training never reads a view ring (see `ViewRingArgs`).
+    let views = a.model.views(ViewRing::NONE);
+    let all = places::load(&data, floors, views, floors, &a.cache)?;
+    let (views, labels) = training_set(&all, floors, setup);
     let grids: Vec<&PolarGrid> = views.iter().map(|v| &v[0]).collect();
     if grids.is_empty() {
         bail!("no labelled places on floors {floors:?}");
@@ -688,7 +703,7 @@ pub fn train(a: &PlaceTrainArgs) -> anyhow::Result<()> {
         all.len()
     );
     let model = train_place_model(setup, &a.model, &views, &labels, "training")?;
-    let model = attach_coarse_expert(model, &all, &floors, &a.model, &a.cache, "training")?;
+    let model = attach_coarse_expert(model, &all, floors, &a.model, &a.cache, "training")?;
     let pred = model.classify(&grids)?;
     let truth: Vec<Option<usize>> = labels.iter().map(|&l| Some(l)).collect();
     model
@@ -724,7 +739,13 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         splits,
         setups,
         places: all,
-    } = Protocol::load(&data, &a.splits, &a.classes, a.model.views(), &a.cache)?;
+    } = Protocol::load(
+        &data,
+        &a.splits,
+        &a.classes,
+        a.model.views(a.ring.ring()),
+        &a.cache,
+    )?;
 
     let mut json_setups = Vec::new();
     println!();
@@ -946,7 +967,21 @@ mod tests {
         assert_eq!(parse_floors("456").unwrap(), vec![4, 5, 6]);
         assert_eq!(parse_floors("4,5").unwrap(), vec![4, 5]);
         let e = parse_floors("454").unwrap_err().to_string();
-        assert_eq!(e, "floor 4 is given twice in '454'");
+        assert_eq!(e, "floor 4 is given twice");
         assert!(parse_floors("").is_err());
+    }
+
+    #[test]
+    fn an_empty_floor_item_is_refused() {
+        for bad in ["4,,5", "4,", ",4", "", " ", "4, ,5"] {
+            let e = parse_floors(bad)
+                .err()
+                .unwrap_or_else(|| panic!("{bad:?}: accepted"))
+                .to_string();
+            assert!(
+                e.contains("empty") && e.contains("expected floor digits"),
+                "{bad:?}: {e}"
+            );
+        }
     }
 }

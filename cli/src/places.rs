@@ -12,6 +12,7 @@ use toponet_mapping::polar::PolarGrid;
 use toponet_mapping::trajectory::{PathPlanner, TrajectoryConfig, plan_trajectory_on};
 use toponet_mapping::{ClassSetup, Dataset, ViewRing};
 
+use crate::check;
 use crate::grid_cache;
 use crate::place_cmd::CacheArgs;
 
@@ -164,20 +165,32 @@ pub fn check_floors(data: &Dataset, floors: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Floors written as digits, `456` or `4,5,6` (spaces ignored); an empty
+/// item between commas is refused ([`check::comma_items`]).
+pub fn floor_digits(s: &str) -> Result<Vec<u8>, String> {
+    check::comma_items(s, "floor digits, e.g. 456 or 4,5,6")?
+        .iter()
+        .flat_map(|i| i.chars())
+        .filter(|c| !c.is_whitespace())
+        .map(|c| {
+            c.to_digit(10)
+                .map(|d| d as u8)
+                .ok_or_else(|| format!("'{c}' is not a floor digit"))
+        })
+        .collect()
+}
+
 /// Parses a split such as `456-7` into (training floors, test floor).
 pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
     let (train, test) = s
         .split_once('-')
         .with_context(|| format!("split '{s}' is not of the form TRAIN-TEST, e.g. 456-7"))?;
     let digits = |t: &str| -> anyhow::Result<Vec<u8>> {
-        t.chars()
-            .filter(|c| *c != ',')
-            .map(|c| {
-                c.to_digit(10)
-                    .map(|d| d as u8)
-                    .with_context(|| format!("'{c}' in split '{s}' is not a floor digit"))
-            })
-            .collect()
+        // A missing side is told by the shape check below.
+        if t.is_empty() {
+            return Ok(Vec::new());
+        }
+        floor_digits(t).map_err(|e| anyhow::anyhow!("split '{s}': {e}"))
     };
     let train = digits(train)?;
     let test = digits(test)?;
@@ -541,6 +554,23 @@ mod tests {
         let e = parse_split("454-7").unwrap_err().to_string();
         assert!(e.contains("floor 4 twice"), "{e}");
         assert!(parse_split("456-4").is_err());
+    }
+
+    /// `demo --split` is one split, so a comma may stand between its
+    /// floors; an empty item between commas is refused, naming the split.
+    #[test]
+    fn a_split_refuses_an_empty_floor_item() {
+        assert_eq!(parse_split("4,5,6-7").unwrap(), (vec![4, 5, 6], 7));
+        for bad in ["4,,5-7", "45,-7", ",45-7", "45-7,", "45-,7", "4, ,5-7"] {
+            let e = parse_split(bad)
+                .err()
+                .unwrap_or_else(|| panic!("{bad}: accepted"))
+                .to_string();
+            assert!(
+                e.starts_with(&format!("split '{bad}': ")) && e.contains("empty"),
+                "{bad}: {e}"
+            );
+        }
     }
 
     #[test]

@@ -8,7 +8,8 @@
 #   10.77.0.3 compute1    place-worker, one template worker per family (c1)
 #   10.77.0.4 compute2    one template worker per family (c2)
 #   10.77.0.5 aggregator  aggregator
-#   10.77.0.6 client      reads semantic/r1/** with `toponet get`; also runs
+#   10.77.0.6 client      reads semantic/r1/** with `toponet get` and every
+#                         service's health with `toponet status`; also runs
 #                         the single-process reference on its own loopback
 #
 # Passes when the semantic map read from the client namespace equals, byte
@@ -217,6 +218,14 @@ get_args=(--connect "$router")
 ((tls)) && get_args+=(--zenoh-config "$zdir/client-tls.json5")
 in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" 'semantic/r1/**' \
     --nodes-out "$out/client-view.json" 2>>"$out/replay.log"
+# Every service of every host answers for its health, through the router.
+if ! in_dir viewer ip netns exec tn-client "$bin/toponet" status "${get_args[@]}" \
+    >"$out/status.txt" 2>>"$out/replay.log"; then
+    echo "netns-test.sh: FAIL: toponet status from the client namespace finds a service missing" >&2
+    cat "$out/status.txt" >&2
+    exit 1
+fi
+echo "netns-test.sh: toponet status from the client: $(head -1 "$out/status.txt" | sed 's/^robot r1 at [^:]*:[^:]*: //')"
 # The counters that say how the run went: late polar queries (answered
 # from a checkpoint, or beyond the replay window: then the map may differ),
 # polar queries the mapper got no reply to (their places are not made),
