@@ -122,7 +122,9 @@ pub fn on_mapper(m: Mapper, snapshots: &mut SnapshotBudget, health: &Health) {
             health.incr("mapper_down");
             // Info, not a warning: an orderly shutdown stops the mapper
             // first. The count tells `toponet status`.
-            tracing::info!("topo-mapper gone (stopped or out of reach): serving the graph as it was");
+            tracing::info!(
+                "topo-mapper gone (stopped or out of reach): serving the graph as it was"
+            );
         }
     }
 }
