@@ -26,7 +26,8 @@ use toponet_model::template_spn::{self, PartOutputs, TemplateSpn};
 use toponet_model::topo::TopoNet;
 use toponet_proto::{Name, PartBatch, PartResults, keys};
 use toponet_runtime::wire::read_binary;
-use toponet_runtime::{Health, RuntimeError, SessionConfig};
+use toponet_runtime::inbox::Bounds;
+use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 
 /// The service's name in health keys (suffixed with the template).
@@ -155,10 +156,20 @@ pub async fn run(
         Duration::from_millis(config.health_interval_ms),
     );
     let key = keys::eval(&family, &worker);
-    let queryable = session
-        .declare_queryable(key.clone())
-        .await
-        .map_err(RuntimeError::zenoh)?;
+    // Batches wait in an inbox, not in Zenoh's blocking channel: a worker
+    // busy with one batch behind 256 more (a flood on its key, or many
+    // aggregators) would otherwise hold up its session's receive path,
+    // which in one process is every service's (`toponet_runtime::inbox`).
+    // A batch past the bounds gets its final reply with no answer, and the
+    // aggregator sends it again.
+    let queryable = Inbox::queryable(
+        &session,
+        &key,
+        Bounds::new(256, 256 << 20),
+        &health,
+        "batch_queries_dropped",
+    )
+    .await?;
     let token = session
         .liveliness()
         .declare_token(keys::worker_token(&family, &worker))
@@ -168,8 +179,7 @@ pub async fn run(
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
-            q = queryable.recv_async() => {
-                let Ok(q) = q else { break };
+            q = queryable.recv() => {
                 let batch = match q.payload().map(read_binary::<PartBatch>) {
                     Some(Ok(b)) => b,
                     Some(Err(e)) => {
