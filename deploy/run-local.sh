@@ -87,7 +87,8 @@ start() { # name, binary, args...
 }
 
 start scan-integrator "$bin/toponet-scan-integrator"
-start topo-mapper "$bin/toponet-topo-mapper"
+start topo-mapper "$bin/toponet-topo-mapper" --place-views "${TOPONET_PLACE_VIEWS:-8}" \
+    --place-view-radius "${TOPONET_PLACE_VIEW_RADIUS:-0.2}"
 start place-worker "$bin/toponet-place-worker" --model "$TOPONET_PLACE_MODEL"
 for t in $TOPONET_TEMPLATES; do
     for ((k = 0; k < workers; k++)); do

@@ -325,6 +325,11 @@ pub fn models(a: &ModelsArgs) -> anyhow::Result<()> {
     );
     println!("TOPONET_CONTEXT_ROUNDS={}", p.knobs.context_rounds);
     println!("TOPONET_CONTEXT_DAMPING={}", p.knobs.context_damping);
+    // The topo-mapper's view ring: its place values must be taken as the
+    // place model's were evaluated.
+    let ring = a.models.ring.ring();
+    println!("TOPONET_PLACE_VIEWS={}", ring.count);
+    println!("TOPONET_PLACE_VIEW_RADIUS={}", ring.radius);
     Ok(())
 }
 

@@ -14,7 +14,8 @@
 #   TOPONET_WORKER_ID    worker id suffix of this host's template workers [hostname]
 #   TOPONET_PLACE_MODEL, TOPONET_MODEL, TOPONET_TEMPLATES, TOPONET_DECOMPOSITIONS,
 #   TOPONET_PLACE_VALUE_SCALE, TOPONET_DECOMPOSITION_TEMPERATURE,
-#   TOPONET_DECOMPOSITION_POOLING, TOPONET_CONTEXT_ROUNDS, TOPONET_CONTEXT_DAMPING
+#   TOPONET_DECOMPOSITION_POOLING, TOPONET_CONTEXT_ROUNDS, TOPONET_CONTEXT_DAMPING,
+#   TOPONET_PLACE_VIEWS, TOPONET_PLACE_VIEW_RADIUS
 #                        the model files and settings; default: what `toponet models` prints
 #   TOPONET_ZENOH_DIR    directory of router.json5 and client.json5 [deploy/zenoh]
 #   TOPONET_ROUTER_LISTEN  the router's listen endpoint [from router.json5]
@@ -126,7 +127,8 @@ case "$role" in
     robot)
         service scan-integrator toponet-scan-integrator
         state=${TOPONET_STATE:-${XDG_STATE_HOME:-$HOME/.local/state}/toponet}
-        service topo-mapper toponet-topo-mapper --graph-log "$state/$robot/graph.log"
+        service topo-mapper toponet-topo-mapper --graph-log "$state/$robot/graph.log" \
+            --place-views "${TOPONET_PLACE_VIEWS:-8}" --place-view-radius "${TOPONET_PLACE_VIEW_RADIUS:-0.2}"
         ;;
     compute|workers)
         models
