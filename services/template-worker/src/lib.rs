@@ -25,8 +25,8 @@ use toponet_model::template::Template;
 use toponet_model::template_spn::{self, PartOutputs, TemplateSpn};
 use toponet_model::topo::TopoNet;
 use toponet_proto::{Name, PartBatch, PartResults, keys};
-use toponet_runtime::wire::read_binary;
 use toponet_runtime::inbox::Bounds;
+use toponet_runtime::wire::read_binary;
 use toponet_runtime::{Health, Inbox, RuntimeError, SessionConfig};
 use zenoh::bytes::Encoding;
 
