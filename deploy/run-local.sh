@@ -87,8 +87,8 @@ start() { # name, binary, args...
 }
 
 start scan-integrator "$bin/toponet-scan-integrator"
-start topo-mapper "$bin/toponet-topo-mapper" --place-views "${TOPONET_PLACE_VIEWS:-8}" \
-    --place-view-radius "${TOPONET_PLACE_VIEW_RADIUS:-0.2}"
+start topo-mapper "$bin/toponet-topo-mapper" ${TOPONET_PLACE_VIEWS:+--place-views "$TOPONET_PLACE_VIEWS"} \
+    ${TOPONET_PLACE_VIEW_RADIUS:+--place-view-radius "$TOPONET_PLACE_VIEW_RADIUS"}
 start place-worker "$bin/toponet-place-worker" --model "$TOPONET_PLACE_MODEL"
 for t in $TOPONET_TEMPLATES; do
     for ((k = 0; k < workers; k++)); do

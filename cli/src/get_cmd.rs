@@ -233,6 +233,44 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
     })
 }
 
+/// What answered one query: values as (key, payload) in arrival order,
+/// and the error replies' messages.
+pub(crate) struct Replies {
+    pub values: Vec<(String, Vec<u8>)>,
+    pub errors: Vec<String>,
+}
+
+/// Every reply to `key` within `timeout` (Zenoh ends the query sooner once
+/// every queryable it reached has replied).
+pub(crate) async fn collect_replies(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+) -> anyhow::Result<Replies> {
+    let replies = session
+        .get(key)
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let mut out = Replies {
+        values: Vec::new(),
+        errors: Vec::new(),
+    };
+    while let Ok(r) = replies.recv_async().await {
+        match r.result() {
+            Ok(s) => out.values.push((
+                s.key_expr().as_str().to_string(),
+                s.payload().to_bytes().to_vec(),
+            )),
+            Err(e) => out
+                .errors
+                .push(e.payload().try_to_string().unwrap_or_default().into_owned()),
+        }
+    }
+    Ok(out)
+}
+
 /// Why `get` got no value: how long its query took against the timeout,
 /// error replies, and whether the session reached any router or peer.
 pub(crate) struct Unanswered<'a> {
@@ -286,31 +324,12 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
             .await
             .map_err(|e| anyhow::anyhow!(unreachable(&e, &a.connect, &a.zenoh_config, &a.mode)))?;
         let asked = Instant::now();
-        let replies = session
-            .get(&a.key)
-            .consolidation(ConsolidationMode::None)
-            .timeout(Duration::from_secs(a.timeout))
-            .await
-            .map_err(|e| anyhow::anyhow!("get {}: {e}", a.key))?;
-        let mut values: BTreeMap<String, Vec<u8>> = BTreeMap::new();
-        let mut error_replies = 0usize;
-        while let Ok(r) = replies.recv_async().await {
-            match r.result() {
-                Ok(s) => {
-                    values.insert(
-                        s.key_expr().as_str().to_string(),
-                        s.payload().to_bytes().to_vec(),
-                    );
-                }
-                Err(e) => {
-                    error_replies += 1;
-                    eprintln!(
-                        "error reply: {}",
-                        e.payload().try_to_string().unwrap_or_default()
-                    )
-                }
-            }
+        let replies = collect_replies(&session, &a.key, Duration::from_secs(a.timeout)).await?;
+        for e in &replies.errors {
+            eprintln!("error reply: {e}");
         }
+        let error_replies = replies.errors.len();
+        let values: BTreeMap<String, Vec<u8>> = replies.values.into_iter().collect();
         let waited = asked.elapsed();
         let links = links(&session).await;
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;

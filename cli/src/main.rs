@@ -55,9 +55,10 @@ enum Command {
     ///
     /// Asks `semantic/<robot>/health/**`, `semantic/<robot>/graph` and
     /// `semantic/<robot>/novelty`. Exit status 0 when the four core services
-    /// (scan-integrator, topo-mapper, place-worker, aggregator) and at least
-    /// one template worker answer, 2 when some are missing (they are named),
-    /// 1 when nothing answers. Counters add up from each service's start.
+    /// (scan-integrator, topo-mapper, place-worker, aggregator) and a
+    /// template worker of each --templates family (without it, of any one
+    /// family) answer, 2 when some are missing (they are named), 1 when
+    /// nothing answers. Counters add up from each service's start.
     Status(status_cmd::StatusArgs),
     /// Train (or load from the cache) the demo's models and print their files
     /// as shell variables, for services started as separate processes.

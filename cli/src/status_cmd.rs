@@ -10,7 +10,6 @@ use anyhow::bail;
 use clap::Args;
 use clap::builder::ArgPredicate;
 use toponet_proto::{GraphView, Health, Name, NodeKind, Novelty, decode_json, keys};
-use zenoh::query::ConsolidationMode;
 
 use crate::get_cmd::{self, DEFAULT_ENDPOINT};
 
@@ -48,6 +47,12 @@ pub struct StatusArgs {
     /// Every counter of every service, not only the trouble ones.
     #[arg(long)]
     pub all: bool,
+    /// The template-worker families the model needs (as `toponet models`
+    /// prints them in TOPONET_TEMPLATES, here comma-separated), each
+    /// required to answer; without it any one family will do.
+    #[arg(long, value_name = "LIST",
+          value_parser = crate::check::comma_list(clap::builder::StringValueParser::new(), "templates"))]
+    pub templates: Option<crate::check::List<String>>,
 }
 
 /// What the reports say as a whole: the exit status of `toponet status`.
@@ -111,6 +116,7 @@ pub fn render(
     graph: Option<&GraphView>,
     novelty: Option<&Novelty>,
     all: bool,
+    templates: Option<&[String]>,
 ) -> (String, Verdict) {
     use std::fmt::Write;
     let mut out = String::new();
@@ -232,46 +238,24 @@ pub fn render(
             let _ = writeln!(out, "map: none served yet");
         }
     }
-    let verdict = if missing.is_empty() && !families.is_empty() {
+    let mut gone: Vec<String> = missing.iter().map(|s| s.to_string()).collect();
+    match templates {
+        Some(wanted) => gone.extend(
+            wanted
+                .iter()
+                .filter(|t| !families.contains(&t.as_str()))
+                .map(|t| format!("{WORKER}{t}")),
+        ),
+        None if families.is_empty() => gone.push("every template worker".into()),
+        None => {}
+    }
+    let verdict = if gone.is_empty() {
         Verdict::Whole
     } else {
-        let mut gone: Vec<String> = missing.iter().map(|s| s.to_string()).collect();
-        if families.is_empty() {
-            gone.push("every template worker".into());
-        }
         let _ = writeln!(out, "missing: {}", gone.join(", "));
         Verdict::Missing
     };
     (out, verdict)
-}
-
-/// The values that answered a query, as (key, payload), and how many
-/// error replies came.
-type Replies = (Vec<(String, Vec<u8>)>, usize);
-
-/// Every reply to `key` within `timeout`.
-async fn replies(
-    session: &zenoh::Session,
-    key: &str,
-    timeout: Duration,
-) -> anyhow::Result<Replies> {
-    let replies = session
-        .get(key)
-        .consolidation(ConsolidationMode::None)
-        .timeout(timeout)
-        .await
-        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
-    let (mut values, mut errors) = (Vec::new(), 0);
-    while let Ok(r) = replies.recv_async().await {
-        match r.result() {
-            Ok(s) => values.push((
-                s.key_expr().as_str().to_string(),
-                s.payload().to_bytes().to_vec(),
-            )),
-            Err(_) => errors += 1,
-        }
-    }
-    Ok((values, errors))
 }
 
 /// `toponet status`: prints the table; `Ok(status)` is the exit status
@@ -301,16 +285,17 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
         let (graph_key, novelty_key) =
             (keys::semantic_graph(&robot), keys::semantic_novelty(&robot));
         let (health, graph, novelty) = tokio::join!(
-            replies(&session, &health_key, timeout),
-            replies(&session, &graph_key, timeout),
-            replies(&session, &novelty_key, timeout),
+            get_cmd::collect_replies(&session, &health_key, timeout),
+            get_cmd::collect_replies(&session, &graph_key, timeout),
+            get_cmd::collect_replies(&session, &novelty_key, timeout),
         );
         let waited = asked.elapsed();
         let links = get_cmd::links(&session).await;
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
-        let (health, error_replies) = health?;
+        let health = health?;
+        let error_replies = health.errors.len();
         let mut reports = Vec::new();
-        for (key, payload) in &health {
+        for (key, payload) in &health.values {
             match decode_json::<Health>(payload) {
                 Ok(h) => reports.push(h),
                 Err(e) => eprintln!("warning: {key} is not a health report ({e}); left out"),
@@ -330,9 +315,9 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
                 }
             );
         }
-        let first = |r: anyhow::Result<Replies>| {
+        let first = |r: anyhow::Result<get_cmd::Replies>| {
             r.ok()
-                .and_then(|(v, _)| v.into_iter().next())
+                .and_then(|r| r.values.into_iter().next())
                 .map(|(_, p)| p)
         };
         let graph: Option<GraphView> = first(graph).and_then(|p| decode_json(&p).ok());
@@ -343,6 +328,7 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
             graph.as_ref(),
             novelty.as_ref(),
             a.all,
+            a.templates.as_deref(),
         );
         println!(
             "robot {robot} at {}: {} services answered in {:.1} s\n",
@@ -416,7 +402,7 @@ mod tests {
             report("topo-mapper", "cc", &[("places", 7)]),
         ];
         reports[2].rejected.insert("pose_decode".into(), 2);
-        let (t, v) = render("r1", &reports, None, None, false);
+        let (t, v) = render("r1", &reports, None, None, false, None);
         assert_eq!(v, Verdict::Missing);
         assert!(
             t.contains("missing: place-worker, every template worker"),
@@ -434,18 +420,25 @@ mod tests {
         assert!(t.contains("1m15s"), "{t}");
         // The trouble counter is not shown as work unless --all.
         assert!(!t.contains("updates 4, deltas_dropped"), "{t}");
-        let (t, _) = render("r1", &reports, None, None, true);
+        let (t, _) = render("r1", &reports, None, None, true, None);
         assert!(t.contains("deltas_dropped 3, updates 4"), "{t}");
 
         reports.push(report("place-worker", "dd", &[]));
         reports.push(report("template-worker-pair", "w0", &[("parts", 9)]));
         reports.push(report("template-worker-pair", "w1", &[]));
         reports.push(report("aggregator", "ee", &[]));
-        let (t, v) = render("r1", &reports, None, None, false);
+        let (t, v) = render("r1", &reports, None, None, false, None);
         assert_eq!(v, Verdict::Whole, "{t}");
         assert!(t.contains("template workers: pair (2 instances)"), "{t}");
         assert!(t.contains("2 instances of aggregator"), "{t}");
         assert!(t.contains("map: none served yet"), "{t}");
+        // A family the model needs and nobody serves.
+        let wanted = ["pair".to_string(), "star4".to_string()];
+        let (t, v) = render("r1", &reports, None, None, false, Some(&wanted));
+        assert_eq!(v, Verdict::Missing, "{t}");
+        assert!(t.contains("missing: template-worker-star4"), "{t}");
+        let (_, v) = render("r1", &reports, None, None, false, Some(&wanted[..1]));
+        assert_eq!(v, Verdict::Whole);
     }
 
     #[test]
@@ -497,6 +490,7 @@ mod tests {
             zenoh_config: None,
             timeout: 5,
             all: false,
+            templates: None,
         };
         assert_eq!(status(&args("r7")).unwrap(), 2);
         // Another robot has no services here: an error naming the key.

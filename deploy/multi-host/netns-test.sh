@@ -220,7 +220,7 @@ in_dir viewer ip netns exec tn-client "$bin/toponet" get "${get_args[@]}" 'seman
     --nodes-out "$out/client-view.json" 2>>"$out/replay.log"
 # Every service of every host answers for its health, through the router.
 if ! in_dir viewer ip netns exec tn-client "$bin/toponet" status "${get_args[@]}" \
-    >"$out/status.txt" 2>>"$out/replay.log"; then
+    --templates "${TOPONET_TEMPLATES// /,}" >"$out/status.txt" 2>>"$out/replay.log"; then
     echo "netns-test.sh: FAIL: toponet status from the client namespace finds a service missing" >&2
     cat "$out/status.txt" >&2
     exit 1

@@ -128,7 +128,8 @@ case "$role" in
         service scan-integrator toponet-scan-integrator
         state=${TOPONET_STATE:-${XDG_STATE_HOME:-$HOME/.local/state}/toponet}
         service topo-mapper toponet-topo-mapper --graph-log "$state/$robot/graph.log" \
-            --place-views "${TOPONET_PLACE_VIEWS:-8}" --place-view-radius "${TOPONET_PLACE_VIEW_RADIUS:-0.2}"
+            ${TOPONET_PLACE_VIEWS:+--place-views "$TOPONET_PLACE_VIEWS"} \
+            ${TOPONET_PLACE_VIEW_RADIUS:+--place-view-radius "$TOPONET_PLACE_VIEW_RADIUS"}
         ;;
     compute|workers)
         models

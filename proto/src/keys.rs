@@ -112,10 +112,18 @@ pub fn likelihood_all(robot: &Name) -> String {
     format!("toponet/{robot}/likelihood/*")
 }
 
-/// `toponet/<robot>/graph/mapper`: the topo-mapper's liveliness token, held
-/// while it serves the robot's graph.
-pub fn mapper_token(robot: &Name) -> String {
-    format!("toponet/{robot}/graph/mapper")
+/// `toponet/<robot>/graph/mapper/<graph epoch, 16 hex digits>`: the
+/// topo-mapper's liveliness token, held while it serves the robot's graph.
+/// The epoch makes a mapper that begins a new graph a new token, seen come
+/// up even while the old one's lease still runs (a router tells a client
+/// of a key's first token only).
+pub fn mapper_token(robot: &Name, graph_epoch: u64) -> String {
+    format!("toponet/{robot}/graph/mapper/{graph_epoch:016x}")
+}
+
+/// `toponet/<robot>/graph/mapper/*`: the topo-mapper's tokens, of any graph.
+pub fn mapper_tokens(robot: &Name) -> String {
+    format!("toponet/{robot}/graph/mapper/*")
 }
 
 /// `toponet/eval/<template>/<worker>`: one template worker's part-batch queryable.

@@ -70,7 +70,7 @@
 //! | `toponet/<robot>/graph/delta` | [`GraphDelta`] | put |
 //! | `toponet/<robot>/graph/snapshot` | [`GraphSnapshot`] | query |
 //! | `toponet/<robot>/graph/history?from=<seq>` | [`GraphDelta`], one reply per delta from `seq` | query |
-//! | `toponet/<robot>/graph/mapper` | (liveliness token: the topo-mapper is up) | |
+//! | `toponet/<robot>/graph/mapper/<epoch>` | (liveliness token: the topo-mapper is up) | |
 //! | `toponet/<robot>/likelihood/<place>` | [`PlaceLikelihoods`] | put |
 //! | `toponet/eval/<template>/<worker>` | [`PartBatch`] -> [`PartResults`] | query |
 //! | `toponet/workers/<template>/<worker>` | (liveliness token) | |

@@ -264,7 +264,7 @@ impl Dispatcher {
             .timeout(self.timeout)
             .await
             .map_err(toponet_runtime::zenoh_message)?;
-        let mut last = "no reply (timeout)".to_string();
+        let mut last = "no answer (dropped or timed out)".to_string();
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {
                 Ok(s) => match read_binary::<toponet_proto::PartResults>(s.payload()) {

@@ -1,7 +1,7 @@
 //! Knowing when the topo-mapper comes and goes.
 //!
-//! The topo-mapper holds a liveliness token, [`keys::mapper_token`], for as
-//! long as it serves its graph. A consumer of its deltas (the place-worker,
+//! The topo-mapper holds a liveliness token, [`keys::mapper_token`] (named
+//! by its graph's epoch), for as long as it serves its graph. A consumer of its deltas (the place-worker,
 //! the aggregator) watches the token: when the mapper comes (back) up, the
 //! consumer asks for its snapshot at once
 //! ([`crate::wire::SnapshotBudget::mapper_up`]) instead of waiting for the
@@ -9,6 +9,11 @@
 //! down. A mapper restarted from its log then gives what the consumers
 //! missed before it died; one restarted without a log, its new (empty)
 //! graph, even while the robot stands still and no delta comes.
+//!
+//! A limit: a mapper restored from its log within the lease of its dead
+//! predecessor (10 s by default; a host that vanished without closing its
+//! links) has the same token, and a router tells its clients nothing new.
+//! Its consumers then catch up at the next delta, as without the watch.
 //!
 //! The token's events are counted, not queued: Zenoh's thread only bumps a
 //! counter and wakes the service, so no burst of them can hold the
@@ -52,14 +57,16 @@ pub struct MapperWatch {
 }
 
 impl MapperWatch {
-    /// Watches `robot`'s topo-mapper token from now on. A mapper up
-    /// already is not reported: the consumer fetched its graph at start.
+    /// Watches `robot`'s topo-mapper tokens from now on. A mapper up
+    /// already is mostly not reported (the consumer fetched its graph at
+    /// start); where Zenoh tells of it later (a link that forms after the
+    /// start), that costs one resync.
     pub async fn start(session: &zenoh::Session, robot: &Name) -> Result<Self, RuntimeError> {
         let shared = Arc::new(Shared::default());
         let s = Arc::clone(&shared);
         let subscriber = session
             .liveliness()
-            .declare_subscriber(keys::mapper_token(robot))
+            .declare_subscriber(keys::mapper_tokens(robot))
             .callback(move |sample| {
                 {
                     let mut seen = s.seen.lock().unwrap_or_else(|p| p.into_inner());
@@ -80,7 +87,10 @@ impl MapperWatch {
     }
 
     /// The next change: [`Mapper::Up`] if a token came since the last
-    /// look (whatever went before it), else [`Mapper::Down`] if one went.
+    /// look (whatever else happened: an old graph's token may go after a
+    /// new one came), else [`Mapper::Down`] if one went. An Up that went
+    /// again before the look still costs a resync, which fails and backs
+    /// off as any does.
     /// Cancel-safe: nothing is taken until it returns.
     pub async fn changed(&mut self) -> Mapper {
         loop {
@@ -129,15 +139,16 @@ pub fn on_mapper(m: Mapper, snapshots: &mut SnapshotBudget, health: &Health) {
     }
 }
 
-/// Declares `robot`'s topo-mapper token: held (the mapper is up) until
-/// the returned token is dropped.
+/// Declares `robot`'s topo-mapper token for graph `graph_epoch`: held
+/// (the mapper is up) until the returned token is dropped.
 pub async fn declare_mapper(
     session: &zenoh::Session,
     robot: &Name,
+    graph_epoch: u64,
 ) -> Result<zenoh::liveliness::LivelinessToken, RuntimeError> {
     session
         .liveliness()
-        .declare_token(keys::mapper_token(robot))
+        .declare_token(keys::mapper_token(robot, graph_epoch))
         .await
         .map_err(RuntimeError::zenoh)
 }
@@ -177,18 +188,25 @@ mod tests {
         let mut watch = MapperWatch::start(&consumer, &robot).await.unwrap();
 
         // Another robot's mapper is not this one's.
-        let theirs = declare_mapper(&mapper, &other).await.unwrap();
-        let token = declare_mapper(&mapper, &robot).await.unwrap();
+        let theirs = declare_mapper(&mapper, &other, 1).await.unwrap();
+        let token = declare_mapper(&mapper, &robot, 1).await.unwrap();
         assert_eq!(within(&mut watch).await, Some(Mapper::Up));
         drop(token);
         assert_eq!(within(&mut watch).await, Some(Mapper::Down));
-        // Gone and back before the consumer looks: it is up.
-        let token = declare_mapper(&mapper, &robot).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        // Gone and back before the consumer looks, and a new graph's token
+        // before the old one's goes: it is up.
+        let token = declare_mapper(&mapper, &robot, 1).await.unwrap();
+        let _new = declare_mapper(&mapper, &robot, 2).await.unwrap();
         drop(token);
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let _token = declare_mapper(&mapper, &robot).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        let seen = |w: &MapperWatch| {
+            let s = w.shared.seen.lock().unwrap();
+            (s.ups, s.downs)
+        };
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while seen(&watch) != (3, 2) {
+            assert!(std::time::Instant::now() < deadline, "{:?}", seen(&watch));
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         assert_eq!(within(&mut watch).await, Some(Mapper::Up));
         drop(theirs);
         // Nothing more to see.

@@ -468,7 +468,8 @@ pub async fn run(
         .map_err(RuntimeError::zenoh)?;
     // Held while the graph is served (from here on): consumers that see it
     // come up ask for the snapshot at once (`toponet_runtime::watch`).
-    let _token = toponet_runtime::watch::declare_mapper(&session, &robot).await?;
+    let _token =
+        toponet_runtime::watch::declare_mapper(&session, &robot, mapper.graph_epoch).await?;
     let polar_key = keys::polar(&robot);
     let mut gate = PoseGate::new(config.pose_gate);
     let mut retry = tokio::time::interval(LOG_RETRY);
