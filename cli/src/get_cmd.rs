@@ -20,11 +20,9 @@ use crate::place_cmd::write_json;
 /// which the command's error says once, with the endpoint.
 pub(crate) const CLIENT_LOG: &str = "warn,zenoh::net::runtime::orchestrator=error";
 
-#[derive(Args, Debug)]
-pub struct GetArgs {
-    /// Key expression to get.
-    #[arg(default_value = "semantic/r1/**")]
-    pub key: String,
+/// Where a client command (`get`, `put`, `status`) connects.
+#[derive(Args, Debug, Clone)]
+pub struct ClientArgs {
     /// Endpoint of a TopoNet session or router; with --zenoh-config the
     /// file's own endpoints unless given.
     #[arg(long, value_name = "ENDPOINT", default_value = DEFAULT_ENDPOINT,
@@ -38,6 +36,15 @@ pub struct GetArgs {
     /// --connect, where given, replaces its endpoints.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct GetArgs {
+    /// Key expression to get.
+    #[arg(default_value = "semantic/r1/**")]
+    pub key: String,
+    #[command(flatten)]
+    pub client: ClientArgs,
     /// Seconds to wait for replies at most: the query ends sooner once
     /// every queryable it reached has replied (at once where it reached
     /// none). Nothing answered: exit status 1.
@@ -56,42 +63,15 @@ pub struct PutArgs {
     pub key: String,
     /// The payload (e.g. a JSON pose); `@FILE` reads it from a file.
     pub payload: String,
-    /// Endpoint of a TopoNet session or router; with --zenoh-config the
-    /// file's own endpoints unless given.
-    #[arg(long, value_name = "ENDPOINT", default_value = DEFAULT_ENDPOINT,
-          default_value_if("zenoh_config", ArgPredicate::IsPresent, None))]
-    pub connect: Option<String>,
-    /// Zenoh mode of this session: client or peer. A --zenoh-config file
-    /// sets its own.
-    #[arg(long, default_value = "client", value_parser = ["client", "peer"], conflicts_with = "zenoh_config")]
-    pub mode: String,
-    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
-    /// --connect, where given, replaces its endpoints.
-    #[arg(long, value_name = "FILE")]
-    pub zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub client: ClientArgs,
     /// Put it this many times (at least 1).
     #[arg(long, default_value_t = 1, value_parser = check::at_least_one)]
     pub repeat: usize,
 }
 
 /// Where `get` and `put` connect without --connect or a configuration file.
-pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
-
-/// The session of `get` and `put`. `connect` is `None` only beside a
-/// configuration file without --connect (clap's `default_value_if`), and
-/// then the file's own endpoints stand.
-pub(crate) fn session_config(
-    mode: &str,
-    connect: &Option<String>,
-    zenoh_config: &Option<PathBuf>,
-) -> SessionConfig {
-    SessionConfig {
-        mode: mode.into(),
-        connect: connect.iter().cloned().collect(),
-        zenoh_config: zenoh_config.clone(),
-        ..SessionConfig::default()
-    }
-}
+const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
 /// The key expression and the endpoint, checked before connecting: a
 /// malformed one is refused with what one looks like, not with Zenoh's
@@ -111,36 +91,56 @@ pub(crate) fn check_target(key: &str, connect: &Option<String>) -> anyhow::Resul
     Ok(())
 }
 
-/// What a session of `get` or `put` that could not be opened says: where
-/// nothing accepted the connection, what to look for.
-pub(crate) fn unreachable(
-    e: &dyn std::fmt::Display,
-    connect: &Option<String>,
-    zenoh_config: &Option<PathBuf>,
-    mode: &str,
-) -> String {
-    let (destination, mode) = (
-        destination(connect, zenoh_config),
-        mode_of(mode, zenoh_config),
-    );
-    let e = e.to_string();
-    if e.contains("Unable to connect") {
-        format!(
-            "connecting to {destination} ({mode}): nothing accepted the connection. Is a \
-             TopoNet session or router listening there (e.g. `toponet demo --linger`, \
-             `deploy/run-local.sh`)? (Zenoh: {e})"
-        )
-    } else {
-        format!("opening a Zenoh session to {destination} ({mode}): {e}")
+impl ClientArgs {
+    /// The session. `connect` is `None` only beside a configuration file
+    /// without --connect (clap's `default_value_if`), and then the file's
+    /// own endpoints stand.
+    pub(crate) fn session_config(&self) -> SessionConfig {
+        SessionConfig {
+            mode: self.mode.clone(),
+            connect: self.connect.iter().cloned().collect(),
+            zenoh_config: self.zenoh_config.clone(),
+            ..SessionConfig::default()
+        }
     }
-}
 
-/// Where a session of `get` or `put` goes, for messages.
-pub(crate) fn destination(connect: &Option<String>, zenoh_config: &Option<PathBuf>) -> String {
-    match (connect, zenoh_config) {
-        (Some(c), _) => c.clone(),
-        (None, Some(f)) => format!("the endpoints of {}", f.display()),
-        (None, None) => "no endpoint".to_string(),
+    /// Opens the session; where nothing accepted the connection, the error
+    /// says what to look for.
+    pub(crate) async fn open(&self) -> anyhow::Result<zenoh::Session> {
+        open_session(&self.session_config())
+            .await
+            .map_err(|e| anyhow::anyhow!(self.unreachable(&e)))
+    }
+
+    fn unreachable(&self, e: &dyn std::fmt::Display) -> String {
+        let (destination, mode) = (self.destination(), self.mode_of());
+        let e = e.to_string();
+        if e.contains("Unable to connect") {
+            format!(
+                "connecting to {destination} ({mode}): nothing accepted the connection. Is a \
+                 TopoNet session or router listening there (e.g. `toponet demo --linger`, \
+                 `deploy/run-local.sh`)? (Zenoh: {e})"
+            )
+        } else {
+            format!("opening a Zenoh session to {destination} ({mode}): {e}")
+        }
+    }
+
+    /// Where the session goes, for messages.
+    pub(crate) fn destination(&self) -> String {
+        match (&self.connect, &self.zenoh_config) {
+            (Some(c), _) => c.clone(),
+            (None, Some(f)) => format!("the endpoints of {}", f.display()),
+            (None, None) => "no endpoint".to_string(),
+        }
+    }
+
+    /// The session's mode, for messages.
+    pub(crate) fn mode_of(&self) -> String {
+        match &self.zenoh_config {
+            Some(_) => "the file's mode".to_string(),
+            None => format!("{} mode", self.mode),
+        }
     }
 }
 
@@ -155,14 +155,6 @@ pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 pub(crate) async fn links(session: &zenoh::Session) -> usize {
     let info = session.info();
     info.routers_zid().await.count() + info.peers_zid().await.count()
-}
-
-/// The mode of a session of `get` or `put`, for messages.
-pub(crate) fn mode_of(mode: &str, zenoh_config: &Option<PathBuf>) -> String {
-    match zenoh_config {
-        Some(_) => "the file's mode".to_string(),
-        None => format!("{mode} mode"),
-    }
 }
 
 /// What `put` can say it did: Zenoh confirms no delivery, so it says
@@ -191,12 +183,10 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
         Some(f) => std::fs::read(f).with_context(|| format!("reading {f}"))?,
         None => a.payload.clone().into_bytes(),
     };
-    check_target(&a.key, &a.connect)?;
+    check_target(&a.key, &a.client.connect)?;
     runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
-        let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
-            .await
-            .map_err(|e| anyhow::anyhow!(unreachable(&e, &a.connect, &a.zenoh_config, &a.mode)))?;
+        let session = a.client.open().await?;
         let publisher = session
             .declare_publisher(&a.key)
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
@@ -225,8 +215,8 @@ pub fn put(a: &PutArgs) -> anyhow::Result<()> {
                 &what,
                 links,
                 matched,
-                &destination(&a.connect, &a.zenoh_config),
-                &mode_of(&a.mode, &a.zenoh_config)
+                &a.client.destination(),
+                &a.client.mode_of()
             )
         );
         anyhow::Ok(())
@@ -317,12 +307,10 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
     if let Some(p) = &a.nodes_out {
         check::output_file("--nodes-out", p)?;
     }
-    check_target(&a.key, &a.connect)?;
+    check_target(&a.key, &a.client.connect)?;
     runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or(CLIENT_LOG);
-        let session = open_session(&session_config(&a.mode, &a.connect, &a.zenoh_config))
-            .await
-            .map_err(|e| anyhow::anyhow!(unreachable(&e, &a.connect, &a.zenoh_config, &a.mode)))?;
+        let session = a.client.open().await?;
         let asked = Instant::now();
         let replies = collect_replies(&session, &a.key, Duration::from_secs(a.timeout)).await?;
         for e in &replies.errors {
@@ -342,8 +330,8 @@ pub fn get(a: &GetArgs) -> anyhow::Result<()> {
                     timeout: Duration::from_secs(a.timeout),
                     error_replies,
                     links,
-                    destination: destination(&a.connect, &a.zenoh_config),
-                    mode: mode_of(&a.mode, &a.zenoh_config),
+                    destination: a.client.destination(),
+                    mode: a.client.mode_of(),
                 }
             );
         }
@@ -398,12 +386,12 @@ mod tests {
         let a = Get::try_parse_from(std::iter::once("get").chain(options.iter().copied()))
             .expect("valid options")
             .args;
-        let cfg = session_config(&a.mode, &a.connect, &a.zenoh_config);
+        let cfg = a.client.session_config();
         let z = zenoh_config(&cfg).expect("a valid configuration");
         let endpoints = z
             .get_json("connect/endpoints")
             .expect("connect/endpoints is set");
-        (endpoints, destination(&a.connect, &a.zenoh_config))
+        (endpoints, a.client.destination())
     }
 
     fn get_args(options: &[&str]) -> GetArgs {

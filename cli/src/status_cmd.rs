@@ -3,15 +3,13 @@
 //! health reports every service serves under `semantic/<robot>/health/**`.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::bail;
 use clap::Args;
-use clap::builder::ArgPredicate;
 use toponet_proto::{GraphView, Health, Name, NodeKind, Novelty, decode_json, keys};
 
-use crate::get_cmd::{self, DEFAULT_ENDPOINT};
+use crate::get_cmd;
 
 /// The services one robot needs besides its template workers.
 pub const CORE: [&str; 4] = [
@@ -28,19 +26,8 @@ pub struct StatusArgs {
     /// The robot whose services to ask.
     #[arg(long, default_value = "r1")]
     pub robot: String,
-    /// Endpoint of a TopoNet session or router; with --zenoh-config the
-    /// file's own endpoints unless given.
-    #[arg(long, value_name = "ENDPOINT", default_value = DEFAULT_ENDPOINT,
-          default_value_if("zenoh_config", ArgPredicate::IsPresent, None))]
-    pub connect: Option<String>,
-    /// Zenoh mode of this session: client (through a router or peer) or
-    /// peer. A --zenoh-config file sets its own.
-    #[arg(long, default_value = "client", value_parser = ["client", "peer"], conflicts_with = "zenoh_config")]
-    pub mode: String,
-    /// A Zenoh configuration file (json5) instead of --mode (e.g. with TLS);
-    /// --connect, where given, replaces its endpoints.
-    #[arg(long, value_name = "FILE")]
-    pub zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub client: get_cmd::ClientArgs,
     /// Seconds to wait for the services' replies at most.
     #[arg(long, default_value_t = 5)]
     pub timeout: u64,
@@ -263,24 +250,11 @@ pub fn render(
 pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
     let robot = Name::new(a.robot.clone()).map_err(|e| anyhow::anyhow!("--robot: {e}"))?;
     let health_key = format!("semantic/{robot}/health/**");
-    get_cmd::check_target(&health_key, &a.connect)?;
+    get_cmd::check_target(&health_key, &a.client.connect)?;
     let timeout = Duration::from_secs(a.timeout);
     get_cmd::runtime()?.block_on(async {
         toponet_runtime::cli::init_tracing_or(get_cmd::CLIENT_LOG);
-        let session = toponet_runtime::open_session(&get_cmd::session_config(
-            &a.mode,
-            &a.connect,
-            &a.zenoh_config,
-        ))
-        .await
-        .map_err(|e| {
-            anyhow::anyhow!(get_cmd::unreachable(
-                &e,
-                &a.connect,
-                &a.zenoh_config,
-                &a.mode
-            ))
-        })?;
+        let session = a.client.open().await?;
         let asked = Instant::now();
         let (graph_key, novelty_key) =
             (keys::semantic_graph(&robot), keys::semantic_novelty(&robot));
@@ -310,8 +284,8 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
                     timeout,
                     error_replies,
                     links,
-                    destination: get_cmd::destination(&a.connect, &a.zenoh_config),
-                    mode: get_cmd::mode_of(&a.mode, &a.zenoh_config),
+                    destination: a.client.destination(),
+                    mode: a.client.mode_of(),
                 }
             );
         }
@@ -332,7 +306,7 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<i32> {
         );
         println!(
             "robot {robot} at {}: {} services answered in {:.1} s\n",
-            get_cmd::destination(&a.connect, &a.zenoh_config),
+            a.client.destination(),
             reports.len(),
             waited.as_secs_f64()
         );
@@ -485,9 +459,11 @@ mod tests {
         });
         let args = |robot: &str| StatusArgs {
             robot: robot.into(),
-            connect: Some(endpoint.clone()),
-            mode: "client".into(),
-            zenoh_config: None,
+            client: get_cmd::ClientArgs {
+                connect: Some(endpoint.clone()),
+                mode: "client".into(),
+                zenoh_config: None,
+            },
             timeout: 5,
             all: false,
             templates: None,
