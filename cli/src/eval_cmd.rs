@@ -1836,8 +1836,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let doc = json!({
             "setups": json_setups,
             "settings": {"place_model": format!("{m:?}"), "place_training": format!("{t:?}"),
+                         "views": format!("{:?}", a.model.views(a.ring.ring())),
+                         "coarse_weight": a.model.coarse_weight,
                          "toponet": format!("{cfg:?}"), "bp": format!("{bp:?}"),
-                         "calibration": format!("{:?}", a.calibration)},
+                         "context_damping": a.toponet.context_damping,
+                         "calibration": format!("{:?}", a.calibration),
+                         "data": data.root().display().to_string()},
             "seconds": secs,
         });
         write_json(p, &doc)?;

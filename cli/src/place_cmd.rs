@@ -864,7 +864,10 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         let (m, t) = a.model.configs();
         let doc = json!({
             "setups": json_setups,
-            "settings": {"model": format!("{m:?}"), "training": format!("{t:?}")},
+            "settings": {"model": format!("{m:?}"), "training": format!("{t:?}"),
+                         "views": format!("{:?}", a.model.views(a.ring.ring())),
+                         "coarse_weight": a.model.coarse_weight,
+                         "data": data.root().display().to_string()},
             "seconds": secs,
         });
         write_json(p, &doc)?;
