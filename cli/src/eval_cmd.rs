@@ -482,6 +482,20 @@ pub fn cached_toponet(
         }
     }
     let m = TopoNet::train(graphs, cfg)?;
+    // Training skips a template no training map has a part of; say so,
+    // since its workers and its share of the decompositions go with it.
+    let missing: Vec<&str> = cfg
+        .templates
+        .iter()
+        .filter(|t| !m.templates().contains(t))
+        .map(|t| t.name())
+        .collect();
+    if !missing.is_empty() {
+        eprintln!(
+            "warning: no training map has a part of template(s) {}: the TopoNet is trained without them",
+            missing.join(", ")
+        );
+    }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     m.save(&path)
         .with_context(|| format!("caching the TopoNet at {}", path.display()))?;
