@@ -343,6 +343,7 @@ pub fn test_pipeline_with(
         templates,
         workers_per_family,
         decompositions,
+        decomposition_seed: 0,
         separate_sessions: true,
         graph_log: None,
         calibration,

@@ -538,6 +538,7 @@ fn run_sequence(
                     templates: templates.clone(),
                     workers_per_family: a.workers,
                     decompositions: cfg.decompositions,
+                    decomposition_seed: a.models.toponet.seed,
                     separate_sessions: a.separate_sessions,
                     graph_log: None,
                     calibration: knobs,

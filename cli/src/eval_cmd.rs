@@ -165,7 +165,8 @@ pub struct TopoNetArgs {
     #[arg(long, default_value_t = 0.5, value_name = "D", value_parser = damping,
           allow_negative_numbers = true)]
     pub context_damping: f64,
-    /// Seed of template structures, weights, decompositions, swaps and BP schedules.
+    /// Seed of template structures, weights, decompositions, swaps and BP
+    /// schedules (in `demo` and `load`, the aggregator's decompositions too).
     #[arg(
         long = "toponet-seed",
         id = "toponet_seed",

@@ -144,6 +144,7 @@ pub fn load(a: &LoadArgs) -> anyhow::Result<()> {
             templates: templates.clone(),
             workers_per_family: a.workers,
             decompositions: cfg.decompositions,
+            decomposition_seed: a.models.toponet.seed,
             separate_sessions: false,
             graph_log: None,
             calibration: Default::default(),

@@ -471,7 +471,8 @@ impl MapState {
     pub fn set_likelihoods(&mut self, id: u64, lv: Vec<f64>, stamp: f64) -> Result<bool, String> {
         if lv.len() != self.setup.num_classes() {
             return Err(format!(
-                "{} likelihoods for {} classes",
+                "place {id}: {} class likelihoods, the TopoNet has {} classes (is the \
+                 place-worker's model for another class setup than the aggregator's?)",
                 lv.len(),
                 self.setup.num_classes()
             ));

@@ -49,6 +49,9 @@ pub struct PipelineConfig {
     pub workers_per_family: usize,
     /// Decompositions in the aggregator.
     pub decompositions: usize,
+    /// The seed of the aggregator's decompositions (`toponet demo
+    /// --toponet-seed`; the aggregator's own default is 0).
+    pub decomposition_seed: u64,
     /// Give every service its own session connected to the hub (else all share the hub's).
     pub separate_sessions: bool,
     /// The topo-mapper's graph log (none: in memory only).
@@ -189,6 +192,7 @@ impl Pipeline {
                     robot: r,
                     model: self.config.topo_model.clone(),
                     decompositions: self.config.decompositions,
+                    seed: self.config.decomposition_seed,
                     place_value_scale: self.config.calibration.place_value_scale,
                     decomposition_temperature: self.config.calibration.decomposition_temperature,
                     decomposition_pooling: self.config.calibration.decomposition_pooling,
