@@ -66,6 +66,15 @@ pub fn comma_items<'a>(s: &'a str, expected: &str) -> Result<Vec<&'a str>, Strin
     Ok(items)
 }
 
+/// The first item of `items` that an earlier one equals (a floor or a
+/// class setup given twice).
+pub fn first_repeat<T: PartialEq>(items: &[T]) -> Option<&T> {
+    items
+        .iter()
+        .enumerate()
+        .find_map(|(i, x)| items[..i].contains(x).then_some(x))
+}
+
 /// A comma-separated list option, parsed whole by [`comma_list`]. An
 /// alias rather than `Vec` itself: clap's derive splits a `Vec` field into
 /// single values, and would hide the value an empty item is in.

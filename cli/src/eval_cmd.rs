@@ -1303,17 +1303,12 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         check::output_dir("--nodes", dir)?;
     }
     let data: Dataset = a.data.open()?;
+    let views = a.model.views(a.ring.ring());
     let Protocol {
         splits,
         setups,
         places: all,
-    } = Protocol::load(
-        &data,
-        &a.splits,
-        &a.classes,
-        a.model.views(a.ring.ring()),
-        &a.cache,
-    )?;
+    } = Protocol::load(&data, &a.splits, &a.classes, views, &a.cache)?;
     let cfg = a.toponet.config()?;
     let bp = BpConfig {
         seed: a.toponet.seed,
@@ -1851,7 +1846,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<()> {
         let doc = json!({
             "setups": json_setups,
             "settings": {"place_model": format!("{m:?}"), "place_training": format!("{t:?}"),
-                         "views": format!("{:?}", a.model.views(a.ring.ring())),
+                         "views": format!("{views:?}"),
                          "coarse_weight": a.model.coarse_weight,
                          "toponet": format!("{cfg:?}"), "bp": format!("{bp:?}"),
                          "context_damping": a.toponet.context_damping,

@@ -416,11 +416,7 @@ pub fn splits_list() -> check::CommaList<impl TypedValueParser<Value = String>> 
 /// `--floors`: [`places::floor_digits`], each floor once.
 fn parse_floors(s: &str) -> Result<Vec<u8>, String> {
     let f = places::floor_digits(s)?;
-    if let Some(d) = f
-        .iter()
-        .enumerate()
-        .find_map(|(i, d)| f[..i].contains(d).then_some(d))
-    {
+    if let Some(d) = check::first_repeat(&f) {
         return Err(format!("floor {d} is given twice"));
     }
     Ok(f)
@@ -735,17 +731,12 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
     a.cache.check()?;
     check::output_dir("--out", &a.out)?;
     let data = a.data.open()?;
+    let views = a.model.views(a.ring.ring());
     let Protocol {
         splits,
         setups,
         places: all,
-    } = Protocol::load(
-        &data,
-        &a.splits,
-        &a.classes,
-        a.model.views(a.ring.ring()),
-        &a.cache,
-    )?;
+    } = Protocol::load(&data, &a.splits, &a.classes, views, &a.cache)?;
 
     let mut json_setups = Vec::new();
     println!();
@@ -865,7 +856,7 @@ pub fn eval(a: &PlaceEvalArgs) -> anyhow::Result<()> {
         let doc = json!({
             "setups": json_setups,
             "settings": {"model": format!("{m:?}"), "training": format!("{t:?}"),
-                         "views": format!("{:?}", a.model.views(a.ring.ring())),
+                         "views": format!("{views:?}"),
                          "coarse_weight": a.model.coarse_weight,
                          "data": data.root().display().to_string()},
             "seconds": secs,

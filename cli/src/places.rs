@@ -200,11 +200,7 @@ pub fn parse_split(s: &str) -> anyhow::Result<(Vec<u8>, u8)> {
     if train.contains(&test[0]) {
         bail!("split '{s}' tests on a training floor");
     }
-    if let Some(f) = train
-        .iter()
-        .enumerate()
-        .find_map(|(i, f)| train[..i].contains(f).then_some(f))
-    {
+    if let Some(f) = check::first_repeat(&train) {
         bail!("split '{s}' names training floor {f} twice");
     }
     Ok((train, test[0]))
@@ -434,11 +430,7 @@ impl Protocol {
             .iter()
             .map(|&c| ClassSetup::from_count(c).map_err(|e| anyhow::anyhow!("--classes: {e}")))
             .collect::<anyhow::Result<_>>()?;
-        if let Some(twice) = classes
-            .iter()
-            .enumerate()
-            .find_map(|(i, c)| classes[..i].contains(c).then_some(c))
-        {
+        if let Some(twice) = check::first_repeat(classes) {
             bail!("--classes: {twice} is given twice");
         }
         let mut floors: Vec<u8> = splits
