@@ -116,9 +116,11 @@ pub async fn run(
     // The graph followed (its epoch, 0 before any), how far, and every
     // node of it so far, which a delta's edges must attach to.
     let mut graph = Followed::default();
+    // Watched before the first fetch, so a mapper that comes up after it
+    // is not missed.
+    let mut mapper = MapperWatch::start(&session, &robot).await?;
     // A restarted worker evaluates the places the graph already has (a
     // fresh one finds no mapper or an empty graph: nothing to do).
-    let mut mapper = MapperWatch::start(&session, &robot).await?;
     let start = toponet_runtime::wire::fetch_snapshot(&session, &robot).await;
     if let Err(e) = &start {
         tracing::info!(%robot, "no graph to catch up with at start ({e}); following the deltas");

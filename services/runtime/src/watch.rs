@@ -1,9 +1,10 @@
 //! Knowing when the topo-mapper comes and goes.
 //!
 //! The topo-mapper holds a liveliness token, [`keys::mapper_token`] (named
-//! by its graph's epoch), for as long as it serves its graph. A consumer of its deltas (the place-worker,
-//! the aggregator) watches the token: when the mapper comes (back) up, the
-//! consumer asks for its snapshot at once
+//! by its graph's epoch), for as long as it serves its graph. A consumer
+//! of its deltas (the place-worker, the aggregator) watches the tokens:
+//! when the mapper comes (back) up, the consumer asks for its snapshot at
+//! once
 //! ([`crate::wire::SnapshotBudget::mapper_up`]) instead of waiting for the
 //! next delta or for the backoff of the resyncs that failed while it was
 //! down. A mapper restarted from its log then gives what the consumers
